@@ -1,0 +1,161 @@
+//! `[llm]`: which lambda provider the bridge asks, and how.
+
+use super::{ConfigError, int_range, invalid, positive};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+
+/// How the provider is asked for structured output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum OutputMode {
+    /// `response_format: {type: "json_schema", strict: true}` (OpenAI, llama.cpp).
+    #[default]
+    JsonSchema,
+    /// `response_format: {type: "json_object"}` (DeepSeek, Ollama).
+    JsonObject,
+    /// No response_format; the answer is parsed from the text.
+    Text,
+}
+
+/// One OpenAI-compatible Chat Completions provider.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProviderConfig {
+    /// e.g. "https://api.openai.com/v1", "http://127.0.0.1:8080/v1".
+    pub base_url: String,
+    pub model: String,
+    /// Sent only when set (some reasoning models reject temperature).
+    #[serde(default)]
+    pub temperature: Option<f64>,
+    #[serde(default)]
+    pub output: OutputMode,
+    /// Sent only when set ("low", "medium", "high").
+    #[serde(default)]
+    pub reasoning_effort: Option<String>,
+    /// Sent only when set.
+    #[serde(default)]
+    pub max_completion_tokens: Option<u32>,
+    /// Key lookup order: `$CREDENTIALS_DIRECTORY/<credential>`, `api_key_file`, `api_key_env`.
+    #[serde(default)]
+    pub credential: Option<String>,
+    #[serde(default)]
+    pub api_key_file: Option<String>,
+    #[serde(default)]
+    pub api_key_env: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LlmConfig {
+    /// The provider to ask: "rules" (no network) or a key of `providers`.
+    pub provider: String,
+    /// Minimum time between the starts of two queries, ms.
+    pub min_period_ms: u64,
+    /// Heartbeat republication rate of the current advice, Hz.
+    pub heartbeat_hz: f64,
+    pub connect_timeout_ms: u64,
+    /// Global deadline of one call including retries, ms.
+    pub deadline_ms: u64,
+    /// Retries of retryable errors (408/409/429/5xx, transport), at most 5.
+    pub max_retries: u32,
+    /// Largest accepted response body, bytes.
+    pub max_body_bytes: u64,
+    /// Prompt template file; empty = the built-in template.
+    pub prompt_template: String,
+    /// Decision log (JSON lines); empty = off.
+    pub decision_log: String,
+    /// Size at which the decision log is rotated, bytes.
+    pub decision_log_max_bytes: u64,
+    pub providers: BTreeMap<String, ProviderConfig>,
+}
+
+impl Default for LlmConfig {
+    fn default() -> Self {
+        Self {
+            provider: "rules".to_string(),
+            min_period_ms: 500,
+            heartbeat_hz: 10.0,
+            connect_timeout_ms: 2000,
+            deadline_ms: 20_000,
+            max_retries: 2,
+            max_body_bytes: 256 * 1024,
+            prompt_template: String::new(),
+            decision_log: String::new(),
+            decision_log_max_bytes: 16 * 1024 * 1024,
+            providers: BTreeMap::new(),
+        }
+    }
+}
+
+impl LlmConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.provider != "rules" && !self.providers.contains_key(&self.provider) {
+            let known: Vec<&str> = std::iter::once("rules")
+                .chain(self.providers.keys().map(String::as_str))
+                .collect();
+            return Err(invalid(
+                "llm.provider",
+                format!("{:?}", self.provider),
+                &format!("one of {known:?}"),
+            ));
+        }
+        int_range("llm.min_period_ms", self.min_period_ms, 0, 3_600_000)?;
+        positive("llm.heartbeat_hz", self.heartbeat_hz, 1000.0)?;
+        int_range(
+            "llm.connect_timeout_ms",
+            self.connect_timeout_ms,
+            1,
+            600_000,
+        )?;
+        int_range("llm.deadline_ms", self.deadline_ms, 1, 3_600_000)?;
+        int_range("llm.max_retries", self.max_retries as u64, 0, 5)?;
+        int_range(
+            "llm.max_body_bytes",
+            self.max_body_bytes,
+            1024,
+            64 * 1024 * 1024,
+        )?;
+        int_range(
+            "llm.decision_log_max_bytes",
+            self.decision_log_max_bytes,
+            4096,
+            1 << 40,
+        )?;
+        for (name, p) in &self.providers {
+            let key = |f: &str| format!("llm.providers.{name}.{f}");
+            if name == "rules" {
+                return Err(invalid(
+                    &format!("llm.providers.{name}"),
+                    "a table",
+                    "a provider name other than the built-in \"rules\"",
+                ));
+            }
+            if !(p.base_url.starts_with("http://") || p.base_url.starts_with("https://")) {
+                return Err(invalid(
+                    &key("base_url"),
+                    format!("{:?}", p.base_url),
+                    "an http:// or https:// URL",
+                ));
+            }
+            if p.model.is_empty() {
+                return Err(invalid(&key("model"), "\"\"", "a model name"));
+            }
+            if let Some(t) = p.temperature {
+                super::in_range(&key("temperature"), t, 0.0, 2.0)?;
+            }
+            if let Some(r) = &p.reasoning_effort
+                && !["minimal", "low", "medium", "high"].contains(&r.as_str())
+            {
+                return Err(invalid(
+                    &key("reasoning_effort"),
+                    format!("{r:?}"),
+                    "one of \"minimal\", \"low\", \"medium\", \"high\"",
+                ));
+            }
+            if let Some(m) = p.max_completion_tokens {
+                int_range(&key("max_completion_tokens"), m as u64, 1, 1_000_000)?;
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,510 @@
+//! The one configuration format of the whole system (TOML, read once at start-up).
+//!
+//! Every section has defaults (the full-scale values of `shared/design/ocp.md`), so a file
+//! only needs what differs; unknown keys are refused (`deny_unknown_fields`), and
+//! [`Config::validate`] checks every value against its allowed range, naming the key, the
+//! value and the range on error. Shipped examples: `configs/full_scale.toml` and
+//! `configs/scaled_city.toml`.
+
+mod llm;
+mod vicon;
+
+pub use llm::{LlmConfig, OutputMode, ProviderConfig};
+pub use vicon::{ObstacleName, SourceKind, ViconConfig, ViconTransform};
+
+use serde::Deserialize;
+use shm_types::{MAX_HORIZON, MAX_OBSTACLES};
+use std::path::Path;
+
+/// A configuration that cannot be used, with what was wrong and what was expected.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {message}")]
+    Read { path: String, message: String },
+    #[error("config {path}: {message}")]
+    Parse { path: String, message: String },
+    #[error("config key `{key}` = {value}: expected {expected}")]
+    Invalid {
+        key: String,
+        value: String,
+        expected: String,
+    },
+}
+
+/// Builds a [`ConfigError::Invalid`].
+pub(crate) fn invalid(key: &str, value: impl std::fmt::Display, expected: &str) -> ConfigError {
+    ConfigError::Invalid {
+        key: key.to_string(),
+        value: value.to_string(),
+        expected: expected.to_string(),
+    }
+}
+
+/// Checks `lo <= v <= hi` and finiteness.
+pub(crate) fn in_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(invalid(key, v, &format!("a finite number in [{lo}, {hi}]")))
+    }
+}
+
+/// Checks `0 < v <= hi` and finiteness.
+pub(crate) fn positive(key: &str, v: f64, hi: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 && v <= hi {
+        Ok(())
+    } else {
+        Err(invalid(key, v, &format!("a finite number in (0, {hi}]")))
+    }
+}
+
+/// Checks an integer range.
+pub(crate) fn int_range(key: &str, v: u64, lo: u64, hi: u64) -> Result<(), ConfigError> {
+    if v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(invalid(key, v, &format!("an integer in [{lo}, {hi}]")))
+    }
+}
+
+/// The whole system's configuration.
+#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub road: RoadConfig,
+    pub ego: EgoConfig,
+    pub obstacles: ObstacleConfig,
+    pub cost: CostConfig,
+    pub horizon: HorizonConfig,
+    pub corridor: CorridorConfig,
+    pub solver: SolverConfig,
+    pub controller: ControllerConfig,
+    pub ipc: IpcConfig,
+    pub vicon: ViconConfig,
+    pub llm: LlmConfig,
+}
+
+/// The road: straight, `n_lanes` lanes of `lane_width`, y measured from the right edge.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RoadConfig {
+    pub n_lanes: u32,
+    /// m
+    pub lane_width: f64,
+    /// m/s
+    pub speed_limit: f64,
+}
+
+impl Default for RoadConfig {
+    fn default() -> Self {
+        Self {
+            n_lanes: 3,
+            lane_width: 4.0,
+            speed_limit: 30.0,
+        }
+    }
+}
+
+/// The ego vehicle: footprint, control limits and the desired speed.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EgoConfig {
+    /// m
+    pub length: f64,
+    /// m
+    pub width: f64,
+    /// Longitudinal acceleration limits, m/s^2 (`ux_min < 0 < ux_max`).
+    pub ux_min: f64,
+    pub ux_max: f64,
+    /// Optional physical lateral acceleration limits, m/s^2 (off by default, as in the paper).
+    pub uy_min: Option<f64>,
+    pub uy_max: Option<f64>,
+    /// Desired longitudinal speed vdx, m/s.
+    pub desired_speed: f64,
+    /// Desired lateral speed vdy, m/s.
+    pub desired_lateral_speed: f64,
+}
+
+impl Default for EgoConfig {
+    fn default() -> Self {
+        Self {
+            length: 4.5,
+            width: 1.8,
+            ux_min: -5.0,
+            ux_max: 3.0,
+            uy_min: None,
+            uy_max: None,
+            desired_speed: 25.0,
+            desired_lateral_speed: 0.0,
+        }
+    }
+}
+
+/// Obstacle footprint (all obstacles; used for clearance and collision checks).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObstacleConfig {
+    pub length: f64,
+    pub width: f64,
+}
+
+impl Default for ObstacleConfig {
+    fn default() -> Self {
+        Self {
+            length: 4.5,
+            width: 1.8,
+        }
+    }
+}
+
+/// Cost weights `w1..w4` of the contract and an optional terminal velocity term.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CostConfig {
+    pub w_ux: f64,
+    pub w_uy: f64,
+    pub w_vx: f64,
+    pub w_vy: f64,
+    /// Terminal weights on (vx_N - vdx)^2/2 and (vy_N - vdy)^2/2; 0 = off (default).
+    pub w_terminal_vx: f64,
+    pub w_terminal_vy: f64,
+}
+
+impl Default for CostConfig {
+    fn default() -> Self {
+        Self {
+            w_ux: 1.0,
+            w_uy: 1.0,
+            w_vx: 0.5,
+            w_vy: 1.0,
+            w_terminal_vx: 0.0,
+            w_terminal_vy: 0.0,
+        }
+    }
+}
+
+/// Planning horizon: `steps` of `step` seconds.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HorizonConfig {
+    /// T, s
+    pub step: f64,
+    /// N
+    pub steps: u32,
+}
+
+impl Default for HorizonConfig {
+    fn default() -> Self {
+        Self {
+            step: 0.25,
+            steps: 48,
+        }
+    }
+}
+
+/// How the edge margin `e` and the lateral clearance `c` are derived.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ClearancePreset {
+    /// `e = ego_width/2 + edge_gap`, `c = (ego_width + obstacle_width)/2 + lateral_gap`.
+    #[default]
+    Footprint,
+    /// The paper's literal values `e = l_w/2`, `c = l_w` (zero-width corridors on 2 lanes).
+    Paper,
+}
+
+/// Obstacle motion prediction over the horizon.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PredictionModel {
+    #[default]
+    ConstantVelocity,
+    /// Constant acceleration with the speed clipped at 0.
+    ConstantAcceleration,
+}
+
+/// Sigmoid corridor parameters.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CorridorConfig {
+    /// Sigmoid slope slp, 1/m.
+    pub slope: f64,
+    /// Switch point behind / in front of an obstacle, m.
+    pub d_rear: f64,
+    pub d_front: f64,
+    /// Gap between the ego's side and the road edge, m.
+    pub edge_gap: f64,
+    /// Gap between the ego's side and an obstacle's side, m.
+    pub lateral_gap: f64,
+    pub preset: ClearancePreset,
+    pub prediction: PredictionModel,
+}
+
+impl Default for CorridorConfig {
+    fn default() -> Self {
+        Self {
+            slope: 1.0,
+            d_rear: 10.0,
+            d_front: 10.0,
+            edge_gap: 0.1,
+            lateral_gap: 0.5,
+            preset: ClearancePreset::Footprint,
+            prediction: PredictionModel::ConstantVelocity,
+        }
+    }
+}
+
+/// DDP solver limits.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SolverConfig {
+    /// Iteration cap per solve.
+    pub max_iterations: u32,
+    /// Wall-clock budget per solve, us (the MPC step must leave room in the period).
+    pub time_budget_us: u64,
+    /// Convergence: ||u - u_bar||_2 < tolerance (the paper's eps_1).
+    pub tolerance: f64,
+}
+
+impl Default for SolverConfig {
+    fn default() -> Self {
+        Self {
+            max_iterations: 50,
+            time_budget_us: 4000,
+            tolerance: 1e-4,
+        }
+    }
+}
+
+/// The controller daemon's loop and safety limits.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    /// Loop period, us (default 10 000 = 100 Hz).
+    pub period_us: u64,
+    /// A traffic frame older than this is stale: minimum-risk manoeuvre, ms.
+    pub frame_stale_ms: u64,
+    /// Lambda advice whose heartbeat is older than this is stale: rules lambda, ms.
+    pub advice_stale_ms: u64,
+    /// Deceleration of the minimum-risk manoeuvre, m/s^2 (positive, at most -ego.ux_min).
+    pub minimum_risk_decel: f64,
+    /// mlockall(MCL_CURRENT | MCL_FUTURE).
+    pub lock_memory: bool,
+    /// SCHED_FIFO priority of the loop thread, 1..=99; 0 = normal scheduler.
+    pub realtime_priority: u32,
+    /// CPUs the loop thread is pinned to; empty = no pinning.
+    pub cpu_affinity: Vec<usize>,
+    /// Refuse to start when memory locking or real-time scheduling fails.
+    pub require_realtime: bool,
+    /// Health record rate, Hz.
+    pub health_rate_hz: f64,
+    /// Flight recording file (fixed-size records); empty = off.
+    pub recorder_path: String,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self {
+            period_us: 10_000,
+            frame_stale_ms: 50,
+            advice_stale_ms: 1000,
+            minimum_risk_decel: 3.0,
+            lock_memory: true,
+            realtime_priority: 0,
+            cpu_affinity: Vec::new(),
+            require_realtime: false,
+            health_rate_hz: 10.0,
+            recorder_path: String::new(),
+        }
+    }
+}
+
+/// Where the iceoryx2 services live.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IpcConfig {
+    /// File prefix of all shared-memory objects.
+    pub prefix: String,
+    /// iceoryx2 root path (under /run on a vehicle: /tmp is aged by systemd-tmpfiles).
+    pub root_path: String,
+}
+
+impl Default for IpcConfig {
+    fn default() -> Self {
+        Self {
+            prefix: "corra_".to_string(),
+            root_path: "/tmp/iceoryx2/".to_string(),
+        }
+    }
+}
+
+impl Config {
+    /// Reads, parses and validates a config file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates config text; `origin` names it in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_string(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every value against its allowed range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let r = &self.road;
+        int_range("road.n_lanes", r.n_lanes as u64, 1, 8)?;
+        positive("road.lane_width", r.lane_width, 20.0)?;
+        positive("road.speed_limit", r.speed_limit, 100.0)?;
+
+        let e = &self.ego;
+        positive("ego.length", e.length, 30.0)?;
+        positive("ego.width", e.width, 5.0)?;
+        in_range("ego.ux_min", e.ux_min, -20.0, -1e-3)?;
+        in_range("ego.ux_max", e.ux_max, 1e-3, 20.0)?;
+        if let Some(v) = e.uy_min {
+            in_range("ego.uy_min", v, -50.0, -1e-3)?;
+        }
+        if let Some(v) = e.uy_max {
+            in_range("ego.uy_max", v, 1e-3, 50.0)?;
+        }
+        positive("ego.desired_speed", e.desired_speed, r.speed_limit)?;
+        in_range(
+            "ego.desired_lateral_speed",
+            e.desired_lateral_speed,
+            -10.0,
+            10.0,
+        )?;
+
+        positive("obstacles.length", self.obstacles.length, 30.0)?;
+        positive("obstacles.width", self.obstacles.width, 5.0)?;
+
+        let c = &self.cost;
+        in_range("cost.w_ux", c.w_ux, 1e-9, 1e6)?;
+        in_range("cost.w_uy", c.w_uy, 1e-9, 1e6)?;
+        in_range("cost.w_vx", c.w_vx, 0.0, 1e6)?;
+        in_range("cost.w_vy", c.w_vy, 0.0, 1e6)?;
+        in_range("cost.w_terminal_vx", c.w_terminal_vx, 0.0, 1e6)?;
+        in_range("cost.w_terminal_vy", c.w_terminal_vy, 0.0, 1e6)?;
+
+        in_range("horizon.step", self.horizon.step, 0.01, 1.0)?;
+        int_range(
+            "horizon.steps",
+            self.horizon.steps as u64,
+            2,
+            MAX_HORIZON as u64,
+        )?;
+
+        let k = &self.corridor;
+        positive("corridor.slope", k.slope, 1000.0)?;
+        in_range("corridor.d_rear", k.d_rear, 0.0, 1000.0)?;
+        in_range("corridor.d_front", k.d_front, 0.0, 1000.0)?;
+        in_range("corridor.edge_gap", k.edge_gap, 0.0, 10.0)?;
+        in_range("corridor.lateral_gap", k.lateral_gap, 0.0, 10.0)?;
+        let road_width = r.n_lanes as f64 * r.lane_width;
+        let edge = self.edge_margin();
+        if 2.0 * edge >= road_width {
+            return Err(invalid(
+                "corridor.edge_gap",
+                k.edge_gap,
+                &format!(
+                    "a gap that leaves a corridor: 2 * (ego.width/2 + edge_gap) = {:.3} must be below the road width {road_width:.3}",
+                    2.0 * edge
+                ),
+            ));
+        }
+
+        let s = &self.solver;
+        int_range("solver.max_iterations", s.max_iterations as u64, 1, 1000)?;
+        int_range("solver.time_budget_us", s.time_budget_us, 10, 10_000_000)?;
+        in_range("solver.tolerance", s.tolerance, 1e-12, 1.0)?;
+
+        let ct = &self.controller;
+        int_range("controller.period_us", ct.period_us, 100, 1_000_000)?;
+        int_range("controller.frame_stale_ms", ct.frame_stale_ms, 1, 10_000)?;
+        int_range("controller.advice_stale_ms", ct.advice_stale_ms, 1, 600_000)?;
+        in_range(
+            "controller.minimum_risk_decel",
+            ct.minimum_risk_decel,
+            0.01,
+            -e.ux_min,
+        )?;
+        int_range(
+            "controller.realtime_priority",
+            ct.realtime_priority as u64,
+            0,
+            99,
+        )?;
+        for (i, &cpu) in ct.cpu_affinity.iter().enumerate() {
+            int_range(
+                &format!("controller.cpu_affinity[{i}]"),
+                cpu as u64,
+                0,
+                1023,
+            )?;
+        }
+        positive("controller.health_rate_hz", ct.health_rate_hz, 1000.0)?;
+
+        if self.ipc.prefix.is_empty()
+            || !self
+                .ipc
+                .prefix
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-' || b == b'.')
+        {
+            return Err(invalid(
+                "ipc.prefix",
+                format!("{:?}", self.ipc.prefix),
+                "a non-empty file name of ASCII letters, digits, '_', '-', '.'",
+            ));
+        }
+        if !self.ipc.root_path.starts_with('/') {
+            return Err(invalid(
+                "ipc.root_path",
+                format!("{:?}", self.ipc.root_path),
+                "an absolute path",
+            ));
+        }
+
+        self.vicon.validate()?;
+        self.llm.validate()?;
+        Ok(())
+    }
+
+    /// Road width r_w = n_lanes * l_w.
+    pub fn road_width(&self) -> f64 {
+        self.road.n_lanes as f64 * self.road.lane_width
+    }
+
+    /// Edge margin e between the ego's centre and the road edge.
+    pub fn edge_margin(&self) -> f64 {
+        match self.corridor.preset {
+            ClearancePreset::Footprint => self.ego.width / 2.0 + self.corridor.edge_gap,
+            ClearancePreset::Paper => self.road.lane_width / 2.0,
+        }
+    }
+
+    /// Lateral clearance c between the ego's centre and an obstacle's centre.
+    pub fn lateral_clearance(&self) -> f64 {
+        match self.corridor.preset {
+            ClearancePreset::Footprint => {
+                (self.ego.width + self.obstacles.width) / 2.0 + self.corridor.lateral_gap
+            }
+            ClearancePreset::Paper => self.road.lane_width,
+        }
+    }
+}
+
+/// Most obstacles a configuration may name (the shared-memory capacity).
+pub const MAX_CONFIG_OBSTACLES: usize = MAX_OBSTACLES;
+
+#[cfg(test)]
+mod tests;

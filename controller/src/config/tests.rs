@@ -1,0 +1,123 @@
+use super::*;
+
+fn err_of(text: &str) -> ConfigError {
+    Config::from_toml_str(text, "test.toml").expect_err("config must be refused")
+}
+
+#[test]
+fn empty_file_gives_the_full_scale_defaults() {
+    let c = Config::from_toml_str("", "empty").expect("defaults are valid");
+    assert_eq!(c.road.lane_width, 4.0);
+    assert_eq!(c.horizon.steps, 48);
+    assert!((c.edge_margin() - 1.0).abs() < 1e-12);
+    assert!((c.lateral_clearance() - 2.3).abs() < 1e-12);
+}
+
+#[test]
+fn shipped_configs_parse() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).expect("configs/ exists") {
+        let path = entry.expect("dir entry").path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            Config::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            n += 1;
+        }
+    }
+    assert!(
+        n >= 2,
+        "expected at least the full-scale and scaled-city configs, found {n}"
+    );
+}
+
+#[test]
+fn scaled_city_scales_lengths_by_1_25() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let full = Config::load(&dir.join("full_scale.toml")).expect("full");
+    let city = Config::load(&dir.join("scaled_city.toml")).expect("city");
+    assert!((full.road.lane_width / city.road.lane_width - 25.0).abs() < 1e-9);
+    assert!((full.corridor.d_rear / city.corridor.d_rear - 25.0).abs() < 1e-9);
+    assert!((city.corridor.slope / full.corridor.slope - 25.0).abs() < 1e-9);
+}
+
+#[test]
+fn typo_in_a_key_is_refused_naming_it() {
+    let e = err_of("[road]\nlane_widht = 3.5\n");
+    let msg = e.to_string();
+    assert!(msg.contains("lane_widht"), "{msg}");
+    assert!(
+        msg.contains("lane_width"),
+        "message should list the expected keys: {msg}"
+    );
+    let e = err_of("[roda]\n");
+    assert!(e.to_string().contains("roda"), "{e}");
+}
+
+#[test]
+fn out_of_range_value_is_refused_naming_key_value_and_range() {
+    let e = err_of("[horizon]\nsteps = 500\n");
+    assert_eq!(
+        e,
+        ConfigError::Invalid {
+            key: "horizon.steps".into(),
+            value: "500".into(),
+            expected: format!("an integer in [2, {MAX_HORIZON}]"),
+        }
+    );
+    let msg = err_of("[ego]\nux_min = 2.0\n").to_string();
+    assert!(
+        msg.contains("ego.ux_min") && msg.contains('2') && msg.contains("[-20"),
+        "{msg}"
+    );
+    let msg = err_of("[road]\nlane_width = nan\n").to_string();
+    assert!(
+        msg.contains("road.lane_width") && msg.contains("NaN"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn wrong_type_is_refused() {
+    let msg = err_of("[horizon]\nsteps = \"many\"\n").to_string();
+    assert!(msg.contains("steps"), "{msg}");
+}
+
+#[test]
+fn desired_speed_above_limit_is_refused() {
+    let msg = err_of("[road]\nspeed_limit = 20.0\n[ego]\ndesired_speed = 25.0\n").to_string();
+    assert!(msg.contains("ego.desired_speed"), "{msg}");
+}
+
+#[test]
+fn unknown_llm_provider_is_refused() {
+    let msg = err_of("[llm]\nprovider = \"gpt\"\n").to_string();
+    assert!(
+        msg.contains("llm.provider") && msg.contains("rules"),
+        "{msg}"
+    );
+    let ok = "[llm]\nprovider = \"local\"\n[llm.providers.local]\nbase_url = \"http://127.0.0.1:8080/v1\"\nmodel = \"smollm2\"\n";
+    assert!(Config::from_toml_str(ok, "t").is_ok());
+    let bad_url = ok.replace("http://127", "ftp://127");
+    assert!(
+        err_of(&bad_url)
+            .to_string()
+            .contains("llm.providers.local.base_url")
+    );
+}
+
+#[test]
+fn vicon_section_is_checked() {
+    let msg = err_of("[vicon]\nbind = \"nowhere\"\n").to_string();
+    assert!(msg.contains("vicon.bind"), "{msg}");
+    let dup = "[vicon]\nobstacles = [{name = \"a\", id = 1}, {name = \"b\", id = 1}]\n";
+    assert!(err_of(dup).to_string().contains("vicon.obstacles[1].id"));
+    let ego = "[vicon]\nego = \"car\"\nobstacles = [{name = \"car\", id = 1}]\n";
+    assert!(err_of(ego).to_string().contains("vicon.obstacles[0].name"));
+}
+
+#[test]
+fn paper_preset_uses_the_literal_values() {
+    let c = Config::from_toml_str("[corridor]\npreset = \"paper\"\n", "t").expect("valid");
+    assert_eq!(c.edge_margin(), 2.0);
+    assert_eq!(c.lateral_clearance(), 4.0);
+}

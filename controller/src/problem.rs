@@ -1,0 +1,124 @@
+//! The problem parameters of `shared/design/ocp.md`, derived once from the configuration.
+
+use crate::config::{Config, PredictionModel};
+
+/// Everything the corridor, the lambda rules and the solver need, as plain numbers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Params {
+    /// Step T, s.
+    pub dt: f64,
+    /// Horizon steps N (<= shm_types::MAX_HORIZON).
+    pub n: usize,
+    pub w_ux: f64,
+    pub w_uy: f64,
+    pub w_vx: f64,
+    pub w_vy: f64,
+    pub w_terminal_vx: f64,
+    pub w_terminal_vy: f64,
+    /// Desired speeds vdx, vdy.
+    pub vdx: f64,
+    pub vdy: f64,
+    pub ux_min: f64,
+    pub ux_max: f64,
+    /// Physical lateral limits; -inf / +inf when off.
+    pub uy_min: f64,
+    pub uy_max: f64,
+    pub n_lanes: u32,
+    pub lane_width: f64,
+    /// r_w = n_lanes * lane_width.
+    pub road_width: f64,
+    /// Edge margin e: y_lo = e, y_hi = r_w - e.
+    pub edge_margin: f64,
+    /// Lateral clearance c between the ego's and an obstacle's centres.
+    pub clearance: f64,
+    /// Sigmoid slope slp, 1/m.
+    pub slope: f64,
+    pub d_rear: f64,
+    pub d_front: f64,
+    pub prediction: PredictionModel,
+    /// Footprints, for collision checks.
+    pub ego_length: f64,
+    pub ego_width: f64,
+    pub obstacle_length: f64,
+    pub obstacle_width: f64,
+    pub max_iterations: u32,
+    pub tolerance: f64,
+    pub time_budget_ns: u64,
+}
+
+impl Params {
+    pub fn from_config(c: &Config) -> Self {
+        Self {
+            dt: c.horizon.step,
+            n: c.horizon.steps as usize,
+            w_ux: c.cost.w_ux,
+            w_uy: c.cost.w_uy,
+            w_vx: c.cost.w_vx,
+            w_vy: c.cost.w_vy,
+            w_terminal_vx: c.cost.w_terminal_vx,
+            w_terminal_vy: c.cost.w_terminal_vy,
+            vdx: c.ego.desired_speed,
+            vdy: c.ego.desired_lateral_speed,
+            ux_min: c.ego.ux_min,
+            ux_max: c.ego.ux_max,
+            uy_min: c.ego.uy_min.unwrap_or(f64::NEG_INFINITY),
+            uy_max: c.ego.uy_max.unwrap_or(f64::INFINITY),
+            n_lanes: c.road.n_lanes,
+            lane_width: c.road.lane_width,
+            road_width: c.road_width(),
+            edge_margin: c.edge_margin(),
+            clearance: c.lateral_clearance(),
+            slope: c.corridor.slope,
+            d_rear: c.corridor.d_rear,
+            d_front: c.corridor.d_front,
+            prediction: c.corridor.prediction,
+            ego_length: c.ego.length,
+            ego_width: c.ego.width,
+            obstacle_length: c.obstacles.length,
+            obstacle_width: c.obstacles.width,
+            max_iterations: c.solver.max_iterations,
+            tolerance: c.solver.tolerance,
+            time_budget_ns: c.solver.time_budget_us.saturating_mul(1000),
+        }
+    }
+
+    /// Lower lateral limit with no obstacle, y_lo = e.
+    pub fn y_lo(&self) -> f64 {
+        self.edge_margin
+    }
+
+    /// Upper lateral limit with no obstacle, y_hi = r_w - e.
+    pub fn y_hi(&self) -> f64 {
+        self.road_width - self.edge_margin
+    }
+
+    /// Centre of lane j (0 = rightmost).
+    pub fn lane_centre(&self, j: u32) -> f64 {
+        (j as f64 + 0.5) * self.lane_width
+    }
+}
+
+impl Default for Params {
+    /// The full-scale defaults of the contract.
+    fn default() -> Self {
+        Self::from_config(&Config::default())
+    }
+}
+
+/// Ego state [x, y, vx, vy] in the road frame.
+pub type State = [f64; 4];
+
+/// Control [ux, uy].
+pub type Control = [f64; 2];
+
+/// An obstacle as the algorithm sees it: measured state now, keyed by a stable id.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Obstacle {
+    pub id: u32,
+    pub x: f64,
+    pub y: f64,
+    pub vx: f64,
+    pub vy: f64,
+    /// Longitudinal acceleration estimate (used by the constant-acceleration prediction).
+    pub ax: f64,
+}
