@@ -1,0 +1,410 @@
+//! One query to an OpenAI-compatible Chat Completions provider, bounded in time and size.
+//!
+//! - The whole call, retries and waits included, ends by `llm.deadline_ms` (ureq's
+//!   `timeout_global` per attempt is the time left, so a server that accepts and never
+//!   answers, or drips keep-alive newlines forever, still ends at the deadline).
+//! - Bodies are read with a limit (`llm.max_body_bytes`), never unbounded.
+//! - Retryable: transport errors, 408, 409, 429 (not `insufficient_quota`), 5xx; at most
+//!   `llm.max_retries` retries, exponential backoff with jitter, `retry-after-ms` /
+//!   `Retry-After` honoured when they fit in the deadline. Not retried: 400, 401, 402,
+//!   403, 422, other 4xx, timeouts.
+
+use crate::secret::Secret;
+use crate::validate::{Decision, Meta, RejectKind, Rejection, truncate_utf8, validate_completion};
+use controller::config::{LlmConfig, OutputMode, ProviderConfig};
+use serde_json::{Value, json};
+use std::time::{Duration, Instant};
+
+/// Whether this build can reach `https://` providers (ureq is built without TLS here).
+pub const TLS_SUPPORTED: bool = false;
+
+/// A configured provider with its key (if any).
+#[derive(Debug, Clone)]
+pub struct Provider {
+    pub name: String,
+    pub cfg: ProviderConfig,
+    pub key: Option<Secret>,
+    /// Why the provider cannot be asked (no key, no TLS): every query is rejected with it.
+    pub unusable: Option<Rejection>,
+}
+
+impl Provider {
+    pub fn new(name: &str, cfg: ProviderConfig, key: Result<Option<Secret>, String>) -> Self {
+        let mut unusable = None;
+        let key = match key {
+            Ok(k) => k,
+            Err(why) => {
+                unusable = Some(Rejection::new(RejectKind::NoKey, why));
+                None
+            }
+        };
+        if cfg.base_url.starts_with("https://") && !TLS_SUPPORTED {
+            unusable = Some(Rejection::new(
+                RejectKind::Unsupported,
+                format!(
+                    "{} is https but this build has no TLS support, expected an http:// URL (e.g. a local TLS-terminating proxy)",
+                    cfg.base_url
+                ),
+            ));
+        }
+        Self {
+            name: name.to_string(),
+            cfg,
+            key,
+            unusable,
+        }
+    }
+
+    pub fn url(&self) -> String {
+        format!(
+            "{}/chat/completions",
+            self.cfg.base_url.trim_end_matches('/')
+        )
+    }
+}
+
+/// Limits of one call.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CallLimits {
+    pub connect_timeout: Duration,
+    pub deadline: Duration,
+    pub max_retries: u32,
+    pub max_body_bytes: u64,
+}
+
+impl CallLimits {
+    pub fn from_config(c: &LlmConfig) -> Self {
+        Self {
+            connect_timeout: Duration::from_millis(c.connect_timeout_ms),
+            deadline: Duration::from_millis(c.deadline_ms),
+            max_retries: c.max_retries,
+            max_body_bytes: c.max_body_bytes,
+        }
+    }
+}
+
+/// What one call gave.
+#[derive(Debug, Clone)]
+pub struct CallOutcome {
+    pub result: Result<Decision, Rejection>,
+    pub meta: Meta,
+    /// HTTP requests sent (1 + retries).
+    pub attempts: u32,
+    /// Status of the last response, if any.
+    pub http_status: Option<u16>,
+    pub latency: Duration,
+}
+
+/// The request body for this provider's capabilities.
+pub fn request_body(p: &ProviderConfig, prompt: &str, ids: &[u32]) -> Value {
+    let mut body = json!({
+        "model": p.model,
+        "messages": [{"role": "user", "content": prompt}],
+        "stream": false,
+    });
+    if let Some(t) = p.temperature {
+        body["temperature"] = json!(t);
+    }
+    if let Some(r) = &p.reasoning_effort {
+        body["reasoning_effort"] = json!(r);
+    }
+    if let Some(m) = p.max_completion_tokens {
+        body["max_completion_tokens"] = json!(m);
+    }
+    match p.output {
+        OutputMode::JsonSchema => {
+            body["response_format"] = json!({
+                "type": "json_schema",
+                "json_schema": {
+                    "name": "lambda_advice",
+                    "strict": true,
+                    "schema": crate::prompt::answer_schema(ids),
+                }
+            });
+        }
+        OutputMode::JsonObject => body["response_format"] = json!({"type": "json_object"}),
+        OutputMode::Text => {}
+    }
+    body
+}
+
+/// Asks the provider once (with retries) for the lambda vector of `ids`.
+pub fn ask(provider: &Provider, limits: &CallLimits, prompt: &str, ids: &[u32]) -> CallOutcome {
+    let start = Instant::now();
+    let mut out = CallOutcome {
+        result: Err(Rejection::new(RejectKind::Timeout, "not asked")),
+        meta: Meta::default(),
+        attempts: 0,
+        http_status: None,
+        latency: Duration::ZERO,
+    };
+    if let Some(why) = &provider.unusable {
+        out.result = Err(why.clone());
+        return out;
+    }
+    let body = request_body(&provider.cfg, prompt, ids).to_string();
+    let deadline = start + limits.deadline;
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_connect(Some(limits.connect_timeout))
+        .user_agent("corra-llm-bridge")
+        .build()
+        .into();
+    let url = provider.url();
+    let redact = |s: String| match &provider.key {
+        Some(k) if !k.expose().is_empty() => s.replace(k.expose(), "<redacted>"),
+        _ => s,
+    };
+    loop {
+        let remaining = deadline.saturating_duration_since(Instant::now());
+        if remaining.is_zero() {
+            out.result = Err(Rejection::new(
+                RejectKind::Timeout,
+                format!("deadline of {} ms passed", limits.deadline.as_millis()),
+            ));
+            break;
+        }
+        out.attempts += 1;
+        let mut req = agent
+            .post(&url)
+            .header("Content-Type", "application/json")
+            .header("Accept", "application/json");
+        if let Some(k) = &provider.key {
+            req = req.header("Authorization", format!("Bearer {}", k.expose()));
+        }
+        let req = req.config().timeout_global(Some(remaining)).build();
+        let (rejection, retryable, wait_hint) = match req.send(body.as_bytes()) {
+            Err(e) => {
+                let (kind, retry) = classify_error(&e);
+                (Rejection::new(kind, redact(format!("{e}"))), retry, None)
+            }
+            Ok(mut resp) => {
+                let status = resp.status().as_u16();
+                out.http_status = Some(status);
+                let hint = retry_after(resp.headers());
+                let read = resp
+                    .body_mut()
+                    .with_config()
+                    .limit(limits.max_body_bytes)
+                    .read_to_vec();
+                match read {
+                    Err(ureq::Error::BodyExceedsLimit(n)) => {
+                        out.result = Err(Rejection::new(
+                            RejectKind::BodyTooLarge,
+                            format!(
+                                "HTTP {status} body exceeds llm.max_body_bytes = {n} bytes, expected a short completion"
+                            ),
+                        ));
+                        break;
+                    }
+                    Err(e) => {
+                        let (kind, retry) = classify_error(&e);
+                        (
+                            Rejection::new(
+                                kind,
+                                redact(format!("HTTP {status}, reading the body: {e}")),
+                            ),
+                            retry,
+                            None,
+                        )
+                    }
+                    Ok(bytes) if (200..300).contains(&status) => {
+                        let (r, meta) = validate_completion(&bytes, ids, provider.cfg.output);
+                        out.result = r;
+                        out.meta = meta;
+                        break;
+                    }
+                    Ok(bytes) => {
+                        let (kind, retry, text) = classify_status(status, &bytes);
+                        (Rejection::new(kind, redact(text)), retry, hint)
+                    }
+                }
+            }
+        };
+        if !retryable || out.attempts > limits.max_retries {
+            out.result = Err(rejection);
+            break;
+        }
+        let wait = wait_hint.unwrap_or_else(|| backoff(out.attempts));
+        let left = deadline.saturating_duration_since(Instant::now());
+        if wait >= left {
+            let mut r = rejection;
+            r.detail = format!(
+                "{} (retry in {} ms would pass the deadline)",
+                r.detail,
+                wait.as_millis()
+            );
+            truncate_utf8(&mut r.detail, 300);
+            out.result = Err(r);
+            break;
+        }
+        std::thread::sleep(wait);
+    }
+    out.latency = start.elapsed();
+    out
+}
+
+/// (kind, retryable) of a ureq error.
+fn classify_error(e: &ureq::Error) -> (RejectKind, bool) {
+    match e {
+        ureq::Error::Timeout(_) => (RejectKind::Timeout, false),
+        ureq::Error::Io(io) if io.kind() == std::io::ErrorKind::TimedOut => {
+            (RejectKind::Timeout, false)
+        }
+        ureq::Error::BodyExceedsLimit(_) => (RejectKind::BodyTooLarge, false),
+        ureq::Error::BadUri(_) | ureq::Error::Http(_) => (RejectKind::Unsupported, false),
+        _ => (RejectKind::Transport, true),
+    }
+}
+
+/// (kind, retryable, detail) of a non-2xx response.
+fn classify_status(status: u16, body: &[u8]) -> (RejectKind, bool, String) {
+    let v: Option<Value> = serde_json::from_slice(body).ok();
+    let err = v.as_ref().and_then(|v| v.get("error"));
+    let field = |k: &str| {
+        err.and_then(|e| e.get(k))
+            .and_then(Value::as_str)
+            .unwrap_or("")
+            .to_string()
+    };
+    let code = field("code");
+    let etype = field("type");
+    let mut message = field("message");
+    if message.is_empty() {
+        message = String::from_utf8_lossy(body.get(..body.len().min(200)).unwrap_or(&[]))
+            .trim()
+            .to_string();
+    }
+    truncate_utf8(&mut message, 200);
+    let text = format!("HTTP {status}: {message}");
+    let quota = code == "insufficient_quota" || etype == "insufficient_quota";
+    match status {
+        401 | 403 => (RejectKind::Auth, false, text),
+        402 => (RejectKind::Quota, false, text),
+        429 if quota => (RejectKind::Quota, false, text),
+        408 | 409 | 429 | 500..=599 => (RejectKind::Http, true, text),
+        _ => (RejectKind::Http, false, text),
+    }
+}
+
+/// The server's requested wait: `retry-after-ms` (ms, may be fractional), else
+/// `Retry-After` in seconds. An HTTP-date or garbage gives `None` (use the backoff).
+pub fn retry_after(h: &ureq::http::HeaderMap) -> Option<Duration> {
+    let get = |k: &str| h.get(k).and_then(|v| v.to_str().ok()).map(str::trim);
+    if let Some(ms) = get("retry-after-ms").and_then(|s| s.parse::<f64>().ok())
+        && ms.is_finite()
+        && (0.0..=3.6e6).contains(&ms)
+    {
+        return Some(Duration::from_secs_f64(ms / 1000.0));
+    }
+    if let Some(s) = get("retry-after").and_then(|s| s.parse::<f64>().ok())
+        && s.is_finite()
+        && (0.0..=3600.0).contains(&s)
+    {
+        return Some(Duration::from_secs_f64(s));
+    }
+    None
+}
+
+/// Exponential backoff with jitter: 0.5 s * 2^(n-1), capped at 8 s, times [0.5, 1).
+pub fn backoff(attempt: u32) -> Duration {
+    let base = 0.5 * f64::from(1u32 << attempt.saturating_sub(1).min(4));
+    Duration::from_secs_f64(base * (0.5 + 0.5 * jitter()))
+}
+
+/// A number in [0, 1) that differs between calls and processes (not cryptographic).
+fn jitter() -> f64 {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static STATE: AtomicU64 = AtomicU64::new(0);
+    let seed = shm_types::ipc::monotonic_ns() ^ (u64::from(std::process::id()) << 32);
+    let mut x = STATE.fetch_add(0x9E37_79B9_7F4A_7C15, Ordering::Relaxed) ^ seed;
+    // splitmix64 finaliser
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^= x >> 31;
+    (x >> 11) as f64 / (1u64 << 53) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_grows_and_stays_jittered_within_bounds() {
+        for n in 1..8 {
+            let cap = 0.5 * f64::from(1u32 << (n - 1).min(4));
+            for _ in 0..50 {
+                let b = backoff(n).as_secs_f64();
+                assert!(b >= cap * 0.5 - 1e-9 && b < cap + 1e-9, "{n}: {b}");
+            }
+        }
+        let distinct: std::collections::BTreeSet<u128> =
+            (0..20).map(|_| backoff(2).as_nanos()).collect();
+        assert!(distinct.len() > 10, "jitter must vary");
+    }
+
+    #[test]
+    fn retry_after_headers() {
+        let mut h = ureq::http::HeaderMap::new();
+        assert_eq!(retry_after(&h), None);
+        h.insert("retry-after", "2".parse().unwrap());
+        assert_eq!(retry_after(&h), Some(Duration::from_secs(2)));
+        h.insert("retry-after-ms", "150.5".parse().unwrap());
+        assert_eq!(retry_after(&h), Some(Duration::from_micros(150_500)));
+        let mut h = ureq::http::HeaderMap::new();
+        h.insert(
+            "retry-after",
+            "Wed, 21 Oct 2015 07:28:00 GMT".parse().unwrap(),
+        );
+        assert_eq!(retry_after(&h), None);
+        h.insert("retry-after", "-3".parse().unwrap());
+        assert_eq!(retry_after(&h), None);
+    }
+
+    #[test]
+    fn status_classes() {
+        let q = br#"{"error": {"message": "You exceeded your current quota", "type": "insufficient_quota", "code": "insufficient_quota"}}"#;
+        assert_eq!(classify_status(429, q).0, RejectKind::Quota);
+        assert!(!classify_status(429, q).1);
+        assert!(classify_status(429, b"{}").1);
+        for s in [408, 409, 500, 502, 503] {
+            assert!(classify_status(s, b"").1, "{s}");
+        }
+        for s in [400, 401, 402, 403, 404, 422] {
+            assert!(!classify_status(s, b"").1, "{s}");
+        }
+        assert_eq!(classify_status(401, b"").0, RejectKind::Auth);
+        assert_eq!(classify_status(402, b"").0, RejectKind::Quota);
+    }
+
+    #[test]
+    fn request_body_follows_capabilities() {
+        let mut p = ProviderConfig {
+            base_url: "http://x/v1".into(),
+            model: "o3-mini".into(),
+            temperature: None,
+            output: OutputMode::JsonSchema,
+            reasoning_effort: Some("low".into()),
+            max_completion_tokens: Some(300),
+            credential: None,
+            api_key_file: None,
+            api_key_env: None,
+        };
+        let b = request_body(&p, "hi", &[1, 2]);
+        assert!(b.get("temperature").is_none());
+        assert_eq!(b["reasoning_effort"], "low");
+        assert_eq!(b["max_completion_tokens"], 300);
+        assert!(b.get("max_tokens").is_none());
+        assert_eq!(b["response_format"]["type"], "json_schema");
+        assert_eq!(b["response_format"]["json_schema"]["strict"], true);
+        p.temperature = Some(0.0);
+        p.output = OutputMode::JsonObject;
+        p.reasoning_effort = None;
+        let b = request_body(&p, "json please", &[1]);
+        assert_eq!(b["temperature"], 0.0);
+        assert_eq!(b["response_format"], json!({"type": "json_object"}));
+        assert!(b.get("reasoning_effort").is_none());
+        p.output = OutputMode::Text;
+        assert!(request_body(&p, "x", &[1]).get("response_format").is_none());
+    }
+}
