@@ -3,6 +3,8 @@
 //! system configuration shared by all processes.
 
 pub mod config;
+pub mod corridor;
+pub mod ddp;
 pub mod lambda;
 pub mod mpc;
 pub mod problem;

@@ -1,8 +1,21 @@
 //! MPC step: warm start from the previous plan shifted by the elapsed time, solve, hand
 //! back the first control and the plan.
 //!
-//! SKELETON: signatures fixed for the other crates; the bodies are being written (issue 8).
+//! Warm start: the previous plan's controls are shifted by `elapsed_s` and linearly
+//! interpolated when `elapsed_s` is not a multiple of T (controls past the previous plan's
+//! end hold its last control); the solver then re-rolls them out from the new state,
+//! clamped into the new corridor. A cold step (no previous plan, `elapsed_s <= 0`, not
+//! finite, or at least a whole horizon) starts from zero controls.
 
+#![deny(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
+use crate::corridor::Corridor;
+use crate::ddp::Ddp;
 use crate::problem::{Control, Obstacle, Params, State};
 use shm_types::MAX_HORIZON;
 
@@ -82,6 +95,10 @@ impl Clock for NoClock {
 pub struct Mpc {
     params: Params,
     plan: Plan,
+    corridor: Box<Corridor>,
+    ddp: Ddp,
+    init: Box<[Control; MAX_HORIZON]>,
+    scratch: Box<Plan>,
 }
 
 impl Mpc {
@@ -89,7 +106,21 @@ impl Mpc {
         Self {
             params: *params,
             plan: Plan::default(),
+            corridor: Box::new(Corridor::new(params)),
+            ddp: Ddp::new(),
+            init: Box::new([[0.0; 2]; MAX_HORIZON]),
+            scratch: Box::default(),
         }
+    }
+
+    /// The corridor of the last step.
+    pub fn corridor(&self) -> &Corridor {
+        &self.corridor
+    }
+
+    /// The solver (for its counters).
+    pub fn solver(&self) -> &Ddp {
+        &self.ddp
     }
 
     pub fn params(&self) -> &Params {
@@ -107,8 +138,65 @@ impl Mpc {
         elapsed_s: f64,
         clock: &dyn Clock,
     ) -> (Control, SolveInfo) {
-        let _ = (ego, obstacles, lambdas, elapsed_s, clock);
-        todo!("issue 8")
+        let p = self.params;
+        let n = p.n.min(MAX_HORIZON);
+        self.corridor.build(&p, obstacles, lambdas);
+        let prev_n = self.plan.n;
+        let warm = prev_n > 0 && elapsed_s.is_finite() && elapsed_s > 0.0;
+        let shift = if warm { elapsed_s / p.dt } else { 0.0 };
+        if warm && shift < prev_n as f64 {
+            let last = self
+                .plan
+                .controls
+                .get(prev_n - 1)
+                .copied()
+                .unwrap_or([0.0; 2]);
+            for (k, u) in self.init.iter_mut().enumerate().take(n) {
+                let t = k as f64 + shift;
+                let j = t.floor();
+                let f = t - j;
+                let j = j as usize;
+                let a = self
+                    .plan
+                    .controls
+                    .get(j)
+                    .filter(|_| j < prev_n)
+                    .copied()
+                    .unwrap_or(last);
+                let b = self
+                    .plan
+                    .controls
+                    .get(j + 1)
+                    .filter(|_| j + 1 < prev_n)
+                    .copied()
+                    .unwrap_or(last);
+                *u = [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])];
+            }
+        } else {
+            self.init.iter_mut().for_each(|u| *u = [0.0; 2]);
+        }
+        if !ego.iter().all(|v| v.is_finite()) {
+            // Unusable state: no plan; a full brake with no lateral action.
+            self.plan.n = 0;
+            let info = SolveInfo {
+                status: SolveStatus::Infeasible { stage: 0, axis: 0 },
+                iterations: 0,
+                cost: f64::NAN,
+                solve_ns: 0,
+            };
+            return ([p.ux_min, 0.0], info);
+        }
+        let info = self.ddp.solve(
+            &p,
+            &self.corridor,
+            ego,
+            self.init.as_slice(),
+            &mut self.scratch,
+            clock,
+        );
+        std::mem::swap(&mut self.plan, &mut *self.scratch);
+        let u0 = self.plan.controls.first().copied().unwrap_or([0.0; 2]);
+        (u0, info)
     }
 
     /// The plan of the last step.

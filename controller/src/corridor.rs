@@ -1,0 +1,375 @@
+//! The sigmoid safe corridor of `shared/design/ocp.md`: obstacle prediction over the
+//! horizon, per-obstacle sigmoid pulses oriented by lambda, the min/max composition into
+//! the upper boundary `y~l_k(x)` and the lower boundary `y~r_k(x)`, and the state-dependent
+//! control bounds with their first derivatives with respect to the state.
+//!
+//! Numerics: one `exp` per obstacle per evaluation (the second sigmoid of a pulse follows
+//! from the first, `exp(-(z - a)) = exp(-z) exp(a)`, when `a = slp (d_rear + d_front)` is at
+//! most [`ONE_EXP_MAX_A`]; above that two clamped `exp`s are used so nothing overflows).
+//! Pulses that are saturated to zero at the evaluated `x` (|z| beyond [`SATURATED_Z`],
+//! where the sigmoid differs from 0 or 1 by less than 4e-18) are skipped without any `exp`.
+//! No input makes this module panic; non-finite obstacles are ignored by [`Corridor::build`].
+
+#![deny(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
+use crate::config::PredictionModel;
+use crate::problem::{Obstacle, Params, State};
+use shm_types::{MAX_HORIZON, MAX_OBSTACLES};
+
+/// Beyond this |z| a sigmoid is 0 or 1 to within 4.3e-18: the pulse term is skipped.
+pub const SATURATED_Z: f64 = 40.0;
+/// Largest pulse width `a = slp (d_rear + d_front)` for which one `exp` per pulse is used.
+pub const ONE_EXP_MAX_A: f64 = 40.0;
+/// Arguments of `exp` are clamped to this magnitude (no overflow to infinity).
+const EXP_CLAMP: f64 = 660.0;
+
+/// The two lateral boundaries at one x, with their derivatives d/dx.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Lateral {
+    /// Upper boundary y~l_k(x) (min over obstacles with lambda = +1 and y_hi).
+    pub upper: f64,
+    pub d_upper: f64,
+    /// Lower boundary y~r_k(x) (max over obstacles with lambda = -1 and y_lo).
+    pub lower: f64,
+    pub d_lower: f64,
+    /// Index (into the obstacles given to `build`) defining the upper / lower boundary;
+    /// `usize::MAX` when the road edge margin defines it.
+    pub upper_by: usize,
+    pub lower_by: usize,
+}
+
+/// The control bounds of one stage at one state, with their gradients w.r.t. the state
+/// `[x, y, vx, vy]`. Index 0 = ux, 1 = uy.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StageBounds {
+    pub lo: [f64; 2],
+    pub hi: [f64; 2],
+    pub d_lo: [[f64; 4]; 2],
+    pub d_hi: [[f64; 4]; 2],
+}
+
+impl StageBounds {
+    /// The first axis whose bounds cross (lower > upper), if any.
+    pub fn crossed_axis(&self) -> Option<u8> {
+        if self.lo[0] > self.hi[0] {
+            Some(0)
+        } else if self.lo[1] > self.hi[1] {
+            Some(1)
+        } else {
+            None
+        }
+    }
+
+    /// `max(0, lo - hi)` summed over both axes (0 when feasible).
+    pub fn crossing(&self) -> f64 {
+        (self.lo[0] - self.hi[0]).max(0.0) + (self.lo[1] - self.hi[1]).max(0.0)
+    }
+
+    /// Clamps `u` into the bounds. Where the bounds cross, `ux` takes the upper bound
+    /// `ux_max` (the lower bound `-vx/T` is not reachable) and `uy` the midpoint of the
+    /// crossed bounds (equal distance to both boundaries). Returns, per axis, what the
+    /// control is tied to: 0 free, -1 lower bound, +1 upper bound, 2 crossed (midpoint or
+    /// `ux_max`).
+    pub fn clamp(&self, u: [f64; 2]) -> ([f64; 2], [i8; 2]) {
+        let (u0, t0) = clamp_axis(self.lo[0], self.hi[0], u[0], true);
+        let (u1, t1) = clamp_axis(self.lo[1], self.hi[1], u[1], false);
+        ([u0, u1], [t0, t1])
+    }
+
+    /// The value and gradient the control of axis `j` is tied to when `tie[j] != 0`.
+    pub fn tied(&self, j: usize, tie: i8) -> (f64, [f64; 4]) {
+        let (lo, hi) = (self.lo.get(j).copied(), self.hi.get(j).copied());
+        let (dlo, dhi) = (self.d_lo.get(j).copied(), self.d_hi.get(j).copied());
+        let (lo, hi, dlo, dhi) = (
+            lo.unwrap_or(0.0),
+            hi.unwrap_or(0.0),
+            dlo.unwrap_or([0.0; 4]),
+            dhi.unwrap_or([0.0; 4]),
+        );
+        match tie {
+            -1 => (lo, dlo),
+            1 => (hi, dhi),
+            _ if j == 0 => (hi, dhi),
+            _ => {
+                let mut g = [0.0; 4];
+                for (gi, (a, b)) in g.iter_mut().zip(dlo.iter().zip(dhi.iter())) {
+                    *gi = 0.5 * (a + b);
+                }
+                (0.5 * (lo + hi), g)
+            }
+        }
+    }
+}
+
+/// Clamps one axis (see [`StageBounds::clamp`]).
+#[inline]
+fn clamp_axis(lo: f64, hi: f64, v: f64, is_ux: bool) -> (f64, i8) {
+    if lo > hi {
+        if is_ux { (hi, 2) } else { (0.5 * (lo + hi), 2) }
+    } else if v < lo {
+        (lo, -1)
+    } else if v > hi {
+        (hi, 1)
+    } else if v.is_nan() {
+        (0.5 * (lo + hi), 2)
+    } else {
+        (v, 0)
+    }
+}
+
+/// A numerically safe sigmoid and its complement from `t = exp(-z)` (t in (0, inf)):
+/// returns `(sig, 1 - sig)` without cancellation.
+#[inline]
+fn sig_pair(t: f64) -> (f64, f64) {
+    let s = 1.0 / (1.0 + t);
+    (s, t * s)
+}
+
+/// Predicted longitudinal position of an obstacle at time `t`.
+pub fn predict_x(p: &Params, o: &Obstacle, t: f64) -> f64 {
+    match p.prediction {
+        PredictionModel::ConstantVelocity => o.x + o.vx * t,
+        PredictionModel::ConstantAcceleration => {
+            // Speed clipped at 0: a decelerating obstacle stops and stays (and one that
+            // moves backwards with positive acceleration stops at 0 as well).
+            if o.ax != 0.0 && o.vx != 0.0 && (o.vx > 0.0) != (o.ax > 0.0) {
+                let t_stop = -o.vx / o.ax;
+                if t >= t_stop {
+                    return o.x + 0.5 * o.vx * t_stop;
+                }
+            }
+            o.x + o.vx * t + 0.5 * o.ax * t * t
+        }
+    }
+}
+
+/// The corridor over the horizon for one set of obstacles and lambdas.
+/// Fixed size (~9 KB), no heap: build it once and rebuild it in place every cycle.
+#[derive(Debug, Clone)]
+pub struct Corridor {
+    n: usize,
+    n_obs: usize,
+    dt: f64,
+    y_lo: f64,
+    y_hi: f64,
+    slope: f64,
+    /// a = slp (d_rear + d_front).
+    width_z: f64,
+    /// exp(a) when a <= ONE_EXP_MAX_A.
+    exp_a: f64,
+    ux_min: f64,
+    ux_max: f64,
+    uy_min: f64,
+    uy_max: f64,
+    /// Index into the caller's obstacle slice.
+    src: [usize; MAX_OBSTACLES],
+    /// +1 (pulls the upper boundary down) or -1 (pushes the lower boundary up).
+    side: [i8; MAX_OBSTACLES],
+    /// Pulse amplitude: y_hi - (y_i - c) for +1, (y_i + c) - y_lo for -1; > 0.
+    amp: [f64; MAX_OBSTACLES],
+    /// swp1 = x_i(t_k) - d_rear per stage.
+    swp1: [[f64; MAX_OBSTACLES]; MAX_HORIZON + 1],
+}
+
+impl Corridor {
+    /// An empty corridor (no obstacles) for `p`.
+    pub fn new(p: &Params) -> Self {
+        let mut c = Self {
+            n: 0,
+            n_obs: 0,
+            dt: p.dt,
+            y_lo: p.y_lo(),
+            y_hi: p.y_hi(),
+            slope: p.slope,
+            width_z: 0.0,
+            exp_a: 1.0,
+            ux_min: p.ux_min,
+            ux_max: p.ux_max,
+            uy_min: p.uy_min,
+            uy_max: p.uy_max,
+            src: [0; MAX_OBSTACLES],
+            side: [0; MAX_OBSTACLES],
+            amp: [0.0; MAX_OBSTACLES],
+            swp1: [[0.0; MAX_OBSTACLES]; MAX_HORIZON + 1],
+        };
+        c.build(p, &[], &[]);
+        c
+    }
+
+    /// Rebuilds the corridor in place. `lambdas[i]` orients `obstacles[i]`; an entry that
+    /// is missing or not +1/-1 takes the static rule. Obstacles with a non-finite field are
+    /// ignored (the caller validates its inputs), as are obstacles whose pulse can never
+    /// narrow the corridor (amplitude <= 0) and any beyond [`MAX_OBSTACLES`].
+    pub fn build(&mut self, p: &Params, obstacles: &[Obstacle], lambdas: &[i8]) {
+        self.n = p.n.min(MAX_HORIZON);
+        self.dt = p.dt;
+        self.y_lo = p.y_lo();
+        self.y_hi = p.y_hi();
+        self.slope = p.slope;
+        self.width_z = p.slope * (p.d_rear + p.d_front);
+        self.exp_a = if self.width_z <= ONE_EXP_MAX_A {
+            self.width_z.exp()
+        } else {
+            f64::INFINITY
+        };
+        self.ux_min = p.ux_min;
+        self.ux_max = p.ux_max;
+        self.uy_min = p.uy_min;
+        self.uy_max = p.uy_max;
+        let half = p.road_width / 2.0;
+        let mut m = 0usize;
+        for (i, o) in obstacles.iter().enumerate() {
+            if m >= MAX_OBSTACLES {
+                break;
+            }
+            let finite = [o.x, o.y, o.vx, o.vy, o.ax].iter().all(|v| v.is_finite());
+            if !finite {
+                continue;
+            }
+            let lam = match lambdas.get(i) {
+                Some(&1) => 1,
+                Some(&-1) => -1,
+                _ => {
+                    if o.y >= half {
+                        1
+                    } else {
+                        -1
+                    }
+                }
+            };
+            let amp = if lam > 0 {
+                self.y_hi - (o.y - p.clearance)
+            } else {
+                (o.y + p.clearance) - self.y_lo
+            };
+            if amp.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+                continue;
+            }
+            if let (Some(s), Some(sd), Some(a)) = (
+                self.src.get_mut(m),
+                self.side.get_mut(m),
+                self.amp.get_mut(m),
+            ) {
+                *s = i;
+                *sd = lam;
+                *a = amp;
+            }
+            for (k, row) in self.swp1.iter_mut().enumerate().take(self.n + 1) {
+                if let Some(v) = row.get_mut(m) {
+                    *v = predict_x(p, o, k as f64 * p.dt) - p.d_rear;
+                }
+            }
+            m += 1;
+        }
+        self.n_obs = m;
+    }
+
+    /// Stages N.
+    pub fn stages(&self) -> usize {
+        self.n
+    }
+
+    /// Obstacles that shape the corridor.
+    pub fn active_obstacles(&self) -> usize {
+        self.n_obs
+    }
+
+    /// The pulse p_{i,k}(x) of the `j`-th shaping obstacle and dp/dx.
+    #[inline]
+    fn pulse(&self, k: usize, j: usize, x: f64) -> Option<(f64, f64)> {
+        let swp1 = *self.swp1.get(k)?.get(j)?;
+        let z1 = self.slope * (x - swp1);
+        let z2 = z1 - self.width_z;
+        if !(z1 > -SATURATED_Z && z2 < SATURATED_Z) {
+            return None;
+        }
+        let t1 = (-z1.clamp(-EXP_CLAMP, EXP_CLAMP)).exp();
+        let t2 = if self.width_z <= ONE_EXP_MAX_A {
+            t1 * self.exp_a
+        } else {
+            (-z2.clamp(-EXP_CLAMP, EXP_CLAMP)).exp()
+        };
+        let (s1, c1) = sig_pair(t1);
+        let (s2, c2) = sig_pair(t2);
+        // s1 - s2 computed as c2 - c1 would be the same number; use the better conditioned
+        // form: when both are near 1 the complements carry the precision.
+        let pv = if s2 > 0.5 { c2 - c1 } else { s1 - s2 };
+        let dp = self.slope * (s1 * c1 - s2 * c2);
+        Some((pv, dp))
+    }
+
+    /// The lateral boundaries at stage `k` (time k T) and longitudinal position `x`.
+    pub fn lateral(&self, k: usize, x: f64) -> Lateral {
+        let mut out = Lateral {
+            upper: self.y_hi,
+            d_upper: 0.0,
+            lower: self.y_lo,
+            d_lower: 0.0,
+            upper_by: usize::MAX,
+            lower_by: usize::MAX,
+        };
+        for j in 0..self.n_obs {
+            let Some((pv, dp)) = self.pulse(k, j, x) else {
+                continue;
+            };
+            let amp = self.amp.get(j).copied().unwrap_or(0.0);
+            let src = self.src.get(j).copied().unwrap_or(usize::MAX);
+            if self.side.get(j).copied().unwrap_or(0) > 0 {
+                let v = self.y_hi - amp * pv;
+                if v < out.upper {
+                    out.upper = v;
+                    out.d_upper = -amp * dp;
+                    out.upper_by = src;
+                }
+            } else {
+                let v = self.y_lo + amp * pv;
+                if v > out.lower {
+                    out.lower = v;
+                    out.d_lower = amp * dp;
+                    out.lower_by = src;
+                }
+            }
+        }
+        out
+    }
+
+    /// The control bounds of stage `k` at state `s`, with gradients:
+    /// `max(-vx/T, ux_min) <= ux <= ux_max`,
+    /// `2((y~r_k(x) - y) - vy T)/T^2 <= uy <= 2((y~l_k(x) - y) - vy T)/T^2`,
+    /// each intersected with `[uy_min, uy_max]`.
+    pub fn bounds(&self, k: usize, s: &State) -> StageBounds {
+        let [x, y, vx, vy] = *s;
+        let t = self.dt;
+        let mut b = StageBounds::default();
+        let lo_v = -vx / t;
+        if lo_v > self.ux_min {
+            b.lo[0] = lo_v;
+            b.d_lo[0] = [0.0, 0.0, -1.0 / t, 0.0];
+        } else {
+            b.lo[0] = self.ux_min;
+        }
+        b.hi[0] = self.ux_max;
+        let lat = self.lateral(k, x);
+        let g = 2.0 / (t * t);
+        let hi = g * ((lat.upper - y) - vy * t);
+        if hi > self.uy_max {
+            b.hi[1] = self.uy_max;
+        } else {
+            b.hi[1] = hi;
+            b.d_hi[1] = [g * lat.d_upper, -g, 0.0, -2.0 / t];
+        }
+        let lo = g * ((lat.lower - y) - vy * t);
+        if lo < self.uy_min {
+            b.lo[1] = self.uy_min;
+        } else {
+            b.lo[1] = lo;
+            b.d_lo[1] = [g * lat.d_lower, -g, 0.0, -2.0 / t];
+        }
+        b
+    }
+}

@@ -1,0 +1,539 @@
+//! Constrained DDP for the CorrA problem (paper section IV, `shared/design/ocp.md`).
+//!
+//! - Dynamics `s' = A s + B u` (double integrator per axis), quadratic cost; all the
+//!   nonlinearity is in the state-dependent control bounds of [`crate::corridor`].
+//! - Backward pass: Q-function expansion about the nominal (clamped) trajectory; the
+//!   control bounds are linearised about it and the QP in `du` with the box
+//!   `lo_k(s_k) - u_k <= du <= hi_k(s_k) - u_k` is solved exactly (2-D box QP by
+//!   enumeration of the interior point and the four edges). The optimal active set defines
+//!   the affine law `du = k + K ds`: an active component follows its bound,
+//!   `du_j = (b_j - u_j) + grad b_j . ds` (the active constraints' state dependence), the
+//!   free one minimises Q given it. The value function is propagated through that law.
+//! - Forward pass: `u = u_bar + eps k + K (s - s_bar)` clamped into the bounds at the state
+//!   actually reached (every trial is a clamped rollout, hence feasible whenever the
+//!   bounds do not cross), backtracking `eps = 1, 1/2, ... , 2^-10`; a trial is accepted on
+//!   a decrease of (total bound crossing, cost) in that order.
+//! - Globalisation: Levenberg-Marquardt regularisation `Quu + mu I`, raised tenfold when
+//!   the line search fails and lowered after a success.
+//! - Convergence (the paper's test): `||u - u_bar||_2 < tolerance` for the full step.
+//! - Limits: `Params::max_iterations` backward passes and `Params::time_budget_ns` read
+//!   through the caller's [`Clock`]: the solve stops before an iteration that would
+//!   overrun the budget (predicted from the mean iteration time so far).
+//!
+//! The returned plan is always the last accepted iterate (the best one found), a clamped
+//! rollout: it satisfies every bound at every stage where the bounds do not cross. Where
+//! they cross, the status is [`SolveStatus::Infeasible`] with the first such stage and axis,
+//! and the plan takes `ux = ux_max` (ux axis) or the midpoint of the crossed `uy` bounds.
+//!
+//! Workspace: two trajectories, gains and bounds for [`MAX_HORIZON`] stages (about 30 KB,
+//! two boxes allocated in [`Ddp::new`]); `solve` does not allocate.
+
+#![deny(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
+use crate::corridor::{Corridor, StageBounds};
+use crate::mpc::{Clock, Plan, SolveInfo, SolveStatus};
+use crate::problem::{Control, Params, State};
+use nalgebra::{Matrix2, Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
+use shm_types::MAX_HORIZON;
+
+/// Smallest line-search step.
+const MIN_STEP: f64 = 1.0 / 1024.0;
+/// Regularisation after the first failure, and its cap.
+const MU_START: f64 = 1e-6;
+const MU_MAX: f64 = 1e12;
+
+/// One trajectory with its bounds, cost and crossing.
+#[derive(Clone)]
+struct Traj {
+    xs: [State; MAX_HORIZON + 1],
+    us: [Control; MAX_HORIZON],
+    bnd: [StageBounds; MAX_HORIZON],
+    tie: [[i8; 2]; MAX_HORIZON],
+    cost: f64,
+    /// Total crossing sum_k max(0, lo - hi) over both axes.
+    viol: f64,
+    first_cross: Option<(usize, u8)>,
+}
+
+impl Default for Traj {
+    fn default() -> Self {
+        Self {
+            xs: [[0.0; 4]; MAX_HORIZON + 1],
+            us: [[0.0; 2]; MAX_HORIZON],
+            bnd: [StageBounds::default(); MAX_HORIZON],
+            tie: [[0; 2]; MAX_HORIZON],
+            cost: 0.0,
+            viol: 0.0,
+            first_cross: None,
+        }
+    }
+}
+
+/// Counters of the last solve (for benchmarks and tests).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SolveStats {
+    pub backward_passes: u32,
+    pub rollouts: u32,
+    pub final_mu: f64,
+    pub last_step_norm: f64,
+}
+
+/// The solver and its workspace.
+pub struct Ddp {
+    nom: Box<Traj>,
+    trial: Box<Traj>,
+    kff: Box<[Vector2<f64>; MAX_HORIZON]>,
+    kfb: Box<[Matrix2x4<f64>; MAX_HORIZON]>,
+    stats: SolveStats,
+}
+
+impl Default for Ddp {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// Stage cost l(s, u).
+#[inline]
+fn stage_cost(p: &Params, s: &State, u: &Control) -> f64 {
+    let dvx = s[2] - p.vdx;
+    let dvy = s[3] - p.vdy;
+    0.5 * (p.w_ux * u[0] * u[0] + p.w_uy * u[1] * u[1] + p.w_vx * dvx * dvx + p.w_vy * dvy * dvy)
+}
+
+/// Terminal cost phi(s_N).
+#[inline]
+fn terminal_cost(p: &Params, s: &State) -> f64 {
+    let dvx = s[2] - p.vdx;
+    let dvy = s[3] - p.vdy;
+    0.5 * (p.w_terminal_vx * dvx * dvx + p.w_terminal_vy * dvy * dvy)
+}
+
+/// One step of the dynamics.
+#[inline]
+pub fn dynamics(dt: f64, s: &State, u: &Control) -> State {
+    let h = 0.5 * dt * dt;
+    [
+        s[0] + s[2] * dt + u[0] * h,
+        s[1] + s[3] * dt + u[1] * h,
+        s[2] + u[0] * dt,
+        s[3] + u[1] * dt,
+    ]
+}
+
+/// The cost J of a control sequence from `x0` (no clamping), for tests and tools.
+pub fn cost_of(p: &Params, x0: &State, us: &[Control]) -> f64 {
+    let mut s = *x0;
+    let mut j = 0.0;
+    for u in us {
+        j += stage_cost(p, &s, u);
+        s = dynamics(p.dt, &s, u);
+    }
+    j + terminal_cost(p, &s)
+}
+
+/// Exact minimiser of `0.5 d' H d + g' d` over `lo <= d <= hi` (H symmetric positive
+/// definite). Returns `d` and per component -1 (at lo), +1 (at hi), 0 (free).
+pub fn box_qp2(
+    h: &Matrix2<f64>,
+    g: &Vector2<f64>,
+    lo: [f64; 2],
+    hi: [f64; 2],
+) -> ([f64; 2], [i8; 2]) {
+    let (h00, h01, h11) = (h[(0, 0)], h[(0, 1)], h[(1, 1)]);
+    let (g0, g1) = (g[0], g[1]);
+    let obj = |d0: f64, d1: f64| {
+        0.5 * (h00 * d0 * d0 + 2.0 * h01 * d0 * d1 + h11 * d1 * d1) + g0 * d0 + g1 * d1
+    };
+    let det = h00 * h11 - h01 * h01;
+    if det > 0.0 {
+        let d0 = -(h11 * g0 - h01 * g1) / det;
+        let d1 = -(h00 * g1 - h01 * g0) / det;
+        if d0 >= lo[0] && d0 <= hi[0] && d1 >= lo[1] && d1 <= hi[1] {
+            return ([d0, d1], [0, 0]);
+        }
+    }
+    let clamp1 = |v: f64, l: f64, u: f64| -> (f64, i8) {
+        if v < l {
+            (l, -1)
+        } else if v > u {
+            (u, 1)
+        } else {
+            (v, 0)
+        }
+    };
+    let mut best = f64::INFINITY;
+    let mut out = ([0.0, 0.0], [0i8, 0i8]);
+    // Edges with d0 fixed.
+    for (b, t) in [(lo[0], -1i8), (hi[0], 1i8)] {
+        if !b.is_finite() {
+            continue;
+        }
+        let (d1, t1) = clamp1(-(g1 + h01 * b) / h11, lo[1], hi[1]);
+        let v = obj(b, d1);
+        if v < best {
+            best = v;
+            out = ([b, d1], [t, t1]);
+        }
+    }
+    // Edges with d1 fixed.
+    for (b, t) in [(lo[1], -1i8), (hi[1], 1i8)] {
+        if !b.is_finite() {
+            continue;
+        }
+        let (d0, t0) = clamp1(-(g0 + h01 * b) / h00, lo[0], hi[0]);
+        let v = obj(d0, b);
+        if v < best {
+            best = v;
+            out = ([d0, b], [t0, t]);
+        }
+    }
+    out
+}
+
+impl Ddp {
+    /// Allocates the workspace (the only allocation of the solver).
+    pub fn new() -> Self {
+        Self {
+            nom: Box::default(),
+            trial: Box::default(),
+            kff: Box::new([Vector2::zeros(); MAX_HORIZON]),
+            kfb: Box::new([Matrix2x4::zeros(); MAX_HORIZON]),
+            stats: SolveStats::default(),
+        }
+    }
+
+    /// Counters of the last solve.
+    pub fn stats(&self) -> SolveStats {
+        self.stats
+    }
+
+    /// Forward pass from `x0`: `u = u_bar + alpha k + K (s - s_bar)`, clamped, into `trial`.
+    fn forward(&mut self, p: &Params, corr: &Corridor, x0: &State, n: usize, alpha: f64) {
+        let nom = &*self.nom;
+        let tr = &mut *self.trial;
+        let mut s = *x0;
+        let mut cost = 0.0;
+        let mut viol = 0.0;
+        let mut first = None;
+        let stages = nom
+            .xs
+            .iter()
+            .zip(nom.us.iter())
+            .zip(self.kff.iter().zip(self.kfb.iter()))
+            .zip(tr.xs.iter_mut().zip(tr.us.iter_mut()))
+            .zip(tr.bnd.iter_mut().zip(tr.tie.iter_mut()))
+            .take(n)
+            .enumerate();
+        for (k, ((((xb, ub), (kf, kb)), (xo, uo)), (bo, to))) in stages {
+            let ds = Vector4::new(s[0] - xb[0], s[1] - xb[1], s[2] - xb[2], s[3] - xb[3]);
+            let du = kf * alpha + kb * ds;
+            let b = corr.bounds(k, &s);
+            let (u, tie) = b.clamp([ub[0] + du.x, ub[1] + du.y]);
+            if let Some(axis) = b.crossed_axis() {
+                viol += b.crossing();
+                if first.is_none() {
+                    first = Some((k, axis));
+                }
+            }
+            cost += stage_cost(p, &s, &u);
+            *xo = s;
+            *uo = u;
+            *bo = b;
+            *to = tie;
+            s = dynamics(p.dt, &s, &u);
+        }
+        if let Some(xn) = tr.xs.get_mut(n) {
+            *xn = s;
+        }
+        tr.cost = cost + terminal_cost(p, &s);
+        tr.viol = viol;
+        tr.first_cross = first;
+        self.stats.rollouts += 1;
+    }
+
+    /// Backward pass about `nom` with regularisation `mu`; writes the gains.
+    fn backward(&mut self, p: &Params, n: usize, mu: f64) {
+        let t = p.dt;
+        let h = 0.5 * t * t;
+        #[rustfmt::skip]
+        let a = Matrix4::new(
+            1.0, 0.0, t, 0.0,
+            0.0, 1.0, 0.0, t,
+            0.0, 0.0, 1.0, 0.0,
+            0.0, 0.0, 0.0, 1.0,
+        );
+        #[rustfmt::skip]
+        let b = Matrix4x2::new(
+            h, 0.0,
+            0.0, h,
+            t, 0.0,
+            0.0, t,
+        );
+        let luu = Matrix2::new(p.w_ux, 0.0, 0.0, p.w_uy);
+        let nom = &*self.nom;
+        let (mut vx, mut vxx) = {
+            let sn = nom.xs.get(n).copied().unwrap_or([0.0; 4]);
+            (
+                Vector4::new(
+                    0.0,
+                    0.0,
+                    p.w_terminal_vx * (sn[2] - p.vdx),
+                    p.w_terminal_vy * (sn[3] - p.vdy),
+                ),
+                Matrix4::from_diagonal(&Vector4::new(0.0, 0.0, p.w_terminal_vx, p.w_terminal_vy)),
+            )
+        };
+        let stages = nom
+            .xs
+            .iter()
+            .zip(nom.us.iter())
+            .zip(nom.bnd.iter().zip(nom.tie.iter()))
+            .zip(self.kff.iter_mut().zip(self.kfb.iter_mut()))
+            .take(n)
+            .rev();
+        for (((s, u), (bd, tie)), (kf, kb)) in stages {
+            let lx = Vector4::new(0.0, 0.0, p.w_vx * (s[2] - p.vdx), p.w_vy * (s[3] - p.vdy));
+            let lu = Vector2::new(p.w_ux * u[0], p.w_uy * u[1]);
+            let qx = lx + a.transpose() * vx;
+            let qu = lu + b.transpose() * vx;
+            let vxx_a = vxx * a;
+            let mut qxx = a.transpose() * vxx_a;
+            qxx.m33 += p.w_vx;
+            qxx.m44 += p.w_vy;
+            let qux = b.transpose() * vxx_a;
+            let quu = luu + b.transpose() * vxx * b;
+            let hreg = quu + Matrix2::identity() * mu;
+
+            // Box in du: the linearised bounds at ds = 0; crossed axes are pinned.
+            let mut lo = [0.0; 2];
+            let mut hi = [0.0; 2];
+            for j in 0..2 {
+                let uj = u.get(j).copied().unwrap_or(0.0);
+                let t_j = tie.get(j).copied().unwrap_or(0);
+                let (l, hh) = if t_j == 2 {
+                    (0.0, 0.0)
+                } else {
+                    (
+                        bd.lo.get(j).copied().unwrap_or(0.0) - uj,
+                        bd.hi.get(j).copied().unwrap_or(0.0) - uj,
+                    )
+                };
+                // The nominal is clamped, so l <= 0 <= hh up to rounding.
+                if let (Some(lj), Some(hj)) = (lo.get_mut(j), hi.get_mut(j)) {
+                    *lj = l.min(0.0);
+                    *hj = hh.max(0.0);
+                }
+            }
+            let (d, act) = box_qp2(&hreg, &qu, lo, hi);
+            let mut active = [0i8; 2];
+            for j in 0..2 {
+                let t_j = tie.get(j).copied().unwrap_or(0);
+                let aj = if t_j == 2 {
+                    2
+                } else {
+                    act.get(j).copied().unwrap_or(0)
+                };
+                if let Some(v) = active.get_mut(j) {
+                    *v = aj;
+                }
+            }
+            let (k, kk) = gains(&hreg, &qu, &qux, bd, active, d);
+            *kf = k;
+            *kb = kk;
+            let kt = kk.transpose();
+            let quu_k = quu * k;
+            vx = qx + kt * quu_k + kt * qu + qux.transpose() * k;
+            let m = kt * qux;
+            vxx = qxx + kt * quu * kk + m + m.transpose();
+            vxx = (vxx + vxx.transpose()) * 0.5;
+        }
+        self.stats.backward_passes += 1;
+    }
+
+    /// Solves from `x0` with the corridor `corr`, starting from `init` (missing controls
+    /// are 0), and writes the plan into `out`. Allocation-free.
+    pub fn solve(
+        &mut self,
+        p: &Params,
+        corr: &Corridor,
+        x0: &State,
+        init: &[Control],
+        out: &mut Plan,
+        clock: &dyn Clock,
+    ) -> SolveInfo {
+        let t0 = clock.now_ns();
+        self.stats = SolveStats::default();
+        let n = p.n.min(MAX_HORIZON).min(corr.stages());
+        for (k, u) in self.nom.us.iter_mut().enumerate() {
+            *u = init.get(k).copied().unwrap_or([0.0; 2]);
+            if !(u[0].is_finite() && u[1].is_finite()) {
+                *u = [0.0; 2];
+            }
+        }
+        self.kff.iter_mut().for_each(|v| *v = Vector2::zeros());
+        self.kfb.iter_mut().for_each(|v| *v = Matrix2x4::zeros());
+        self.forward(p, corr, x0, n, 1.0);
+        std::mem::swap(&mut self.nom, &mut self.trial);
+
+        let tol = p.tolerance;
+        let mut mu = 0.0f64;
+        let mut iterations = 0u32;
+        let mut status = SolveStatus::IterationCap;
+        let max_it = p.max_iterations.max(1);
+        while iterations < max_it {
+            iterations += 1;
+            self.backward(p, n, mu);
+            let mut alpha = 1.0;
+            let mut accepted = false;
+            let mut converged = false;
+            loop {
+                self.forward(p, corr, x0, n, alpha);
+                let step = step_norm(&self.trial.us, &self.nom.us, n);
+                self.stats.last_step_norm = step;
+                let better = is_better(&self.trial, &self.nom);
+                if alpha == 1.0 && step < tol {
+                    converged = true;
+                    accepted = better;
+                    break;
+                }
+                if better {
+                    accepted = true;
+                    break;
+                }
+                alpha *= 0.5;
+                if alpha < MIN_STEP {
+                    break;
+                }
+            }
+            if accepted {
+                std::mem::swap(&mut self.nom, &mut self.trial);
+            }
+            if converged {
+                status = SolveStatus::Converged;
+                break;
+            }
+            if accepted {
+                mu = if mu > 1e-9 { mu * 0.25 } else { 0.0 };
+            } else {
+                mu = (mu * 10.0).max(MU_START);
+                if mu > MU_MAX {
+                    // No descent even with a vanishing step: numerically stationary.
+                    status = SolveStatus::Converged;
+                    break;
+                }
+            }
+            let elapsed = clock.now_ns().saturating_sub(t0);
+            let per_it = elapsed / u64::from(iterations);
+            if iterations < max_it && elapsed.saturating_add(per_it) > p.time_budget_ns {
+                status = SolveStatus::TimeBudget;
+                break;
+            }
+        }
+        self.stats.final_mu = mu;
+        if let Some((stage, axis)) = self.nom.first_cross {
+            status = SolveStatus::Infeasible { stage, axis };
+        }
+        self.write_plan(n, out);
+        SolveInfo {
+            status,
+            iterations,
+            cost: self.nom.cost,
+            solve_ns: clock.now_ns().saturating_sub(t0),
+        }
+    }
+
+    fn write_plan(&self, n: usize, out: &mut Plan) {
+        out.n = n;
+        out.states.copy_from_slice(&self.nom.xs);
+        out.controls.copy_from_slice(&self.nom.us);
+        for (o, b) in out.bounds.iter_mut().zip(self.nom.bnd.iter()).take(n) {
+            *o = [b.lo[0], b.hi[0], b.lo[1], b.hi[1]];
+        }
+    }
+}
+
+/// The affine law `du = k + K ds` for the active set of the box QP (see module docs).
+fn gains(
+    h: &Matrix2<f64>,
+    qu: &Vector2<f64>,
+    qux: &Matrix2x4<f64>,
+    bd: &StageBounds,
+    active: [i8; 2],
+    d: [f64; 2],
+) -> (Vector2<f64>, Matrix2x4<f64>) {
+    let r0 = [qux.m11, qux.m12, qux.m13, qux.m14];
+    let r1 = [qux.m21, qux.m22, qux.m23, qux.m24];
+    let (k, rows) = match active {
+        [0, 0] => {
+            return match h.try_inverse() {
+                Some(inv) => (-(inv * qu), -(inv * qux)),
+                None => (Vector2::zeros(), Matrix2x4::zeros()),
+            };
+        }
+        [a0, 0] => {
+            let (_, g0) = bd.tied(0, a0);
+            let (k1, g1) = one_free(h.m22, h.m21, qu.y, r1, d[0], g0);
+            ([d[0], k1], [g0, g1])
+        }
+        [0, a1] => {
+            let (_, g1) = bd.tied(1, a1);
+            let (k0, g0) = one_free(h.m11, h.m12, qu.x, r0, d[1], g1);
+            ([k0, d[1]], [g0, g1])
+        }
+        [a0, a1] => {
+            let (_, g0) = bd.tied(0, a0);
+            let (_, g1) = bd.tied(1, a1);
+            (d, [g0, g1])
+        }
+    };
+    let [g0, g1] = rows;
+    #[rustfmt::skip]
+    let kk = Matrix2x4::new(
+        g0[0], g0[1], g0[2], g0[3],
+        g1[0], g1[1], g1[2], g1[3],
+    );
+    (Vector2::new(k[0], k[1]), kk)
+}
+
+/// The free component's law given the other one's: `k_f = -(q_f + h_fo k_o) / h_ff`,
+/// `K_f = -(Q_fx + h_fo K_o) / h_ff`.
+#[inline]
+fn one_free(hff: f64, hfo: f64, qf: f64, qfx: [f64; 4], ko: f64, kko: [f64; 4]) -> (f64, [f64; 4]) {
+    let k = -(qf + hfo * ko) / hff;
+    let mut g = [0.0; 4];
+    for (gi, (q, o)) in g.iter_mut().zip(qfx.iter().zip(kko.iter())) {
+        *gi = -(q + hfo * o) / hff;
+    }
+    (k, g)
+}
+
+fn step_norm(a: &[Control], b: &[Control], n: usize) -> f64 {
+    a.iter()
+        .zip(b.iter())
+        .take(n)
+        .map(|(x, y)| {
+            let d0 = x[0] - y[0];
+            let d1 = x[1] - y[1];
+            d0 * d0 + d1 * d1
+        })
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// (crossing, cost) lexicographic decrease.
+fn is_better(t: &Traj, n: &Traj) -> bool {
+    let scale = 1e-12 * (1.0 + n.viol);
+    if t.viol < n.viol - scale {
+        return true;
+    }
+    if t.viol > n.viol + scale {
+        return false;
+    }
+    t.cost < n.cost
+}
