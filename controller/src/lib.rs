@@ -3,6 +3,7 @@
 //! system configuration shared by all processes.
 
 pub mod config;
+pub mod daemon;
 pub mod corridor;
 pub mod ddp;
 pub mod lambda;

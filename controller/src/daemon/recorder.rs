@@ -1,0 +1,593 @@
+#![deny(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
+//! The flight recorder: one fixed-size [`Record`] per cycle (inputs, the solver's clock
+//! reads and the output command), written by a non-real-time thread, and the replay that
+//! runs a recording through the same step function and compares every command byte for
+//! byte. The file format is documented in `docs/controller.md`.
+
+use super::step::{Controller, Limits};
+use crate::config::Config;
+use crate::mpc::Clock;
+use crate::problem::Params;
+use shm_types::{ControlCommand, LambdaAdvice, SCHEMA_VERSION, TrafficFrame};
+use std::cell::Cell;
+use std::io::{Read, Write};
+use std::path::Path;
+
+/// Most solver clock reads one record keeps.
+pub const MAX_CLOCK_READS: usize = 128;
+
+/// File magic (8 bytes) and format version.
+pub const FILE_MAGIC: &[u8; 8] = b"CORRAREC";
+pub const FILE_VERSION: u32 = 1;
+/// Bytes of the file header.
+pub const HEADER_LEN: usize = 64;
+/// Magic of every record: ASCII "CREC" as a little-endian u32.
+pub const RECORD_MAGIC: u32 = u32::from_le_bytes(*b"CREC");
+
+/// Record flag: a traffic frame had been received (`frame` is valid).
+pub const REC_HAS_FRAME: u32 = 1 << 0;
+/// Record flag: an advice had been received (`advice` is valid).
+pub const REC_HAS_ADVICE: u32 = 1 << 1;
+/// Record flag: the solver read the clock more than `MAX_CLOCK_READS` times.
+pub const REC_CLOCK_OVERFLOW: u32 = 1 << 2;
+
+/// One cycle: the step's inputs and its output.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Record {
+    pub magic: u32,
+    /// `REC_*` bits.
+    pub flags: u32,
+    /// Loop cycle index from 0 (a gap means records were dropped).
+    pub cycle: u64,
+    /// The step's `now_ns`.
+    pub now_ns: u64,
+    /// Used entries of `clock`.
+    pub n_clock: u32,
+    pub _reserved: u32,
+    /// The values the solver's clock returned, in order.
+    pub clock: [u64; MAX_CLOCK_READS],
+    pub frame: TrafficFrame,
+    pub advice: LambdaAdvice,
+    pub command: ControlCommand,
+}
+
+/// Bytes of one record.
+pub const RECORD_LEN: usize = std::mem::size_of::<Record>();
+
+// No padding anywhere: the byte comparison and the byte view below rely on it.
+const _: () = assert!(
+    RECORD_LEN
+        == 32
+            + 8 * MAX_CLOCK_READS
+            + std::mem::size_of::<TrafficFrame>()
+            + std::mem::size_of::<LambdaAdvice>()
+            + std::mem::size_of::<ControlCommand>()
+);
+const _: () = assert!(std::mem::size_of::<ControlCommand>() == 3480);
+const _: () = assert!(std::mem::size_of::<TrafficFrame>() == 1264);
+const _: () = assert!(std::mem::size_of::<LambdaAdvice>() == 240);
+
+impl Default for Record {
+    fn default() -> Self {
+        Self {
+            magic: RECORD_MAGIC,
+            flags: 0,
+            cycle: 0,
+            now_ns: 0,
+            n_clock: 0,
+            _reserved: 0,
+            clock: [0; MAX_CLOCK_READS],
+            frame: TrafficFrame::default(),
+            advice: LambdaAdvice::default(),
+            command: ControlCommand::default(),
+        }
+    }
+}
+
+/// The bytes of a padding-free `repr(C)` value.
+fn bytes_of<T: Copy>(v: &T) -> &[u8] {
+    // SAFETY: only used for Record and ControlCommand, which have no padding (asserted
+    // above), so every byte is initialised; the slice borrows `v`.
+    unsafe { std::slice::from_raw_parts((v as *const T).cast::<u8>(), std::mem::size_of::<T>()) }
+}
+
+impl Record {
+    pub fn as_bytes(&self) -> &[u8] {
+        bytes_of(self)
+    }
+
+    /// Parses one record (any bit pattern of the right length and magic is a record:
+    /// all fields are integers and floats).
+    pub fn from_bytes(b: &[u8]) -> Result<Box<Record>, String> {
+        if b.len() != RECORD_LEN {
+            return Err(format!(
+                "record of {} bytes, expected {RECORD_LEN}",
+                b.len()
+            ));
+        }
+        let mut r = Box::new(Record::default());
+        // SAFETY: the destination is a valid Record of RECORD_LEN bytes; every bit pattern
+        // is a valid Record (integers, floats, arrays of them).
+        unsafe {
+            std::ptr::copy_nonoverlapping(
+                b.as_ptr(),
+                (&mut *r as *mut Record).cast::<u8>(),
+                RECORD_LEN,
+            )
+        };
+        if r.magic != RECORD_MAGIC {
+            return Err(format!(
+                "record magic {:#010x}, expected {RECORD_MAGIC:#010x} (\"CREC\")",
+                r.magic
+            ));
+        }
+        if r.n_clock as usize > MAX_CLOCK_READS {
+            return Err(format!(
+                "record n_clock {} exceeds {MAX_CLOCK_READS}",
+                r.n_clock
+            ));
+        }
+        Ok(r)
+    }
+}
+
+/// The byte view of a command (for byte-for-byte comparison).
+pub fn command_bytes(c: &ControlCommand) -> &[u8] {
+    bytes_of(c)
+}
+
+/// Identifies the step's configuration: a recording replays only under the same one.
+pub fn config_fingerprint(p: &Params, l: &Limits) -> u64 {
+    let text = format!("{p:?}|{l:?}");
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in text.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// The file header.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Header {
+    pub version: u32,
+    pub record_len: u32,
+    pub schema: u32,
+    pub fingerprint: u64,
+    pub period_ns: u64,
+    pub start_ns: u64,
+}
+
+impl Header {
+    pub fn new(fingerprint: u64, period_ns: u64, start_ns: u64) -> Self {
+        Self {
+            version: FILE_VERSION,
+            record_len: RECORD_LEN as u32,
+            schema: SCHEMA_VERSION,
+            fingerprint,
+            period_ns,
+            start_ns,
+        }
+    }
+
+    pub fn to_bytes(&self) -> [u8; HEADER_LEN] {
+        let mut b = [0u8; HEADER_LEN];
+        let fields: [&[u8]; 7] = [
+            FILE_MAGIC,
+            &self.version.to_le_bytes(),
+            &self.record_len.to_le_bytes(),
+            &self.schema.to_le_bytes(),
+            &0u32.to_le_bytes(),
+            &self.fingerprint.to_le_bytes(),
+            &self.period_ns.to_le_bytes(),
+        ];
+        let mut at = 0;
+        for f in fields
+            .iter()
+            .chain(std::iter::once(&&self.start_ns.to_le_bytes()[..]))
+        {
+            if let Some(dst) = b.get_mut(at..at + f.len()) {
+                dst.copy_from_slice(f);
+            }
+            at += f.len();
+        }
+        b
+    }
+
+    pub fn from_bytes(b: &[u8]) -> Result<Self, String> {
+        if b.len() < HEADER_LEN {
+            return Err(format!(
+                "file of {} bytes is shorter than the {HEADER_LEN}-byte header",
+                b.len()
+            ));
+        }
+        if b.get(..8) != Some(&FILE_MAGIC[..]) {
+            return Err("not a corra recording (magic \"CORRAREC\" missing)".into());
+        }
+        let u32_at = |o: usize| -> u32 {
+            let mut a = [0u8; 4];
+            if let Some(s) = b.get(o..o + 4) {
+                a.copy_from_slice(s);
+            }
+            u32::from_le_bytes(a)
+        };
+        let u64_at = |o: usize| -> u64 {
+            let mut a = [0u8; 8];
+            if let Some(s) = b.get(o..o + 8) {
+                a.copy_from_slice(s);
+            }
+            u64::from_le_bytes(a)
+        };
+        let h = Header {
+            version: u32_at(8),
+            record_len: u32_at(12),
+            schema: u32_at(16),
+            fingerprint: u64_at(24),
+            period_ns: u64_at(32),
+            start_ns: u64_at(40),
+        };
+        if h.version != FILE_VERSION {
+            return Err(format!(
+                "recording format version {}, expected {FILE_VERSION}",
+                h.version
+            ));
+        }
+        if h.schema != SCHEMA_VERSION {
+            return Err(format!(
+                "recording schema {}, expected {SCHEMA_VERSION}",
+                h.schema
+            ));
+        }
+        if h.record_len as usize != RECORD_LEN {
+            return Err(format!(
+                "recording record length {}, expected {RECORD_LEN}",
+                h.record_len
+            ));
+        }
+        Ok(h)
+    }
+}
+
+/// A clock that reads CLOCK_MONOTONIC and remembers what it returned (for the recorder).
+pub struct RecordingClock {
+    reads: [Cell<u64>; MAX_CLOCK_READS],
+    n: Cell<u32>,
+    overflow: Cell<bool>,
+}
+
+impl Default for RecordingClock {
+    fn default() -> Self {
+        Self {
+            reads: [const { Cell::new(0) }; MAX_CLOCK_READS],
+            n: Cell::new(0),
+            overflow: Cell::new(false),
+        }
+    }
+}
+
+impl RecordingClock {
+    pub fn reset(&self) {
+        self.n.set(0);
+        self.overflow.set(false);
+    }
+
+    /// Copies the reads into a record.
+    pub fn store(&self, r: &mut Record) {
+        let n = (self.n.get() as usize).min(MAX_CLOCK_READS);
+        r.n_clock = n as u32;
+        for (dst, src) in r.clock.iter_mut().zip(self.reads.iter()).take(n) {
+            *dst = src.get();
+        }
+        if self.overflow.get() {
+            r.flags |= REC_CLOCK_OVERFLOW;
+        }
+    }
+}
+
+impl Clock for RecordingClock {
+    fn now_ns(&self) -> u64 {
+        let t = super::rt::now_ns();
+        let n = self.n.get() as usize;
+        match self.reads.get(n) {
+            Some(c) => {
+                c.set(t);
+                self.n.set(n as u32 + 1);
+            }
+            None => self.overflow.set(true),
+        }
+        t
+    }
+}
+
+/// A clock that returns a record's reads in order (then the last one again).
+pub struct ReplayClock<'a> {
+    reads: &'a [u64],
+    i: Cell<usize>,
+    pub extra_reads: Cell<u32>,
+}
+
+impl<'a> ReplayClock<'a> {
+    pub fn new(reads: &'a [u64]) -> Self {
+        Self {
+            reads,
+            i: Cell::new(0),
+            extra_reads: Cell::new(0),
+        }
+    }
+}
+
+impl Clock for ReplayClock<'_> {
+    fn now_ns(&self) -> u64 {
+        let i = self.i.get();
+        match self.reads.get(i) {
+            Some(&t) => {
+                self.i.set(i + 1);
+                t
+            }
+            None => {
+                self.extra_reads
+                    .set(self.extra_reads.get().saturating_add(1));
+                self.reads.last().copied().unwrap_or(0)
+            }
+        }
+    }
+}
+
+/// Writes the header, then records as they come; flushes at the end.
+pub struct RecordWriter<W: Write> {
+    out: W,
+    pub written: u64,
+}
+
+impl<W: Write> RecordWriter<W> {
+    pub fn new(mut out: W, header: &Header) -> std::io::Result<Self> {
+        out.write_all(&header.to_bytes())?;
+        Ok(Self { out, written: 0 })
+    }
+
+    pub fn write(&mut self, r: &Record) -> std::io::Result<()> {
+        self.out.write_all(r.as_bytes())?;
+        self.written += 1;
+        Ok(())
+    }
+
+    pub fn flush(&mut self) -> std::io::Result<()> {
+        self.out.flush()
+    }
+}
+
+/// One output that differs in a replay.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Difference {
+    pub cycle: u64,
+    pub seq: u64,
+    /// Offset of the first differing byte within the command, and how many bytes differ.
+    pub first_byte: usize,
+    pub bytes_differing: usize,
+    /// Names of the differing command fields.
+    pub fields: String,
+}
+
+/// What a replay found.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ReplayReport {
+    pub records: u64,
+    pub identical: u64,
+    pub differing: u64,
+    /// The first few differences (at most 20).
+    pub differences: Vec<Difference>,
+    /// Cycle gaps (records dropped while recording): (expected cycle, found cycle).
+    pub gaps: Vec<(u64, u64)>,
+    /// Records whose solver read the clock more often than recorded (not replayable
+    /// exactly).
+    pub clock_mismatches: u64,
+    /// Bytes at the end of the file that do not form a whole record.
+    pub trailing_bytes: usize,
+}
+
+impl ReplayReport {
+    pub fn is_identical(&self) -> bool {
+        self.differing == 0 && self.gaps.is_empty() && self.trailing_bytes == 0
+    }
+}
+
+fn differing_fields(a: &ControlCommand, b: &ControlCommand) -> String {
+    let mut f = Vec::new();
+    macro_rules! cmp {
+        ($($name:ident),*) => { $( if command_bytes_field(&a.$name) != command_bytes_field(&b.$name) { f.push(stringify!($name)); } )* };
+    }
+    fn command_bytes_field<T: Copy>(v: &T) -> &[u8] {
+        bytes_of(v)
+    }
+    cmp!(
+        schema,
+        mode,
+        seq,
+        stamp_ns,
+        frame_seq,
+        advice_seq,
+        frame_age_ns,
+        advice_age_ns,
+        solve_ns,
+        ux,
+        uy,
+        cost,
+        dt,
+        solve_status,
+        iterations,
+        horizon,
+        reason,
+        infeasible_stage,
+        n_obstacles,
+        lambda,
+        plan_states,
+        plan_controls
+    );
+    f.join(",")
+}
+
+/// Runs a recording through a fresh [`Controller`] built from `cfg` and compares every
+/// command with the recorded one, byte for byte.
+pub fn replay_reader<R: Read>(cfg: &Config, mut input: R) -> Result<ReplayReport, String> {
+    let mut head = [0u8; HEADER_LEN];
+    input
+        .read_exact(&mut head)
+        .map_err(|e| format!("reading the {HEADER_LEN}-byte header: {e}"))?;
+    let header = Header::from_bytes(&head)?;
+    let params = Params::from_config(cfg);
+    let limits = Limits::from_config(cfg);
+    let fp = config_fingerprint(&params, &limits);
+    if header.fingerprint != fp {
+        return Err(format!(
+            "the recording was made with another controller configuration (fingerprint {:#018x}, this config {fp:#018x}): pass the --config it was recorded with",
+            header.fingerprint
+        ));
+    }
+    let mut ctl = Controller::new(&params, &limits);
+    let mut report = ReplayReport::default();
+    let mut buf = vec![0u8; RECORD_LEN];
+    let mut out = ControlCommand::default();
+    let mut expect_cycle: Option<u64> = None;
+    loop {
+        let got = read_full(&mut input, &mut buf).map_err(|e| format!("reading record: {e}"))?;
+        if got == 0 {
+            break;
+        }
+        if got < RECORD_LEN {
+            report.trailing_bytes = got;
+            break;
+        }
+        let rec =
+            Record::from_bytes(&buf).map_err(|e| format!("record {}: {e}", report.records))?;
+        if let Some(c) = expect_cycle
+            && rec.cycle != c
+        {
+            report.gaps.push((c, rec.cycle));
+        }
+        expect_cycle = Some(rec.cycle.wrapping_add(1));
+        report.records += 1;
+        let n_clock = (rec.n_clock as usize).min(MAX_CLOCK_READS);
+        let clock = ReplayClock::new(rec.clock.get(..n_clock).unwrap_or(&[]));
+        let frame = (rec.flags & REC_HAS_FRAME != 0).then_some(&rec.frame);
+        let advice = (rec.flags & REC_HAS_ADVICE != 0).then_some(&rec.advice);
+        ctl.step(frame, advice, rec.now_ns, &clock, &mut out);
+        if clock.extra_reads.get() > 0 || rec.flags & REC_CLOCK_OVERFLOW != 0 {
+            report.clock_mismatches += 1;
+        }
+        let a = command_bytes(&out);
+        let b = command_bytes(&rec.command);
+        if a == b {
+            report.identical += 1;
+        } else {
+            report.differing += 1;
+            if report.differences.len() < 20 {
+                let first = a.iter().zip(b).position(|(x, y)| x != y).unwrap_or(0);
+                let n = a.iter().zip(b).filter(|(x, y)| x != y).count();
+                report.differences.push(Difference {
+                    cycle: rec.cycle,
+                    seq: rec.command.seq,
+                    first_byte: first,
+                    bytes_differing: n,
+                    fields: differing_fields(&out, &rec.command),
+                });
+            }
+        }
+    }
+    Ok(report)
+}
+
+fn read_full<R: Read>(r: &mut R, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut at = 0;
+    while at < buf.len() {
+        let Some(rest) = buf.get_mut(at..) else { break };
+        match r.read(rest) {
+            Ok(0) => break,
+            Ok(k) => at += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(at)
+}
+
+/// [`replay_reader`] on a file.
+pub fn replay_file(cfg: &Config, path: &Path) -> Result<ReplayReport, String> {
+    let f = std::fs::File::open(path)
+        .map_err(|e| format!("cannot open recording {}: {e}", path.display()))?;
+    replay_reader(cfg, std::io::BufReader::with_capacity(1 << 20, f))
+}
+
+#[cfg(test)]
+#[allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn header_round_trips_and_rejects_bad_input() {
+        let h = Header::new(0x1234_5678_9abc_def0, 10_000_000, 42);
+        assert_eq!(Header::from_bytes(&h.to_bytes()).unwrap(), h);
+        let mut b = h.to_bytes();
+        b[0] = b'X';
+        assert!(Header::from_bytes(&b).unwrap_err().contains("magic"));
+        let mut b = h.to_bytes();
+        b[12] ^= 1;
+        assert!(
+            Header::from_bytes(&b)
+                .unwrap_err()
+                .contains("record length")
+        );
+        assert!(
+            Header::from_bytes(&b[..10])
+                .unwrap_err()
+                .contains("shorter")
+        );
+    }
+
+    #[test]
+    fn record_round_trips() {
+        let mut r = Record {
+            cycle: 7,
+            now_ns: 99,
+            ..Record::default()
+        };
+        r.command.ux = -1.5;
+        r.frame.ego.x = 3.0;
+        let back = Record::from_bytes(r.as_bytes()).unwrap();
+        assert_eq!(*back, r);
+    }
+
+    proptest! {
+        #[test]
+        fn parsers_never_panic_on_arbitrary_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..200)) {
+            let _ = Header::from_bytes(&bytes);
+            let _ = Record::from_bytes(&bytes);
+            let cfg = Config::default();
+            let _ = replay_reader(&cfg, &bytes[..]);
+        }
+
+        #[test]
+        fn replay_never_panics_on_a_valid_header_and_garbage_records(
+            tail in proptest::collection::vec(any::<u8>(), 0..(2 * RECORD_LEN))
+        ) {
+            let cfg = Config::default();
+            let p = Params::from_config(&cfg);
+            let l = Limits::from_config(&cfg);
+            let mut bytes = Header::new(config_fingerprint(&p, &l), 1, 0).to_bytes().to_vec();
+            bytes.extend_from_slice(&tail);
+            let _ = replay_reader(&cfg, &bytes[..]);
+        }
+    }
+}

@@ -1,0 +1,512 @@
+#![deny(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
+//! The controller's pure step function: newest frame + newest advice + time -> command.
+//!
+//! No I/O, no clock reads of its own (the time comes in as `now_ns`, the solver's time
+//! budget reads the [`Clock`] it is given), no allocation: everything lives in the
+//! preallocated [`Controller`]. The flight recorder and `replay` rely on this: the same
+//! inputs in the same order give the same command, byte for byte.
+
+use crate::config::Config;
+use crate::lambda::{LambdaIssue, check_lambda, rules_lambda};
+use crate::mpc::{Clock, Mpc, SolveStatus};
+use crate::problem::{Control, Obstacle, Params, State};
+use shm_types::{
+    ADVICE_LLM, CMD_REASON_INFEASIBLE, CMD_REASON_INVALID_EGO, CMD_REASON_NO_FRAME, CMD_REASON_OK,
+    CMD_REASON_STALE_FRAME, ControlCommand, LAMBDA_SRC_LLM, LAMBDA_SRC_RULES, LREASON_ID_MISMATCH,
+    LREASON_INFEASIBLE, LREASON_NO_ADVICE, LREASON_NOT_LLM, LREASON_STALE, LREASON_UNSAFE,
+    LREASON_USED, LambdaAdvice, LambdaUsed, MAX_HORIZON, MAX_OBSTACLES, MODE_MINIMUM_RISK,
+    MODE_NORMAL, MODE_WAITING, ObjectState, SOLVE_INFEASIBLE, SOLVE_NOT_RUN, TrafficFrame,
+};
+
+/// Natural frequency of the minimum-risk lane-hold law, rad/s (critically damped).
+pub const MRM_LATERAL_WN: f64 = 1.0;
+
+/// An occluded obstacle (no `OBJ_VALID`) is kept, predicted forward from its last valid
+/// state, while its age is at most this many times `controller.frame_stale_ms`; older, it
+/// is dropped from the corridor (and counted).
+pub const OCCLUDED_KEEP_FACTOR: u64 = 20;
+
+/// The step's limits, derived from the configuration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    pub frame_stale_ns: u64,
+    pub advice_stale_ns: u64,
+    pub occluded_keep_ns: u64,
+    /// Positive, m/s^2.
+    pub mrm_decel: f64,
+    pub mrm_wn: f64,
+}
+
+impl Limits {
+    pub fn from_config(c: &Config) -> Self {
+        let frame_stale_ns = c.controller.frame_stale_ms.saturating_mul(1_000_000);
+        Self {
+            frame_stale_ns,
+            advice_stale_ns: c.controller.advice_stale_ms.saturating_mul(1_000_000),
+            occluded_keep_ns: frame_stale_ns.saturating_mul(OCCLUDED_KEEP_FACTOR),
+            mrm_decel: c.controller.minimum_risk_decel,
+            mrm_wn: MRM_LATERAL_WN,
+        }
+    }
+}
+
+/// Counters of the step's decisions (cycles), for the health record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct StepCounters {
+    pub cycles: u64,
+    pub normal: u64,
+    pub waiting: u64,
+    pub minimum_risk: u64,
+    pub stale_frame: u64,
+    pub invalid_ego: u64,
+    pub infeasible: u64,
+    /// Cycles that used the LLM's lambda.
+    pub lambda_llm: u64,
+    /// Cycles with advice present whose values were not used (stale, mismatch, unsafe...).
+    pub lambda_fallback: u64,
+    /// Cycles with no advice at all.
+    pub no_advice: u64,
+    /// Cycles where the LLM's lambda passed the check but the solver found the corridor
+    /// infeasible and the rules' lambda was solved instead.
+    pub llm_resolved_by_rules: u64,
+    /// Obstacle entries dropped (occluded too long or non-finite), summed over cycles.
+    pub obstacles_dropped: u64,
+}
+
+/// The controller's state between cycles (preallocated; `step` never allocates).
+pub struct Controller {
+    params: Params,
+    limits: Limits,
+    mpc: Mpc,
+    seq: u64,
+    /// `now_ns` of the previous MPC solve (None: next solve is cold).
+    prev_solve_ns: Option<u64>,
+    /// Lane held by the minimum-risk manoeuvre, latched at its start.
+    mrm_lane: Option<u32>,
+    /// Dead-reckoning estimate: state, its time, and the control commanded since.
+    est: Option<(State, u64, Control)>,
+    obstacles: [Obstacle; MAX_OBSTACLES],
+    ids_seen: [bool; MAX_OBSTACLES],
+    rules: [i8; MAX_OBSTACLES],
+    llm: [i8; MAX_OBSTACLES],
+    counters: StepCounters,
+}
+
+fn finite(s: &ObjectState) -> bool {
+    s.x.is_finite() && s.y.is_finite() && s.vx.is_finite() && s.vy.is_finite()
+}
+
+/// Constant-velocity prediction by `dt` seconds.
+fn predict(s: &ObjectState, dt: f64) -> State {
+    [s.x + s.vx * dt, s.y + s.vy * dt, s.vx, s.vy]
+}
+
+fn ns_to_s(ns: u64) -> f64 {
+    ns as f64 * 1e-9
+}
+
+/// Integrates the contract's double integrator over `dt` with control `u`; a braking
+/// vehicle stops instead of reversing.
+fn integrate(s: &State, u: &Control, dt: f64) -> State {
+    let [x, y, vx, vy] = *s;
+    let mut ux = u[0];
+    if ux < 0.0 && vx > 0.0 && vx + ux * dt < 0.0 {
+        // Stops within dt: integrate only up to the stop.
+        let t = -vx / ux;
+        return [
+            x + vx * t / 2.0,
+            y + vy * dt + u[1] * dt * dt / 2.0,
+            0.0,
+            vy + u[1] * dt,
+        ];
+    }
+    if vx <= 0.0 && ux < 0.0 {
+        ux = 0.0;
+    }
+    [
+        x + vx * dt + ux * dt * dt / 2.0,
+        y + vy * dt + u[1] * dt * dt / 2.0,
+        vx + ux * dt,
+        vy + u[1] * dt,
+    ]
+}
+
+impl Controller {
+    pub fn new(params: &Params, limits: &Limits) -> Self {
+        Self {
+            params: *params,
+            limits: *limits,
+            mpc: Mpc::new(params),
+            seq: 0,
+            prev_solve_ns: None,
+            mrm_lane: None,
+            est: None,
+            obstacles: [Obstacle::default(); MAX_OBSTACLES],
+            ids_seen: [false; MAX_OBSTACLES],
+            rules: [0; MAX_OBSTACLES],
+            llm: [0; MAX_OBSTACLES],
+            counters: StepCounters::default(),
+        }
+    }
+
+    pub fn from_config(c: &Config) -> Self {
+        Self::new(&Params::from_config(c), &Limits::from_config(c))
+    }
+
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    pub fn limits(&self) -> &Limits {
+        &self.limits
+    }
+
+    pub fn counters(&self) -> &StepCounters {
+        &self.counters
+    }
+
+    /// One control cycle. `frame` / `advice` are the newest ones received so far (None:
+    /// never received), `now_ns` the cycle's start on CLOCK_MONOTONIC. Writes every field
+    /// of `out`.
+    pub fn step(
+        &mut self,
+        frame: Option<&TrafficFrame>,
+        advice: Option<&LambdaAdvice>,
+        now_ns: u64,
+        clock: &dyn Clock,
+        out: &mut ControlCommand,
+    ) {
+        *out = ControlCommand::default();
+        self.seq += 1;
+        self.counters.cycles += 1;
+        out.seq = self.seq;
+        out.stamp_ns = now_ns;
+        out.dt = self.params.dt;
+        if let Some(a) = advice {
+            out.advice_seq = a.seq;
+            out.advice_age_ns = now_ns.saturating_sub(a.heartbeat_ns);
+        }
+
+        let Some(frame) = frame else {
+            self.counters.waiting += 1;
+            out.mode = MODE_WAITING;
+            out.reason = CMD_REASON_NO_FRAME;
+            out.solve_status = SOLVE_NOT_RUN;
+            return;
+        };
+        out.frame_seq = frame.seq;
+        let frame_age = now_ns.saturating_sub(frame.stamp_ns);
+        out.frame_age_ns = frame_age;
+
+        if frame_age > self.limits.frame_stale_ns {
+            self.counters.stale_frame += 1;
+            self.minimum_risk(now_ns, None, CMD_REASON_STALE_FRAME, out);
+            return;
+        }
+        if !frame.ego.is_valid() || !finite(&frame.ego) {
+            self.counters.invalid_ego += 1;
+            self.minimum_risk(now_ns, None, CMD_REASON_INVALID_EGO, out);
+            return;
+        }
+        let age_s = ns_to_s(frame_age);
+        let ego = predict(&frame.ego, age_s);
+        let n = self.collect_obstacles(frame, frame_age);
+        out.n_obstacles = n as u32;
+
+        let Self {
+            params,
+            obstacles,
+            rules,
+            llm,
+            ids_seen,
+            ..
+        } = self;
+        let obs = obstacles.get(..n).unwrap_or(&[]);
+        let rules = rules.get_mut(..n).unwrap_or(&mut []);
+        rules_lambda(params, &ego, obs, rules);
+        let llm = llm.get_mut(..n).unwrap_or(&mut []);
+        let reason = llm_reason(
+            params,
+            &self.limits,
+            &ego,
+            obs,
+            advice,
+            now_ns,
+            llm,
+            ids_seen,
+        );
+        let use_llm = reason == LREASON_USED;
+        match reason {
+            LREASON_USED => self.counters.lambda_llm += 1,
+            LREASON_NO_ADVICE => self.counters.no_advice += 1,
+            _ => self.counters.lambda_fallback += 1,
+        }
+        let chosen: &[i8] = if use_llm { llm } else { rules };
+        write_lambda(
+            out,
+            obs,
+            chosen,
+            if use_llm {
+                LAMBDA_SRC_LLM
+            } else {
+                LAMBDA_SRC_RULES
+            },
+            reason,
+        );
+
+        let elapsed = match self.prev_solve_ns {
+            Some(t) => ns_to_s(now_ns.saturating_sub(t)),
+            None => 0.0,
+        };
+        let (mut u, mut info) = self.mpc.step(&ego, obs, chosen, elapsed, clock);
+        let mut solve_ns = info.solve_ns;
+        let mut iterations = info.iterations;
+        if use_llm && matches!(info.status, SolveStatus::Infeasible { .. }) && llm != rules {
+            // The LLM's vector passed the check but the solver still found no corridor:
+            // the rules' vector gets its own (cold) solve.
+            self.counters.llm_resolved_by_rules += 1;
+            write_lambda(out, obs, rules, LAMBDA_SRC_RULES, LREASON_INFEASIBLE);
+            self.mpc.reset();
+            (u, info) = self.mpc.step(&ego, obs, rules, 0.0, clock);
+            solve_ns = solve_ns.saturating_add(info.solve_ns);
+            iterations = iterations.saturating_add(info.iterations);
+        }
+        out.solve_ns = solve_ns;
+        out.iterations = iterations;
+        out.cost = info.cost;
+
+        if let SolveStatus::Infeasible { stage, .. } = info.status {
+            self.counters.infeasible += 1;
+            self.minimum_risk(now_ns, Some(ego), CMD_REASON_INFEASIBLE, out);
+            out.solve_status = SOLVE_INFEASIBLE;
+            out.infeasible_stage = stage as u32;
+            out.solve_ns = solve_ns;
+            out.iterations = iterations;
+            out.cost = info.cost;
+            return;
+        }
+
+        self.counters.normal += 1;
+        self.mrm_lane = None;
+        self.prev_solve_ns = Some(now_ns);
+        out.mode = MODE_NORMAL;
+        out.reason = CMD_REASON_OK;
+        out.solve_status = info.status.code();
+        out.ux = u[0];
+        out.uy = u[1];
+        let plan = self.mpc.plan();
+        let steps = plan.n.min(MAX_HORIZON);
+        out.horizon = steps as u32;
+        for (dst, src) in out
+            .plan_states
+            .iter_mut()
+            .zip(plan.states.iter())
+            .take(steps + 1)
+        {
+            *dst = *src;
+        }
+        for (dst, src) in out
+            .plan_controls
+            .iter_mut()
+            .zip(plan.controls.iter())
+            .take(steps)
+        {
+            *dst = *src;
+        }
+        self.est = Some((ego, now_ns, u));
+    }
+
+    /// Fills `self.obstacles` from the frame; returns how many.
+    fn collect_obstacles(&mut self, frame: &TrafficFrame, frame_age: u64) -> usize {
+        let mut n = 0;
+        for o in frame.obstacles() {
+            let age = o.age_ns.saturating_add(frame_age);
+            let keep = finite(o) && (o.is_valid() || age <= self.limits.occluded_keep_ns);
+            if !keep {
+                self.counters.obstacles_dropped += 1;
+                continue;
+            }
+            let dt = if o.is_valid() {
+                ns_to_s(frame_age)
+            } else {
+                ns_to_s(age)
+            };
+            let [x, y, vx, vy] = predict(o, dt);
+            if let Some(slot) = self.obstacles.get_mut(n) {
+                *slot = Obstacle {
+                    id: o.id,
+                    x,
+                    y,
+                    vx,
+                    vy,
+                    ax: if o.ax.is_finite() { o.ax } else { 0.0 },
+                };
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// The minimum-risk manoeuvre: brake at `minimum_risk_decel` (not past standstill),
+    /// hold the lane the ego was in when the manoeuvre began. `ego`: the measured state
+    /// (None: dead-reckon from the last valid state and the commands since).
+    fn minimum_risk(
+        &mut self,
+        now_ns: u64,
+        ego: Option<State>,
+        reason: u32,
+        out: &mut ControlCommand,
+    ) {
+        self.counters.minimum_risk += 1;
+        self.prev_solve_ns = None;
+        self.mpc.reset();
+        out.mode = MODE_MINIMUM_RISK;
+        out.reason = reason;
+        out.solve_status = SOLVE_NOT_RUN;
+        let est = ego.or_else(|| {
+            self.est
+                .map(|(s, t, u)| integrate(&s, &u, ns_to_s(now_ns.saturating_sub(t))))
+        });
+        let Some(s) = est else {
+            // Nothing known about the ego: brake, no lateral command.
+            out.ux = -self.limits.mrm_decel;
+            out.uy = 0.0;
+            return;
+        };
+        let p = &self.params;
+        let lane = *self.mrm_lane.get_or_insert_with(|| nearest_lane(p, s[1]));
+        let u = mrm_control(p, &self.limits, lane, &s);
+        out.ux = u[0];
+        out.uy = u[1];
+        // The manoeuvre's plan: the same law rolled out over the horizon.
+        let steps = p.n.min(MAX_HORIZON);
+        out.horizon = steps as u32;
+        let mut x = s;
+        if let Some(first) = out.plan_states.first_mut() {
+            *first = x;
+        }
+        for k in 0..steps {
+            let uk = mrm_control(p, &self.limits, lane, &x);
+            x = integrate(&x, &uk, p.dt);
+            if let Some(c) = out.plan_controls.get_mut(k) {
+                *c = uk;
+            }
+            if let Some(st) = out.plan_states.get_mut(k + 1) {
+                *st = x;
+            }
+        }
+        self.est = Some((s, now_ns, u));
+    }
+}
+
+/// The lane whose centre is nearest to `y` (clamped to the road).
+pub fn nearest_lane(p: &Params, y: f64) -> u32 {
+    let j = (y / p.lane_width).floor();
+    if j.is_nan() || j < 0.0 {
+        0
+    } else {
+        (j as u32).min(p.n_lanes.saturating_sub(1))
+    }
+}
+
+/// The minimum-risk control at state `s`: ux brakes at the configured deceleration but
+/// never past standstill within one step (`ux >= -vx/T`, the contract's bound) and within
+/// `[ux_min, ux_max]`; uy is a critically damped law to the lane centre, within the
+/// physical limits and the road-edge bounds of the contract.
+pub fn mrm_control(p: &Params, l: &Limits, lane: u32, s: &State) -> Control {
+    let [_, y, vx, vy] = *s;
+    let stop = -(vx.max(0.0)) / p.dt;
+    let ux = (-l.mrm_decel).max(stop).clamp(p.ux_min, p.ux_max);
+    let yc = p.lane_centre(lane);
+    let wn = l.mrm_wn;
+    let mut uy = -wn * wn * (y - yc) - 2.0 * wn * vy;
+    // Without physical limits, cap the lateral command at the braking limit magnitude.
+    let cap = -p.ux_min;
+    uy = uy.clamp(p.uy_min.max(-cap), p.uy_max.min(cap));
+    let t2 = p.dt * p.dt;
+    let hi = 2.0 * ((p.y_hi() - y) - vy * p.dt) / t2;
+    let lo = 2.0 * ((p.y_lo() - y) - vy * p.dt) / t2;
+    if lo <= hi {
+        uy = uy.clamp(lo, hi);
+    }
+    if !uy.is_finite() {
+        uy = 0.0;
+    }
+    [ux, uy]
+}
+
+fn write_lambda(
+    out: &mut ControlCommand,
+    obs: &[Obstacle],
+    lambdas: &[i8],
+    source: u32,
+    reason: u32,
+) {
+    for ((dst, o), &l) in out.lambda.iter_mut().zip(obs).zip(lambdas) {
+        *dst = LambdaUsed {
+            obstacle_id: o.id,
+            lambda: l as i32,
+            source,
+            reason,
+        };
+    }
+}
+
+/// Whether the LLM's advice can be used (`LREASON_USED`, with its vector in `llm`) or why
+/// not (`LREASON_*`).
+#[allow(clippy::too_many_arguments)]
+fn llm_reason(
+    p: &Params,
+    limits: &Limits,
+    ego: &State,
+    obs: &[Obstacle],
+    advice: Option<&LambdaAdvice>,
+    now_ns: u64,
+    llm: &mut [i8],
+    seen: &mut [bool; MAX_OBSTACLES],
+) -> u32 {
+    let Some(a) = advice else {
+        return LREASON_NO_ADVICE;
+    };
+    if a.source != ADVICE_LLM {
+        return LREASON_NOT_LLM;
+    }
+    if now_ns.saturating_sub(a.heartbeat_ns) > limits.advice_stale_ns {
+        return LREASON_STALE;
+    }
+    // Exactly the frame's ids: same count, every frame id exactly once in the advice.
+    if a.entries().len() != obs.len() {
+        return LREASON_ID_MISMATCH;
+    }
+    *seen = [false; MAX_OBSTACLES];
+    for e in a.entries() {
+        let Some(i) = obs.iter().position(|o| o.id == e.obstacle_id) else {
+            return LREASON_ID_MISMATCH;
+        };
+        match seen.get_mut(i) {
+            Some(s) if !*s => *s = true,
+            _ => return LREASON_ID_MISMATCH,
+        }
+        let v = match e.lambda {
+            1 => 1i8,
+            -1 => -1i8,
+            _ => return LREASON_UNSAFE,
+        };
+        if let Some(slot) = llm.get_mut(i) {
+            *slot = v;
+        }
+    }
+    match check_lambda(p, ego, obs, llm) {
+        Ok(()) => LREASON_USED,
+        Err(LambdaIssue::Infeasible { .. }) => LREASON_INFEASIBLE,
+        Err(LambdaIssue::ThroughObstacle { .. })
+        | Err(LambdaIssue::InvalidValue { .. })
+        | Err(LambdaIssue::WrongLength) => LREASON_UNSAFE,
+    }
+}
