@@ -1,0 +1,234 @@
+//! Corridor geometry: finite-difference checks of every derivative, the contract's formulas
+//! evaluated independently, saturation and extreme slopes.
+
+mod core_common;
+
+use controller::config::{Config, PredictionModel};
+use controller::corridor::{Corridor, predict_x};
+use controller::{Obstacle, Params};
+use core_common::obs;
+use proptest::prelude::*;
+
+/// Independent evaluation of y~l_k(x), y~r_k(x) straight from ocp.md (two sigmoids each,
+/// computed in a stable way), for comparison.
+fn reference_lateral(p: &Params, o: &[Obstacle], lam: &[i8], k: usize, x: f64) -> (f64, f64) {
+    let sig = |z: f64| {
+        if z >= 0.0 {
+            1.0 / (1.0 + (-z).exp())
+        } else {
+            z.exp() / (1.0 + z.exp())
+        }
+    };
+    let t = k as f64 * p.dt;
+    let (mut up, mut lo) = (p.y_hi(), p.y_lo());
+    for (oi, &l) in o.iter().zip(lam) {
+        let xi = predict_x(p, oi, t);
+        let pulse = sig(p.slope * (x - (xi - p.d_rear))) - sig(p.slope * (x - (xi + p.d_front)));
+        if l > 0 {
+            up = up.min(p.y_hi() - (p.y_hi() - (oi.y - p.clearance)) * pulse);
+        } else {
+            lo = lo.max(p.y_lo() + ((oi.y + p.clearance) - p.y_lo()) * pulse);
+        }
+    }
+    (up, lo)
+}
+
+fn scenario() -> (Vec<Obstacle>, Vec<i8>) {
+    (
+        vec![
+            obs(1, 30.0, 2.0, 10.0),
+            obs(2, 50.0, 6.0, 12.0),
+            obs(3, 80.0, 10.0, 15.0),
+            obs(4, 20.0, 6.0, 22.0),
+        ],
+        vec![-1, 1, 1, -1],
+    )
+}
+
+#[test]
+fn lateral_matches_contract_formula() {
+    for slope in [0.3, 1.0, 5.0, 25.0] {
+        let mut p = Params::default();
+        p.slope = slope;
+        let (o, l) = scenario();
+        let mut c = Corridor::new(&p);
+        c.build(&p, &o, &l);
+        for k in [0, 5, 20, 47] {
+            for i in 0..400 {
+                let x = -20.0 + i as f64 * 0.75;
+                let got = c.lateral(k, x);
+                let (up, lo) = reference_lateral(&p, &o, &l, k, x);
+                assert!(
+                    (got.upper - up).abs() < 1e-9 && (got.lower - lo).abs() < 1e-9,
+                    "slope {slope} k {k} x {x}: got ({}, {}), want ({up}, {lo})",
+                    got.upper,
+                    got.lower
+                );
+            }
+        }
+    }
+}
+
+fn fd_check(p: &Params, o: &[Obstacle], l: &[i8], k: usize, s: [f64; 4]) {
+    let mut c = Corridor::new(p);
+    c.build(p, o, l);
+    let b = c.bounds(k, &s);
+    let lat = c.lateral(k, s[0]);
+    for i in 0..4 {
+        let h = 1e-6 * (1.0 + s[i].abs());
+        let (mut sp, mut sm) = (s, s);
+        sp[i] += h;
+        sm[i] -= h;
+        // Skip points where a min/max or the ux kink switches inside the difference.
+        let (lp, lm) = (c.lateral(k, sp[0]), c.lateral(k, sm[0]));
+        if lp.upper_by != lat.upper_by || lm.upper_by != lat.upper_by {
+            continue;
+        }
+        if lp.lower_by != lat.lower_by || lm.lower_by != lat.lower_by {
+            continue;
+        }
+        let (bp, bm) = (c.bounds(k, &sp), c.bounds(k, &sm));
+        for j in 0..2 {
+            for (name, vp, vm, an) in [
+                ("lo", bp.lo[j], bm.lo[j], b.d_lo[j][i]),
+                ("hi", bp.hi[j], bm.hi[j], b.d_hi[j][i]),
+            ] {
+                let fd = (vp - vm) / (2.0 * h);
+                let tol = 1e-5 * (1.0 + an.abs().max(fd.abs()));
+                // ux lower bound kink at -vx/T = ux_min.
+                if j == 0 && i == 2 && ((-s[2] / p.dt) - p.ux_min).abs() < 2.0 * h / p.dt {
+                    continue;
+                }
+                assert!(
+                    (fd - an).abs() <= tol,
+                    "d {name}[{j}]/ds[{i}] at k {k} s {s:?}: analytic {an}, fd {fd}"
+                );
+            }
+        }
+        if i == 0 {
+            let fdu = (lp.upper - lm.upper) / (2.0 * h);
+            let fdl = (lp.lower - lm.lower) / (2.0 * h);
+            assert!((fdu - lat.d_upper).abs() <= 1e-6 * (1.0 + fdu.abs()));
+            assert!((fdl - lat.d_lower).abs() <= 1e-6 * (1.0 + fdl.abs()));
+        }
+    }
+}
+
+#[test]
+fn derivatives_match_finite_differences_on_a_grid() {
+    for slope in [0.5, 1.0, 4.0] {
+        for pred in [
+            PredictionModel::ConstantVelocity,
+            PredictionModel::ConstantAcceleration,
+        ] {
+            let mut p = Params::default();
+            p.slope = slope;
+            p.prediction = pred;
+            let (mut o, l) = scenario();
+            o[1].ax = -2.0;
+            for k in [0, 3, 17, 40] {
+                for xi in 0..120 {
+                    let x = -10.0 + xi as f64 * 1.3;
+                    fd_check(&p, &o, &l, k, [x, 5.0, 20.0, 0.3]);
+                    fd_check(&p, &o, &l, k, [x, 3.0, 0.01, -0.5]);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn physical_lateral_limits_clip_with_zero_gradient() {
+    let mut cfg = Config::default();
+    cfg.ego.uy_min = Some(-2.0);
+    cfg.ego.uy_max = Some(2.0);
+    let p = Params::from_config(&cfg);
+    let mut c = Corridor::new(&p);
+    c.build(&p, &[], &[]);
+    // In the middle of the road with no lateral speed the corridor allows far more than 2.
+    let b = c.bounds(0, &[0.0, 6.0, 20.0, 0.0]);
+    assert_eq!((b.lo[1], b.hi[1]), (-2.0, 2.0));
+    assert_eq!(b.d_hi[1], [0.0; 4]);
+    fd_check(&p, &[], &[], 0, [0.0, 6.0, 20.0, 0.0]);
+    fd_check(&p, &[], &[], 0, [0.0, 1.05, 20.0, 0.0]);
+}
+
+#[test]
+fn extreme_slopes_and_far_obstacles_stay_finite() {
+    for slope in [1e-3, 1.0, 40.0, 1000.0] {
+        let mut p = Params::default();
+        p.slope = slope;
+        let o = [
+            obs(1, 1e6, 2.0, 0.0),
+            obs(2, -1e6, 6.0, 30.0),
+            obs(3, 0.0, 10.0, 0.0),
+        ];
+        let mut c = Corridor::new(&p);
+        c.build(&p, &o, &[-1, 1, 1]);
+        for xi in -200..200 {
+            let x = xi as f64 * 0.37;
+            let b = c.bounds(0, &[x, 5.0, 10.0, 0.0]);
+            for v in
+                b.lo.iter()
+                    .chain(b.hi.iter())
+                    .chain(b.d_lo.iter().flatten())
+                    .chain(b.d_hi.iter().flatten())
+            {
+                assert!(v.is_finite(), "slope {slope} x {x}: {b:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn saturated_pulse_beside_obstacle_reaches_the_clearance_level() {
+    let p = Params::default();
+    let o = [obs(1, 100.0, 6.0, 0.0)];
+    let mut c = Corridor::new(&p);
+    c.build(&p, &o, &[1]);
+    let lat = c.lateral(0, 100.0);
+    // p = sig(10) - sig(-10) ~ 0.99991
+    assert!((lat.upper - (6.0 - p.clearance)).abs() < 1e-3);
+    assert_eq!(lat.upper_by, 0);
+    c.build(&p, &o, &[-1]);
+    let lat = c.lateral(0, 100.0);
+    assert!((lat.lower - (6.0 + p.clearance)).abs() < 1e-3);
+    // Far behind: no effect at all.
+    let lat = c.lateral(0, -1000.0);
+    assert_eq!((lat.upper, lat.lower), (p.y_hi(), p.y_lo()));
+}
+
+#[test]
+fn constant_acceleration_prediction_stops_at_zero_speed() {
+    let mut p = Params::default();
+    p.prediction = PredictionModel::ConstantAcceleration;
+    let o = Obstacle {
+        id: 1,
+        x: 10.0,
+        y: 2.0,
+        vx: 8.0,
+        vy: 0.0,
+        ax: -2.0,
+    };
+    assert!((predict_x(&p, &o, 1.0) - (10.0 + 8.0 - 1.0)).abs() < 1e-12);
+    // Stops at t = 4 after 16 m and stays.
+    assert!((predict_x(&p, &o, 4.0) - 26.0).abs() < 1e-12);
+    assert!((predict_x(&p, &o, 9.0) - 26.0).abs() < 1e-12);
+    p.prediction = PredictionModel::ConstantVelocity;
+    assert!((predict_x(&p, &o, 9.0) - 82.0).abs() < 1e-12);
+}
+
+proptest! {
+    #[test]
+    fn random_points_match_finite_differences(
+        x in -50.0f64..200.0, y in 0.0f64..12.0, vx in 0.0f64..30.0, vy in -3.0f64..3.0,
+        k in 0usize..48, slope in 0.2f64..3.0,
+        ox in proptest::collection::vec((-20.0f64..150.0, 0.0f64..12.0, 0.0f64..25.0, any::<bool>()), 0..9),
+    ) {
+        let mut p = Params::default();
+        p.slope = slope;
+        let o: Vec<Obstacle> = ox.iter().enumerate().map(|(i, t)| obs(i as u32, t.0, t.1, t.2)).collect();
+        let l: Vec<i8> = ox.iter().map(|t| if t.3 { 1 } else { -1 }).collect();
+        fd_check(&p, &o, &l, k, [x, y, vx, vy]);
+    }
+}

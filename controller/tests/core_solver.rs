@@ -1,0 +1,451 @@
+//! The constrained DDP against independent solves: the unconstrained LQ problem against a
+//! dense KKT (Cholesky) solve, constrained scenarios against an SQP reference that solves
+//! the bound-linearised QP subproblems with Clarabel; feasibility of every iterate; honest
+//! statuses on infeasible corridors; the MPC warm start.
+
+mod core_common;
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus};
+use controller::corridor::Corridor;
+use controller::ddp::Ddp;
+use controller::mpc::{Mpc, NoClock, Plan, SolveStatus};
+use controller::{Obstacle, Params, State};
+use core_common::{Dense, check_plan, dense_cost, obs, params};
+use nalgebra::DVector;
+
+fn solve(
+    p: &Params,
+    x0: &State,
+    o: &[Obstacle],
+    l: &[i8],
+) -> (Corridor, Plan, controller::mpc::SolveInfo) {
+    let mut c = Corridor::new(p);
+    c.build(p, o, l);
+    let mut ddp = Ddp::new();
+    let mut plan = Plan::default();
+    let info = ddp.solve(p, &c, x0, &[], &mut plan, &NoClock);
+    (c, plan, info)
+}
+
+#[test]
+fn unconstrained_problem_is_the_dense_lq_solution_after_one_iteration() {
+    for (n, x0) in [
+        (24usize, [0.0, 6.0, 20.0, 0.4]),
+        (48, [5.0, 5.0, 10.0, -0.3]),
+        (33, [0.0, 6.5, 24.0, 0.0]),
+    ] {
+        let mut p = params(3, n);
+        // Bounds inactive: wide longitudinal limits, no obstacles, lateral motion small.
+        p.ux_min = -100.0;
+        p.ux_max = 100.0;
+        p.w_terminal_vx = 0.7;
+        p.w_terminal_vy = 0.2;
+        let d = Dense::new(&p, &x0);
+        let (h, q) = d.cost_qp(&p);
+        let u_ref = h
+            .clone()
+            .cholesky()
+            .expect("H is positive definite")
+            .solve(&(-q));
+
+        p.max_iterations = 1;
+        let (c, plan, info) = solve(&p, &x0, &[], &[]);
+        assert_eq!(info.iterations, 1);
+        for k in 0..n {
+            for j in 0..2 {
+                let (a, b) = (plan.controls[k][j], u_ref[2 * k + j]);
+                assert!(
+                    (a - b).abs() < 1e-9 * (1.0 + b.abs()),
+                    "n {n} k {k} j {j}: ddp {a} dense {b}"
+                );
+            }
+        }
+        // The bounds really are inactive at the solution.
+        for k in 0..n {
+            let b = c.bounds(k, &plan.states[k]);
+            let u = plan.controls[k];
+            assert!(u[0] > b.lo[0] + 1e-3 && u[0] < b.hi[0] - 1e-3);
+            assert!(u[1] > b.lo[1] + 1e-3 && u[1] < b.hi[1] - 1e-3);
+        }
+        let jref = dense_cost(&p, &d, &u_ref);
+        assert!((info.cost - jref).abs() <= 1e-9 * jref.abs());
+        // With the iteration cap lifted, the next iteration confirms convergence.
+        p.max_iterations = 50;
+        p.tolerance = 1e-8;
+        let (_, _, info) = solve(&p, &x0, &[], &[]);
+        assert_eq!(info.status, SolveStatus::Converged);
+        assert_eq!(info.iterations, 2);
+    }
+}
+
+/// SQP reference: at u_i, linearise every bound through the dense state map, solve the QP
+/// with Clarabel (with a trust region while far), take the full step; repeat to convergence.
+fn sqp_reference(
+    p: &Params,
+    c: &Corridor,
+    x0: &State,
+    u_start: &DVector<f64>,
+) -> (DVector<f64>, f64) {
+    let n = p.n;
+    let d = Dense::new(p, x0);
+    let (h, q) = d.cost_qp(p);
+    // Upper triangle of H in CSC.
+    let hrows: Vec<Vec<f64>> = (0..2 * n)
+        .map(|r| {
+            (0..2 * n)
+                .map(|cc| if r <= cc { h[(r, cc)] } else { 0.0 })
+                .collect()
+        })
+        .collect();
+    let pm = CscMatrix::from(&hrows);
+    let qv: Vec<f64> = q.iter().copied().collect();
+    let mut u = u_start.clone();
+    let mut radius = 2.0;
+    for it in 0..500 {
+        let xs = d.states(&u);
+        let mut a_rows: Vec<Vec<f64>> = Vec::new();
+        let mut b: Vec<f64> = Vec::new();
+        for k in 0..n {
+            let bd = c.bounds(k, &xs[k]);
+            for j in 0..2 {
+                // u_kj <= hi(s_k) + dhi G_k (u - u_i)
+                let gh = nalgebra::RowDVector::from_row_slice(&bd.d_hi[j]) * &d.g[k];
+                let gl = nalgebra::RowDVector::from_row_slice(&bd.d_lo[j]) * &d.g[k];
+                let mut row_hi: Vec<f64> = (-&gh).iter().copied().collect();
+                row_hi[2 * k + j] += 1.0;
+                b.push(bd.hi[j] - (&gh * &u)[0]);
+                a_rows.push(row_hi);
+                let mut row_lo: Vec<f64> = gl.iter().copied().collect();
+                row_lo[2 * k + j] -= 1.0;
+                b.push(-bd.lo[j] + (&gl * &u)[0]);
+                a_rows.push(row_lo);
+            }
+        }
+        // Trust region |u - u_i|_inf <= radius.
+        for i in 0..2 * n {
+            let mut r = vec![0.0; 2 * n];
+            r[i] = 1.0;
+            a_rows.push(r.clone());
+            b.push(u[i] + radius);
+            r[i] = -1.0;
+            a_rows.push(r);
+            b.push(-u[i] + radius);
+        }
+        let am = CscMatrix::from(&a_rows);
+        let cones = [NonnegativeConeT(b.len())];
+        let settings = clarabel::solver::DefaultSettingsBuilder::default()
+            .verbose(false)
+            .tol_gap_abs(1e-12)
+            .tol_gap_rel(1e-12)
+            .tol_feas(1e-12)
+            .max_iter(400)
+            .build()
+            .unwrap_or_else(|_| DefaultSettings::default());
+        let mut solver = DefaultSolver::new(&pm, &qv, &am, &b, &cones, settings).expect("qp setup");
+        solver.solve();
+        assert!(
+            matches!(
+                solver.solution.status,
+                SolverStatus::Solved | SolverStatus::AlmostSolved
+            ),
+            "SQP iteration {it}: QP status {:?}",
+            solver.solution.status
+        );
+        let un = DVector::from_vec(solver.solution.x.clone());
+        let step = (&un - &u).amax();
+        u = un;
+        if step < 0.5 * radius {
+            radius = (radius * 2.0).min(50.0);
+        }
+        if step < 1e-11 {
+            break;
+        }
+    }
+    let j = dense_cost(p, &d, &u);
+    (u, j)
+}
+
+struct Case {
+    name: &'static str,
+    lanes: u32,
+    n: usize,
+    x0: State,
+    o: Vec<Obstacle>,
+    l: Vec<i8>,
+}
+
+fn cases() -> Vec<Case> {
+    vec![
+        Case {
+            name: "3-lane pass above one slow car",
+            lanes: 3,
+            n: 32,
+            x0: [0.0, 2.0, 20.0, 0.0],
+            o: vec![obs(1, 40.0, 2.0, 10.0)],
+            l: vec![-1],
+        },
+        Case {
+            name: "2-lane paper-like weave",
+            lanes: 2,
+            n: 48,
+            x0: [0.0, 2.0, 20.0, 0.0],
+            o: vec![obs(1, 30.0, 2.0, 12.0), obs(2, 110.0, 6.0, 14.0)],
+            l: vec![-1, 1],
+        },
+        Case {
+            name: "ocp.md case A",
+            lanes: 3,
+            n: 48,
+            x0: [0.0, 2.0, 20.0, 0.0],
+            o: vec![
+                obs(1, 45.0, 10.0, 10.0),
+                obs(2, 55.0, 6.0, 10.0),
+                obs(3, 120.0, 2.0, 10.0),
+            ],
+            l: vec![1, 1, -1],
+        },
+        Case {
+            name: "ocp.md case B after the efficiency check",
+            lanes: 3,
+            n: 40,
+            x0: [0.0, 10.0, 20.0, 0.0],
+            o: vec![obs(1, 45.0, 2.0, 10.0), obs(2, 55.0, 6.0, 10.0)],
+            l: vec![-1, -1],
+        },
+        Case {
+            name: "3-lane, 5 cars, middle-lane passage",
+            lanes: 3,
+            n: 40,
+            x0: [0.0, 6.0, 22.0, 0.5],
+            o: vec![
+                obs(1, 35.0, 6.0, 12.0),
+                obs(2, 60.0, 2.0, 11.0),
+                obs(3, 70.0, 10.0, 13.0),
+                obs(4, 140.0, 6.0, 10.0),
+                obs(5, -30.0, 2.0, 25.0),
+            ],
+            l: vec![-1, -1, 1, 1, -1],
+        },
+    ]
+}
+
+#[test]
+fn constrained_optimum_matches_sqp_reference() {
+    for case in cases() {
+        let p = params(case.lanes, case.n);
+        let (c, plan, info) = solve(&p, &case.x0, &case.o, &case.l);
+        assert_eq!(
+            info.status,
+            SolveStatus::Converged,
+            "{}: {info:?}",
+            case.name
+        );
+        assert_eq!(
+            check_plan(&p, &c, &case.x0, &plan),
+            Ok(None),
+            "{}",
+            case.name
+        );
+        // Some bound is active somewhere (otherwise the case tests nothing constrained).
+        let active = (0..p.n)
+            .filter(|&k| {
+                let b = c.bounds(k, &plan.states[k]);
+                let u = plan.controls[k];
+                (u[1] - b.lo[1]).abs() < 1e-7
+                    || (u[1] - b.hi[1]).abs() < 1e-7
+                    || (u[0] - b.lo[0]).abs() < 1e-7
+                    || (u[0] - b.hi[0]).abs() < 1e-7
+            })
+            .count();
+        assert!(active > 0, "{}: no active bound", case.name);
+        // Reference from the cold start the DDP uses (zero controls, clamped rollout).
+        let start = {
+            let mut p1 = p;
+            p1.max_iterations = 1;
+            p1.tolerance = 0.0;
+            let mut ddp = Ddp::new();
+            let mut pl = Plan::default();
+            // zero iterations are not possible: take the clamped zero-control rollout directly
+            let _ = ddp.solve(&p1, &c, &case.x0, &[], &mut pl, &NoClock);
+            let mut s = case.x0;
+            let mut u = DVector::zeros(2 * p.n);
+            for k in 0..p.n {
+                let (uk, _) = c.bounds(k, &s).clamp([0.0, 0.0]);
+                u[2 * k] = uk[0];
+                u[2 * k + 1] = uk[1];
+                s = controller::ddp::dynamics(p.dt, &s, &uk);
+            }
+            u
+        };
+        let (u_ref, j_ref) = sqp_reference(&p, &c, &case.x0, &start);
+        let rel = (info.cost - j_ref).abs() / j_ref.abs();
+        let du = (0..p.n)
+            .map(|k| {
+                (plan.controls[k][0] - u_ref[2 * k])
+                    .abs()
+                    .max((plan.controls[k][1] - u_ref[2 * k + 1]).abs())
+            })
+            .fold(0.0, f64::max);
+        eprintln!(
+            "{}: ddp cost {} in {} it, sqp cost {j_ref}, rel {rel:e}, max |du| {du:e}, {active} active stages",
+            case.name, info.cost, info.iterations
+        );
+        assert!(
+            rel <= 1e-6,
+            "{}: ddp {} vs sqp {j_ref} (rel {rel:e})",
+            case.name,
+            info.cost
+        );
+    }
+}
+
+#[test]
+fn every_iterate_is_a_feasible_clamped_rollout() {
+    for case in cases() {
+        let mut p = params(case.lanes, case.n);
+        let mut last_cost = f64::INFINITY;
+        for cap in 1..=25 {
+            p.max_iterations = cap;
+            let (c, plan, info) = solve(&p, &case.x0, &case.o, &case.l);
+            assert_eq!(
+                check_plan(&p, &c, &case.x0, &plan),
+                Ok(None),
+                "{} cap {cap}",
+                case.name
+            );
+            assert!(!matches!(info.status, SolveStatus::Infeasible { .. }));
+            // Iterates are monotone in cost (the solver keeps the best).
+            assert!(
+                info.cost <= last_cost + 1e-12,
+                "{} cap {cap}: {} after {last_cost}",
+                case.name,
+                info.cost
+            );
+            last_cost = info.cost;
+            if info.status == SolveStatus::Converged {
+                break;
+            }
+        }
+    }
+}
+
+#[test]
+fn crossed_corridor_is_reported_infeasible_never_converged() {
+    // Two lanes, cars side by side right beside the ego, ego told to pass above the lower
+    // one and below the upper one: y >= 4.3 and y <= 3.7 at stage 0.
+    let p = params(2, 32);
+    let x0 = [0.0, 4.0, 15.0, 0.0];
+    let o = [obs(1, 2.0, 2.0, 15.0), obs(2, 2.0, 6.0, 15.0)];
+    let (c, plan, info) = solve(&p, &x0, &o, &[-1, 1]);
+    match info.status {
+        SolveStatus::Infeasible { stage, axis } => {
+            assert_eq!((stage, axis), (0, 1));
+        }
+        s => panic!("expected infeasible, got {s:?}"),
+    }
+    // Still a usable clamped rollout: feasible where the bounds do not cross, and the
+    // crossed stages take the midpoint.
+    let first = check_plan(&p, &c, &x0, &plan).expect("plan consistent");
+    assert_eq!(first, Some((0, 1)));
+    let b = c.bounds(0, &x0);
+    assert!((plan.controls[0][1] - 0.5 * (b.lo[1] + b.hi[1])).abs() < 1e-12);
+}
+
+#[test]
+fn mpc_warm_start_follows_a_moving_scenario() {
+    let p = params(3, 48);
+    let mut p = p;
+    p.tolerance = 1e-4;
+    p.max_iterations = 50;
+    let mut mpc = Mpc::new(&p);
+    let mut ego: State = [0.0, 2.0, 20.0, 0.0];
+    let mut o = vec![
+        obs(1, 40.0, 2.0, 10.0),
+        obs(2, 80.0, 6.0, 12.0),
+        obs(3, 60.0, 10.0, 14.0),
+    ];
+    let l = [-1i8, 1, 1];
+    let dt = 0.05;
+    let mut warm_iters = Vec::new();
+    let mut cold_iters = Vec::new();
+    let mut cold = Mpc::new(&p);
+    for step in 0..200 {
+        let (u, info) = mpc.step(&ego, &o, &l, if step == 0 { 0.0 } else { dt }, &NoClock);
+        let c = mpc.corridor().clone();
+        assert_eq!(
+            check_plan(&p, &c, &ego, mpc.plan()),
+            Ok(None),
+            "step {step}"
+        );
+        assert!(
+            !matches!(info.status, SolveStatus::Infeasible { .. }),
+            "step {step}: {info:?}"
+        );
+        assert_eq!(u, mpc.plan().controls[0]);
+        if step > 0 {
+            warm_iters.push(info.iterations);
+            let (_, cinfo) = cold.step(&ego, &o, &l, 0.0, &NoClock);
+            cold_iters.push(cinfo.iterations);
+        }
+        // Advance the world by dt with the applied control (zero-order hold).
+        let h = 0.5 * dt * dt;
+        ego = [
+            ego[0] + ego[2] * dt + u[0] * h,
+            ego[1] + ego[3] * dt + u[1] * h,
+            ego[2] + u[0] * dt,
+            ego[3] + u[1] * dt,
+        ];
+        for oi in o.iter_mut() {
+            oi.x += oi.vx * dt;
+        }
+    }
+    warm_iters.sort();
+    cold_iters.sort();
+    let p50 = warm_iters[warm_iters.len() / 2];
+    let cold_sum: u32 = cold_iters.iter().sum();
+    let warm_sum: u32 = warm_iters.iter().sum();
+    eprintln!(
+        "warm iterations p50 {p50}, max {}, total {warm_sum}; cold p50 {}, total {cold_sum}",
+        warm_iters.last().unwrap(),
+        cold_iters[cold_iters.len() / 2]
+    );
+    // The warm start helps: fewer iterations in total than cold solves of the same states.
+    assert!(warm_sum < cold_sum, "warm {warm_sum} vs cold {cold_sum}");
+    // And the ego passed obstacle 1 above it, never entering its footprint.
+    assert!(
+        ego[0] > o[0].x + 20.0,
+        "ego at {ego:?}, obstacle 1 at {}",
+        o[0].x
+    );
+}
+
+#[test]
+fn time_budget_stops_early_with_an_honest_status() {
+    struct Tick(std::cell::Cell<u64>);
+    impl controller::mpc::Clock for Tick {
+        fn now_ns(&self) -> u64 {
+            let v = self.0.get();
+            self.0.set(v + 1000);
+            v
+        }
+    }
+    let case = &cases()[4];
+    let mut p = params(case.lanes, case.n);
+    p.time_budget_ns = 3500;
+    let mut c = Corridor::new(&p);
+    c.build(&p, &case.o, &case.l);
+    let mut ddp = Ddp::new();
+    let mut plan = Plan::default();
+    let info = ddp.solve(
+        &p,
+        &c,
+        &case.x0,
+        &[],
+        &mut plan,
+        &Tick(std::cell::Cell::new(0)),
+    );
+    assert_eq!(info.status, SolveStatus::TimeBudget, "{info:?}");
+    assert!(info.iterations >= 1 && info.iterations < 5);
+    assert_eq!(check_plan(&p, &c, &case.x0, &plan), Ok(None));
+}
