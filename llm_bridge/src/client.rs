@@ -9,6 +9,13 @@
 //!   `Retry-After` honoured when they fit in the deadline. Not retried: 400, 401, 402,
 //!   403, 422, other 4xx, timeouts.
 
+#![deny(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
 use crate::secret::Secret;
 use crate::validate::{Decision, Meta, RejectKind, Rejection, truncate_utf8, validate_completion};
 use controller::config::{LlmConfig, OutputMode, ProviderConfig};
@@ -97,35 +104,38 @@ pub struct CallOutcome {
 
 /// The request body for this provider's capabilities.
 pub fn request_body(p: &ProviderConfig, prompt: &str, ids: &[u32]) -> Value {
-    let mut body = json!({
-        "model": p.model,
-        "messages": [{"role": "user", "content": prompt}],
-        "stream": false,
-    });
+    let mut body = serde_json::Map::new();
+    body.insert("model".into(), json!(p.model));
+    body.insert(
+        "messages".into(),
+        json!([{"role": "user", "content": prompt}]),
+    );
+    body.insert("stream".into(), json!(false));
     if let Some(t) = p.temperature {
-        body["temperature"] = json!(t);
+        body.insert("temperature".into(), json!(t));
     }
     if let Some(r) = &p.reasoning_effort {
-        body["reasoning_effort"] = json!(r);
+        body.insert("reasoning_effort".into(), json!(r));
     }
     if let Some(m) = p.max_completion_tokens {
-        body["max_completion_tokens"] = json!(m);
+        body.insert("max_completion_tokens".into(), json!(m));
     }
-    match p.output {
-        OutputMode::JsonSchema => {
-            body["response_format"] = json!({
-                "type": "json_schema",
-                "json_schema": {
-                    "name": "lambda_advice",
-                    "strict": true,
-                    "schema": crate::prompt::answer_schema(ids),
-                }
-            });
-        }
-        OutputMode::JsonObject => body["response_format"] = json!({"type": "json_object"}),
-        OutputMode::Text => {}
+    let format = match p.output {
+        OutputMode::JsonSchema => Some(json!({
+            "type": "json_schema",
+            "json_schema": {
+                "name": "lambda_advice",
+                "strict": true,
+                "schema": crate::prompt::answer_schema(ids),
+            }
+        })),
+        OutputMode::JsonObject => Some(json!({"type": "json_object"})),
+        OutputMode::Text => None,
+    };
+    if let Some(f) = format {
+        body.insert("response_format".into(), f);
     }
-    body
+    Value::Object(body)
 }
 
 /// Asks the provider once (with retries) for the lambda vector of `ids`.
@@ -326,6 +336,12 @@ fn jitter() -> f64 {
 }
 
 #[cfg(test)]
+#[allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 mod tests {
     use super::*;
 

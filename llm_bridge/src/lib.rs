@@ -6,7 +6,11 @@
 //! [`validate`] (nothing the provider says is trusted).
 
 pub mod client;
+pub mod daemon;
+pub mod decide;
+pub mod decision_log;
 pub mod prompt;
 pub mod scene;
 pub mod secret;
+pub mod stats;
 pub mod validate;

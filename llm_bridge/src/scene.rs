@@ -1,6 +1,13 @@
 //! The scene a decision is about: the ego and the obstacles of one traffic frame, in the
 //! terms of the controller library, plus the rules' lambda vector for it.
 
+#![deny(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
 use controller::{Obstacle, Params, State};
 use shm_types::{MAX_OBSTACLES, ObjectState, TrafficFrame};
 

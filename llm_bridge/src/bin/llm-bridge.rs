@@ -1,1 +1,41 @@
-fn main() {}
+//! `llm-bridge --config FILE [--provider NAME]`: lambda advice from the configured LLM
+//! provider (or the rules), validated, republished as a heartbeat. Stops on SIGTERM/SIGINT.
+
+use anyhow::Context;
+use clap::Parser;
+use controller::config::Config;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "llm-bridge",
+    version,
+    about = "corra LLM bridge: lambda advice from an LLM, validated, never blocking"
+)]
+struct Args {
+    /// corra TOML config (see configs/full_scale.toml).
+    #[arg(long)]
+    config: PathBuf,
+    /// Provider to ask instead of `llm.provider`: "rules" or a key of [llm.providers].
+    #[arg(long)]
+    provider: Option<String>,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    let args = Args::parse();
+    let cfg = Config::load(&args.config)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(sig, stop.clone())
+            .with_context(|| format!("installing the handler for signal {sig}"))?;
+    }
+    let decider = llm_bridge::daemon::build_decider(&cfg, args.provider.as_deref())?;
+    llm_bridge::daemon::run(&cfg, decider, stop)
+}

@@ -140,3 +140,5 @@ pub fn completion(content: serde_json::Value, finish: &str) -> serde_json::Value
         "usage": {"prompt_tokens": 321, "completion_tokens": 45, "total_tokens": 366}
     })
 }
+
+pub mod sandbox;

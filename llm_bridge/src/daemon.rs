@@ -1,0 +1,332 @@
+//! The `llm-bridge` process: subscribes traffic frames, decides off the publishing thread,
+//! republishes the current advice as a heartbeat and publishes its health record.
+//!
+//! Threads: the main thread never waits for the LLM. It takes the newest frame, hands it
+//! to the query thread, picks up finished decisions, publishes the advice at
+//! `llm.heartbeat_hz` (new `seq` and `heartbeat_ns` each time, `decision_seq` only on a new
+//! decision) and the health record at ~10 Hz. The query thread asks the provider about the
+//! newest frame as soon as the previous query ended and `llm.min_period_ms` has passed since
+//! its start; every call is bounded by `llm.deadline_ms`. On shutdown the main thread does
+//! not wait for a query in flight: the thread is detached and ends with the process.
+//! With provider `rules` there is no query thread: the main thread decides on each new
+//! frame at most every `llm.min_period_ms` (the rules take microseconds).
+
+#![deny(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
+use crate::client::{CallLimits, Provider};
+use crate::decide::{Decider, Decision, advice, log_record};
+use crate::decision_log::DecisionLog;
+use crate::prompt::{Road, Template};
+use crate::scene::Scene;
+use crate::secret::resolve_key;
+use crate::stats::Stats;
+use anyhow::{Context, bail};
+use controller::Params;
+use controller::config::Config;
+use shm_types::ipc::{self, monotonic_ns};
+use shm_types::{
+    ADVICE_FALLBACK, ADVICE_LLM, DETAIL_LEN, Health, LambdaAdvice, PROC_LLM_BRIDGE,
+    REASON_NO_FRAME, STATE_DEGRADED, STATE_RUNNING, STATE_STOPPING, TrafficFrame, fixed_ascii,
+    service,
+};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+/// Builds the decider from the configuration; `provider` overrides `llm.provider`.
+pub fn build_decider(cfg: &Config, provider: Option<&str>) -> anyhow::Result<Decider> {
+    let name = provider.unwrap_or(&cfg.llm.provider);
+    let template = Template::load(&cfg.llm.prompt_template)?;
+    let provider = if name == "rules" {
+        None
+    } else {
+        let Some(pc) = cfg.llm.providers.get(name) else {
+            let known: Vec<&str> = std::iter::once("rules")
+                .chain(cfg.llm.providers.keys().map(String::as_str))
+                .collect();
+            bail!("--provider {name:?}: expected one of {known:?}");
+        };
+        let key = match resolve_key(name, pc, &|k| std::env::var(k).ok()) {
+            Ok(Some((k, src))) => {
+                tracing::info!("provider {name}: API key from {src}");
+                Ok(Some(k))
+            }
+            Ok(None) => {
+                tracing::info!("provider {name}: no API key configured");
+                Ok(None)
+            }
+            Err(e) => {
+                tracing::error!("{e}; every decision falls back to the rules");
+                Err(e.to_string())
+            }
+        };
+        let p = Provider::new(name, pc.clone(), key);
+        if let Some(why) = &p.unusable {
+            tracing::error!("provider {name} cannot be asked: {why}");
+        }
+        Some(p)
+    };
+    Ok(Decider {
+        params: Params::from_config(cfg),
+        road: Road::from_config(cfg),
+        template,
+        provider,
+        limits: CallLimits::from_config(&cfg.llm),
+    })
+}
+
+struct Slot {
+    newest: Option<TrafficFrame>,
+    stop: bool,
+}
+
+/// The query thread: decides on the newest frame, one query at a time.
+fn query_loop(
+    decider: Decider,
+    shared: Arc<(Mutex<Slot>, Condvar)>,
+    min_period: Duration,
+    tx: mpsc::Sender<Decision>,
+) {
+    let (lock, cv) = &*shared;
+    let mut last_seq: Option<u64> = None;
+    let mut last_start: Option<Instant> = None;
+    loop {
+        let frame = {
+            let Ok(mut slot) = lock.lock() else { return };
+            loop {
+                if slot.stop {
+                    return;
+                }
+                let wait_period =
+                    last_start.map_or(Duration::ZERO, |t| min_period.saturating_sub(t.elapsed()));
+                let fresh = slot.newest.filter(|f| Some(f.seq) != last_seq);
+                match fresh {
+                    Some(f) if wait_period.is_zero() => break f,
+                    Some(_) => match cv.wait_timeout(slot, wait_period) {
+                        Ok((s, _)) => slot = s,
+                        Err(_) => return,
+                    },
+                    None => match cv.wait(slot) {
+                        Ok(s) => slot = s,
+                        Err(_) => return,
+                    },
+                }
+            }
+        };
+        last_seq = Some(frame.seq);
+        last_start = Some(Instant::now());
+        let d = decider.decide(&Scene::from_frame(&frame));
+        if tx.send(d).is_err() {
+            return;
+        }
+    }
+}
+
+/// Runs the bridge until `stop` is set.
+pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+    let icfg = ipc::config(&cfg.ipc.prefix, &cfg.ipc.root_path)?;
+    let node = ipc::node("llm-bridge", &icfg)?;
+    let frames = ipc::subscriber::<TrafficFrame>(&node, service::TRAFFIC_FRAME)?;
+    let advice_pub = ipc::publisher::<LambdaAdvice>(&node, service::LAMBDA_ADVICE)?;
+    let health_pub = ipc::publisher::<Health>(&node, service::HEALTH)?;
+    let mut log = DecisionLog::open(&cfg.llm.decision_log, cfg.llm.decision_log_max_bytes)
+        .with_context(|| format!("opening llm.decision_log {:?}", cfg.llm.decision_log))?;
+
+    let min_period = Duration::from_millis(cfg.llm.min_period_ms);
+    let period = Duration::from_secs_f64(1.0 / cfg.llm.heartbeat_hz);
+    let health_period = Duration::from_millis(100);
+    let started = Instant::now();
+    let start_ns = monotonic_ns();
+    tracing::info!(
+        "llm-bridge: provider {}, heartbeat {} Hz, min period {} ms, deadline {} ms",
+        decider.provider_name(),
+        cfg.llm.heartbeat_hz,
+        cfg.llm.min_period_ms,
+        cfg.llm.deadline_ms
+    );
+
+    let shared = Arc::new((
+        Mutex::new(Slot {
+            newest: None,
+            stop: false,
+        }),
+        Condvar::new(),
+    ));
+    let (tx, rx) = mpsc::channel::<Decision>();
+    let rules_only = decider.provider.is_none();
+    let provider_unusable = decider
+        .provider
+        .as_ref()
+        .is_some_and(|p| p.unusable.is_some());
+    let worker = if rules_only {
+        None
+    } else {
+        let (d, s) = (decider.clone(), shared.clone());
+        Some(
+            std::thread::Builder::new()
+                .name("llm-query".into())
+                .spawn(move || query_loop(d, s, min_period, tx))
+                .context("starting the query thread")?,
+        )
+    };
+
+    let mut current = LambdaAdvice {
+        source: ADVICE_FALLBACK,
+        reason: REASON_NO_FRAME,
+        detail: fixed_ascii::<DETAIL_LEN>("no traffic frame yet"),
+        ..LambdaAdvice::default()
+    };
+    let mut stats = Stats::default();
+    let mut health = Health {
+        process: PROC_LLM_BRIDGE,
+        pid: std::process::id(),
+        ..Health::default()
+    };
+    let mut decision_seq = 0u64;
+    let mut newest_seq: Option<u64> = None;
+    let mut newest: Option<TrafficFrame> = None;
+    let mut rules_last: Option<(u64, Instant)> = None;
+    let mut next = Instant::now();
+    let mut next_health = Instant::now();
+    let mut worker_dead = false;
+
+    let take = |d: Decision, stats: &mut Stats, log: &mut Option<DecisionLog>, seq: &mut u64| {
+        stats.record(&d);
+        match &d.verdict {
+            Ok(()) if d.source == ADVICE_LLM => tracing::info!(
+                "frame {}: LLM {:?} (rules {:?}) in {:.0} ms",
+                d.scene.frame_seq,
+                d.lambdas,
+                d.rules,
+                d.latency().map_or(0.0, |l| l.as_secs_f64() * 1e3)
+            ),
+            Ok(()) => tracing::debug!("frame {}: rules {:?}", d.scene.frame_seq, d.lambdas),
+            Err(r) => tracing::warn!(
+                "frame {}: LLM answer rejected ({r}); publishing the rules {:?}",
+                d.scene.frame_seq,
+                d.lambdas
+            ),
+        }
+        if let Some(l) = log
+            && let Err(e) = l.write(&log_record(&d, &decider))
+        {
+            stats.log_errors += 1;
+            tracing::warn!("decision log {}: {e}", l.path().display());
+        }
+        *seq += 1;
+        advice(&d, *seq)
+    };
+
+    while !stop.load(Ordering::Relaxed) {
+        if let Some(f) = ipc::take_latest(&frames) {
+            stats.frames_seen += 1;
+            if newest_seq != Some(f.seq) {
+                newest_seq = Some(f.seq);
+                newest = Some(f);
+                if !rules_only {
+                    let (lock, cv) = &*shared;
+                    if let Ok(mut s) = lock.lock() {
+                        s.newest = Some(f);
+                    }
+                    cv.notify_one();
+                }
+            }
+        }
+        if rules_only
+            && let Some(f) = newest
+            && rules_last.is_none_or(|(seq, t)| seq != f.seq && t.elapsed() >= min_period)
+        {
+            rules_last = Some((f.seq, Instant::now()));
+            let d = decider.decide(&Scene::from_frame(&f));
+            current = take(d, &mut stats, &mut log, &mut decision_seq);
+        }
+        loop {
+            match rx.try_recv() {
+                Ok(d) => current = take(d, &mut stats, &mut log, &mut decision_seq),
+                Err(mpsc::TryRecvError::Empty) => break,
+                Err(mpsc::TryRecvError::Disconnected) => {
+                    if !rules_only && !worker_dead {
+                        worker_dead = true;
+                        tracing::error!("the query thread ended; advice is no longer updated");
+                    }
+                    break;
+                }
+            }
+        }
+
+        current.seq += 1;
+        current.heartbeat_ns = monotonic_ns();
+        if let Err(e) = advice_pub.send_copy(current) {
+            tracing::warn!("publishing advice: {e:?}");
+        }
+
+        let now = Instant::now();
+        if now >= next_health {
+            next_health = now + health_period;
+            let degraded = provider_unusable || worker_dead || current.source == ADVICE_FALLBACK;
+            health.state = if degraded {
+                STATE_DEGRADED
+            } else {
+                STATE_RUNNING
+            };
+            health.seq += 1;
+            health.stamp_ns = monotonic_ns();
+            health.uptime_ns = health.stamp_ns.saturating_sub(start_ns);
+            stats.fill(&mut health);
+            health.set("decision_seq", decision_seq as f64);
+            health.set("advice_seq", current.seq as f64);
+            health.set("advice_source", f64::from(current.source));
+            health.set("heartbeat_hz", cfg.llm.heartbeat_hz);
+            health.set_detail(&format!(
+                "{}: {}",
+                decider.provider_name(),
+                shm_types::ascii_str(&current.detail)
+            ));
+            if let Err(e) = health_pub.send_copy(health) {
+                tracing::warn!("publishing health: {e:?}");
+            }
+        }
+
+        next += period;
+        let now = Instant::now();
+        if next > now {
+            std::thread::sleep(next - now);
+        } else {
+            next = now;
+        }
+    }
+
+    tracing::info!(
+        "llm-bridge stopping after {:.1} s: {} decisions, {} queries, {} fallbacks",
+        started.elapsed().as_secs_f64(),
+        decision_seq,
+        stats.queries,
+        stats.fallbacks
+    );
+    {
+        let (lock, cv) = &*shared;
+        if let Ok(mut s) = lock.lock() {
+            s.stop = true;
+        }
+        cv.notify_all();
+    }
+    // A query in flight is not waited for (its call is bounded by the deadline anyway);
+    // an idle thread ends at once.
+    if let Some(w) = worker {
+        let until = Instant::now() + Duration::from_millis(100);
+        while !w.is_finished() && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    health.state = STATE_STOPPING;
+    health.seq += 1;
+    health.stamp_ns = monotonic_ns();
+    let _ = health_pub.send_copy(health);
+    Ok(())
+}

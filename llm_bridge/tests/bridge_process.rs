@@ -1,0 +1,257 @@
+//! The real `llm-bridge` binary in a private iceoryx2 world: advice from the rules or from
+//! a scripted provider, heartbeats that go on while the LLM hangs, fallbacks, health, the
+//! decision log, and a prompt exit on SIGTERM even with a query in flight.
+
+mod support;
+
+use serde_json::{Value, json};
+use shm_types::{
+    ADVICE_FALLBACK, ADVICE_LLM, ADVICE_RULES, PROC_LLM_BRIDGE, REASON_LLM_INVALID_ANSWER,
+    REASON_LLM_TIMEOUT, REASON_NO_LLM_CONFIGURED, REASON_OK, ascii_str,
+};
+use std::time::{Duration, Instant};
+use support::sandbox::{Sandbox, World, scene_a};
+use support::{Act, completion, json_reply, serve};
+
+fn pairs(a: &shm_types::LambdaAdvice) -> Vec<(u32, i32)> {
+    a.entries()
+        .iter()
+        .map(|e| (e.obstacle_id, e.lambda))
+        .collect()
+}
+
+/// The rules' vector for scene A, from the controller library.
+fn rules_a() -> Vec<(u32, i32)> {
+    let scene = llm_bridge::scene::Scene::from_frame(&scene_a(1));
+    scene
+        .rules_lambdas(&controller::Params::default())
+        .into_iter()
+        .map(|(i, l)| (i, i32::from(l)))
+        .collect()
+}
+
+#[test]
+fn rules_provider_publishes_rules_advice_with_heartbeats_and_stops_on_sigterm() {
+    let mut sb = Sandbox::new(
+        "rules",
+        "[llm]\nprovider = \"rules\"\nheartbeat_hz = 20.0\nmin_period_ms = 100\n",
+    );
+    let world = World::new(&sb);
+    sb.spawn_bridge(&[], &[]);
+    let t = Instant::now();
+    let mut seq = 0;
+    let (got, _) = world.advice_until(Duration::from_secs(10), |a| {
+        if t.elapsed() > Duration::from_millis(200 * seq) {
+            seq += 1;
+            world.frames.send_copy(scene_a(seq)).unwrap();
+        }
+        a.decision_seq >= 1
+    });
+    let a = got.unwrap_or_else(|| panic!("no rules advice; log:\n{}", sb.log()));
+    assert_eq!(a.source, ADVICE_RULES);
+    assert_eq!(a.reason, REASON_NO_LLM_CONFIGURED);
+    assert_eq!(pairs(&a), rules_a());
+    assert_eq!(pairs(&a), vec![(1, 1), (2, 1), (3, -1)], "contract scene A");
+    assert!(a.frame_seq >= 1 && a.vicon_frame == 1000 + a.frame_seq);
+
+    // Heartbeats: seq and heartbeat_ns advance at ~20 Hz with no new frame; decision_seq holds.
+    let first = a;
+    std::thread::sleep(Duration::from_millis(500));
+    let (later, _) = world.advice_until(Duration::from_secs(2), |_| true);
+    let later = later.unwrap();
+    assert_eq!(later.decision_seq, first.decision_seq);
+    assert!(later.heartbeat_ns > first.heartbeat_ns);
+    let beats = later.seq - first.seq;
+    assert!(
+        (5..=20).contains(&beats),
+        "{beats} heartbeats in ~0.5 s at 20 Hz"
+    );
+
+    let h = world
+        .health_until(Duration::from_secs(2), |h| {
+            h.get("rules_decisions") >= Some(1.0)
+        })
+        .expect("health record");
+    assert_eq!(h.state, shm_types::STATE_RUNNING);
+    assert_eq!(h.process, PROC_LLM_BRIDGE);
+    assert!(h.get("rules_decisions").unwrap() >= 1.0);
+    assert_eq!(h.get("queries"), Some(0.0));
+    assert!(h.get("latency_p99_ms").is_some() && h.get("rej_timeout").is_some());
+
+    let (code, took) = sb.terminate(Duration::from_secs(3));
+    assert_eq!(code, Some(0), "exit after SIGTERM; log:\n{}", sb.log());
+    assert!(took < Duration::from_secs(1), "{took:?}");
+}
+
+fn llm_config(base_url: &str, deadline_ms: u64, log: &str) -> String {
+    format!(
+        "[llm]\nprovider = \"fake\"\nheartbeat_hz = 20.0\nmin_period_ms = 100\ndeadline_ms = {deadline_ms}\n\
+         connect_timeout_ms = 500\nmax_retries = 1\ndecision_log = \"{log}\"\n\n\
+         [llm.providers.fake]\nbase_url = \"{base_url}\"\nmodel = \"recorded-model\"\ntemperature = 0.0\n\
+         output = \"json_schema\"\napi_key_env = \"CORRA_TEST_KEY\"\n"
+    )
+}
+
+#[test]
+fn llm_advice_fallbacks_and_the_decision_log() {
+    let good = completion(
+        Value::String(
+            json!({"lambdas": [{"id": 1, "lambda": 1}, {"id": 2, "lambda": -1}, {"id": 3, "lambda": -1}],
+                   "reasoning": "recorded"})
+            .to_string(),
+        ),
+        "stop",
+    );
+    let bad = completion(
+        Value::String(json!({"lambdas": [{"id": 1, "lambda": 0}]}).to_string()),
+        "stop",
+    );
+    let server = serve(vec![json_reply(200, &good), json_reply(200, &bad)]);
+    let mut sb = Sandbox::new("llm", "");
+    let log_path = sb.dir.join("decisions.jsonl");
+    std::fs::write(
+        &sb.config_path,
+        format!(
+            "{}\n{}",
+            std::fs::read_to_string(&sb.config_path).unwrap(),
+            llm_config(&server.base_url, 3000, &log_path.display().to_string())
+        ),
+    )
+    .unwrap();
+    let world = World::new(&sb);
+    sb.spawn_bridge(&[], &[("CORRA_TEST_KEY", "sk-process-test")]);
+    world.frames.send_copy(scene_a(1)).unwrap();
+    let t = Instant::now();
+    let mut next_seq = 2;
+    let mut resend = |world: &World| {
+        // Keep publishing new frames so the bridge queries again.
+        if t.elapsed() > Duration::from_millis(150 * next_seq) {
+            world.frames.send_copy(scene_a(next_seq)).unwrap();
+            next_seq += 1;
+        }
+    };
+    let (a, _) = world.advice_until(Duration::from_secs(10), |a| {
+        resend(&world);
+        a.source == ADVICE_LLM
+    });
+    let a = a.unwrap_or_else(|| panic!("no LLM advice; log:\n{}", sb.log()));
+    assert_eq!(a.reason, REASON_OK);
+    assert_eq!(
+        pairs(&a),
+        vec![(1, 1), (2, -1), (3, -1)],
+        "the LLM's vector, not the rules'"
+    );
+    assert_eq!(ascii_str(&a.detail), "recorded-model");
+
+    let (f, _) = world.advice_until(Duration::from_secs(10), |a| {
+        resend(&world);
+        a.source == ADVICE_FALLBACK
+    });
+    let f = f.unwrap_or_else(|| panic!("no fallback; log:\n{}", sb.log()));
+    assert_eq!(f.reason, REASON_LLM_INVALID_ANSWER);
+    assert!(
+        ascii_str(&f.detail).starts_with("bad_value"),
+        "{}",
+        ascii_str(&f.detail)
+    );
+    assert_eq!(pairs(&f), rules_a(), "fallback publishes the rules' vector");
+
+    let h = world
+        .health_until(Duration::from_secs(2), |h| {
+            h.get("rej_bad_value") >= Some(1.0)
+        })
+        .expect("health counts the rejection");
+    assert!(h.get("answers_ok").unwrap() >= 1.0);
+    assert!(h.get("fallbacks").unwrap() >= 1.0);
+    assert!(h.get("latency_p50_ms").unwrap() >= 1.0);
+    assert_eq!(
+        h.state,
+        shm_types::STATE_DEGRADED,
+        "the last decision fell back"
+    );
+
+    let (code, _) = sb.terminate(Duration::from_secs(3));
+    assert_eq!(code, Some(0));
+    let text = std::fs::read_to_string(&log_path).unwrap();
+    let recs: Vec<Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(recs.len() >= 2);
+    let ok = recs
+        .iter()
+        .find(|r| r["verdict"] == "ok")
+        .expect("an ok record");
+    assert_eq!(ok["model"], "recorded-model");
+    assert_eq!(ok["reasoning"], "recorded");
+    assert_eq!(ok["prompt_tokens"], 321);
+    assert_eq!(ok["scene"]["obstacles"].as_array().unwrap().len(), 3);
+    assert!(
+        recs.iter()
+            .any(|r| r["verdict"] == "bad_value" && r["source"] == "fallback")
+    );
+    assert!(!text.contains("sk-process-test") && !sb.log().contains("sk-process-test"));
+    // The key went in the Authorization header.
+    assert!(
+        server.seen.lock().unwrap()[0]
+            .head
+            .contains("Bearer sk-process-test")
+    );
+}
+
+#[test]
+fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
+    let server = serve(vec![Act::Hang]);
+    let mut sb = Sandbox::new("hang", "");
+    std::fs::write(
+        &sb.config_path,
+        format!(
+            "{}\n{}",
+            std::fs::read_to_string(&sb.config_path).unwrap(),
+            llm_config(&server.base_url, 2000, "")
+        ),
+    )
+    .unwrap();
+    let world = World::new(&sb);
+    sb.spawn_bridge(&[], &[("CORRA_TEST_KEY", "k")]);
+    world.frames.send_copy(scene_a(1)).unwrap();
+
+    // During the hanging query (deadline 2 s) the heartbeat goes on at ~20 Hz. The frame
+    // is republished (same seq) until the bridge's subscriber has connected.
+    let (_, seen) = world.advice_until(Duration::from_millis(1500), |_| {
+        world.frames.send_copy(scene_a(1)).unwrap();
+        false
+    });
+    let n = seen.len();
+    assert!(
+        n >= 15,
+        "only {n} heartbeats in 1.5 s while the LLM hangs; log:\n{}",
+        sb.log()
+    );
+    assert!(seen.iter().all(|(_, a)| a.decision_seq == 0));
+    let gaps: Vec<Duration> = seen.windows(2).map(|w| w[1].0 - w[0].0).collect();
+    let worst = gaps.iter().max().copied().unwrap_or_default();
+    assert!(
+        worst < Duration::from_millis(300),
+        "heartbeat gap {worst:?}"
+    );
+
+    // Then the deadline: a timeout fallback with the rules.
+    let (f, _) = world.advice_until(Duration::from_secs(5), |a| {
+        world.frames.send_copy(scene_a(1)).unwrap();
+        a.decision_seq >= 1
+    });
+    let f = f.unwrap_or_else(|| panic!("no timeout fallback; log:\n{}", sb.log()));
+    assert_eq!((f.source, f.reason), (ADVICE_FALLBACK, REASON_LLM_TIMEOUT));
+    assert_eq!(pairs(&f), rules_a());
+
+    // A second query is in flight (new frame); SIGTERM ends the process at once.
+    world.frames.send_copy(scene_a(2)).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let (code, took) = sb.terminate(Duration::from_secs(3));
+    assert_eq!(code, Some(0), "log:\n{}", sb.log());
+    assert!(
+        took < Duration::from_millis(800),
+        "took {took:?} with a query in flight"
+    );
+}
