@@ -193,6 +193,15 @@ struct Queues {
     rec: Queue<Record, REC_Q>,
 }
 
+/// The queues, built directly on the heap (a `Box::new(Queue::new())` would first build
+/// the ~3 MB value on the caller's stack in debug builds).
+fn new_queues() -> Box<Queues> {
+    // SAFETY: an all-zero `heapless::spsc::Queue` is exactly `Queue::new()`: head and tail
+    // are `AtomicUsize(0)` and the buffer is `MaybeUninit` (heapless 0.9; the test
+    // `zeroed_queues_behave_like_new` checks it).
+    unsafe { Box::<Queues>::new_zeroed().assume_init() }
+}
+
 /// Runs the daemon until `opts.stop`, `max_cycles` or `duration`.
 pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
     let cc = &cfg.controller;
@@ -229,11 +238,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
         None => None,
     };
 
-    let mut queues = Box::new(Queues {
-        cmd: Queue::new(),
-        health: Queue::new(),
-        rec: Queue::new(),
-    });
+    let mut queues = new_queues();
     let Queues { cmd, health, rec } = &mut *queues;
     let (cmd_tx, cmd_rx) = cmd.split();
     let (health_tx, health_rx) = health.split();
@@ -867,5 +872,43 @@ fn watchdog(n: Notifier, interval: Duration, shared: &Shared) {
         } else {
             tracing::warn!("loop heartbeat stalled at cycle {hb}: watchdog not pinged");
         }
+    }
+}
+
+#[cfg(test)]
+#[allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zeroed_queues_behave_like_new() {
+        let mut q = new_queues();
+        let (mut tx, mut rx) = q.cmd.split();
+        assert_eq!(rx.dequeue().map(|c| c.seq), None);
+        assert_eq!(tx.capacity(), CMD_Q - 1);
+        for i in 0..(CMD_Q as u64 - 1) {
+            let c = ControlCommand {
+                seq: i,
+                ..ControlCommand::default()
+            };
+            assert!(tx.enqueue(c).is_ok());
+        }
+        assert!(
+            tx.enqueue(ControlCommand::default()).is_err(),
+            "full at capacity"
+        );
+        for i in 0..(CMD_Q as u64 - 1) {
+            assert_eq!(rx.dequeue().map(|c| c.seq), Some(i));
+        }
+        assert!(rx.dequeue().is_none());
+        let (mut rtx, mut rrx) = q.rec.split();
+        assert!(rrx.dequeue().is_none());
+        assert!(rtx.enqueue(Record::default()).is_ok());
+        assert_eq!(rrx.dequeue().map(|r| r.cycle), Some(0));
     }
 }

@@ -418,7 +418,8 @@ pub fn nearest_lane(p: &Params, y: f64) -> u32 {
 /// The minimum-risk control at state `s`: ux brakes at the configured deceleration but
 /// never past standstill within one step (`ux >= -vx/T`, the contract's bound) and within
 /// `[ux_min, ux_max]`; uy is a critically damped law to the lane centre, within the
-/// physical limits and the road-edge bounds of the contract.
+/// road-edge bounds of the contract (which may exceed a comfort cap of `-ux_min`) and
+/// always within the physical limits `[uy_min, uy_max]` when configured.
 pub fn mrm_control(p: &Params, l: &Limits, lane: u32, s: &State) -> Control {
     let [_, y, vx, vy] = *s;
     let stop = -(vx.max(0.0)) / p.dt;
@@ -426,14 +427,18 @@ pub fn mrm_control(p: &Params, l: &Limits, lane: u32, s: &State) -> Control {
     let yc = p.lane_centre(lane);
     let wn = l.mrm_wn;
     let mut uy = -wn * wn * (y - yc) - 2.0 * wn * vy;
-    // Without physical limits, cap the lateral command at the braking limit magnitude.
+    // A comfort cap at the braking limit's magnitude; the road-edge bounds of the contract
+    // may exceed it (staying on the road wins), the physical limits never.
     let cap = -p.ux_min;
-    uy = uy.clamp(p.uy_min.max(-cap), p.uy_max.min(cap));
+    uy = uy.clamp(-cap, cap);
     let t2 = p.dt * p.dt;
     let hi = 2.0 * ((p.y_hi() - y) - vy * p.dt) / t2;
     let lo = 2.0 * ((p.y_lo() - y) - vy * p.dt) / t2;
     if lo <= hi {
         uy = uy.clamp(lo, hi);
+    }
+    if p.uy_min <= p.uy_max {
+        uy = uy.clamp(p.uy_min, p.uy_max);
     }
     if !uy.is_finite() {
         uy = 0.0;

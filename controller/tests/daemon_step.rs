@@ -1,0 +1,462 @@
+//! The daemon's pure step function: every lambda decision path, the minimum-risk
+//! manoeuvre (stale frame, invalid ego, infeasible corridor) and the recovery from it.
+
+use controller::config::Config;
+use controller::daemon::recorder::command_bytes;
+use controller::daemon::step::{Controller, Limits, mrm_control, nearest_lane};
+use controller::daemon::traffic::TrafficGen;
+use controller::lambda::rules_lambda;
+use controller::mpc::NoClock;
+use controller::{Obstacle, Params};
+use shm_types::*;
+
+const NOW: u64 = 1_000_000_000_000;
+const MS: u64 = 1_000_000;
+
+fn cfg(lanes: u32) -> Config {
+    let mut c = Config::default();
+    c.road.n_lanes = lanes;
+    c.validate().unwrap();
+    c
+}
+
+fn obj(id: u32, x: f64, y: f64, vx: f64) -> ObjectState {
+    ObjectState {
+        x,
+        y,
+        vx,
+        id,
+        flags: OBJ_VALID,
+        ..ObjectState::default()
+    }
+}
+
+fn frame(stamp_ns: u64, ego: ObjectState, obstacles: &[ObjectState]) -> TrafficFrame {
+    let mut f = TrafficFrame {
+        seq: 1,
+        stamp_ns,
+        n_obstacles: obstacles.len() as u32,
+        ego,
+        ..TrafficFrame::default()
+    };
+    f.obstacles[..obstacles.len()].copy_from_slice(obstacles);
+    f
+}
+
+fn advice(heartbeat_ns: u64, entries: &[(u32, i32)]) -> LambdaAdvice {
+    let mut a = LambdaAdvice {
+        seq: 5,
+        source: ADVICE_LLM,
+        heartbeat_ns,
+        decided_ns: heartbeat_ns,
+        n: entries.len() as u32,
+        ..LambdaAdvice::default()
+    };
+    for (e, &(id, l)) in a.entries.iter_mut().zip(entries) {
+        *e = LambdaEntry {
+            obstacle_id: id,
+            lambda: l,
+        };
+    }
+    a
+}
+
+fn step(
+    c: &mut Controller,
+    f: Option<&TrafficFrame>,
+    a: Option<&LambdaAdvice>,
+    now: u64,
+) -> ControlCommand {
+    let mut out = ControlCommand::default();
+    c.step(f, a, now, &NoClock, &mut out);
+    out
+}
+
+fn used(cmd: &ControlCommand) -> Vec<(u32, i32, u32, u32)> {
+    cmd.lambda[..cmd.n_obstacles as usize]
+        .iter()
+        .map(|l| (l.obstacle_id, l.lambda, l.source, l.reason))
+        .collect()
+}
+
+/// A single middle-lane obstacle far ahead on 3 lanes: both sides are feasible. Returns
+/// (frame, rules' lambda).
+fn middle_lane_scene(c: &Config) -> (TrafficFrame, i8) {
+    let f = frame(NOW, obj(0, 0.0, 2.0, 20.0), &[obj(1, 60.0, 6.0, 10.0)]);
+    let p = Params::from_config(c);
+    let mut rules = [0i8];
+    let o = Obstacle {
+        id: 1,
+        x: 60.0,
+        y: 6.0,
+        vx: 10.0,
+        ..Obstacle::default()
+    };
+    rules_lambda(&p, &[0.0, 2.0, 20.0, 0.0], &[o], &mut rules);
+    (f, rules[0])
+}
+
+#[test]
+fn no_frame_yet_waits_with_a_zero_command() {
+    let c = cfg(3);
+    let mut ctl = Controller::from_config(&c);
+    let cmd = step(&mut ctl, None, None, NOW);
+    assert_eq!(cmd.mode, MODE_WAITING);
+    assert_eq!(cmd.reason, CMD_REASON_NO_FRAME);
+    assert_eq!((cmd.ux, cmd.uy), (0.0, 0.0));
+    assert_eq!(cmd.solve_status, SOLVE_NOT_RUN);
+}
+
+#[test]
+fn fresh_valid_llm_advice_is_used_even_when_it_differs_from_the_rules() {
+    let c = cfg(3);
+    let (f, rule) = middle_lane_scene(&c);
+    let llm = -rule as i32;
+    let mut ctl = Controller::from_config(&c);
+    let a = advice(NOW - 10 * MS, &[(1, llm)]);
+    let cmd = step(&mut ctl, Some(&f), Some(&a), NOW);
+    assert_eq!(cmd.mode, MODE_NORMAL, "{cmd:?}");
+    assert_eq!(used(&cmd), vec![(1, llm, LAMBDA_SRC_LLM, LREASON_USED)]);
+    assert_eq!(cmd.advice_seq, 5);
+    assert_eq!(cmd.advice_age_ns, 10 * MS);
+    assert!(cmd.iterations > 0 && cmd.horizon == c.horizon.steps);
+    assert_eq!(ctl.counters().lambda_llm, 1);
+}
+
+#[test]
+fn stale_advice_falls_back_to_the_rules() {
+    let c = cfg(3);
+    let (f, rule) = middle_lane_scene(&c);
+    let mut ctl = Controller::from_config(&c);
+    let stale = NOW - c.controller.advice_stale_ms * MS - 1;
+    let a = advice(stale, &[(1, -rule as i32)]);
+    let cmd = step(&mut ctl, Some(&f), Some(&a), NOW);
+    assert_eq!(cmd.mode, MODE_NORMAL);
+    assert_eq!(
+        used(&cmd),
+        vec![(1, rule as i32, LAMBDA_SRC_RULES, LREASON_STALE)]
+    );
+    // Exactly at the limit it is still fresh.
+    let a = advice(
+        NOW - c.controller.advice_stale_ms * MS,
+        &[(1, -rule as i32)],
+    );
+    let cmd = step(&mut ctl, Some(&f), Some(&a), NOW);
+    assert_eq!(used(&cmd)[0].3, LREASON_USED);
+}
+
+#[test]
+fn advice_whose_ids_do_not_match_the_frame_falls_back_to_the_rules() {
+    let c = cfg(3);
+    let f = frame(
+        NOW,
+        obj(0, 0.0, 2.0, 20.0),
+        &[obj(1, 60.0, 6.0, 10.0), obj(2, 120.0, 10.0, 10.0)],
+    );
+    let mut ctl = Controller::from_config(&c);
+    for entries in [
+        vec![(1, 1), (7, 1)],         // unknown id
+        vec![(1, 1)],                 // missing id
+        vec![(1, 1), (1, 1)],         // duplicate id
+        vec![(1, 1), (2, 1), (3, 1)], // extra id
+    ] {
+        let a = advice(NOW, &entries);
+        let cmd = step(&mut ctl, Some(&f), Some(&a), NOW);
+        let u = used(&cmd);
+        assert_eq!(u.len(), 2);
+        for (i, (id, _, src, reason)) in u.into_iter().enumerate() {
+            assert_eq!(id, i as u32 + 1);
+            assert_eq!(
+                (src, reason),
+                (LAMBDA_SRC_RULES, LREASON_ID_MISMATCH),
+                "{entries:?}"
+            );
+        }
+    }
+    // Same ids in another order are a match (matched by id, never by position).
+    let p = Params::from_config(&c);
+    let mut rules = [0i8; 2];
+    let obs: Vec<Obstacle> = f
+        .obstacles()
+        .iter()
+        .map(|o| Obstacle {
+            id: o.id,
+            x: o.x,
+            y: o.y,
+            vx: o.vx,
+            ..Obstacle::default()
+        })
+        .collect();
+    rules_lambda(&p, &[0.0, 2.0, 20.0, 0.0], &obs, &mut rules);
+    let a = advice(NOW, &[(2, rules[1] as i32), (1, rules[0] as i32)]);
+    let cmd = step(&mut ctl, Some(&f), Some(&a), NOW);
+    assert_eq!(
+        used(&cmd),
+        vec![
+            (1, rules[0] as i32, LAMBDA_SRC_LLM, LREASON_USED),
+            (2, rules[1] as i32, LAMBDA_SRC_LLM, LREASON_USED)
+        ]
+    );
+}
+
+#[test]
+fn advice_forcing_the_ego_through_an_obstacle_is_refused() {
+    // Two lanes; the obstacle is right beside the ego in the upper lane. Passing above it
+    // (-1) would cross its footprint.
+    let c = cfg(2);
+    let f = frame(NOW, obj(0, 0.0, 2.0, 15.0), &[obj(1, 2.0, 6.0, 15.0)]);
+    let mut ctl = Controller::from_config(&c);
+    let a = advice(NOW, &[(1, -1)]);
+    let cmd = step(&mut ctl, Some(&f), Some(&a), NOW);
+    assert_eq!(used(&cmd), vec![(1, 1, LAMBDA_SRC_RULES, LREASON_UNSAFE)]);
+    assert_eq!(cmd.mode, MODE_NORMAL);
+}
+
+#[test]
+fn advice_with_values_other_than_plus_minus_one_is_refused() {
+    let c = cfg(3);
+    let (f, rule) = middle_lane_scene(&c);
+    let mut ctl = Controller::from_config(&c);
+    for bad in [0, 2, -2, 257, i32::MIN] {
+        let a = advice(NOW, &[(1, bad)]);
+        let cmd = step(&mut ctl, Some(&f), Some(&a), NOW);
+        assert_eq!(
+            used(&cmd),
+            vec![(1, rule as i32, LAMBDA_SRC_RULES, LREASON_UNSAFE)],
+            "{bad}"
+        );
+    }
+}
+
+#[test]
+fn infeasible_advice_is_replaced_by_the_rules_efficiency_choice() {
+    // ocp.md scene B: ego in the top lane, obstacles at (45, 2) and (55, 6). The static
+    // rule (-1, +1) leaves no room where the two windows overlap; the rules' efficiency
+    // check gives (-1, -1).
+    let c = cfg(3);
+    let f = frame(
+        NOW,
+        obj(0, 0.0, 10.0, 20.0),
+        &[obj(1, 45.0, 2.0, 10.0), obj(2, 55.0, 6.0, 10.0)],
+    );
+    let mut ctl = Controller::from_config(&c);
+    let a = advice(NOW, &[(1, -1), (2, 1)]);
+    let cmd = step(&mut ctl, Some(&f), Some(&a), NOW);
+    assert_eq!(
+        used(&cmd),
+        vec![
+            (1, -1, LAMBDA_SRC_RULES, LREASON_INFEASIBLE),
+            (2, -1, LAMBDA_SRC_RULES, LREASON_INFEASIBLE)
+        ]
+    );
+    assert_eq!(cmd.mode, MODE_NORMAL);
+}
+
+#[test]
+fn rules_advice_and_missing_advice_use_the_controllers_rules() {
+    let c = cfg(3);
+    let (f, rule) = middle_lane_scene(&c);
+    let mut ctl = Controller::from_config(&c);
+    let mut a = advice(NOW, &[(1, -rule as i32)]);
+    a.source = ADVICE_RULES;
+    let cmd = step(&mut ctl, Some(&f), Some(&a), NOW);
+    assert_eq!(
+        used(&cmd),
+        vec![(1, rule as i32, LAMBDA_SRC_RULES, LREASON_NOT_LLM)]
+    );
+    let cmd = step(&mut ctl, Some(&f), None, NOW);
+    assert_eq!(
+        used(&cmd),
+        vec![(1, rule as i32, LAMBDA_SRC_RULES, LREASON_NO_ADVICE)]
+    );
+    assert_eq!(cmd.advice_age_ns, u64::MAX);
+}
+
+/// Two lanes blocked side by side 15 m ahead of an ego at 20 m/s: no lambda leaves a
+/// corridor and the ego cannot stop before it.
+fn wall(now: u64) -> TrafficFrame {
+    frame(
+        now,
+        obj(0, 0.0, 2.0, 20.0),
+        &[obj(1, 15.0, 2.0, 0.0), obj(2, 15.0, 6.0, 0.0)],
+    )
+}
+
+#[test]
+fn infeasible_corridor_leads_to_the_minimum_risk_manoeuvre() {
+    let c = cfg(2);
+    let mut ctl = Controller::from_config(&c);
+    let f = wall(NOW);
+    for a in [None, Some(advice(NOW, &[(1, -1), (2, 1)]))] {
+        let cmd = step(&mut ctl, Some(&f), a.as_ref(), NOW);
+        assert_eq!(cmd.mode, MODE_MINIMUM_RISK, "{:?}", cmd.mode);
+        assert_eq!(cmd.reason, CMD_REASON_INFEASIBLE);
+        assert_eq!(cmd.solve_status, SOLVE_INFEASIBLE);
+        assert_eq!(cmd.ux, -c.controller.minimum_risk_decel);
+        // Lane 0 centre is y = 2 = the ego's y, at rest laterally: no lateral command.
+        assert!(cmd.uy.abs() < 1e-12, "{}", cmd.uy);
+        assert!(used(&cmd).iter().all(|l| l.2 == LAMBDA_SRC_RULES));
+        // The manoeuvre's plan brakes to a stop in the lane.
+        let last = cmd.plan_states[cmd.horizon as usize];
+        assert!(
+            last[2].abs() < 1e-9 && (last[1] - 2.0).abs() < 1e-9,
+            "{last:?}"
+        );
+    }
+    assert!(ctl.counters().infeasible >= 2);
+}
+
+#[test]
+fn stale_frame_brakes_in_lane_and_fresh_data_resumes_normal_control() {
+    let c = cfg(3);
+    let mut ctl = Controller::from_config(&c);
+    let f = frame(NOW, obj(0, 0.0, 6.0, 20.0), &[obj(1, 80.0, 10.0, 10.0)]);
+    let cmd = step(&mut ctl, Some(&f), None, NOW);
+    assert_eq!(cmd.mode, MODE_NORMAL);
+    let limit = c.controller.frame_stale_ms * MS;
+    // At the limit: still fresh.
+    let cmd = step(&mut ctl, Some(&f), None, NOW + limit);
+    assert_eq!(cmd.mode, MODE_NORMAL);
+    // Past it: minimum risk, for as long as no new frame comes.
+    for k in 1..=50u64 {
+        let now = NOW + limit + k * 10 * MS;
+        let cmd = step(&mut ctl, Some(&f), None, now);
+        assert_eq!(
+            (cmd.mode, cmd.reason),
+            (MODE_MINIMUM_RISK, CMD_REASON_STALE_FRAME)
+        );
+        assert_eq!(cmd.ux, -c.controller.minimum_risk_decel);
+        assert!(cmd.uy.abs() < 1e-9, "holds lane 1 (y = 6): {}", cmd.uy);
+        assert_eq!(cmd.frame_age_ns, now - NOW);
+    }
+    assert_eq!(ctl.counters().stale_frame, 50);
+    // Fresh data again: normal control.
+    let now = NOW + 2_000 * MS;
+    let f2 = frame(now, obj(0, 30.0, 6.0, 18.0), &[obj(1, 100.0, 10.0, 10.0)]);
+    let cmd = step(&mut ctl, Some(&f2), None, now);
+    assert_eq!((cmd.mode, cmd.reason), (MODE_NORMAL, CMD_REASON_OK));
+}
+
+#[test]
+fn invalid_ego_leads_to_the_minimum_risk_manoeuvre_and_recovers() {
+    let c = cfg(3);
+    let mut ctl = Controller::from_config(&c);
+    let good = frame(NOW, obj(0, 0.0, 2.0, 20.0), &[]);
+    assert_eq!(step(&mut ctl, Some(&good), None, NOW).mode, MODE_NORMAL);
+    let mut no_flag = frame(NOW + 10 * MS, obj(0, 0.2, 2.0, 20.0), &[]);
+    no_flag.ego.flags = OBJ_OCCLUDED;
+    let mut nan = frame(NOW + 20 * MS, obj(0, 0.4, 2.0, 20.0), &[]);
+    nan.ego.vy = f64::NAN;
+    for (f, now) in [(no_flag, NOW + 10 * MS), (nan, NOW + 20 * MS)] {
+        let cmd = step(&mut ctl, Some(&f), None, now);
+        assert_eq!(
+            (cmd.mode, cmd.reason),
+            (MODE_MINIMUM_RISK, CMD_REASON_INVALID_EGO)
+        );
+        assert_eq!(cmd.ux, -c.controller.minimum_risk_decel);
+        assert!(cmd.ux.is_finite() && cmd.uy.is_finite());
+    }
+    let f = frame(NOW + 30 * MS, obj(0, 0.6, 2.0, 19.9), &[]);
+    assert_eq!(
+        step(&mut ctl, Some(&f), None, NOW + 30 * MS).mode,
+        MODE_NORMAL
+    );
+}
+
+#[test]
+fn invalid_ego_without_any_history_still_brakes() {
+    let c = cfg(3);
+    let mut ctl = Controller::from_config(&c);
+    let mut f = frame(NOW, obj(0, f64::NAN, f64::INFINITY, 20.0), &[]);
+    f.ego.flags = 0;
+    let cmd = step(&mut ctl, Some(&f), None, NOW);
+    assert_eq!(cmd.mode, MODE_MINIMUM_RISK);
+    assert_eq!((cmd.ux, cmd.uy), (-c.controller.minimum_risk_decel, 0.0));
+}
+
+#[test]
+fn occluded_obstacles_are_kept_predicted_then_dropped() {
+    let c = cfg(3);
+    let mut ctl = Controller::from_config(&c);
+    let limits = Limits::from_config(&c);
+    let mut occluded = obj(1, 60.0, 6.0, 10.0);
+    occluded.flags = OBJ_OCCLUDED;
+    occluded.age_ns = 200 * MS;
+    let f = frame(NOW, obj(0, 0.0, 2.0, 20.0), &[occluded]);
+    let cmd = step(&mut ctl, Some(&f), None, NOW);
+    assert_eq!(cmd.n_obstacles, 1);
+    assert_eq!(cmd.lambda[0].obstacle_id, 1);
+    occluded.age_ns = limits.occluded_keep_ns + 1;
+    let f = frame(NOW, obj(0, 0.0, 2.0, 20.0), &[occluded]);
+    let cmd = step(&mut ctl, Some(&f), None, NOW);
+    assert_eq!(cmd.n_obstacles, 0);
+    assert_eq!(ctl.counters().obstacles_dropped, 1);
+    // Non-finite obstacle states are dropped too.
+    let mut bad = obj(2, f64::NAN, 6.0, 10.0);
+    bad.flags = OBJ_VALID;
+    let f = frame(
+        NOW,
+        obj(0, 0.0, 2.0, 20.0),
+        &[bad, obj(3, 80.0, 10.0, 10.0)],
+    );
+    let cmd = step(&mut ctl, Some(&f), None, NOW);
+    assert_eq!(cmd.n_obstacles, 1);
+    assert_eq!(cmd.lambda[0].obstacle_id, 3);
+}
+
+#[test]
+fn minimum_risk_law_stops_in_the_lane_centre_within_the_limits() {
+    let c = cfg(3);
+    let p = Params::from_config(&c);
+    let l = Limits::from_config(&c);
+    // The last start is beyond the edge margin (y_hi = 11): the edge bound pulls it in.
+    for (y0, vy0) in [(3.5, 0.8), (0.9, -0.3), (7.9, 1.5), (11.2, 0.0)] {
+        let lane = nearest_lane(&p, y0);
+        let mut s = [0.0, y0, 25.0, vy0];
+        let dt = 0.01;
+        for _ in 0..3000 {
+            let u = mrm_control(&p, &l, lane, &s);
+            assert!(u[0] >= p.ux_min && u[0] <= 0.0 && u[0] >= -s[2].max(0.0) / p.dt - 1e-12);
+            let inside = s[1] >= p.y_lo() && s[1] <= p.y_hi() && s[3].abs() < 2.0;
+            if inside {
+                assert!(u[1].abs() <= -p.ux_min + 1e-12, "{s:?} {u:?}");
+            }
+            s = [
+                s[0] + s[2] * dt + u[0] * dt * dt / 2.0,
+                s[1] + s[3] * dt + u[1] * dt * dt / 2.0,
+                (s[2] + u[0] * dt).max(0.0),
+                s[3] + u[1] * dt,
+            ];
+        }
+        let yc = p.lane_centre(lane);
+        assert!(
+            (s[1] - yc).abs() < 0.02,
+            "y0 {y0}: y {} vs lane centre {yc}",
+            s[1]
+        );
+        assert!(s[2] < 1e-9 && s[3].abs() < 0.02, "{s:?}");
+    }
+}
+
+#[test]
+fn the_step_is_deterministic() {
+    let c = cfg(3);
+    let p = Params::from_config(&c);
+    let run = || {
+        let mut g = TrafficGen::new(&p, 5, 42);
+        let mut ctl = Controller::from_config(&c);
+        let mut out = Vec::new();
+        let mut u = [0.0, 0.0];
+        for k in 0..100u64 {
+            let now = NOW + k * 10 * MS;
+            g.advance(0.01, u);
+            let f = g.frame(now);
+            let a = g.advice(&f, now);
+            let cmd = step(&mut ctl, Some(&f), Some(&a), now);
+            u = [cmd.ux, cmd.uy];
+            out.extend_from_slice(command_bytes(&cmd));
+        }
+        out
+    };
+    assert_eq!(run(), run());
+}
