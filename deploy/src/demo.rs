@@ -1,0 +1,514 @@
+//! `corra demo`: the whole system on a workstation. Starts `vicon-ingest` (built-in traffic
+//! simulator), `corra-controller` and `llm-bridge` from the directory of the `corra`
+//! executable with a private iceoryx2 prefix and root path, records frames, advice,
+//! commands and health from shared memory, restarts the bridge if it dies, stops on
+//! Ctrl-C or after `--seconds`, then prints a summary and writes a report folder.
+
+use crate::report::{self, Geometry, Recording};
+use crate::top::{Watcher, process_name, state_name};
+use anyhow::{Context, Result, anyhow, bail};
+use controller::Params;
+use controller::config::Config;
+use std::fs::File;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, clap::Args)]
+pub struct DemoArgs {
+    /// A corra config (default: the built-in full-scale defaults). Its [ipc] and
+    /// [vicon] source/bind are replaced by private demo values.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// A simulator scenario file (default: the simulator's built-in scenario).
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Option<PathBuf>,
+    /// Scenario seconds to run (from the first traffic frame).
+    #[arg(long, default_value_t = 12.0, value_name = "S")]
+    pub seconds: f64,
+    /// Report folder (default: ./corra-demo-<unix time>).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Where the three binaries are (default: the directory of this executable).
+    #[arg(long, value_name = "DIR")]
+    pub bin_dir: Option<PathBuf>,
+}
+
+/// How long the processes get to deliver the first frame.
+const STARTUP_TIMEOUT: Duration = Duration::from_secs(20);
+/// How long a process gets to exit after SIGTERM before SIGKILL.
+const STOP_TIMEOUT: Duration = Duration::from_secs(3);
+
+/// One supervised child process.
+struct Proc {
+    name: &'static str,
+    path: PathBuf,
+    config: PathBuf,
+    log: PathBuf,
+    child: Option<Child>,
+}
+
+impl Proc {
+    fn spawn(&mut self) -> Result<()> {
+        let log = File::options()
+            .create(true)
+            .append(true)
+            .open(&self.log)
+            .with_context(|| format!("opening log {}", self.log.display()))?;
+        let err = log.try_clone()?;
+        let child = Command::new(&self.path)
+            .arg("--config")
+            .arg(&self.config)
+            .stdin(Stdio::null())
+            .stdout(log)
+            .stderr(err)
+            .spawn()
+            .with_context(|| format!("starting {}", self.path.display()))?;
+        self.child = Some(child);
+        Ok(())
+    }
+
+    /// Some(exit description) when the process has exited.
+    fn exited(&mut self) -> Option<String> {
+        let c = self.child.as_mut()?;
+        match c.try_wait() {
+            Ok(Some(status)) => {
+                self.child = None;
+                Some(status.to_string())
+            }
+            Ok(None) => None,
+            Err(e) => Some(format!("cannot be waited for: {e}")),
+        }
+    }
+
+    fn stop(&mut self) {
+        let Some(mut c) = self.child.take() else {
+            return;
+        };
+        if let Ok(pid) = i32::try_from(c.id()) {
+            // SAFETY: kill(2) on our own child's pid with a valid signal number.
+            unsafe { libc::kill(pid, libc::SIGTERM) };
+        }
+        let until = Instant::now() + STOP_TIMEOUT;
+        while Instant::now() < until {
+            if let Ok(Some(_)) = c.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        eprintln!(
+            "corra demo: {} did not stop within {STOP_TIMEOUT:?} of SIGTERM, killing it",
+            self.name
+        );
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+
+    fn log_tail(&self, lines: usize) -> String {
+        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+        let v: Vec<&str> = text.lines().collect();
+        v[v.len().saturating_sub(lines)..].join("\n")
+    }
+}
+
+/// A free UDP port on loopback for the simulator's datagrams (two demos never share one).
+fn free_udp_port() -> Result<u16> {
+    let s = std::net::UdpSocket::bind("127.0.0.1:0").context("binding a loopback UDP socket")?;
+    Ok(s.local_addr()?.port())
+}
+
+/// The demo's config text: the user's config (or the defaults) with private IPC names, the
+/// simulator as source on a free loopback port, the scenario, and no hard real-time
+/// requirement (a workstation may lack the privileges). Validated like any config.
+pub fn demo_config_text(
+    base: &str,
+    origin: &str,
+    prefix: &str,
+    root_path: &str,
+    port: u16,
+    scenario: Option<&Path>,
+) -> Result<(String, Config)> {
+    let mut table: toml::Table = base.parse().map_err(|e| anyhow!("config {origin}: {e}"))?;
+    fn section<'a>(t: &'a mut toml::Table, name: &str) -> Result<&'a mut toml::Table> {
+        t.entry(name.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .ok_or_else(|| anyhow!("config: [{name}] must be a table"))
+    }
+    let ipc = section(&mut table, "ipc")?;
+    ipc.insert("prefix".into(), prefix.into());
+    ipc.insert("root_path".into(), root_path.into());
+    let vicon = section(&mut table, "vicon")?;
+    vicon.insert("source".into(), "sim".into());
+    vicon.insert("bind".into(), format!("127.0.0.1:{port}").into());
+    vicon.insert(
+        "allowed_senders".into(),
+        toml::Value::Array(vec!["127.0.0.1".into()]),
+    );
+    if let Some(s) = scenario {
+        vicon.insert("scenario".into(), s.display().to_string().into());
+    }
+    let ctl = section(&mut table, "controller")?;
+    ctl.insert("require_realtime".into(), false.into());
+    let text = toml::to_string(&table).context("writing the demo config")?;
+    let cfg = Config::from_toml_str(&text, origin)?;
+    Ok((text, cfg))
+}
+
+/// Removes the private iceoryx2 files of a run: the root path and /dev/shm/<prefix>*.
+fn cleanup_ipc(root: &Path, prefix: &str) {
+    let _ = std::fs::remove_dir_all(root);
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for e in dir.flatten() {
+            if e.file_name().to_string_lossy().starts_with(prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+fn default_out() -> PathBuf {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    PathBuf::from(format!("corra-demo-{secs}"))
+}
+
+fn status_line(w: &Watcher, rec: &Recording, restarts: u32) -> String {
+    let t = rec.frames.last().map_or(0.0, |f| f.t);
+    let mut s = format!("t={t:5.1} s");
+    if let Some(f) = &w.frame {
+        s += &format!(
+            "  ego x={:6.1} y={:5.2} vx={:5.2}",
+            f.ego.x, f.ego.y, f.ego.vx
+        );
+    } else {
+        s += "  waiting for frames";
+    }
+    if let Some(c) = &w.command {
+        let lam: Vec<String> = c
+            .lambda
+            .iter()
+            .take((c.n_obstacles as usize).min(c.lambda.len()))
+            .map(|l| format!("{}:{:+}", l.obstacle_id, l.lambda))
+            .collect();
+        s += &format!(
+            "  {} solve={}us lambda=[{}]",
+            report::mode_name(c.mode),
+            c.solve_ns / 1000,
+            lam.join(" ")
+        );
+    }
+    match &w.advice {
+        Some(a) => {
+            s += &format!("  advice={}", report::advice_source_name(a.source));
+        }
+        None => s += "  advice=none",
+    }
+    if restarts > 0 {
+        s += &format!(" (bridge restarts {restarts})");
+    }
+    s
+}
+
+pub fn run(args: &DemoArgs) -> Result<()> {
+    if !(args.seconds.is_finite() && args.seconds > 0.0 && args.seconds <= 3600.0) {
+        bail!(
+            "--seconds {}: expected a number of seconds in (0, 3600]",
+            args.seconds
+        );
+    }
+    let bin_dir = match &args.bin_dir {
+        Some(d) => d.clone(),
+        None => std::env::current_exe()
+            .context("locating the corra executable")?
+            .parent()
+            .map(Path::to_path_buf)
+            .ok_or_else(|| anyhow!("the corra executable has no parent directory"))?,
+    };
+    let names = ["vicon-ingest", "corra-controller", "llm-bridge"];
+    for n in names {
+        let p = bin_dir.join(n);
+        if !p.is_file() {
+            bail!(
+                "{} not found: corra demo starts the three binaries next to corra; build them with `cargo build --release --workspace --bins` (or pass --bin-dir)",
+                p.display()
+            );
+        }
+    }
+    let scenario = match &args.scenario {
+        Some(s) => Some(
+            std::fs::canonicalize(s).with_context(|| format!("scenario file {}", s.display()))?,
+        ),
+        None => None,
+    };
+    let (base, origin) = match &args.config {
+        Some(p) => (
+            std::fs::read_to_string(p)
+                .with_context(|| format!("reading config {}", p.display()))?,
+            p.display().to_string(),
+        ),
+        None => (String::new(), "the built-in defaults".to_string()),
+    };
+
+    let out = args.out.clone().unwrap_or_else(default_out);
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let out = std::fs::canonicalize(&out)?;
+
+    let tag = format!("{}_{}", std::process::id(), ipc_nanos() % 1_000_000_000);
+    let prefix = format!("corra_demo_{tag}_");
+    let root = std::env::temp_dir().join(format!("corra-demo-{tag}"));
+    let root_path = format!("{}/", root.join("iceoryx2").display());
+    let (text, cfg) = demo_config_text(
+        &base,
+        &origin,
+        &prefix,
+        &root_path,
+        free_udp_port()?,
+        scenario.as_deref(),
+    )?;
+    let cfg_path = out.join("config.toml");
+    std::fs::write(
+        &cfg_path,
+        format!("# written by corra demo from {origin}\n{text}"),
+    )?;
+    let params = Params::from_config(&cfg);
+    let geometry = Geometry::from_params(&params);
+
+    let result = run_inner(args, &bin_dir, &out, &cfg_path, &cfg, &params, geometry);
+    cleanup_ipc(&root, &prefix);
+    result
+}
+
+fn ipc_nanos() -> u64 {
+    shm_types::ipc::monotonic_ns()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_inner(
+    args: &DemoArgs,
+    bin_dir: &Path,
+    out: &Path,
+    cfg_path: &Path,
+    cfg: &Config,
+    params: &Params,
+    geometry: Geometry,
+) -> Result<()> {
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))?;
+    }
+    // Subscribe before the publishers start, so nothing is missed.
+    let mut w = Watcher::new(cfg, &format!("corra-demo-{}", std::process::id()))?;
+    let mk = |name: &'static str| Proc {
+        name,
+        path: bin_dir.join(name),
+        config: cfg_path.to_path_buf(),
+        log: out.join(format!("{name}.log")),
+        child: None,
+    };
+    let mut procs = [mk("vicon-ingest"), mk("corra-controller"), mk("llm-bridge")];
+    for p in procs.iter_mut() {
+        p.spawn()?;
+    }
+    let tty = std::io::stderr().is_terminal();
+    eprintln!(
+        "corra demo: started {} (logs and report in {})",
+        procs.iter().map(|p| p.name).collect::<Vec<_>>().join(", "),
+        out.display()
+    );
+
+    let mut rec = Recording::default();
+    let started = Instant::now();
+    let mut restarts = 0u32;
+    let mut bridge_down_since: Option<Instant> = None;
+    let mut next_status = Instant::now();
+    let mut failure: Option<String> = None;
+    let mut last_frame_seq = 0;
+    let mut last_cmd_seq = None;
+    let mut last_adv_seq = None;
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            eprintln!("\ncorra demo: interrupted, stopping");
+            break;
+        }
+        let polled = w.poll();
+        if let Some(f) = polled.frame
+            && f.seq != last_frame_seq
+        {
+            last_frame_seq = f.seq;
+            rec.push_frame(&f);
+        }
+        if let Some(c) = polled.command
+            && last_cmd_seq != Some(c.seq)
+        {
+            last_cmd_seq = Some(c.seq);
+            rec.push_command(&c);
+        }
+        if let Some(a) = polled.advice
+            && last_adv_seq != Some(a.seq)
+        {
+            last_adv_seq = Some(a.seq);
+            rec.push_advice(&a);
+        }
+        let t = rec.frames.last().map_or(0.0, |f| f.t);
+        if t >= args.seconds {
+            break;
+        }
+        if rec.frames.is_empty() && started.elapsed() > STARTUP_TIMEOUT {
+            failure = Some(format!(
+                "no traffic frame within {STARTUP_TIMEOUT:?} of starting the processes"
+            ));
+            break;
+        }
+        // Supervision: the bridge is restarted, the others must not die.
+        for p in procs.iter_mut() {
+            if let Some(status) = p.exited() {
+                if p.name == "llm-bridge" {
+                    eprintln!("\ncorra demo: llm-bridge exited ({status}), restarting it");
+                    bridge_down_since = Some(Instant::now());
+                } else {
+                    failure = Some(format!(
+                        "{} exited ({status}); last lines of {}:\n{}",
+                        p.name,
+                        p.log.display(),
+                        p.log_tail(15)
+                    ));
+                }
+            }
+        }
+        if failure.is_some() {
+            break;
+        }
+        if let Some(since) = bridge_down_since
+            && since.elapsed() > Duration::from_millis(300)
+        {
+            bridge_down_since = None;
+            restarts += 1;
+            if let Some(b) = procs.iter_mut().find(|p| p.name == "llm-bridge") {
+                b.spawn()?;
+            }
+        }
+        if Instant::now() >= next_status {
+            let line = status_line(&w, &rec, restarts);
+            if tty {
+                eprint!("\r\x1b[2K{line}");
+            } else {
+                eprintln!("{line}");
+            }
+            next_status += if tty {
+                Duration::from_millis(200)
+            } else {
+                Duration::from_secs(1)
+            };
+        }
+        std::thread::sleep(Duration::from_millis(3));
+    }
+    if tty {
+        eprintln!();
+    }
+    // Final health records, then stop in reverse order of importance.
+    w.poll();
+    for (code, h) in &w.health {
+        let mut m: std::collections::BTreeMap<String, f64> = h
+            .metrics()
+            .iter()
+            .map(|m| (m.name().to_string(), m.value))
+            .collect();
+        m.insert("pid".into(), h.pid as f64);
+        m.insert("state".into(), h.state as f64);
+        rec.health.insert(process_name(*code).to_string(), m);
+        if !h.detail().is_empty() {
+            eprintln!(
+                "corra demo: {} {}: {}",
+                process_name(*code),
+                state_name(h.state),
+                h.detail()
+            );
+        }
+    }
+    rec.bridge_restarts = restarts;
+    for p in procs.iter_mut().rev() {
+        p.stop();
+    }
+    if let Some(f) = failure {
+        bail!("corra demo failed: {f}");
+    }
+    if rec.frames.is_empty() {
+        bail!("corra demo: no traffic frame was recorded");
+    }
+
+    let metrics = report::compute(&rec, &geometry);
+    std::fs::write(
+        out.join("metrics.json"),
+        serde_json::to_string_pretty(&metrics)?,
+    )?;
+    report::write_csv(&rec, out)?;
+    let summary = report::summary_text(&metrics);
+    std::fs::write(out.join("summary.txt"), &summary)?;
+    if report::plots::font().is_none() {
+        eprintln!(
+            "corra demo: no TrueType font found (install fonts-dejavu-core): plots are drawn without text"
+        );
+    }
+    let files = report::plots::write_all(
+        &report::plots::PlotInput {
+            rec: &rec,
+            params,
+            geometry,
+            title: "corra demo",
+        },
+        out,
+    )?;
+    print!("{summary}");
+    println!("report: {}", out.display());
+    for f in files {
+        println!("  {}", f.display());
+    }
+    println!("  {}", out.join("metrics.json").display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn demo_config_overrides_ipc_and_source_and_keeps_the_rest() {
+        let base = "[road]\nn_lanes = 2\n[vicon]\nsource = \"udp\"\nbind = \"0.0.0.0:51001\"\n[controller]\nrequire_realtime = true\n";
+        let (text, cfg) = demo_config_text(
+            base,
+            "test",
+            "corra_demo_x_",
+            "/tmp/corra-demo-x/iceoryx2/",
+            40001,
+            Some(Path::new("/abs/scn.toml")),
+        )
+        .expect("valid");
+        assert_eq!(cfg.road.n_lanes, 2);
+        assert_eq!(cfg.ipc.prefix, "corra_demo_x_");
+        assert_eq!(cfg.ipc.root_path, "/tmp/corra-demo-x/iceoryx2/");
+        assert_eq!(cfg.vicon.bind, "127.0.0.1:40001");
+        assert_eq!(cfg.vicon.scenario, "/abs/scn.toml");
+        assert!(!cfg.controller.require_realtime);
+        assert_eq!(cfg.vicon.source, controller::config::SourceKind::Sim);
+        // The written text is itself a valid config.
+        assert_eq!(Config::from_toml_str(&text, "again").expect("valid"), cfg);
+    }
+
+    #[test]
+    fn demo_config_errors_name_the_problem() {
+        let e =
+            demo_config_text("[road\n", "bad.toml", "p_", "/tmp/x/", 1, None).expect_err("refused");
+        assert!(e.to_string().contains("bad.toml"), "{e}");
+        let e = demo_config_text("road = 3\n", "bad.toml", "p_", "/tmp/x/", 1, None)
+            .expect_err("refused");
+        assert!(e.to_string().contains("road"), "{e}");
+        let e = demo_config_text("ipc = 1\n", "bad.toml", "p_", "/tmp/x/", 1, None)
+            .expect_err("refused");
+        assert!(e.to_string().contains("[ipc] must be a table"), "{e}");
+    }
+}

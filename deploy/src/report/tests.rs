@@ -1,0 +1,196 @@
+use super::*;
+
+fn obj(id: u32, x: f64, y: f64, vx: f64) -> ObjSample {
+    ObjSample {
+        id,
+        x,
+        y,
+        vx,
+        vy: 0.0,
+        yaw: 0.0,
+        valid: true,
+    }
+}
+
+fn geometry() -> Geometry {
+    Geometry {
+        ego_length: 4.5,
+        ego_width: 1.8,
+        obstacle_length: 4.5,
+        obstacle_width: 1.8,
+        road_width: 12.0,
+        desired_speed: 25.0,
+    }
+}
+
+/// Ego at 20 m/s from x = 0 in the lane at `ego_y`; one obstacle at 10 m/s from x = 50 at
+/// `obs_y`; 100 Hz for `secs` seconds.
+fn straight_run(ego_y: f64, obs_y: f64, secs: f64) -> Recording {
+    let mut rec = Recording::default();
+    let n = (secs * 100.0) as usize;
+    for k in 0..=n {
+        let t = k as f64 * 0.01;
+        rec.frames.push(FrameRec {
+            t,
+            seq: k as u64 + 1,
+            ego: obj(0, 20.0 * t, ego_y, 20.0),
+            obstacles: vec![obj(7, 50.0 + 10.0 * t, obs_y, 10.0)],
+        });
+    }
+    rec
+}
+
+#[test]
+fn a_rear_end_run_has_one_collision_at_the_computed_time() {
+    // Bumper gap 50 - 4.5 = 45.5 m closes at 10 m/s: contact at t = 4.55 s; the footprints
+    // overlap until the ego's rear passes the obstacle's front, 20t - 2.25 > 50 + 10t + 2.25,
+    // t > 5.45 s. Overlap lasts 0.9 s.
+    let rec = straight_run(2.0, 2.0, 8.0);
+    let m = compute(&rec, &geometry());
+    assert_eq!(m.collisions, 1);
+    assert!(
+        (m.collision_time_s - 0.9).abs() < 0.015,
+        "{}",
+        m.collision_time_s
+    );
+    assert_eq!(m.min_gap_m, Some(0.0));
+    assert_eq!(m.min_gap_obstacle, Some(7));
+    let ttp = m.time_to_pass_s.expect("passed");
+    assert!(ttp > 5.45 && ttp < 5.47, "{ttp}");
+    assert!((m.mean_speed_mps.expect("speed") - 20.0).abs() < 1e-12);
+    assert!((m.speed_ratio.expect("ratio") - 0.8).abs() < 1e-12);
+    assert_eq!(m.off_road_frames, 0);
+}
+
+#[test]
+fn passing_in_the_next_lane_keeps_the_lateral_gap() {
+    // Lane centres 2 and 6, widths 1.8: the sides are 4 - 1.8 = 2.2 m apart.
+    let rec = straight_run(2.0, 6.0, 8.0);
+    let m = compute(&rec, &geometry());
+    assert_eq!(m.collisions, 0);
+    assert_eq!(m.collision_time_s, 0.0);
+    assert!((m.min_gap_m.expect("gap") - 2.2).abs() < 1e-9);
+    assert!(m.time_to_pass_s.is_some());
+}
+
+#[test]
+fn a_run_that_never_passes_reports_none_and_off_road_frames_are_counted() {
+    let rec = straight_run(0.5, 6.0, 3.0);
+    let m = compute(&rec, &geometry());
+    assert_eq!(m.time_to_pass_s, None);
+    // y = 0.5 with width 1.8: the right side is at -0.4, off the road in every frame.
+    assert_eq!(m.off_road_frames, rec.frames.len());
+}
+
+fn cmd(t: f64, seq: u64, lambdas: &[(u32, i32, u32, u32)]) -> CommandRec {
+    CommandRec {
+        t,
+        seq,
+        mode: MODE_NORMAL,
+        reason: 0,
+        ux: 0.0,
+        uy: 0.0,
+        solve_us: 100.0 * seq as f64,
+        solve_status: 1,
+        iterations: 3,
+        lambdas: lambdas
+            .iter()
+            .map(|&(id, lambda, source, reason)| LambdaRec {
+                id,
+                lambda,
+                source,
+                reason,
+            })
+            .collect(),
+        plan: vec![],
+    }
+}
+
+#[test]
+fn lambda_segments_sequence_gaps_and_resets() {
+    use shm_types::{LREASON_NOT_LLM, LREASON_USED};
+    let mut rec = Recording::default();
+    rec.commands = vec![
+        cmd(
+            0.0,
+            1,
+            &[
+                (1, 1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
+                (2, -1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
+            ],
+        ),
+        cmd(
+            1.0,
+            2,
+            &[
+                (1, 1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
+                (2, -1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
+            ],
+        ),
+        cmd(
+            2.0,
+            5,
+            &[
+                (1, -1, LAMBDA_SRC_LLM, LREASON_USED),
+                (2, -1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
+            ],
+        ),
+        cmd(3.0, 1, &[(1, -1, LAMBDA_SRC_LLM, LREASON_USED)]),
+    ];
+    let m = compute(&rec, &geometry());
+    assert_eq!(m.commands_missed, 2);
+    assert_eq!(m.controller_seq_resets, 1);
+    let segs: Vec<(u32, f64, f64, i32, &str)> = m
+        .lambda_segments
+        .iter()
+        .map(|s| {
+            (
+                s.obstacle_id,
+                s.t_start,
+                s.t_end,
+                s.lambda,
+                s.source.as_str(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        segs,
+        vec![
+            (1, 0.0, 1.0, 1, "rules"),
+            (1, 2.0, 3.0, -1, "llm"),
+            (2, 0.0, 2.0, -1, "rules"),
+        ]
+    );
+    assert_eq!(m.mode_time_s.get("normal"), Some(&3.0));
+    assert_eq!(m.solve_us_max, Some(500.0));
+    let text = summary_text(&m);
+    assert!(
+        text.contains("obstacle 1: +1 rules (not_llm) 0.0-1.0 s; -1 llm (used) 2.0-3.0 s"),
+        "{text}"
+    );
+}
+
+#[test]
+fn non_finite_samples_are_ignored_not_fatal() {
+    let mut rec = straight_run(2.0, 6.0, 1.0);
+    if let Some(f) = rec.frames.get_mut(3) {
+        f.ego.x = f64::NAN;
+    }
+    if let Some(f) = rec.frames.get_mut(4) {
+        f.obstacles.push(obj(9, f64::INFINITY, 2.0, 0.0));
+    }
+    let m = compute(&rec, &geometry());
+    assert_eq!(m.collisions, 0);
+    assert!(m.min_gap_m.expect("gap").is_finite());
+}
+
+#[test]
+fn command_and_frame_lookup_by_time() {
+    let rec = straight_run(2.0, 6.0, 1.0);
+    assert_eq!(rec.frame_at(0.505).map(|f| f.seq), Some(51));
+    assert!(rec.frame_at(-1.0).is_none());
+    let mut rec = Recording::default();
+    rec.commands = vec![cmd(0.0, 1, &[]), cmd(0.5, 2, &[])];
+    assert_eq!(rec.command_at(0.7).map(|c| c.seq), Some(2));
+    assert_eq!(rec.command_at(0.49).map(|c| c.seq), Some(1));
+}
