@@ -1,0 +1,525 @@
+//! Frame assembly: datagrams merged by frame number into one [`TrafficFrame`] per Vicon
+//! frame, with roles (ego, obstacles with stable ids), estimation, occlusion and counters.
+//!
+//! A frame is complete when every expected object has arrived (the ego and the configured
+//! obstacles, or, without a configured list, every object of the previous frame), when a
+//! datagram of a newer frame arrives, or half a frame period after its first datagram
+//! ([`Assembler::poll`]). Fixed capacity, no allocation after construction, no panics.
+
+#![deny(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
+use crate::datagram::{Datagram, Item, Name, RawObject, Reject, RejectCounts, name_from_str};
+use crate::estimate::{Limits, Track, Transform, Update};
+use controller::config::ViconConfig;
+use shm_types::{
+    MAX_OBSTACLES, OBJ_OCCLUDED, OBJ_OUTLIER, OBJ_VALID, OBJ_WARMING_UP, ObjectState,
+    SCHEMA_VERSION, TrafficFrame,
+};
+
+/// Most distinct objects one frame may carry (ego, obstacles and objects of no role).
+pub const MAX_FRAME_OBJECTS: usize = 32;
+/// Most distinct datagrams of one frame remembered for duplicate detection.
+const MAX_FRAME_DATAGRAMS: usize = 16;
+/// A datagram at most this many frames behind is "late" (reordered); further is "frame back".
+pub const REORDER_WINDOW: u64 = 50;
+/// This many consecutive frame-back datagrams mean the Tracker restarted its numbering.
+pub const RESTART_RUN: u32 = 20;
+
+/// Counters of the assembly, all cumulative since start.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Stats {
+    pub datagrams: u64,
+    pub frames: u64,
+    pub rejects: RejectCounts,
+    /// Frame numbers never seen between published frames.
+    pub frames_missing: u64,
+    /// Number of gaps (runs of missing frame numbers).
+    pub gap_events: u64,
+    /// Longest gap, frames.
+    pub max_gap_frames: u64,
+    /// Items with an unknown id, stepped over.
+    pub unknown_items: u64,
+    /// Objects with no role (not the ego, not a configured obstacle, or over capacity).
+    pub unknown_objects: u64,
+    /// Object-frames marked occluded (missing, repeated pose or duplicate name).
+    pub occluded: u64,
+    /// Object-frames whose measurement was rejected as an outlier.
+    pub outliers: u64,
+    /// Frames completed by the timeout rather than by all objects arriving.
+    pub timeout_frames: u64,
+    /// Frame-number restarts detected (tracks reset).
+    pub restarts: u64,
+    /// Objects currently occluded or not valid in the last frame.
+    pub last_not_valid: u32,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    raw: RawObject,
+    conflict: bool,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Slot {
+    name: Name,
+    id: u32,
+    track: Track,
+    last_valid_ns: u64,
+}
+
+/// Turns datagrams into traffic frames.
+pub struct Assembler {
+    ego_name: Name,
+    ego: Track,
+    ego_last_valid_ns: u64,
+    slots: [Option<Slot>; MAX_OBSTACLES],
+    auto_ids: bool,
+    next_auto_id: u32,
+    tf: Transform,
+    lim: Limits,
+    timeout_ns: u64,
+    source: u32,
+    pending_frame: Option<u64>,
+    pending_first_ns: u64,
+    pending: [Option<Pending>; MAX_FRAME_OBJECTS],
+    n_pending: usize,
+    hashes: [u64; MAX_FRAME_DATAGRAMS],
+    n_hashes: usize,
+    last_done: Option<u64>,
+    /// Names present in the last completed frame (expected set without configured list).
+    last_names: [Name; MAX_FRAME_OBJECTS],
+    n_last_names: usize,
+    back_run: u32,
+    out: TrafficFrame,
+    stats: Stats,
+}
+
+fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+impl Assembler {
+    /// An assembler for the `[vicon]` section (already validated); `source` is a
+    /// `shm_types::SOURCE_*` code written into every frame.
+    pub fn new(cfg: &ViconConfig, source: u32) -> Self {
+        let mut slots = [None; MAX_OBSTACLES];
+        for (slot, o) in slots.iter_mut().zip(cfg.obstacles.iter()) {
+            *slot = Some(Slot {
+                name: name_from_str(&o.name),
+                id: o.id,
+                track: Track::default(),
+                last_valid_ns: 0,
+            });
+        }
+        let rate = if cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0 {
+            cfg.rate_hz
+        } else {
+            100.0
+        };
+        Self {
+            ego_name: name_from_str(&cfg.ego),
+            ego: Track::default(),
+            ego_last_valid_ns: 0,
+            slots,
+            auto_ids: cfg.obstacles.is_empty(),
+            next_auto_id: 1,
+            tf: Transform::new(&cfg.transform),
+            lim: Limits {
+                rate_hz: rate,
+                fit_window: cfg.fit_window as usize,
+                max_speed: cfg.max_speed,
+                max_accel: cfg.max_accel,
+            },
+            timeout_ns: (0.5e9 / rate) as u64,
+            source,
+            pending_frame: None,
+            pending_first_ns: 0,
+            pending: [None; MAX_FRAME_OBJECTS],
+            n_pending: 0,
+            hashes: [0; MAX_FRAME_DATAGRAMS],
+            n_hashes: 0,
+            last_done: None,
+            last_names: [[0; 24]; MAX_FRAME_OBJECTS],
+            n_last_names: 0,
+            back_run: 0,
+            out: TrafficFrame {
+                source,
+                ..TrafficFrame::default()
+            },
+            stats: Stats::default(),
+        }
+    }
+
+    pub fn stats(&self) -> &Stats {
+        &self.stats
+    }
+
+    /// Counts a datagram refused before parsing (e.g. sender not allowed).
+    pub fn count_reject(&mut self, r: Reject) {
+        self.stats.datagrams += 1;
+        self.stats.rejects.add(r);
+    }
+
+    /// The last frame produced.
+    pub fn last_frame(&self) -> &TrafficFrame {
+        &self.out
+    }
+
+    /// Offers one datagram received at `now_ns`; every frame it completes is passed to
+    /// `emit` (zero, one or two: the previous frame and this one).
+    pub fn datagram(&mut self, bytes: &[u8], now_ns: u64, emit: &mut impl FnMut(&TrafficFrame)) {
+        self.stats.datagrams += 1;
+        let dg = match Datagram::parse(bytes) {
+            Ok(d) => d,
+            Err(r) => {
+                self.stats.rejects.add(r);
+                return;
+            }
+        };
+        let f = dg.frame as u64;
+        // Where does this frame number stand?
+        let reference = self.pending_frame.or(self.last_done);
+        if let Some(r) = reference {
+            let is_late = match self.pending_frame {
+                Some(p) => f < p,
+                None => f <= r,
+            };
+            if is_late {
+                if r - f <= REORDER_WINDOW {
+                    self.back_run = 0;
+                    self.stats.rejects.add(Reject::LateDatagram);
+                    return;
+                }
+                self.back_run += 1;
+                if self.back_run < RESTART_RUN {
+                    self.stats.rejects.add(Reject::FrameBack);
+                    return;
+                }
+                // The numbering restarted: publish nothing old, start over.
+                self.restart();
+            }
+        }
+        self.back_run = 0;
+        if let Some(p) = self.pending_frame
+            && f > p
+        {
+            self.complete(now_ns, emit);
+        }
+        if self.pending_frame.is_none() {
+            if let Some(d) = self.last_done
+                && f > d + 1
+            {
+                let gap = f - d - 1;
+                self.stats.frames_missing += gap;
+                self.stats.gap_events += 1;
+                self.stats.max_gap_frames = self.stats.max_gap_frames.max(gap);
+            }
+            self.pending_frame = Some(f);
+            self.pending_first_ns = now_ns;
+        }
+        let h = fnv1a(bytes);
+        if self
+            .hashes
+            .get(..self.n_hashes)
+            .is_some_and(|hs| hs.contains(&h))
+        {
+            self.stats.rejects.add(Reject::DuplicateDatagram);
+            return;
+        }
+        if let Some(slot) = self.hashes.get_mut(self.n_hashes) {
+            *slot = h;
+            self.n_hashes += 1;
+        }
+        for item in dg.items() {
+            match item {
+                Item::Unknown { .. } => self.stats.unknown_items += 1,
+                Item::Rejected(r) => self.stats.rejects.add(r),
+                Item::Object(o) => self.add_pending(o),
+            }
+        }
+        if self.all_expected_present() {
+            self.complete(now_ns, emit);
+        }
+    }
+
+    /// Completes the pending frame if its timeout has passed.
+    pub fn poll(&mut self, now_ns: u64, emit: &mut impl FnMut(&TrafficFrame)) {
+        if self.pending_frame.is_some()
+            && now_ns.saturating_sub(self.pending_first_ns) >= self.timeout_ns
+        {
+            self.stats.timeout_frames += 1;
+            self.complete(now_ns, emit);
+        }
+    }
+
+    /// Nanoseconds until [`Assembler::poll`] would complete the pending frame (None: nothing
+    /// pending).
+    pub fn poll_due_in(&self, now_ns: u64) -> Option<u64> {
+        self.pending_frame
+            .map(|_| (self.pending_first_ns + self.timeout_ns).saturating_sub(now_ns))
+    }
+
+    fn restart(&mut self) {
+        self.stats.restarts += 1;
+        self.pending_frame = None;
+        self.n_pending = 0;
+        self.n_hashes = 0;
+        self.last_done = None;
+        self.n_last_names = 0;
+        self.back_run = 0;
+        self.ego = Track::default();
+        for s in self.slots.iter_mut().flatten() {
+            s.track = Track::default();
+        }
+    }
+
+    fn add_pending(&mut self, o: RawObject) {
+        let n = self.n_pending;
+        if let Some(p) = self
+            .pending
+            .get_mut(..n)
+            .and_then(|ps| ps.iter_mut().flatten().find(|p| p.raw.name == o.name))
+        {
+            p.conflict = true;
+            self.stats.rejects.add(Reject::DuplicateName);
+            return;
+        }
+        match self.pending.get_mut(n) {
+            Some(slot) => {
+                *slot = Some(Pending {
+                    raw: o,
+                    conflict: false,
+                });
+                self.n_pending += 1;
+            }
+            None => self.stats.rejects.add(Reject::TooManyObjects),
+        }
+    }
+
+    fn pending_has(&self, name: &Name) -> bool {
+        self.pending
+            .get(..self.n_pending)
+            .is_some_and(|ps| ps.iter().flatten().any(|p| p.raw.name == *name))
+    }
+
+    fn all_expected_present(&self) -> bool {
+        if !self.pending_has(&self.ego_name) {
+            return false;
+        }
+        if self.auto_ids {
+            if self.n_last_names == 0 {
+                return false;
+            }
+            self.last_names
+                .get(..self.n_last_names)
+                .is_some_and(|ns| ns.iter().all(|n| self.pending_has(n)))
+        } else {
+            self.slots
+                .iter()
+                .flatten()
+                .all(|s| self.pending_has(&s.name))
+        }
+    }
+
+    fn take_pending(&mut self, name: &Name) -> Option<Pending> {
+        let p = self
+            .pending
+            .get_mut(..self.n_pending)?
+            .iter_mut()
+            .find(|p| p.is_some_and(|p| p.raw.name == *name))?;
+        p.take()
+    }
+
+    fn complete(&mut self, now_ns: u64, emit: &mut impl FnMut(&TrafficFrame)) {
+        let Some(frame) = self.pending_frame.take() else {
+            return;
+        };
+        // Names of this frame, for the next frame's expected set.
+        self.n_last_names = 0;
+        for p in self.pending.iter().take(self.n_pending).flatten() {
+            if let Some(slot) = self.last_names.get_mut(self.n_last_names) {
+                *slot = p.raw.name;
+                self.n_last_names += 1;
+            }
+        }
+        let tf = self.tf;
+        let lim = self.lim;
+        let mut not_valid = 0u32;
+
+        // Ego.
+        let ego_name = self.ego_name;
+        let m = self.take_pending(&ego_name);
+        let (state, ok) = measure(
+            &mut self.ego,
+            m,
+            frame,
+            now_ns,
+            &mut self.ego_last_valid_ns,
+            &tf,
+            &lim,
+            &mut self.stats,
+        );
+        self.out.ego = match state {
+            Some(mut s) => {
+                s.id = 0;
+                s
+            }
+            None => ObjectState {
+                flags: OBJ_OCCLUDED,
+                age_ns: u64::MAX,
+                ..ObjectState::default()
+            },
+        };
+        if !ok {
+            not_valid += 1;
+        }
+
+        // Obstacles without a slot get one (ids by first appearance) when auto ids are on.
+        if self.auto_ids {
+            for i in 0..self.n_pending {
+                let Some(Some(p)) = self.pending.get(i) else {
+                    continue;
+                };
+                let name = p.raw.name;
+                if self.slots.iter().flatten().any(|s| s.name == name) {
+                    continue;
+                }
+                if let Some(free) = self.slots.iter_mut().find(|s| s.is_none()) {
+                    *free = Some(Slot {
+                        name,
+                        id: self.next_auto_id,
+                        track: Track::default(),
+                        last_valid_ns: 0,
+                    });
+                    self.next_auto_id += 1;
+                }
+            }
+        }
+
+        let mut n_out = 0usize;
+        for i in 0..MAX_OBSTACLES {
+            let Some(Some(slot_name)) = self.slots.get(i).map(|s| s.map(|s| s.name)) else {
+                continue;
+            };
+            let m = self.take_pending(&slot_name);
+            let Some(Some(slot)) = self.slots.get_mut(i) else {
+                continue;
+            };
+            let (state, ok) = measure(
+                &mut slot.track,
+                m,
+                frame,
+                now_ns,
+                &mut slot.last_valid_ns,
+                &tf,
+                &lim,
+                &mut self.stats,
+            );
+            if !ok {
+                not_valid += 1;
+            }
+            if let Some(mut s) = state {
+                s.id = slot.id;
+                if let Some(o) = self.out.obstacles.get_mut(n_out) {
+                    *o = s;
+                    n_out += 1;
+                }
+            }
+        }
+        // What is left has no role.
+        for p in self.pending.iter_mut().take(self.n_pending) {
+            if p.take().is_some() {
+                self.stats.unknown_objects += 1;
+            }
+        }
+        for o in self.out.obstacles.iter_mut().skip(n_out) {
+            *o = ObjectState::default();
+        }
+        self.n_pending = 0;
+        self.n_hashes = 0;
+        self.last_done = Some(frame);
+        self.stats.frames += 1;
+        self.stats.last_not_valid = not_valid;
+        self.out.schema = SCHEMA_VERSION;
+        self.out.n_obstacles = n_out as u32;
+        self.out.seq += 1;
+        self.out.stamp_ns = now_ns;
+        self.out.vicon_frame = frame;
+        self.out.source = self.source;
+        emit(&self.out);
+    }
+}
+
+/// Feeds one object's measurement (or its absence) to its track; returns the state to
+/// publish (None: never measured) and whether it is valid.
+#[allow(clippy::too_many_arguments)]
+fn measure(
+    track: &mut Track,
+    m: Option<Pending>,
+    frame: u64,
+    now_ns: u64,
+    last_valid_ns: &mut u64,
+    tf: &Transform,
+    lim: &Limits,
+    stats: &mut Stats,
+) -> (Option<ObjectState>, bool) {
+    let mut flags = match m {
+        Some(p) if !p.conflict => match track.update(&p.raw, frame, tf, lim) {
+            Update::Accepted => {
+                *last_valid_ns = now_ns;
+                OBJ_VALID
+            }
+            Update::Outlier => {
+                stats.outliers += 1;
+                OBJ_OUTLIER
+            }
+            Update::Repeated | Update::Stale => {
+                stats.occluded += 1;
+                OBJ_OCCLUDED
+            }
+        },
+        _ => {
+            stats.occluded += 1;
+            OBJ_OCCLUDED
+        }
+    };
+    let Some(e) = track.estimate() else {
+        return (None, false);
+    };
+    if track.warming_up(lim) {
+        flags |= OBJ_WARMING_UP;
+    }
+    let valid = flags & OBJ_VALID != 0;
+    (
+        Some(ObjectState {
+            x: e.x,
+            y: e.y,
+            vx: e.vx,
+            vy: e.vy,
+            ax: e.ax,
+            ay: e.ay,
+            yaw: e.yaw,
+            age_ns: if valid {
+                0
+            } else {
+                now_ns.saturating_sub(*last_valid_ns)
+            },
+            id: 0,
+            flags,
+        }),
+        valid,
+    )
+}
+
+#[cfg(test)]
+mod tests;

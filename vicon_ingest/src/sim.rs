@@ -1,0 +1,457 @@
+//! The built-in traffic simulator: obstacles with scripts (constant speed, lane change,
+//! IDM car-following), the ego integrated from the controller's command with the contract's
+//! double integrator, and an emitter of real Vicon-format datagrams with noise and dropouts.
+//!
+//! One [`Simulator::step`] advances one Vicon period (`1 / vicon.rate_hz`). After
+//! construction nothing allocates; nothing panics.
+
+#![deny(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
+use crate::datagram::{Encoder, Name, RawObject, name_from_str};
+use crate::estimate::{Transform, wrap};
+use crate::scenario::{Behaviour, Scenario, ScenarioError};
+use controller::config::Config;
+use shm_types::{ControlCommand, MAX_OBSTACLES, OBJ_VALID, ObjectState, SOURCE_SIM, TrafficFrame};
+
+/// Most bytes of one emitted datagram.
+pub const MAX_DATAGRAM_BYTES: usize = 65_507;
+
+/// A small deterministic generator (splitmix64) with Gaussian draws (Box-Muller).
+#[derive(Debug, Clone)]
+pub struct Rng {
+    state: u64,
+    spare: Option<f64>,
+}
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Self {
+            state: seed ^ 0x9e37_79b9_7f4a_7c15,
+            spare: None,
+        }
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.state = self.state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Standard normal.
+    pub fn normal(&mut self) -> f64 {
+        if let Some(s) = self.spare.take() {
+            return s;
+        }
+        let u1 = self.uniform().max(1e-300);
+        let u2 = self.uniform();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+        self.spare = Some(r * s);
+        r * c
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Vehicle {
+    name: Name,
+    id: u32,
+    x: f64,
+    y: f64,
+    vx: f64,
+    vy: f64,
+    ax: f64,
+    ay: f64,
+    yaw: f64,
+    length: f64,
+}
+
+impl Vehicle {
+    fn state(&self) -> ObjectState {
+        ObjectState {
+            x: self.x,
+            y: self.y,
+            vx: self.vx,
+            vy: self.vy,
+            ax: self.ax,
+            ay: self.ay,
+            yaw: self.yaw,
+            age_ns: 0,
+            id: self.id,
+            flags: OBJ_VALID,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Obstacle {
+    v: Vehicle,
+    behaviour: Behaviour,
+    /// y where a lane change starts (set at its start).
+    lc_from: f64,
+}
+
+/// The traffic simulator.
+pub struct Simulator {
+    scenario: Scenario,
+    dt: f64,
+    step_count: u64,
+    frame: u64,
+    tf: Transform,
+    rng: Rng,
+    ego: Vehicle,
+    obstacles: Vec<Obstacle>,
+    /// Last new command (ux, uy) and when it came.
+    cmd: Option<(f64, f64)>,
+    cmd_seq: Option<u64>,
+    cmd_t: f64,
+    applied: (f64, f64),
+    truth: TrafficFrame,
+    buf: Vec<u8>,
+}
+
+const EGO_ID: u32 = 0;
+
+impl Simulator {
+    /// A simulator of `scenario` under `cfg` (road checked against the config; the Vicon
+    /// rate, transform and ego name come from `[vicon]`, footprints from `[ego]` and
+    /// `[obstacles]`).
+    pub fn new(scenario: &Scenario, cfg: &Config) -> Result<Self, ScenarioError> {
+        scenario.check_against(cfg)?;
+        let dt = 1.0 / cfg.vicon.rate_hz;
+        let ego = Vehicle {
+            name: name_from_str(&cfg.vicon.ego),
+            id: EGO_ID,
+            x: scenario.ego.x,
+            y: scenario.lane_centre(scenario.ego.lane),
+            vx: scenario.ego.speed,
+            vy: 0.0,
+            ax: 0.0,
+            ay: 0.0,
+            yaw: 0.0,
+            length: cfg.ego.length,
+        };
+        let obstacles = scenario
+            .obstacles
+            .iter()
+            .map(|o| Obstacle {
+                v: Vehicle {
+                    name: name_from_str(&o.name),
+                    id: o.id,
+                    x: o.x,
+                    y: scenario.lane_centre(o.lane),
+                    vx: o.speed,
+                    vy: 0.0,
+                    ax: 0.0,
+                    ay: 0.0,
+                    yaw: 0.0,
+                    length: cfg.obstacles.length,
+                },
+                behaviour: o.behaviour.clone(),
+                lc_from: scenario.lane_centre(o.lane),
+            })
+            .collect();
+        let mut sim = Self {
+            scenario: scenario.clone(),
+            dt,
+            step_count: 0,
+            frame: 1,
+            tf: Transform::new(&cfg.vicon.transform),
+            rng: Rng::new(scenario.seed),
+            ego,
+            obstacles,
+            cmd: None,
+            cmd_seq: None,
+            cmd_t: 0.0,
+            applied: (0.0, 0.0),
+            truth: TrafficFrame {
+                source: SOURCE_SIM,
+                ..TrafficFrame::default()
+            },
+            buf: vec![0u8; scenario.datagram_bytes.min(MAX_DATAGRAM_BYTES)],
+        };
+        sim.fill_truth();
+        Ok(sim)
+    }
+
+    /// Simulated time, s.
+    pub fn time_s(&self) -> f64 {
+        self.step_count as f64 * self.dt
+    }
+
+    /// Vicon frame number of the current state.
+    pub fn frame(&self) -> u64 {
+        self.frame
+    }
+
+    /// The step, s (one Vicon period).
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+
+    /// True once the scenario's duration has elapsed.
+    pub fn done(&self) -> bool {
+        self.time_s() >= self.scenario.duration_s
+    }
+
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// Ground truth of the current state (road frame, ids, all `OBJ_VALID`; `seq` and
+    /// `vicon_frame` are the frame number, `stamp_ns` is simulated time).
+    pub fn truth(&self) -> &TrafficFrame {
+        &self.truth
+    }
+
+    /// The acceleration applied to the ego in the last step (after lag and noise).
+    pub fn applied_command(&self) -> (f64, f64) {
+        self.applied
+    }
+
+    /// Advances one Vicon period. `command` is the controller's newest command, if any (the
+    /// same command may be passed again: a new one is recognised by its `seq`).
+    ///
+    /// Ego: zero acceleration before the first command; afterwards the last command is
+    /// held; when no new command came for `command.timeout_s`, it brakes at
+    /// `command.timeout_decel` to a stop and damps its lateral speed. The speed never goes
+    /// below zero (no reversing).
+    pub fn step(&mut self, command: Option<&ControlCommand>) -> &TrafficFrame {
+        let t = self.time_s();
+        let dt = self.dt;
+        if let Some(c) = command
+            && self.cmd_seq != Some(c.seq)
+            && c.ux.is_finite()
+            && c.uy.is_finite()
+        {
+            self.cmd_seq = Some(c.seq);
+            self.cmd = Some((c.ux, c.uy));
+            self.cmd_t = t;
+        }
+        let target = match self.cmd {
+            None => (0.0, 0.0),
+            Some(u) if t - self.cmd_t <= self.scenario.command.timeout_s => u,
+            Some(_) => {
+                let b = self.scenario.command.timeout_decel;
+                (
+                    -(self.ego.vx / dt).min(b).max(0.0),
+                    (-self.ego.vy / dt).clamp(-b, b),
+                )
+            }
+        };
+        let lag = self.scenario.noise.actuation_lag_s;
+        if lag > 0.0 {
+            let k = 1.0 - (-dt / lag).exp();
+            self.applied.0 += (target.0 - self.applied.0) * k;
+            self.applied.1 += (target.1 - self.applied.1) * k;
+        } else {
+            self.applied = target;
+        }
+        let sigma = self.scenario.noise.actuation_noise;
+        let (mut ux, mut uy) = self.applied;
+        if sigma > 0.0 {
+            ux += sigma * self.rng.normal();
+            uy += sigma * self.rng.normal();
+        }
+
+        // Obstacles: accelerations from the state at the start of the step.
+        let mut snapshot = [(0.0f64, 0.0f64, 0.0f64, 0.0f64); MAX_OBSTACLES + 1];
+        let n = self.obstacles.len().min(MAX_OBSTACLES);
+        if let Some(s) = snapshot.get_mut(0) {
+            *s = (self.ego.x, self.ego.y, self.ego.vx, self.ego.length);
+        }
+        for (s, o) in snapshot.iter_mut().skip(1).zip(self.obstacles.iter()) {
+            *s = (o.v.x, o.v.y, o.v.vx, o.v.length);
+        }
+        let lane_w = self.scenario.road.lane_width;
+        let t_next = t + dt;
+        for (i, o) in self.obstacles.iter_mut().enumerate().take(n) {
+            let v = &mut o.v;
+            match &o.behaviour {
+                Behaviour::Constant => {
+                    v.ax = 0.0;
+                    v.x += v.vx * dt;
+                }
+                Behaviour::LaneChange {
+                    at_s,
+                    to_lane,
+                    duration_s,
+                } => {
+                    v.ax = 0.0;
+                    v.x += v.vx * dt;
+                    let y1 = (*to_lane as f64 + 0.5) * lane_w;
+                    if t < *at_s {
+                        o.lc_from = v.y;
+                    }
+                    let s = ((t_next - at_s) / duration_s).clamp(0.0, 1.0);
+                    let pi = std::f64::consts::PI;
+                    let y0 = o.lc_from;
+                    let new_y = y0 + (y1 - y0) * (1.0 - (pi * s).cos()) / 2.0;
+                    let in_change = t_next > *at_s && s < 1.0;
+                    v.vy = if in_change {
+                        (y1 - y0) * pi * (pi * s).sin() / (2.0 * duration_s)
+                    } else {
+                        0.0
+                    };
+                    v.ay = if in_change {
+                        (y1 - y0) * pi * pi * (pi * s).cos() / (2.0 * duration_s * duration_s)
+                    } else {
+                        0.0
+                    };
+                    v.y = new_y;
+                }
+                Behaviour::Idm {
+                    desired_speed,
+                    time_headway_s,
+                    min_gap,
+                    accel,
+                    decel,
+                } => {
+                    // Nearest vehicle ahead in the same lane (ego at index 0).
+                    let mut lead: Option<(f64, f64)> = None;
+                    for (j, &(x, y, vx, len)) in snapshot.iter().enumerate().take(n + 1) {
+                        if j == i + 1 || (y - v.y).abs() >= lane_w / 2.0 || x <= v.x {
+                            continue;
+                        }
+                        let gap = x - v.x - (len + v.length) / 2.0;
+                        if lead.is_none_or(|(g, _)| gap < g) {
+                            lead = Some((gap, vx));
+                        }
+                    }
+                    let a = idm_accel(
+                        v.vx,
+                        lead,
+                        *desired_speed,
+                        *time_headway_s,
+                        *min_gap,
+                        *accel,
+                        *decel,
+                    );
+                    let v_new = (v.vx + a * dt).max(0.0);
+                    v.ax = (v_new - v.vx) / dt;
+                    v.x += 0.5 * (v.vx + v_new) * dt;
+                    v.vx = v_new;
+                }
+            }
+            if v.vx.hypot(v.vy) > 1e-6 {
+                v.yaw = v.vy.atan2(v.vx);
+            }
+        }
+
+        // Ego: the contract's double integrator, no reversing.
+        let e = &mut self.ego;
+        if e.vx + ux * dt < 0.0 {
+            ux = -e.vx / dt;
+        }
+        e.x += e.vx * dt + ux * dt * dt / 2.0;
+        e.y += e.vy * dt + uy * dt * dt / 2.0;
+        e.vx += ux * dt;
+        e.vy += uy * dt;
+        e.ax = ux;
+        e.ay = uy;
+        if e.vx.hypot(e.vy) > 1e-6 {
+            e.yaw = e.vy.atan2(e.vx);
+        }
+        self.step_count += 1;
+        self.frame += 1;
+        self.fill_truth();
+        &self.truth
+    }
+
+    fn fill_truth(&mut self) {
+        self.truth.ego = self.ego.state();
+        let mut n = 0;
+        for (slot, o) in self.truth.obstacles.iter_mut().zip(self.obstacles.iter()) {
+            *slot = o.v.state();
+            n += 1;
+        }
+        self.truth.n_obstacles = n as u32;
+        self.truth.seq = self.frame;
+        self.truth.vicon_frame = self.frame;
+        self.truth.stamp_ns = (self.time_s() * 1e9) as u64;
+    }
+
+    /// Emits the current state as Vicon datagrams (ego first, then obstacles, split into
+    /// datagrams of at most `datagram_bytes`), with the scenario's measurement noise,
+    /// per-object dropouts and frame loss. Each datagram is passed to `sink`.
+    pub fn emit(&mut self, sink: &mut impl FnMut(&[u8])) {
+        let noise = self.scenario.noise.clone();
+        if noise.frame_loss > 0.0 && self.rng.uniform() < noise.frame_loss {
+            return;
+        }
+        let frame = self.frame as u32;
+        let mut objects = [None::<RawObject>; MAX_OBSTACLES + 1];
+        let vehicles = std::iter::once(&self.ego).chain(self.obstacles.iter().map(|o| &o.v));
+        for (slot, v) in objects.iter_mut().zip(vehicles) {
+            if noise.dropout > 0.0 && self.rng.uniform() < noise.dropout {
+                continue;
+            }
+            let (mut x, mut y, mut yaw) = (v.x, v.y, v.yaw);
+            if noise.position_m > 0.0 {
+                x += noise.position_m * self.rng.normal();
+                y += noise.position_m * self.rng.normal();
+            }
+            if noise.yaw_rad > 0.0 {
+                yaw = wrap(yaw + noise.yaw_rad * self.rng.normal());
+            }
+            let (wx, wy) = self.tf.to_world(x, y);
+            *slot = Some(RawObject {
+                name: v.name,
+                translation_mm: [wx, wy, 0.0],
+                rotation_rad: self.tf.yaw_to_world(yaw),
+            });
+        }
+        let mut pending = objects.iter().flatten().peekable();
+        while pending.peek().is_some() {
+            let Some(mut enc) = Encoder::new(&mut self.buf, frame) else {
+                return;
+            };
+            while let Some(o) = pending.peek() {
+                if !enc.push_object(o) {
+                    break;
+                }
+                pending.next();
+            }
+            if enc.is_empty() {
+                return;
+            }
+            sink(enc.finish());
+        }
+    }
+}
+
+/// IDM acceleration for speed `v` behind `lead` = (bumper gap, leader speed).
+pub fn idm_accel(
+    v: f64,
+    lead: Option<(f64, f64)>,
+    v0: f64,
+    headway: f64,
+    s0: f64,
+    a: f64,
+    b: f64,
+) -> f64 {
+    let free = 1.0 - (v / v0).powi(4);
+    let interaction = match lead {
+        None => 0.0,
+        Some((gap, _)) if gap <= 1e-3 => return -9.0,
+        Some((gap, vl)) => {
+            let s_star = s0 + (v * headway + v * (v - vl) / (2.0 * (a * b).sqrt())).max(0.0);
+            (s_star / gap).powi(2)
+        }
+    };
+    (a * (free - interaction)).max(-9.0)
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,164 @@
+//! Where datagrams come from, behind one interface: the live UDP socket (also used by the
+//! simulator, which sends to it over loopback) and the replay log.
+
+use crate::replay::{ReplayError, ReplayLog};
+use std::io;
+use std::net::{IpAddr, SocketAddr, UdpSocket};
+use std::time::Duration;
+
+/// The outcome of one receive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Received {
+    /// `len` bytes from `from` were written into the buffer.
+    Datagram { len: usize, from: SocketAddr },
+    /// Nothing within the timeout.
+    Timeout,
+    /// The source has nothing more (end of a replay log).
+    End,
+}
+
+/// A source of Vicon datagrams.
+pub trait Source {
+    /// Waits at most `timeout` for one datagram, copied into `buf` (cut to its length).
+    fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<Received>;
+}
+
+/// The live (or loopback) UDP socket.
+pub struct UdpSource {
+    socket: UdpSocket,
+    timeout: Option<Duration>,
+}
+
+impl UdpSource {
+    pub fn bind(addr: SocketAddr) -> io::Result<Self> {
+        let socket = UdpSocket::bind(addr)?;
+        Ok(Self {
+            socket,
+            timeout: None,
+        })
+    }
+
+    /// The bound address (with the port chosen by the OS for port 0).
+    pub fn local_addr(&self) -> io::Result<SocketAddr> {
+        self.socket.local_addr()
+    }
+}
+
+impl Source for UdpSource {
+    fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<Received> {
+        let t = timeout.max(Duration::from_micros(50));
+        if self.timeout != Some(t) {
+            self.socket.set_read_timeout(Some(t))?;
+            self.timeout = Some(t);
+        }
+        match self.socket.recv_from(buf) {
+            Ok((len, from)) => Ok(Received::Datagram {
+                len: len.min(buf.len()),
+                from,
+            }),
+            Err(e)
+                if e.kind() == io::ErrorKind::WouldBlock
+                    || e.kind() == io::ErrorKind::TimedOut
+                    || e.kind() == io::ErrorKind::Interrupted =>
+            {
+                Ok(Received::Timeout)
+            }
+            Err(e) => Err(e),
+        }
+    }
+}
+
+/// A replay log played back with its recorded timing (`speed` times faster; 0 = as fast
+/// as possible).
+pub struct ReplaySource {
+    log: ReplayLog,
+    /// Byte offset of the next record.
+    at: usize,
+    n: usize,
+    start: Option<std::time::Instant>,
+    speed: f64,
+}
+
+impl ReplaySource {
+    pub fn open(path: &std::path::Path, speed: f64) -> Result<Self, ReplayError> {
+        let log = ReplayLog::open(path)?;
+        let mut n = 0;
+        let mut it = log.records();
+        while let Ok(Some(_)) = it.next_record() {
+            n += 1;
+        }
+        Ok(Self {
+            log,
+            at: crate::replay::HEADER_LEN,
+            n,
+            start: None,
+            speed,
+        })
+    }
+
+    /// Records in the log.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+}
+
+impl Source for ReplaySource {
+    fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<Received> {
+        let mut it = self.log.records_from(self.at);
+        // Records are checked at open, so reading them again cannot fail.
+        let Some(rec) = it.next_record().ok().flatten() else {
+            return Ok(Received::End);
+        };
+        let next = it.offset();
+        let start = *self.start.get_or_insert_with(std::time::Instant::now);
+        if self.speed > 0.0 {
+            let due = start + Duration::from_secs_f64(rec.t_ns as f64 * 1e-9 / self.speed);
+            let now = std::time::Instant::now();
+            if due > now {
+                let wait = due - now;
+                if wait > timeout {
+                    std::thread::sleep(timeout);
+                    return Ok(Received::Timeout);
+                }
+                std::thread::sleep(wait);
+            }
+        }
+        let n = rec.data.len().min(buf.len());
+        if let (Some(dst), Some(src)) = (buf.get_mut(..n), rec.data.get(..n)) {
+            dst.copy_from_slice(src);
+        }
+        self.at = next;
+        Ok(Received::Datagram {
+            len: n,
+            from: rec.sender,
+        })
+    }
+}
+
+/// `vicon.allowed_senders`: empty = any sender.
+#[derive(Debug, Clone, Default)]
+pub struct Allowlist {
+    ips: Vec<IpAddr>,
+}
+
+impl Allowlist {
+    /// From validated config strings (unparsable entries are skipped; the config validator
+    /// refuses them first).
+    pub fn new(entries: &[String]) -> Self {
+        Self {
+            ips: entries.iter().filter_map(|s| s.parse().ok()).collect(),
+        }
+    }
+
+    pub fn allows(&self, from: &SocketAddr) -> bool {
+        let ip = match from.ip() {
+            IpAddr::V6(v6) => v6.to_ipv4_mapped().map_or(IpAddr::V6(v6), IpAddr::V4),
+            v4 => v4,
+        };
+        self.ips.is_empty() || self.ips.contains(&ip)
+    }
+}
