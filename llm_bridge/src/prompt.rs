@@ -211,14 +211,17 @@ fn vehicle(o: &shm_types::ObjectState) -> String {
     )
 }
 
-/// A JSON example of the answer for these ids (values from the static rule's shape, all +1,
-/// so the example does not hint at a decision).
+/// The answer format for these ids: the real ids, schematic values (a concrete example
+/// vector would hint at a decision, and small models copy it).
 pub fn example_answer(ids: &[u32]) -> String {
-    let entries: Vec<Value> = ids
+    let entries: Vec<String> = ids
         .iter()
-        .map(|id| json!({"id": id, "lambda": 1}))
+        .map(|id| format!("{{\"id\": {id}, \"lambda\": <1 or -1>}}"))
         .collect();
-    json!({"lambdas": entries, "reasoning": "short reasoning"}).to_string()
+    format!(
+        "{{\"lambdas\": [{}], \"reasoning\": \"<at most 30 words>\"}}",
+        entries.join(", ")
+    )
 }
 
 fn value(i: usize, road: &Road, scene: &Scene) -> String {
@@ -333,7 +336,7 @@ mod tests {
             "DeepSeek JSON mode needs the word json"
         );
         assert!(
-            text.contains(r#"{"lambdas":[{"id":1,"lambda":1}"#),
+            text.contains(r#"{"lambdas": [{"id": 1, "lambda": <1 or -1>}, {"id": 2,"#),
             "{text}"
         );
     }
