@@ -460,3 +460,38 @@ fn the_step_is_deterministic() {
     };
     assert_eq!(run(), run());
 }
+
+fn from_bytes<T: Copy + Default>(b: &[u8]) -> T {
+    let mut v = T::default();
+    let n = b.len().min(std::mem::size_of::<T>());
+    // SAFETY (test): T is a padding-free shm type of integers and floats; any bytes are valid.
+    unsafe { std::ptr::copy_nonoverlapping(b.as_ptr(), (&mut v as *mut T).cast::<u8>(), n) };
+    v
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(200))]
+
+    /// Shared memory is outside input: arbitrary frame and advice bytes (NaN, infinities,
+    /// huge counts, any flags and ids) never make the step panic, and the command it
+    /// writes is finite.
+    #[test]
+    fn arbitrary_frames_and_advice_never_break_the_step(
+        fb in proptest::collection::vec(proptest::prelude::any::<u8>(), std::mem::size_of::<TrafficFrame>()),
+        ab in proptest::collection::vec(proptest::prelude::any::<u8>(), std::mem::size_of::<LambdaAdvice>()),
+        age_ms in 0u64..200,
+    ) {
+        let c = cfg(3);
+        let mut ctl = Controller::from_config(&c);
+        let mut f: TrafficFrame = from_bytes(&fb);
+        let a: LambdaAdvice = from_bytes(&ab);
+        f.stamp_ns = NOW - age_ms * MS;
+        let cmd = step(&mut ctl, Some(&f), Some(&a), NOW);
+        proptest::prop_assert!(cmd.ux.is_finite() && cmd.uy.is_finite(), "{:?}", (cmd.ux, cmd.uy));
+        proptest::prop_assert!(cmd.n_obstacles as usize <= MAX_OBSTACLES);
+        // And a sane frame afterwards is handled normally.
+        let good = frame(NOW, obj(0, 0.0, 2.0, 20.0), &[obj(1, 60.0, 6.0, 10.0)]);
+        let cmd = step(&mut ctl, Some(&good), None, NOW);
+        proptest::prop_assert_eq!(cmd.mode, MODE_NORMAL);
+    }
+}

@@ -199,7 +199,16 @@ fn new_queues() -> Box<Queues> {
     // SAFETY: an all-zero `heapless::spsc::Queue` is exactly `Queue::new()`: head and tail
     // are `AtomicUsize(0)` and the buffer is `MaybeUninit` (heapless 0.9; the test
     // `zeroed_queues_behave_like_new` checks it).
-    unsafe { Box::<Queues>::new_zeroed().assume_init() }
+    let layout = std::alloc::Layout::new::<Queues>();
+    // SAFETY: layout is non-zero-sized; a null result is handled; the zeroed memory is a
+    // valid Queues (see above) and is owned by the Box from here on.
+    unsafe {
+        let p = std::alloc::alloc_zeroed(layout).cast::<Queues>();
+        if p.is_null() {
+            std::alloc::handle_alloc_error(layout);
+        }
+        Box::from_raw(p)
+    }
 }
 
 /// Runs the daemon until `opts.stop`, `max_cycles` or `duration`.
