@@ -920,4 +920,35 @@ mod tests {
         assert!(rtx.enqueue(Record::default()).is_ok());
         assert_eq!(rrx.dequeue().map(|r| r.cycle), Some(0));
     }
+
+    #[test]
+    fn watchdog_pings_only_while_the_heartbeat_advances() {
+        use std::os::unix::net::UnixDatagram;
+        let path = std::env::temp_dir().join(format!("corra-wd-{}", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let rx = UnixDatagram::bind(&path).unwrap();
+        rx.set_read_timeout(Some(Duration::from_millis(400))).unwrap();
+        let shared = Shared::default();
+        let n = Notifier::new(Some(path.display().to_string()));
+        std::thread::scope(|s| {
+            s.spawn(|| watchdog(n, Duration::from_millis(100), &shared));
+            let mut buf = [0u8; 32];
+            // Heartbeat frozen: no ping.
+            assert!(rx.recv(&mut buf).is_err(), "pinged without heartbeat progress");
+            // Heartbeat advancing: pings.
+            let mut got = 0;
+            for i in 1..=30u64 {
+                shared.heartbeat.store(i, Ordering::Release);
+                std::thread::sleep(Duration::from_millis(20));
+                rx.set_nonblocking(true).unwrap();
+                while let Ok(k) = rx.recv(&mut buf) {
+                    assert_eq!(&buf[..k], b"WATCHDOG=1");
+                    got += 1;
+                }
+            }
+            assert!(got >= 3, "only {got} pings in 600 ms at a 50 ms ping period");
+            shared.done.store(true, Ordering::Release);
+        });
+        let _ = std::fs::remove_file(&path);
+    }
 }
