@@ -255,3 +255,41 @@ fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
         "took {took:?} with a query in flight"
     );
 }
+
+#[test]
+fn bad_start_up_input_is_refused_with_what_was_expected() {
+    let run = |sb: &mut Sandbox, args: &[&str]| {
+        sb.spawn_bridge(args, &[]);
+        let c = sb.child.as_mut().unwrap();
+        let t = Instant::now();
+        let code = loop {
+            if let Some(s) = c.try_wait().unwrap() {
+                break s.code();
+            }
+            assert!(t.elapsed() < Duration::from_secs(5), "still running");
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        sb.child = None;
+        (code, sb.log())
+    };
+    let mut sb = Sandbox::new("badprov", "");
+    let (code, log) = run(&mut sb, &["--provider", "nope"]);
+    assert_ne!(code, Some(0));
+    assert!(
+        log.contains("--provider \"nope\": expected one of [\"rules\""),
+        "{log}"
+    );
+
+    let mut sb = Sandbox::new("badtpl", "");
+    let tpl = sb.dir.join("prompt.txt");
+    std::fs::write(&tpl, "lanes: {lanes}\n").unwrap();
+    let text = std::fs::read_to_string(&sb.config_path).unwrap();
+    std::fs::write(
+        &sb.config_path,
+        format!("{text}\n[llm]\nprompt_template = \"{}\"\n", tpl.display()),
+    )
+    .unwrap();
+    let (code, log) = run(&mut sb, &[]);
+    assert_ne!(code, Some(0));
+    assert!(log.contains("unknown placeholder {lanes}"), "{log}");
+}
