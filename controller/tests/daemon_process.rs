@@ -189,7 +189,7 @@ fn daemon_notifies_systemd_publishes_and_stops_cleanly_on_sigterm() {
     assert!(err.contains("stopped:"), "{err}");
     let len = std::fs::metadata(&rec).unwrap().len() as usize;
     assert!(
-        len > HEADER_LEN && (len - HEADER_LEN) % RECORD_LEN == 0,
+        len > HEADER_LEN && (len - HEADER_LEN).is_multiple_of(RECORD_LEN),
         "recording of {len} bytes"
     );
 
