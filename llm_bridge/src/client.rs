@@ -346,6 +346,26 @@ mod tests {
     use super::*;
 
     #[test]
+    fn provider_debug_does_not_show_the_key() {
+        let cfg = ProviderConfig {
+            base_url: "http://127.0.0.1:1/v1".into(),
+            model: "m".into(),
+            temperature: None,
+            output: OutputMode::Text,
+            reasoning_effort: None,
+            max_completion_tokens: None,
+            credential: None,
+            api_key_file: None,
+            api_key_env: Some("K".into()),
+        };
+        let p = Provider::new("p", cfg, Ok(Some(Secret::new("sk-abcdef123456"))));
+        let text = format!("{p:?}");
+        assert!(!text.contains("sk-abcdef"), "{text}");
+        assert!(p.unusable.is_none());
+        assert_eq!(p.url(), "http://127.0.0.1:1/v1/chat/completions");
+    }
+
+    #[test]
     fn backoff_grows_and_stays_jittered_within_bounds() {
         for n in 1..8 {
             let cap = 0.5 * f64::from(1u32 << (n - 1).min(4));

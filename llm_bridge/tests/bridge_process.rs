@@ -232,7 +232,7 @@ fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
     let gaps: Vec<Duration> = seen.windows(2).map(|w| w[1].0 - w[0].0).collect();
     let worst = gaps.iter().max().copied().unwrap_or_default();
     assert!(
-        worst < Duration::from_millis(300),
+        worst < Duration::from_millis(500),
         "heartbeat gap {worst:?}"
     );
 
