@@ -26,9 +26,14 @@ pub struct DemoArgs {
     /// A simulator scenario file (default: the simulator's built-in scenario).
     #[arg(long, value_name = "FILE")]
     pub scenario: Option<PathBuf>,
-    /// Scenario seconds to run (from the first traffic frame).
-    #[arg(long, default_value_t = 12.0, value_name = "S")]
+    /// Most scenario seconds to run (from the first traffic frame). The demo ends earlier
+    /// once every obstacle has been behind the ego for `--after-pass` seconds.
+    #[arg(long, default_value_t = 40.0, value_name = "S")]
     pub seconds: f64,
+    /// Seconds to keep running after the ego has passed every obstacle (negative: never
+    /// stop early).
+    #[arg(long, default_value_t = 2.0, value_name = "S")]
+    pub after_pass: f64,
     /// Report folder (default: ./corra-demo-<unix time>).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -49,13 +54,17 @@ struct Proc {
     config: PathBuf,
     log: PathBuf,
     child: Option<Child>,
+    /// Started before (the log is then appended to, not truncated).
+    started: bool,
 }
 
 impl Proc {
     fn spawn(&mut self) -> Result<()> {
         let log = File::options()
             .create(true)
-            .append(true)
+            .write(true)
+            .append(self.started)
+            .truncate(!self.started)
             .open(&self.log)
             .with_context(|| format!("opening log {}", self.log.display()))?;
         let err = log.try_clone()?;
@@ -68,6 +77,7 @@ impl Proc {
             .spawn()
             .with_context(|| format!("starting {}", self.path.display()))?;
         self.child = Some(child);
+        self.started = true;
         Ok(())
     }
 
@@ -309,6 +319,7 @@ fn run_inner(
         config: cfg_path.to_path_buf(),
         log: out.join(format!("{name}.log")),
         child: None,
+        started: false,
     };
     let mut procs = [mk("vicon-ingest"), mk("corra-controller"), mk("llm-bridge")];
     for p in procs.iter_mut() {
@@ -330,6 +341,7 @@ fn run_inner(
     let mut last_frame_seq = 0;
     let mut last_cmd_seq = None;
     let mut last_adv_seq = None;
+    let mut passed_since: Option<f64> = None;
     loop {
         if stop.load(Ordering::Relaxed) {
             eprintln!("\ncorra demo: interrupted, stopping");
@@ -357,6 +369,17 @@ fn run_inner(
         let t = rec.frames.last().map_or(0.0, |f| f.t);
         if t >= args.seconds {
             break;
+        }
+        if let Some(f) = rec.frames.last() {
+            if report::all_passed(f, &geometry) {
+                let since = *passed_since.get_or_insert(f.t);
+                if args.after_pass >= 0.0 && f.t - since >= args.after_pass {
+                    eprintln!("\ncorra demo: every obstacle passed, stopping");
+                    break;
+                }
+            } else {
+                passed_since = None;
+            }
         }
         if rec.frames.is_empty() && started.elapsed() > STARTUP_TIMEOUT {
             failure = Some(format!(

@@ -330,6 +330,16 @@ fn time_per_key<T>(
     out
 }
 
+/// True when the frame has obstacles and the ego's rear is ahead of every obstacle's front.
+pub fn all_passed(f: &FrameRec, g: &Geometry) -> bool {
+    let rear = f.ego.x - g.ego_length / 2.0;
+    !f.obstacles.is_empty()
+        && f.obstacles
+            .iter()
+            .filter(|o| o.finite())
+            .all(|o| rear > o.x + g.obstacle_length / 2.0)
+}
+
 /// Computes the summary figures of a recording.
 pub fn compute(rec: &Recording, g: &Geometry) -> Metrics {
     let frames: Vec<&FrameRec> = rec.frames.iter().filter(|f| f.ego.finite()).collect();
@@ -375,16 +385,9 @@ pub fn compute(rec: &Recording, g: &Geometry) -> Metrics {
     let mean_speed = (!speeds.is_empty()).then(|| speeds.iter().sum::<f64>() / speeds.len() as f64);
 
     // Time to pass: the first frame from which on the ego stays ahead of every obstacle.
-    let ahead = |f: &FrameRec| {
-        let rear = f.ego.x - g.ego_length / 2.0;
-        f.obstacles
-            .iter()
-            .filter(|o| o.finite())
-            .all(|o| rear > o.x + g.obstacle_length / 2.0)
-    };
     let mut time_to_pass = None;
     for f in frames.iter().rev() {
-        if ahead(f) && !f.obstacles.is_empty() {
+        if all_passed(f, g) {
             time_to_pass = Some(f.t);
         } else {
             break;

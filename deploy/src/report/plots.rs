@@ -139,6 +139,24 @@ fn x_range(rec: &Recording, g: &Geometry) -> (f64, f64) {
     (lo - m, hi + m)
 }
 
+/// The x window of a snapshot: 60 m behind the ego to the end of its plan (at least
+/// 200 m ahead), i.e. the stretch of road the controller was planning over.
+fn window(rec: &Recording, f: &FrameRec, t: f64) -> (f64, f64) {
+    if !f.ego.x.is_finite() {
+        return x_range(rec, &Geometry::from_params(&Params::default()));
+    }
+    let plan_end = rec
+        .command_at(t)
+        .and_then(|c| c.plan.last())
+        .map_or(f64::NEG_INFINITY, |s| s[0]);
+    let ahead = if plan_end.is_finite() {
+        (plan_end + 20.0).max(f.ego.x + 200.0)
+    } else {
+        f.ego.x + 200.0
+    };
+    (f.ego.x - 60.0, ahead.min(f.ego.x + 2000.0))
+}
+
 /// The obstacles of a frame with the lambdas the controller used at that time (by id;
 /// the static rule of the contract where the command has none for an obstacle).
 pub fn corridor_obstacles(
@@ -191,10 +209,11 @@ impl Figure for Fig3<'_> {
         } else {
             root.clone()
         };
-        let (x0, x1) = x_range(rec, &g);
+        let whole = x_range(rec, &g);
         let panels = root.split_evenly((SNAPSHOT_TIMES.len(), 1));
         let end_t = rec.frames.last().map_or(0.0, |f| f.t);
         for (panel, &t) in panels.iter().zip(SNAPSHOT_TIMES.iter()) {
+            let (x0, x1) = rec.frame_at(t).map_or(whole, |f| window(rec, f, t));
             let mut b = ChartBuilder::on(panel);
             b.margin(12)
                 .x_label_area_size(if self.text { 36 } else { 0 });
