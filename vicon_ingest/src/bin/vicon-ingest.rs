@@ -1,1 +1,588 @@
-fn main() {}
+//! `vicon-ingest`: Vicon datagrams (live UDP, a replay log, or the built-in simulator over
+//! loopback UDP) to road-frame traffic frames on iceoryx2 at the Vicon rate, plus the
+//! process's health record. See `docs/ingest.md`.
+
+use anyhow::{Context, Result, anyhow};
+use clap::{Parser, ValueEnum};
+use controller::config::{Config, ObstacleName, SourceKind};
+use shm_types::ipc::{self, Pub, monotonic_ns};
+use shm_types::{
+    ControlCommand, Health, SOURCE_REPLAY, SOURCE_SIM, SOURCE_UDP, STATE_DEGRADED, STATE_RUNNING,
+    STATE_STOPPING, TrafficFrame, service,
+};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::net::{SocketAddr, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
+use vicon_ingest::assemble::{Assembler, Stats};
+use vicon_ingest::datagram::Reject;
+use vicon_ingest::health::{HealthReporter, Latency};
+use vicon_ingest::replay::Recorder;
+use vicon_ingest::scenario::{Scenario, ScenarioEgo, ScenarioObstacle, ScenarioRoad};
+use vicon_ingest::sim::Simulator;
+use vicon_ingest::source::{Allowlist, Received, ReplaySource, Source, UdpSource};
+
+/// Counts heap allocations (for `--bench`; a relaxed atomic add per allocation otherwise).
+struct CountingAlloc;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+// SAFETY: forwards every call to the system allocator unchanged; only counts.
+unsafe impl GlobalAlloc for CountingAlloc {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAlloc = CountingAlloc;
+
+fn allocations() -> u64 {
+    ALLOCATIONS.load(Ordering::Relaxed)
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum SourceArg {
+    Sim,
+    Udp,
+    Replay,
+}
+
+/// Vicon ingest for corra: publishes road-frame traffic frames on iceoryx2.
+#[derive(Debug, Parser)]
+#[command(name = "vicon-ingest", version)]
+struct Args {
+    /// The corra TOML config (e.g. configs/full_scale.toml).
+    #[arg(long)]
+    config: PathBuf,
+    /// Source, overriding `vicon.source`.
+    #[arg(long, value_enum)]
+    source: Option<SourceArg>,
+    /// Simulator scenario, overriding `vicon.scenario`.
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// Write every received datagram to this replay log (udp and sim sources).
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Replay log to read, overriding `vicon.replay_file` (implies --source replay).
+    #[arg(long)]
+    replay: Option<PathBuf>,
+    /// Replay speed factor (1 = recorded timing, 0 = as fast as possible).
+    #[arg(long, default_value_t = 1.0)]
+    replay_speed: f64,
+    /// Stop after this many seconds (default: run until SIGTERM/SIGINT, the end of a
+    /// replay log, or the end of the simulated scenario).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Print the per-frame benchmark (parse + estimate + publish, 13 objects) and exit.
+    #[arg(long)]
+    bench: bool,
+    /// Frames of the benchmark.
+    #[arg(long, default_value_t = 20_000)]
+    bench_frames: usize,
+}
+
+fn main() {
+    let args = Args::parse();
+    let result = if args.bench { bench(&args) } else { run(&args) };
+    if let Err(e) = result {
+        eprintln!("vicon-ingest: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn load_config(args: &Args) -> Result<Config> {
+    let mut cfg = Config::load(&args.config).map_err(|e| anyhow!("{e}"))?;
+    if let Some(s) = args.source {
+        cfg.vicon.source = match s {
+            SourceArg::Sim => SourceKind::Sim,
+            SourceArg::Udp => SourceKind::Udp,
+            SourceArg::Replay => SourceKind::Replay,
+        };
+    }
+    if let Some(p) = &args.replay {
+        cfg.vicon.source = SourceKind::Replay;
+        cfg.vicon.replay_file = p.display().to_string();
+    }
+    if let Some(p) = &args.scenario {
+        cfg.vicon.scenario = p.display().to_string();
+    }
+    cfg.validate().map_err(|e| anyhow!("{e}"))?;
+    if let Some(d) = args.duration
+        && !(d.is_finite() && d > 0.0)
+    {
+        return Err(anyhow!(
+            "--duration {d}: expected a positive number of seconds"
+        ));
+    }
+    if !(args.replay_speed.is_finite() && args.replay_speed >= 0.0) {
+        return Err(anyhow!(
+            "--replay-speed {}: expected a non-negative factor",
+            args.replay_speed
+        ));
+    }
+    Ok(cfg)
+}
+
+/// Publishes one frame: loan, write, send. Errors are counted, never fatal.
+fn publish<T: Copy + core::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+    p: &Pub<T>,
+    value: &T,
+) -> bool {
+    match p.loan_uninit() {
+        Ok(s) => s.write_payload(*value).send().is_ok(),
+        Err(_) => false,
+    }
+}
+
+struct SimThread {
+    handle: std::thread::JoinHandle<Result<()>>,
+    done: Arc<AtomicBool>,
+    commands: Arc<AtomicU64>,
+}
+
+/// Runs the simulator at the Vicon rate, sending its datagrams to `target` and publishing
+/// ground truth on `corra/sim_truth`; the ego follows the newest `ControlCommand`.
+fn spawn_sim(
+    mut sim: Simulator,
+    cfg: &Config,
+    target: SocketAddr,
+    stop: Arc<AtomicBool>,
+) -> Result<SimThread> {
+    let done = Arc::new(AtomicBool::new(false));
+    let commands = Arc::new(AtomicU64::new(0));
+    let ipc_cfg = ipc::config(&cfg.ipc.prefix, &cfg.ipc.root_path)?;
+    let period_ns = (1e9 / cfg.vicon.rate_hz) as u64;
+    let (d2, c2) = (done.clone(), commands.clone());
+    let handle = std::thread::Builder::new()
+        .name("sim".into())
+        .spawn(move || -> Result<()> {
+            let result = (|| -> Result<()> {
+                let node = ipc::node("vicon_ingest_sim", &ipc_cfg)?;
+                let cmd_sub = ipc::subscriber::<ControlCommand>(&node, service::CONTROL_COMMAND)?;
+                let truth_pub =
+                    ipc::publisher::<TrafficFrame>(&node, vicon_ingest::SIM_TRUTH_SERVICE)?;
+                let socket = UdpSocket::bind("127.0.0.1:0").context("simulator socket")?;
+                let mut last_cmd: Option<ControlCommand> = None;
+                let mut last_seq = None;
+                let mut next = monotonic_ns();
+                while !stop.load(Ordering::Relaxed) && !sim.done() {
+                    if let Some(c) = ipc::take_latest(&cmd_sub) {
+                        if last_seq != Some(c.seq) {
+                            c2.fetch_add(1, Ordering::Relaxed);
+                            last_seq = Some(c.seq);
+                        }
+                        last_cmd = Some(c);
+                    }
+                    let mut truth = *sim.truth();
+                    truth.stamp_ns = monotonic_ns();
+                    publish(&truth_pub, &truth);
+                    sim.emit(&mut |d| {
+                        let _ = socket.send_to(d, target);
+                    });
+                    sim.step(last_cmd.as_ref());
+                    next += period_ns;
+                    let now = monotonic_ns();
+                    if next > now {
+                        std::thread::sleep(Duration::from_nanos(next - now));
+                    } else if now - next > 10 * period_ns {
+                        next = now; // fell far behind (suspended): do not race to catch up
+                    }
+                }
+                Ok(())
+            })();
+            d2.store(true, Ordering::Relaxed);
+            result
+        })
+        .context("starting the simulator thread")?;
+    Ok(SimThread {
+        handle,
+        done,
+        commands,
+    })
+}
+
+/// In sim mode without a configured obstacle list, the scenario's names and ids are used
+/// (so the published ids are the scenario's).
+fn sim_roles(cfg: &mut Config, scenario: &Scenario) {
+    if cfg.vicon.obstacles.is_empty() {
+        cfg.vicon.obstacles = scenario
+            .obstacles
+            .iter()
+            .map(|o| ObstacleName {
+                name: o.name.clone(),
+                id: o.id,
+            })
+            .collect();
+    }
+}
+
+fn run(args: &Args) -> Result<()> {
+    let mut cfg = load_config(args)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())
+        .context("installing the SIGTERM handler")?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())
+        .context("installing the SIGINT handler")?;
+
+    let scenario = match cfg.vicon.source {
+        SourceKind::Sim => {
+            let s = Scenario::for_config(&cfg).map_err(|e| anyhow!("{e}"))?;
+            sim_roles(&mut cfg, &s);
+            Some(s)
+        }
+        _ => None,
+    };
+
+    let ipc_cfg = ipc::config(&cfg.ipc.prefix, &cfg.ipc.root_path)?;
+    let node = ipc::node("vicon_ingest", &ipc_cfg)?;
+    let frame_pub = ipc::publisher::<TrafficFrame>(&node, service::TRAFFIC_FRAME)?;
+    let health_pub = ipc::publisher::<Health>(&node, service::HEALTH)?;
+
+    let (mut source, code, sim): (Box<dyn Source>, u32, Option<SimThread>) = match cfg.vicon.source
+    {
+        SourceKind::Udp => {
+            let addr: SocketAddr = cfg
+                .vicon
+                .bind
+                .parse()
+                .map_err(|e| anyhow!("vicon.bind {:?}: {e}", cfg.vicon.bind))?;
+            let s = UdpSource::bind(addr).with_context(|| format!("binding UDP {addr}"))?;
+            (Box::new(s), SOURCE_UDP, None)
+        }
+        SourceKind::Replay => {
+            let s = ReplaySource::open(Path::new(&cfg.vicon.replay_file), args.replay_speed)
+                .map_err(|e| anyhow!("{e}"))?;
+            eprintln!(
+                "vicon-ingest: replaying {} datagrams from {}",
+                s.len(),
+                cfg.vicon.replay_file
+            );
+            (Box::new(s), SOURCE_REPLAY, None)
+        }
+        SourceKind::Sim => {
+            let s =
+                UdpSource::bind("127.0.0.1:0".parse()?).context("binding the loopback socket")?;
+            let target = s.local_addr()?;
+            let scenario = scenario.as_ref().ok_or_else(|| anyhow!("no scenario"))?;
+            let simulator = Simulator::new(scenario, &cfg).map_err(|e| anyhow!("{e}"))?;
+            eprintln!(
+                "vicon-ingest: simulating scenario {:?} ({} obstacles, {} s) over loopback {target}",
+                scenario.name,
+                scenario.obstacles.len(),
+                scenario.duration_s
+            );
+            let t = spawn_sim(simulator, &cfg, target, stop.clone())?;
+            (Box::new(s), SOURCE_SIM, Some(t))
+        }
+    };
+    let mut recorder = match &args.record {
+        Some(p) if cfg.vicon.source != SourceKind::Replay => Some(
+            Recorder::create(p)
+                .with_context(|| format!("creating the replay log {}", p.display()))?,
+        ),
+        Some(_) => {
+            return Err(anyhow!(
+                "--record is for the udp and sim sources, not replay"
+            ));
+        }
+        None => None,
+    };
+
+    let allow = Allowlist::new(&cfg.vicon.allowed_senders);
+    let mut asm = Assembler::new(&cfg.vicon, code);
+    let start = monotonic_ns();
+    let mut reporter = HealthReporter::new(start);
+    let mut parse_lat = Latency::new();
+    let mut publish_lat = Latency::new();
+    let mut publish_errors = 0u64;
+    let health_period_ns = (1e9 / cfg.controller.health_rate_hz) as u64;
+    let mut next_health = start;
+    let deadline = args.duration.map(|d| start + (d * 1e9) as u64);
+    let mut buf = vec![0u8; 65_536];
+    let mut record_errors = 0u64;
+
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        let now = monotonic_ns();
+        if deadline.is_some_and(|d| now >= d) {
+            break;
+        }
+        if sim.as_ref().is_some_and(|s| s.done.load(Ordering::Relaxed)) {
+            // Publish what is pending, then stop.
+            asm.poll(u64::MAX, &mut |f| {
+                if !publish(&frame_pub, f) {
+                    publish_errors += 1;
+                }
+            });
+            break;
+        }
+        if now >= next_health {
+            let extra = [
+                (
+                    "sim_commands",
+                    sim.as_ref()
+                        .map_or(0.0, |s| s.commands.load(Ordering::Relaxed) as f64),
+                ),
+                ("record_errors", record_errors as f64),
+            ];
+            let state = if asm.stats().frames == 0 || record_errors > 0 {
+                STATE_DEGRADED
+            } else {
+                STATE_RUNNING
+            };
+            let h = reporter.fill(
+                now,
+                state,
+                asm.stats(),
+                &parse_lat,
+                &publish_lat,
+                publish_errors,
+                &extra,
+            );
+            publish(&health_pub, h);
+            next_health = now + health_period_ns;
+        }
+        let mut wait = next_health.saturating_sub(now).min(20_000_000);
+        if let Some(due) = asm.poll_due_in(now) {
+            wait = wait.min(due);
+        }
+        match source.recv(&mut buf, Duration::from_nanos(wait.max(50_000)))? {
+            Received::Datagram { len, from } => {
+                let t0 = monotonic_ns();
+                let bytes = buf.get(..len).unwrap_or(&[]);
+                if let Some(r) = recorder.as_mut()
+                    && r.write(t0, from, bytes).is_err()
+                {
+                    record_errors += 1;
+                }
+                if !allow.allows(&from) {
+                    asm.count_reject(Reject::SenderNotAllowed);
+                    continue;
+                }
+                asm.datagram(bytes, t0, &mut |f| {
+                    let t1 = monotonic_ns();
+                    parse_lat.record(t1.saturating_sub(t0));
+                    if !publish(&frame_pub, f) {
+                        publish_errors += 1;
+                    }
+                    publish_lat.record(monotonic_ns().saturating_sub(t1));
+                });
+            }
+            Received::Timeout => {}
+            Received::End => {
+                asm.poll(u64::MAX, &mut |f| {
+                    if !publish(&frame_pub, f) {
+                        publish_errors += 1;
+                    }
+                });
+                break;
+            }
+        }
+        let now = monotonic_ns();
+        asm.poll(now, &mut |f| {
+            let t1 = monotonic_ns();
+            if !publish(&frame_pub, f) {
+                publish_errors += 1;
+            }
+            publish_lat.record(monotonic_ns().saturating_sub(t1));
+        });
+    }
+    stop.store(true, Ordering::Relaxed);
+    if let Some(r) = recorder.as_mut() {
+        r.flush().context("flushing the replay log")?;
+    }
+    let now = monotonic_ns();
+    let h = reporter.fill(
+        now,
+        STATE_STOPPING,
+        asm.stats(),
+        &parse_lat,
+        &publish_lat,
+        publish_errors,
+        &[],
+    );
+    publish(&health_pub, h);
+    print_summary(asm.stats(), &parse_lat, &publish_lat);
+    if let Some(s) = sim {
+        s.handle
+            .join()
+            .map_err(|_| anyhow!("the simulator thread panicked"))??;
+    }
+    Ok(())
+}
+
+fn print_summary(st: &Stats, parse: &Latency, publish: &Latency) {
+    let rejects: Vec<String> = Reject::ALL
+        .iter()
+        .filter(|r| st.rejects.get(**r) > 0)
+        .map(|r| format!("{}={}", r.metric(), st.rejects.get(*r)))
+        .collect();
+    eprintln!(
+        "vicon-ingest: {} frames from {} datagrams; missing frames {} in {} gaps (max {}); occluded {}; outliers {}; rejected {} [{}]; parse p50/p99 {:.1}/{:.1} us; publish p50/p99 {:.1}/{:.1} us",
+        st.frames,
+        st.datagrams,
+        st.frames_missing,
+        st.gap_events,
+        st.max_gap_frames,
+        st.occluded,
+        st.outliers,
+        st.rejects.total(),
+        rejects.join(" "),
+        parse.quantile_us(0.5),
+        parse.quantile_us(0.99),
+        publish.quantile_us(0.5),
+        publish.quantile_us(0.99),
+    );
+}
+
+/// The benchmark: 13 objects (ego + 12 obstacles) per 100 Hz frame in one 1024-byte
+/// datagram, pre-generated by the simulator with noise; then per frame parse + assemble +
+/// estimate, and publish on a private iceoryx2 prefix. Prints p50/p99/max and allocations
+/// per frame.
+fn bench(args: &Args) -> Result<()> {
+    let mut cfg = Config::load(&args.config).map_err(|e| anyhow!("{e}"))?;
+    let pid = std::process::id();
+    let root = format!("/tmp/corra_ingest_bench_{pid}/");
+    cfg.ipc.prefix = format!("corra_bench_{pid}_");
+    cfg.ipc.root_path = root.clone();
+    cfg.vicon.obstacles.clear();
+    let lanes = cfg.road.n_lanes;
+    let lw = cfg.road.lane_width;
+    let scale = lw / 4.0;
+    let scenario = Scenario {
+        name: "bench_13_objects".into(),
+        seed: 13,
+        duration_s: 1e6,
+        datagram_bytes: 1024,
+        road: ScenarioRoad {
+            n_lanes: lanes,
+            lane_width: lw,
+        },
+        ego: ScenarioEgo {
+            x: 0.0,
+            lane: 0,
+            speed: 20.0 * scale,
+        },
+        obstacles: (0..12)
+            .map(|i| ScenarioObstacle {
+                name: format!("car_{}", i + 1),
+                id: i + 1,
+                x: (30.0 + 25.0 * i as f64) * scale,
+                lane: i % lanes,
+                speed: (8.0 + (i % 7) as f64) * scale,
+                behaviour: vicon_ingest::scenario::Behaviour::Constant,
+            })
+            .collect(),
+        noise: vicon_ingest::scenario::ScenarioNoise {
+            position_m: 0.002 * scale,
+            ..Default::default()
+        },
+        command: Default::default(),
+    };
+    sim_roles(&mut cfg, &scenario);
+    let mut sim = Simulator::new(&scenario, &cfg).map_err(|e| anyhow!("{e}"))?;
+    let n = args.bench_frames.max(100);
+    let mut datagrams: Vec<Vec<u8>> = Vec::with_capacity(n);
+    for _ in 0..n {
+        let mut one = Vec::new();
+        sim.emit(&mut |d| one.push(d.to_vec()));
+        if one.len() != 1 {
+            return Err(anyhow!(
+                "expected one datagram per frame, got {}",
+                one.len()
+            ));
+        }
+        datagrams.extend(one);
+        sim.step(None);
+    }
+    let result = (|| -> Result<()> {
+        let ipc_cfg = ipc::config(&cfg.ipc.prefix, &cfg.ipc.root_path)?;
+        let node = ipc::node("vicon_ingest_bench", &ipc_cfg)?;
+        let frame_pub = ipc::publisher::<TrafficFrame>(&node, service::TRAFFIC_FRAME)?;
+        let sub = ipc::subscriber::<TrafficFrame>(&node, service::TRAFFIC_FRAME)?;
+        for with_publish in [false, true] {
+            let mut asm = Assembler::new(&cfg.vicon, SOURCE_SIM);
+            let mut lat = Latency::new();
+            let mut allocs_steady = 0u64;
+            let mut frames = 0u64;
+            let warm = 50;
+            for (k, d) in datagrams.iter().enumerate() {
+                let a0 = allocations();
+                let t0 = monotonic_ns();
+                asm.datagram(d, t0, &mut |f| {
+                    frames += 1;
+                    if with_publish {
+                        publish(&frame_pub, f);
+                    } else {
+                        std::hint::black_box(f);
+                    }
+                });
+                let t1 = monotonic_ns();
+                let a1 = allocations();
+                if k >= warm {
+                    lat.record(t1 - t0);
+                    allocs_steady += a1 - a0;
+                }
+                if with_publish && k % 64 == 0 {
+                    let _ = ipc::take_latest(&sub);
+                }
+            }
+            let measured = (datagrams.len() - warm) as f64;
+            println!(
+                "vicon-ingest bench: {} per 100 Hz frame, 13 objects, {} frames: p50 {:.2} us, p99 {:.2} us, max {:.2} us, allocations per frame {:.3}",
+                if with_publish {
+                    "parse + estimate + publish"
+                } else {
+                    "parse + estimate (no publish)"
+                },
+                frames,
+                lat.quantile_us(0.5),
+                lat.quantile_us(0.99),
+                lat.max_us(),
+                allocs_steady as f64 / measured
+            );
+            if asm.stats().frames as usize != datagrams.len() || asm.stats().rejects.total() != 0 {
+                return Err(anyhow!(
+                    "bench frames were not all accepted: {:?}",
+                    asm.stats()
+                ));
+            }
+        }
+        Ok(())
+    })();
+    cleanup_ipc(&cfg.ipc.prefix, &root);
+    result
+}
+
+/// Removes a private iceoryx2 root path and the prefix's shared-memory files.
+fn cleanup_ipc(prefix: &str, root: &str) {
+    let _ = std::fs::remove_dir_all(root);
+    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
