@@ -91,6 +91,7 @@ fn query_loop(
     decider: Decider,
     shared: Arc<(Mutex<Slot>, Condvar)>,
     min_period: Duration,
+    keep_ns: u64,
     tx: mpsc::Sender<Decision>,
 ) {
     let (lock, cv) = &*shared;
@@ -121,7 +122,7 @@ fn query_loop(
         };
         last_seq = Some(frame.seq);
         last_start = Some(Instant::now());
-        let d = decider.decide(&Scene::from_frame(&frame));
+        let d = decider.decide(&Scene::from_frame_kept(&frame, keep_ns));
         if tx.send(d).is_err() {
             return;
         }
@@ -139,6 +140,8 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
         .with_context(|| format!("opening llm.decision_log {:?}", cfg.llm.decision_log))?;
 
     let min_period = Duration::from_millis(cfg.llm.min_period_ms);
+    // The controller's own rule for which obstacles count (see `Scene::from_frame_kept`).
+    let keep_ns = controller::daemon::step::Limits::from_config(cfg).occluded_keep_ns;
     let period = Duration::from_secs_f64(1.0 / cfg.llm.heartbeat_hz);
     let health_period = Duration::from_millis(100);
     let started = Instant::now();
@@ -171,7 +174,7 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
         Some(
             std::thread::Builder::new()
                 .name("llm-query".into())
-                .spawn(move || query_loop(d, s, min_period, tx))
+                .spawn(move || query_loop(d, s, min_period, keep_ns, tx))
                 .context("starting the query thread")?,
         )
     };
@@ -243,7 +246,7 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
             && rules_last.is_none_or(|(seq, t)| seq != f.seq && t.elapsed() >= min_period)
         {
             rules_last = Some((f.seq, Instant::now()));
-            let d = decider.decide(&Scene::from_frame(&f));
+            let d = decider.decide(&Scene::from_frame_kept(&f, keep_ns));
             current = take(d, &mut stats, &mut log, &mut decision_seq);
         }
         loop {

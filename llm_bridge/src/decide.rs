@@ -80,6 +80,21 @@ impl Decider {
                 decided_ns: shm_types::ipc::monotonic_ns(),
             };
         };
+        if scene.obstacles.is_empty() {
+            // Nothing to ask about: the empty vector, without a query.
+            return Decision {
+                scene: scene.clone(),
+                lambdas: Vec::new(),
+                source: ADVICE_RULES,
+                reason: REASON_OK,
+                detail: "no obstacles".to_string(),
+                rules,
+                call: None,
+                verdict: Ok(()),
+                llm_check: None,
+                decided_ns: shm_types::ipc::monotonic_ns(),
+            };
+        }
         let prompt = self.template.render(&self.road, scene);
         let ids = scene.ids();
         let call = ask(provider, &self.limits, &prompt, &ids);

@@ -33,6 +33,27 @@ impl Scene {
         }
     }
 
+    /// The scene with the obstacles the controller also uses: finite states, and measured
+    /// in this frame or occluded for at most `occluded_keep_ns` (the controller's
+    /// `occluded_keep_ns`, so that the advice names exactly the controller's obstacles).
+    pub fn from_frame_kept(f: &TrafficFrame, occluded_keep_ns: u64) -> Self {
+        let mut s = Self::from_frame(f);
+        s.obstacles.retain(|o| {
+            let finite = [o.x, o.y, o.vx, o.vy].iter().all(|v| v.is_finite());
+            finite && (o.is_valid() || o.age_ns <= occluded_keep_ns)
+        });
+        // Non-finite accelerations are stated as 0 (as the controller does).
+        for o in &mut s.obstacles {
+            if !o.ax.is_finite() {
+                o.ax = 0.0;
+            }
+            if !o.ay.is_finite() {
+                o.ay = 0.0;
+            }
+        }
+        s
+    }
+
     /// The obstacle ids, in frame order.
     pub fn ids(&self) -> Vec<u32> {
         self.obstacles.iter().map(|o| o.id).collect()
@@ -76,5 +97,37 @@ impl Scene {
         }
         controller::lambda::check_lambda(p, &self.ego_state(), &obs, &v)
             .map_err(|e| format!("{e:?}"))
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+    use shm_types::{OBJ_OCCLUDED, OBJ_VALID};
+
+    #[test]
+    fn kept_obstacles_match_the_controllers_rule() {
+        let mut f = TrafficFrame {
+            n_obstacles: 4,
+            ..Default::default()
+        };
+        let o = |id, flags, age_ns, x: f64| ObjectState {
+            id,
+            x,
+            y: 2.0,
+            flags,
+            age_ns,
+            ax: f64::NAN,
+            ..Default::default()
+        };
+        f.obstacles[0] = o(1, OBJ_VALID, 0, 10.0);
+        f.obstacles[1] = o(2, OBJ_OCCLUDED, 100, 20.0);
+        f.obstacles[2] = o(3, OBJ_OCCLUDED, 5_000, 30.0);
+        f.obstacles[3] = o(4, OBJ_VALID, 0, f64::NAN);
+        let s = Scene::from_frame_kept(&f, 1_000);
+        assert_eq!(s.ids(), vec![1, 2]);
+        assert!(s.obstacles.iter().all(|o| o.ax == 0.0));
+        assert_eq!(Scene::from_frame(&f).ids(), vec![1, 2, 3, 4]);
     }
 }
