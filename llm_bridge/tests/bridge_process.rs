@@ -192,11 +192,13 @@ fn llm_advice_fallbacks_and_the_decision_log() {
     );
     assert!(!text.contains("sk-process-test") && !sb.log().contains("sk-process-test"));
     // The key went in the Authorization header.
-    assert!(
-        server.seen.lock().unwrap()[0]
-            .head
-            .contains("Bearer sk-process-test")
-    );
+    let seen = server.seen.lock().unwrap();
+    assert!(seen[0].head.contains("Bearer sk-process-test"));
+    // Queries start no closer than llm.min_period_ms = 100 apart, even with instant answers.
+    for w in seen.windows(2) {
+        let gap = w[1].at - w[0].at;
+        assert!(gap >= Duration::from_millis(95), "queries {gap:?} apart");
+    }
 }
 
 #[test]
