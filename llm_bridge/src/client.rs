@@ -126,7 +126,7 @@ pub fn request_body(p: &ProviderConfig, prompt: &str, ids: &[u32]) -> Value {
             "json_schema": {
                 "name": "lambda_advice",
                 "strict": true,
-                "schema": crate::prompt::answer_schema(ids),
+                "schema": crate::prompt::answer_schema(ids, p.reasoning_max_length),
             }
         })),
         OutputMode::JsonObject => Some(json!({"type": "json_object"})),
@@ -346,6 +346,22 @@ mod tests {
     use super::*;
 
     #[test]
+    fn reasoning_max_length_is_configured_and_checked() {
+        use controller::config::Config;
+        let base = "[llm.providers.l]\nbase_url = \"http://127.0.0.1:8080/v1\"\nmodel = \"m\"\n";
+        let c = Config::from_toml_str(&format!("{base}reasoning_max_length = 150\n"), "t").unwrap();
+        let p = &c.llm.providers["l"];
+        assert_eq!(p.reasoning_max_length, Some(150));
+        let b = request_body(p, "x", &[1]);
+        let schema = &b["response_format"]["json_schema"]["schema"];
+        assert_eq!(schema["properties"]["reasoning"]["maxLength"], 150);
+        let e = Config::from_toml_str(&format!("{base}reasoning_max_length = 0\n"), "t")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("llm.providers.l.reasoning_max_length"), "{e}");
+    }
+
+    #[test]
     fn provider_debug_does_not_show_the_key() {
         let cfg = ProviderConfig {
             base_url: "http://127.0.0.1:1/v1".into(),
@@ -354,6 +370,7 @@ mod tests {
             output: OutputMode::Text,
             reasoning_effort: None,
             max_completion_tokens: None,
+            reasoning_max_length: None,
             credential: None,
             api_key_file: None,
             api_key_env: Some("K".into()),
@@ -422,6 +439,7 @@ mod tests {
             output: OutputMode::JsonSchema,
             reasoning_effort: Some("low".into()),
             max_completion_tokens: Some(300),
+            reasoning_max_length: None,
             credential: None,
             api_key_file: None,
             api_key_env: None,

@@ -253,7 +253,11 @@ fn value(i: usize, road: &Road, scene: &Scene) -> String {
 /// The JSON schema of the answer for these ids (strict mode: every property required,
 /// no additional properties). Counts are also checked by the validator: providers do not
 /// all enforce `minItems`/`maxItems`.
-pub fn answer_schema(ids: &[u32]) -> Value {
+pub fn answer_schema(ids: &[u32], reasoning_max_length: Option<u32>) -> Value {
+    let mut reasoning = json!({"type": "string"});
+    if let (Some(m), Some(obj)) = (reasoning_max_length, reasoning.as_object_mut()) {
+        obj.insert("maxLength".into(), json!(m));
+    }
     json!({
         "type": "object",
         "additionalProperties": false,
@@ -273,7 +277,7 @@ pub fn answer_schema(ids: &[u32]) -> Value {
                     }
                 }
             },
-            "reasoning": {"type": "string"}
+            "reasoning": reasoning
         }
     })
 }
@@ -367,7 +371,12 @@ mod tests {
 
     #[test]
     fn schema_lists_the_ids_and_counts() {
-        let s = answer_schema(&[4, 9]);
+        let s = answer_schema(&[4, 9], None);
+        assert!(s["properties"]["reasoning"].get("maxLength").is_none());
+        assert_eq!(
+            answer_schema(&[4], Some(99))["properties"]["reasoning"]["maxLength"],
+            99
+        );
         assert_eq!(s["properties"]["lambdas"]["minItems"], 2);
         assert_eq!(
             s["properties"]["lambdas"]["items"]["properties"]["id"]["enum"],

@@ -160,6 +160,7 @@ mod tests {
             output: Default::default(),
             reasoning_effort: None,
             max_completion_tokens: None,
+            reasoning_max_length: None,
             credential: None,
             api_key_file: None,
             api_key_env: None,

@@ -99,6 +99,7 @@ fn provider_cfg(port: u16, output: OutputMode) -> ProviderConfig {
         output,
         reasoning_effort: None,
         max_completion_tokens: Some(256),
+        reasoning_max_length: Some(150),
         credential: None,
         api_key_file: None,
         api_key_env: None,
@@ -194,7 +195,7 @@ fn real_small_model_end_to_end() {
             "[llm]\nprovider = \"local\"\nheartbeat_hz = 10.0\nmin_period_ms = 500\ndeadline_ms = 90000\n\
              max_retries = 1\n\n[llm.providers.local]\nbase_url = \"http://127.0.0.1:{}/v1\"\n\
              model = \"smollm2\"\ntemperature = 0.0\noutput = \"json_schema\"\nmax_completion_tokens = 256\n\
-             api_key_file = \"{}\"\n",
+             reasoning_max_length = 150\napi_key_file = \"{}\"\n",
             server.port,
             key_file.display()
         ),

@@ -22,6 +22,7 @@ fn flavour(name: &str, base_url: &str) -> (ProviderConfig, Option<Secret>) {
         output: OutputMode::JsonSchema,
         reasoning_effort: None,
         max_completion_tokens: Some(256),
+        reasoning_max_length: None,
         credential: None,
         api_key_file: None,
         api_key_env: None,

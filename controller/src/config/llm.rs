@@ -35,6 +35,11 @@ pub struct ProviderConfig {
     /// Sent only when set.
     #[serde(default)]
     pub max_completion_tokens: Option<u32>,
+    /// Sent only when set, with `output = "json_schema"`: `maxLength` of the answer's
+    /// `reasoning` string (keeps small models from rambling into `max_completion_tokens`;
+    /// llama.cpp enforces it by grammar; not every hosted provider accepts the keyword).
+    #[serde(default)]
+    pub reasoning_max_length: Option<u32>,
     /// Key lookup order: `$CREDENTIALS_DIRECTORY/<credential>`, `api_key_file`, `api_key_env`.
     #[serde(default)]
     pub credential: Option<String>,
@@ -154,6 +159,9 @@ impl LlmConfig {
             }
             if let Some(m) = p.max_completion_tokens {
                 int_range(&key("max_completion_tokens"), m as u64, 1, 1_000_000)?;
+            }
+            if let Some(m) = p.reasoning_max_length {
+                int_range(&key("reasoning_max_length"), m as u64, 1, 100_000)?;
             }
         }
         Ok(())
