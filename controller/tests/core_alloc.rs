@@ -1,0 +1,155 @@
+//! Zero heap allocations inside `Ddp::solve`, `Mpc::step`, `rules_lambda` and
+//! `check_lambda`, counted by a global allocator over thousands of calls (this test binary
+//! only: each integration test file is its own binary).
+
+mod core_common;
+
+use controller::corridor::Corridor;
+use controller::ddp::Ddp;
+use controller::lambda::{check_lambda, rules_lambda};
+use controller::mpc::{Mpc, NoClock, Plan};
+use controller::{Obstacle, State};
+use core_common::{obs, params};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+struct Counting;
+
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+
+thread_local! {
+    /// Only allocations of the thread inside `count` are counted (tests run in parallel).
+    static COUNTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn note() {
+    if COUNTING.with(|c| c.get()) {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn count<R>(f: impl FnOnce() -> R) -> (R, u64) {
+    let before = ALLOCS.load(Ordering::SeqCst);
+    COUNTING.with(|c| c.set(true));
+    let r = f();
+    COUNTING.with(|c| c.set(false));
+    (r, ALLOCS.load(Ordering::SeqCst) - before)
+}
+
+/// Thousands of calls in all; the solver is unoptimised in test builds, so the counts are
+/// sized to keep this test near a minute there.
+const STEPS: usize = 2000;
+const COLD: usize = 1000;
+
+fn traffic() -> Vec<Obstacle> {
+    vec![
+        obs(1, 40.0, 2.0, 10.0),
+        obs(2, 80.0, 6.0, 12.0),
+        obs(3, 60.0, 10.0, 14.0),
+        obs(4, 130.0, 2.0, 11.0),
+        obs(5, 170.0, 6.0, 9.0),
+        obs(6, 210.0, 10.0, 13.0),
+        obs(7, -20.0, 6.0, 26.0),
+        obs(8, 250.0, 2.0, 12.0),
+        obs(9, 300.0, 6.0, 10.0),
+    ]
+}
+
+#[test]
+fn counter_sees_allocations() {
+    // The instrument works: a Vec allocates.
+    let (_, n) = count(|| vec![1u8; 100]);
+    assert!(n >= 1);
+}
+
+#[test]
+fn mpc_step_and_lambda_rules_do_not_allocate() {
+    let mut p = params(3, 48);
+    p.tolerance = 1e-4;
+    p.max_iterations = 50;
+    let mut mpc = Mpc::new(&p);
+    let mut ego: State = [0.0, 2.0, 20.0, 0.0];
+    let mut o = traffic();
+    let mut lam = vec![0i8; o.len()];
+    let dt = 0.1;
+    let mut total = 0u64;
+    let mut iterations = 0u64;
+    for step in 0..STEPS {
+        let (u, n) = count(|| {
+            rules_lambda(&p, &ego, &o, &mut lam);
+            let _ = check_lambda(&p, &ego, &o, &lam);
+            let (u, info) = mpc.step(
+                &ego,
+                &o,
+                &lam,
+                if step % 500 == 0 { 0.0 } else { dt },
+                &NoClock,
+            );
+            iterations += u64::from(info.iterations);
+            u
+        });
+        total += n;
+        let h = 0.5 * dt * dt;
+        ego = [
+            ego[0] + ego[2] * dt + u[0] * h,
+            ego[1] + ego[3] * dt + u[1] * h,
+            ego[2] + u[0] * dt,
+            ego[3] + u[1] * dt,
+        ];
+        for oi in o.iter_mut() {
+            oi.x += oi.vx * dt;
+            // Recycle obstacles left far behind to keep traffic ahead.
+            if oi.x < ego[0] - 60.0 {
+                oi.x = ego[0] + 250.0;
+            }
+        }
+    }
+    assert!(
+        iterations > STEPS as u64,
+        "the solver did work: {iterations} iterations"
+    );
+    assert_eq!(total, 0, "{total} heap allocations in {STEPS} MPC steps");
+}
+
+#[test]
+fn cold_solves_do_not_allocate() {
+    let mut p = params(3, 48);
+    p.tolerance = 1e-4;
+    p.max_iterations = 30;
+    let o = traffic();
+    let mut c = Corridor::new(&p);
+    let mut ddp = Ddp::new();
+    let mut plan = Plan::default();
+    let mut total = 0;
+    for i in 0..COLD {
+        let x0 = [0.0, 2.0 + (i % 9) as f64, 10.0 + (i % 17) as f64, 0.0];
+        let lam = [-1i8, 1, 1, -1, 1, 1, -1, -1, 1];
+        let (_, n) = count(|| {
+            c.build(&p, &o, &lam);
+            ddp.solve(&p, &c, &x0, &[], &mut plan, &NoClock)
+        });
+        total += n;
+    }
+    assert_eq!(total, 0);
+}
