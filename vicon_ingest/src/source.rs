@@ -23,48 +23,64 @@ pub trait Source {
     fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<Received>;
 }
 
-/// The live (or loopback) UDP socket.
+/// The live (or loopback) UDP socket, non-blocking, waited on with `poll(2)` so that the
+/// per-call timeout costs no `setsockopt`.
 pub struct UdpSource {
     socket: UdpSocket,
-    timeout: Option<Duration>,
 }
 
 impl UdpSource {
     pub fn bind(addr: SocketAddr) -> io::Result<Self> {
         let socket = UdpSocket::bind(addr)?;
-        Ok(Self {
-            socket,
-            timeout: None,
-        })
+        socket.set_nonblocking(true)?;
+        Ok(Self { socket })
     }
 
     /// The bound address (with the port chosen by the OS for port 0).
     pub fn local_addr(&self) -> io::Result<SocketAddr> {
         self.socket.local_addr()
     }
+
+    fn try_recv(&self, buf: &mut [u8]) -> io::Result<Option<Received>> {
+        match self.socket.recv_from(buf) {
+            Ok((len, from)) => Ok(Some(Received::Datagram {
+                len: len.min(buf.len()),
+                from,
+            })),
+            Err(e)
+                if e.kind() == io::ErrorKind::WouldBlock
+                    || e.kind() == io::ErrorKind::Interrupted =>
+            {
+                Ok(None)
+            }
+            Err(e) => Err(e),
+        }
+    }
 }
 
 impl Source for UdpSource {
     fn recv(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<Received> {
-        let t = timeout.max(Duration::from_micros(50));
-        if self.timeout != Some(t) {
-            self.socket.set_read_timeout(Some(t))?;
-            self.timeout = Some(t);
+        if let Some(r) = self.try_recv(buf)? {
+            return Ok(r);
         }
-        match self.socket.recv_from(buf) {
-            Ok((len, from)) => Ok(Received::Datagram {
-                len: len.min(buf.len()),
-                from,
-            }),
-            Err(e)
-                if e.kind() == io::ErrorKind::WouldBlock
-                    || e.kind() == io::ErrorKind::TimedOut
-                    || e.kind() == io::ErrorKind::Interrupted =>
-            {
-                Ok(Received::Timeout)
-            }
-            Err(e) => Err(e),
+        use std::os::fd::AsRawFd;
+        let mut pfd = libc::pollfd {
+            fd: self.socket.as_raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // Round up to whole milliseconds (poll's unit), at least 1.
+        let ms = timeout
+            .as_micros()
+            .div_ceil(1000)
+            .clamp(1, i32::MAX as u128) as i32;
+        // SAFETY: one valid pollfd for the duration of the call.
+        let n = unsafe { libc::poll(&mut pfd, 1, ms) };
+        if n <= 0 {
+            // Timeout, or EINTR (a signal: the caller checks its stop flag).
+            return Ok(Received::Timeout);
         }
+        Ok(self.try_recv(buf)?.unwrap_or(Received::Timeout))
     }
 }
 

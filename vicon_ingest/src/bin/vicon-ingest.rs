@@ -11,6 +11,7 @@ use shm_types::{
     STATE_STOPPING, TrafficFrame, service,
 };
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -24,25 +25,32 @@ use vicon_ingest::scenario::{Scenario, ScenarioEgo, ScenarioObstacle, ScenarioRo
 use vicon_ingest::sim::Simulator;
 use vicon_ingest::source::{Allowlist, Received, ReplaySource, Source, UdpSource};
 
-/// Counts heap allocations (for `--bench`; a relaxed atomic add per allocation otherwise).
+/// Counts heap allocations per thread (for `--bench` and the `allocs_per_datagram`
+/// health metric; a thread-local add per allocation otherwise).
 struct CountingAlloc;
 
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+thread_local! {
+    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+}
+
+fn count_one() {
+    let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+}
 
 // SAFETY: forwards every call to the system allocator unchanged; only counts.
 unsafe impl GlobalAlloc for CountingAlloc {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count_one();
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
     }
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count_one();
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc_zeroed(layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count_one();
         // SAFETY: same contract as the caller's.
         unsafe { System.realloc(ptr, layout, new_size) }
     }
@@ -55,8 +63,9 @@ unsafe impl GlobalAlloc for CountingAlloc {
 #[global_allocator]
 static GLOBAL: CountingAlloc = CountingAlloc;
 
+/// Allocations made so far by the calling thread.
 fn allocations() -> u64 {
-    ALLOCATIONS.load(Ordering::Relaxed)
+    ALLOCATIONS.try_with(|c| c.get()).unwrap_or(0)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -319,6 +328,8 @@ fn run(args: &Args) -> Result<()> {
     let deadline = args.duration.map(|d| start + (d * 1e9) as u64);
     let mut buf = vec![0u8; 65_536];
     let mut record_errors = 0u64;
+    // Allocations on the datagram path (recv to publish), for the health record.
+    let (mut path_allocs, mut path_datagrams) = (0u64, 0u64);
 
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -339,6 +350,10 @@ fn run(args: &Args) -> Result<()> {
         }
         if now >= next_health {
             let extra = [
+                (
+                    "allocs_per_datagram",
+                    path_allocs as f64 / path_datagrams.max(1) as f64,
+                ),
                 (
                     "sim_commands",
                     sim.as_ref()
@@ -370,6 +385,7 @@ fn run(args: &Args) -> Result<()> {
         match source.recv(&mut buf, Duration::from_nanos(wait.max(50_000)))? {
             Received::Datagram { len, from } => {
                 let t0 = monotonic_ns();
+                let a0 = allocations();
                 let bytes = buf.get(..len).unwrap_or(&[]);
                 if let Some(r) = recorder.as_mut()
                     && r.write(t0, from, bytes).is_err()
@@ -388,6 +404,8 @@ fn run(args: &Args) -> Result<()> {
                     }
                     publish_lat.record(monotonic_ns().saturating_sub(t1));
                 });
+                path_allocs += allocations() - a0;
+                path_datagrams += 1;
             }
             Received::Timeout => {}
             Received::End => {

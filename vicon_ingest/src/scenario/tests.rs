@@ -185,3 +185,44 @@ fn mismatch_with_the_config_is_refused() {
         Err(ScenarioError::Read { .. })
     ));
 }
+
+mod fuzz {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(500))]
+
+        /// Scenario files are outside input: arbitrary edits of a valid file and arbitrary
+        /// values in every numeric field give a scenario or an error, never a panic.
+        #[test]
+        fn edited_scenarios_never_panic(at in any::<proptest::sample::Index>(), len in 0usize..20, insert in "[ -~\n]{0,20}") {
+            let i = at.index(MINIMAL.len());
+            let j = (i + len).min(MINIMAL.len());
+            if MINIMAL.is_char_boundary(i) && MINIMAL.is_char_boundary(j) {
+                let text = format!("{}{}{}", &MINIMAL[..i], insert, &MINIMAL[j..]);
+                if let Ok(s) = Scenario::from_toml_str(&text, "fuzz") {
+                    let _ = s.check_against(&full_scale(3));
+                }
+            }
+        }
+
+        #[test]
+        fn any_numbers_are_validated(
+            d in any::<f64>(), x in any::<f64>(), v in any::<f64>(), lane in any::<u32>(),
+            noise in any::<f64>(), bytes in any::<u64>(),
+        ) {
+            let num = |f: f64| if f.is_nan() { "nan".to_string() } else if f.is_infinite() { if f > 0.0 { "inf".into() } else { "-inf".into() } } else { format!("{f:e}") };
+            let text = format!(
+                "duration_s = {}\ndatagram_bytes = {}\n[road]\nn_lanes = 3\nlane_width = 4.0\n[ego]\nlane = 0\nspeed = {}\n[noise]\nposition_m = {}\n[[obstacles]]\nname = \"c\"\nid = 1\nx = {}\nlane = {lane}\nspeed = 1.0\n",
+                num(d), bytes, num(v), num(noise), num(x)
+            );
+            if let Ok(s) = Scenario::from_toml_str(&text, "fuzz") {
+                prop_assert!(s.duration_s.is_finite() && s.duration_s > 0.0);
+                prop_assert!(s.obstacles[0].x.is_finite() && s.obstacles[0].lane < 3);
+                prop_assert!(s.ego.speed.is_finite() && s.ego.speed >= 0.0);
+                prop_assert!(s.noise.position_m.is_finite());
+            }
+        }
+    }
+}
