@@ -1,8 +1,8 @@
 //! Frame assembly: datagrams merged by frame number into one [`TrafficFrame`] per Vicon
 //! frame, with roles (ego, obstacles with stable ids), estimation, occlusion and counters.
 //!
-//! A frame is complete when every expected object has arrived (the ego and the configured
-//! obstacles, or, without a configured list, every object of the previous frame), when a
+//! A frame is complete when every expected object has arrived (every object of the
+//! previous frame; before the first frame the ego and the configured obstacles), when a
 //! datagram of a newer frame arrives, or half a frame period after its first datagram
 //! ([`Assembler::poll`]). Fixed capacity, no allocation after construction, no panics.
 
@@ -312,22 +312,29 @@ impl Assembler {
             .is_some_and(|ps| ps.iter().flatten().any(|p| p.raw.name == *name))
     }
 
+    /// The expected set: the objects of the previous frame (so an object that is gone, or
+    /// a configured one that is not on the floor, does not delay every frame); before any
+    /// frame, or after a frame with no objects: the ego and the configured obstacles.
     fn all_expected_present(&self) -> bool {
-        if !self.pending_has(&self.ego_name) {
+        if self.n_last_names > 0 {
+            return self
+                .last_names
+                .get(..self.n_last_names)
+                .is_some_and(|ns| ns.iter().all(|n| self.pending_has(n)));
+        }
+        if self.auto_ids || !self.pending_has(&self.ego_name) {
             return false;
         }
-        if self.auto_ids {
-            if self.n_last_names == 0 {
-                return false;
-            }
-            self.last_names
-                .get(..self.n_last_names)
-                .is_some_and(|ns| ns.iter().all(|n| self.pending_has(n)))
-        } else {
-            self.slots
-                .iter()
-                .flatten()
-                .all(|s| self.pending_has(&s.name))
+        self.slots
+            .iter()
+            .flatten()
+            .all(|s| self.pending_has(&s.name))
+    }
+
+    fn remember(&mut self, name: Name) {
+        if let Some(slot) = self.last_names.get_mut(self.n_last_names) {
+            *slot = name;
+            self.n_last_names += 1;
         }
     }
 
@@ -344,14 +351,8 @@ impl Assembler {
         let Some(frame) = self.pending_frame.take() else {
             return;
         };
-        // Names of this frame, for the next frame's expected set.
+        // Names of this frame's objects with a role: the next frame's expected set.
         self.n_last_names = 0;
-        for p in self.pending.iter().take(self.n_pending).flatten() {
-            if let Some(slot) = self.last_names.get_mut(self.n_last_names) {
-                *slot = p.raw.name;
-                self.n_last_names += 1;
-            }
-        }
         let tf = self.tf;
         let lim = self.lim;
         let mut not_valid = 0u32;
@@ -359,6 +360,9 @@ impl Assembler {
         // Ego.
         let ego_name = self.ego_name;
         let m = self.take_pending(&ego_name);
+        if m.is_some() {
+            self.remember(ego_name);
+        }
         let (state, ok) = measure(
             &mut self.ego,
             m,
@@ -412,6 +416,9 @@ impl Assembler {
                 continue;
             };
             let m = self.take_pending(&slot_name);
+            if m.is_some() {
+                self.remember(slot_name);
+            }
             let Some(Some(slot)) = self.slots.get_mut(i) else {
                 continue;
             };

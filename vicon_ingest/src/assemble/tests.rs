@@ -368,3 +368,22 @@ proptest! {
         prop_assert_eq!(a.stats().datagrams, n);
     }
 }
+
+#[test]
+fn an_object_that_left_does_not_delay_later_frames() {
+    let mut a = Assembler::new(&cfg(&[("car_a", 1), ("car_b", 2)]), 1);
+    feed(&mut a, &dgram(1, &scene(1)), MS);
+    // car_b leaves: frame 2 waits for it (timeout) ...
+    let s2 = scene(2);
+    assert!(feed(&mut a, &dgram(2, &s2[..2]), 10 * MS).is_empty());
+    let mut out = Vec::new();
+    a.poll(16 * MS, &mut |f| out.push(*f));
+    assert_eq!(out.len(), 1);
+    // ... but frame 3 without it is complete at once.
+    let s3 = scene(3);
+    assert_eq!(feed(&mut a, &dgram(3, &s3[..2]), 20 * MS).len(), 1);
+    // It comes back: published again, valid.
+    let f = feed(&mut a, &dgram(4, &scene(4)), 30 * MS).remove(0);
+    assert!(f.obstacles[1].is_valid());
+    assert_eq!(a.stats().timeout_frames, 1);
+}
