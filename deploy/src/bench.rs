@@ -1,0 +1,342 @@
+//! `corra bench`: solver timing for horizons 24/32/40/48 at T = 0.25 s and 0/5/7/9
+//! obstacles. Per cell: cold-solve time and warm MPC-step time (p50, p99, max), iterations
+//! (p50, max), time per iteration, and heap allocations counted during the solves by the
+//! `corra` binary's counting global allocator. The targets are printed next to the
+//! figures, never asserted.
+//!
+//! Scenarios are deterministic (a fixed-seed generator): a 3-lane full-scale road, the ego
+//! in the right lane at 20 m/s, obstacles at lane centres 15-230 m ahead at 8-16 m/s. Cold
+//! solves start from zero controls in freshly generated scenarios. Warm steps drive one
+//! scenario in closed loop at the controller period (default 10 ms): the ego follows the
+//! first control of each plan, obstacles move at constant speed and are recycled ahead
+//! when left 60 m behind, lambda comes from the rules every step.
+
+use anyhow::Result;
+use controller::config::Config;
+use controller::lambda::rules_lambda;
+use controller::mpc::{Clock, Mpc, SolveInfo};
+use controller::{Obstacle, Params, State};
+use serde_json::json;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+/// A thin counting wrapper around the system allocator (the `corra` binary's global
+/// allocator): counts allocation calls, so benchmarks can report allocations inside solves.
+pub struct CountingAlloc;
+
+static ALLOC_CALLS: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl GlobalAlloc for CountingAlloc {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOC_CALLS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        ALLOC_CALLS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOC_CALLS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+/// Allocation calls so far (whole process).
+pub fn alloc_calls() -> u64 {
+    ALLOC_CALLS.load(Ordering::Relaxed)
+}
+
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    /// A corra config for road, limits, weights and solver settings (default: built-in
+    /// full-scale defaults). Horizon and step are overridden per cell (T = 0.25 s).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Cold solves per cell.
+    #[arg(long, default_value_t = 200)]
+    pub cold: usize,
+    /// Warm MPC steps per cell.
+    #[arg(long, default_value_t = 2000)]
+    pub warm: usize,
+    /// Only these horizons (comma separated), default 24,32,40,48.
+    #[arg(long, value_delimiter = ',')]
+    pub horizons: Vec<usize>,
+    /// Only these obstacle counts (comma separated), default 0,5,7,9.
+    #[arg(long, value_delimiter = ',')]
+    pub obstacles: Vec<usize>,
+}
+
+struct WallClock(Instant);
+
+impl Clock for WallClock {
+    fn now_ns(&self) -> u64 {
+        self.0.elapsed().as_nanos() as u64
+    }
+}
+
+/// xorshift64*: deterministic scenarios without a dependency.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.next()
+    }
+}
+
+fn place(p: &Params, rng: &mut Rng, id: u32, x_min: f64, x_max: f64) -> Obstacle {
+    let lane = (rng.next() * p.n_lanes as f64)
+        .floor()
+        .min(p.n_lanes as f64 - 1.0) as u32;
+    Obstacle {
+        id,
+        x: rng.range(x_min, x_max),
+        y: p.lane_centre(lane),
+        vx: rng.range(8.0, 16.0),
+        vy: 0.0,
+        ax: 0.0,
+    }
+}
+
+fn scenario(p: &Params, rng: &mut Rng, m: usize) -> (State, Vec<Obstacle>) {
+    let ego = [0.0, p.lane_centre(0), 20.0, 0.0];
+    let obs = (0..m)
+        .map(|i| place(p, rng, i as u32 + 1, 15.0, 230.0))
+        .collect();
+    (ego, obs)
+}
+
+#[derive(Default)]
+struct Samples {
+    ns: Vec<u64>,
+    iters: Vec<u32>,
+    allocs: u64,
+    statuses: [u64; 4],
+}
+
+impl Samples {
+    fn push(&mut self, info: &SolveInfo, ns: u64) {
+        self.ns.push(ns);
+        self.iters.push(info.iterations);
+        let i = (info.status.code() as usize).saturating_sub(1).min(3);
+        if let Some(s) = self.statuses.get_mut(i) {
+            *s += 1;
+        }
+    }
+    fn summary(&mut self) -> serde_json::Value {
+        self.ns.sort_unstable();
+        self.iters.sort_unstable();
+        let q = |v: &[u64], f: f64| -> f64 {
+            if v.is_empty() {
+                return 0.0;
+            }
+            let i = ((v.len() as f64 - 1.0) * f).round() as usize;
+            v.get(i).copied().unwrap_or(0) as f64 / 1000.0
+        };
+        let total_ns: u64 = self.ns.iter().sum();
+        let total_it: u64 = self.iters.iter().map(|&i| u64::from(i)).sum();
+        json!({
+            "samples": self.ns.len(),
+            "p50_us": q(&self.ns, 0.5),
+            "p99_us": q(&self.ns, 0.99),
+            "max_us": q(&self.ns, 1.0),
+            "mean_us": if self.ns.is_empty() { 0.0 } else { total_ns as f64 / self.ns.len() as f64 / 1000.0 },
+            "iterations_p50": self.iters.get(self.iters.len() / 2).copied().unwrap_or(0),
+            "iterations_max": self.iters.last().copied().unwrap_or(0),
+            "us_per_iteration": if total_it == 0 { 0.0 } else { total_ns as f64 / total_it as f64 / 1000.0 },
+            "allocations": self.allocs,
+            "converged": self.statuses[0],
+            "iteration_cap": self.statuses[1],
+            "time_budget": self.statuses[2],
+            "infeasible": self.statuses[3],
+        })
+    }
+}
+
+fn cell(base: &Config, n: usize, m: usize, cold: usize, warm: usize) -> serde_json::Value {
+    let mut cfg = base.clone();
+    cfg.horizon.steps = n as u32;
+    cfg.horizon.step = 0.25;
+    let p = Params::from_config(&cfg);
+    let period = cfg.controller.period_us as f64 * 1e-6;
+    let mut rng = Rng(0x9E37_79B9_7F4A_7C15 ^ ((n as u64) << 8) ^ m as u64);
+    let mut mpc = Mpc::new(&p);
+    let mut lam = vec![0i8; m];
+    let clock = WallClock(Instant::now());
+
+    let mut cs = Samples::default();
+    for _ in 0..cold {
+        let (ego, obs) = scenario(&p, &mut rng, m);
+        rules_lambda(&p, &ego, &obs, &mut lam);
+        mpc.reset();
+        let a0 = alloc_calls();
+        let t0 = clock.now_ns();
+        let (_, info) = mpc.step(&ego, &obs, &lam, 0.0, &clock);
+        let dt = clock.now_ns() - t0;
+        cs.allocs += alloc_calls() - a0;
+        cs.push(&info, dt);
+    }
+
+    let mut ws = Samples::default();
+    let (mut ego, mut obs) = scenario(&p, &mut rng, m);
+    mpc.reset();
+    for step in 0..=warm {
+        rules_lambda(&p, &ego, &obs, &mut lam);
+        let a0 = alloc_calls();
+        let t0 = clock.now_ns();
+        let (u, info) = mpc.step(
+            &ego,
+            &obs,
+            &lam,
+            if step == 0 { 0.0 } else { period },
+            &clock,
+        );
+        let dt = clock.now_ns() - t0;
+        if step > 0 {
+            ws.allocs += alloc_calls() - a0;
+            ws.push(&info, dt);
+        }
+        let h = 0.5 * period * period;
+        ego = [
+            ego[0] + ego[2] * period + u[0] * h,
+            ego[1] + ego[3] * period + u[1] * h,
+            ego[2] + u[0] * period,
+            ego[3] + u[1] * period,
+        ];
+        for (i, o) in obs.iter_mut().enumerate() {
+            o.x += o.vx * period;
+            if o.x < ego[0] - 60.0 {
+                *o = place(&p, &mut rng, i as u32 + 1, ego[0] + 150.0, ego[0] + 260.0);
+            }
+        }
+    }
+    json!({
+        "horizon": n,
+        "obstacles": m,
+        "cold": cs.summary(),
+        "warm": ws.summary(),
+    })
+}
+
+pub fn run(args: &BenchArgs) -> Result<()> {
+    let base = match &args.config {
+        Some(path) => Config::load(path)?,
+        None => Config::default(),
+    };
+    let horizons = if args.horizons.is_empty() {
+        vec![24, 32, 40, 48]
+    } else {
+        args.horizons.clone()
+    };
+    let counts = if args.obstacles.is_empty() {
+        vec![0, 5, 7, 9]
+    } else {
+        args.obstacles.clone()
+    };
+    for &n in &horizons {
+        if !(2..=shm_types::MAX_HORIZON).contains(&n) {
+            anyhow::bail!("--horizons {n}: expected 2..={}", shm_types::MAX_HORIZON);
+        }
+    }
+    for &m in &counts {
+        if m > shm_types::MAX_OBSTACLES {
+            anyhow::bail!(
+                "--obstacles {m}: expected at most {}",
+                shm_types::MAX_OBSTACLES
+            );
+        }
+    }
+    let mut cells = Vec::new();
+    if !args.json {
+        println!(
+            "corra bench: T = 0.25 s, {} cold solves and {} warm steps (period {} us) per cell",
+            args.cold, args.warm, base.controller.period_us
+        );
+        println!(
+            "{:>3} {:>3} | {:>8} {:>8} {:>8} {:>5} {:>5} {:>7} | {:>8} {:>8} {:>8} {:>5} {:>5} {:>7} | {:>6}",
+            "N",
+            "obs",
+            "cold p50",
+            "p99",
+            "max",
+            "it50",
+            "itmx",
+            "us/it",
+            "warm p50",
+            "p99",
+            "max",
+            "it50",
+            "itmx",
+            "us/it",
+            "allocs"
+        );
+    }
+    for &n in &horizons {
+        for &m in &counts {
+            let c = cell(&base, n, m, args.cold, args.warm);
+            if !args.json {
+                let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+                let (cd, wm) = (&c["cold"], &c["warm"]);
+                println!(
+                    "{n:>3} {m:>3} | {:>8.1} {:>8.1} {:>8.1} {:>5} {:>5} {:>7.2} | {:>8.1} {:>8.1} {:>8.1} {:>5} {:>5} {:>7.2} | {:>6}",
+                    f(cd, "p50_us"),
+                    f(cd, "p99_us"),
+                    f(cd, "max_us"),
+                    cd["iterations_p50"],
+                    cd["iterations_max"],
+                    f(cd, "us_per_iteration"),
+                    f(wm, "p50_us"),
+                    f(wm, "p99_us"),
+                    f(wm, "max_us"),
+                    wm["iterations_p50"],
+                    wm["iterations_max"],
+                    f(wm, "us_per_iteration"),
+                    cd["allocations"].as_u64().unwrap_or(0)
+                        + wm["allocations"].as_u64().unwrap_or(0),
+                );
+            }
+            cells.push(c);
+        }
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({ "step": 0.25, "cells": cells }))?
+        );
+    } else {
+        println!(
+            "times in us; targets at N = 48, 9 obstacles: warm p50 <= 20, p99 <= 100, cold p50 <= 300, <= 8 us/iteration; allocations must be 0"
+        );
+        if let Some(c) = cells
+            .iter()
+            .find(|c| c["horizon"] == 48 && c["obstacles"] == 9)
+        {
+            let s = |c: &serde_json::Value, k: &str| -> String {
+                let v: Vec<String> = ["converged", "iteration_cap", "time_budget", "infeasible"]
+                    .iter()
+                    .map(|name| format!("{name} {}", c[k][name]))
+                    .collect();
+                v.join(", ")
+            };
+            println!(
+                "N = 48, 9 obstacles statuses: cold: {}; warm: {}",
+                s(c, "cold"),
+                s(c, "warm")
+            );
+        }
+    }
+    Ok(())
+}
