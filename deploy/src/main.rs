@@ -1,7 +1,11 @@
 //! `corra`: the workstation command. A thin dispatcher: one module per subcommand.
 
 mod bench;
+mod demo;
+mod plot;
+mod report;
 mod solve;
+mod top;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -24,6 +28,12 @@ enum Command {
     Solve(solve::SolveArgs),
     /// Time the solver (cold solves and warm MPC steps) for the paper's horizons.
     Bench(bench::BenchArgs),
+    /// Run the whole system on the built-in simulator; print a summary and write plots.
+    Demo(demo::DemoArgs),
+    /// Live view of the processes' health records (`--once --json` for scripts).
+    Top(top::TopArgs),
+    /// The demo's report (summary, metrics, plots) for a controller flight recording.
+    Plot(plot::PlotArgs),
 }
 
 fn main() -> ExitCode {
@@ -31,6 +41,9 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Solve(a) => solve::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Demo(a) => demo::run(a),
+        Command::Top(a) => top::run(a),
+        Command::Plot(a) => plot::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -191,10 +191,12 @@ mod tests {
         for k in 0..n {
             let t = k as f64 * 0.01;
             let stamp = 1_000_000_000 + k * 10_000_000;
-            let mut r = Record::default();
-            r.flags = REC_HAS_FRAME;
-            r.cycle = k;
-            r.now_ns = stamp;
+            let mut r = Record {
+                flags: REC_HAS_FRAME,
+                cycle: k,
+                now_ns: stamp,
+                ..Default::default()
+            };
             r.frame.seq = k + 1;
             r.frame.stamp_ns = stamp;
             r.frame.ego = ObjectState {
@@ -226,7 +228,6 @@ mod tests {
             w.write(&r).expect("record");
         }
         w.flush().expect("flush");
-        drop(w);
         out
     }
 

@@ -280,7 +280,7 @@ pub fn render(s: &Snapshot) -> String {
     out
 }
 
-pub fn run(args: &TopArgs) -> Result<std::process::ExitCode> {
+pub fn run(args: &TopArgs) -> Result<()> {
     let cfg = Config::load(&args.config).with_context(|| {
         format!(
             "corra top reads the [ipc] section of {}",
@@ -303,11 +303,19 @@ pub fn run(args: &TopArgs) -> Result<std::process::ExitCode> {
         } else {
             print!("{}", render(&s));
         }
-        return Ok(if s.all_fresh {
-            std::process::ExitCode::SUCCESS
-        } else {
-            std::process::ExitCode::from(2)
-        });
+        if !s.all_fresh {
+            let stale: Vec<&str> = s
+                .processes
+                .iter()
+                .filter(|p| p.stale)
+                .map(|p| p.process.as_str())
+                .collect();
+            anyhow::bail!(
+                "not every process has a fresh health record (missing: {:?}, stale: {stale:?})",
+                s.missing
+            );
+        }
+        return Ok(());
     }
 
     let stop = Arc::new(AtomicBool::new(false));
@@ -345,5 +353,5 @@ pub fn run(args: &TopArgs) -> Result<std::process::ExitCode> {
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    Ok(std::process::ExitCode::SUCCESS)
+    Ok(())
 }

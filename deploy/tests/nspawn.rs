@@ -112,7 +112,11 @@ fn nspawn_restarts_watchdog_and_target_stop() {
     // Units with the prefix templated to /opt/corra, plus the scenario's boot target.
     for u in SERVICES.iter().chain(std::iter::once(&"corra.target")) {
         let text = std::fs::read_to_string(deploy.join("systemd").join(u)).expect("unit");
-        std::fs::write(units.join(u), text.replace("/usr/local/bin/", "/opt/corra/bin/")).expect("unit");
+        std::fs::write(
+            units.join(u),
+            text.replace("/usr/local/bin/", "/opt/corra/bin/"),
+        )
+        .expect("unit");
     }
     for u in ["corra-test.target", "corra-test.service"] {
         std::fs::copy(deploy.join("tests/nspawn").join(u), units.join(u)).expect("test unit");
@@ -121,7 +125,10 @@ fn nspawn_restarts_watchdog_and_target_stop() {
         copy_exe(&bins.join(b), &bin.join(b));
     }
     copy_exe(Path::new(env!("CARGO_BIN_EXE_corra")), &bin.join("corra"));
-    copy_exe(&deploy.join("tests/nspawn/scenario.sh"), &bin.join("scenario.sh"));
+    copy_exe(
+        &deploy.join("tests/nspawn/scenario.sh"),
+        &bin.join("scenario.sh"),
+    );
     // The vehicle config on the simulator (a free loopback port: the container shares the
     // host's network), without the hard real-time requirement (a container may lack it).
     let port = std::net::UdpSocket::bind("127.0.0.1:0")
@@ -131,7 +138,10 @@ fn nspawn_restarts_watchdog_and_target_stop() {
     let cfg = std::fs::read_to_string(deploy.join("corra.toml")).expect("deploy/corra.toml");
     let cfg = cfg
         .replace("source = \"udp\"", "source = \"sim\"")
-        .replace("bind = \"0.0.0.0:51001\"", &format!("bind = \"127.0.0.1:{port}\""))
+        .replace(
+            "bind = \"0.0.0.0:51001\"",
+            &format!("bind = \"127.0.0.1:{port}\""),
+        )
         .replace("require_realtime = true", "require_realtime = false");
     assert!(cfg.contains("source = \"sim\"") && cfg.contains(&port.to_string()));
     std::fs::write(etc.join("corra.toml"), cfg).expect("config");
@@ -141,17 +151,35 @@ fn nspawn_restarts_watchdog_and_target_stop() {
 
     let bind = |host: &Path, guest: &str| format!("--bind-ro={}:{guest}", host.display());
     let mut cmd = Command::new("systemd-nspawn");
-    cmd.args(["-q", "-D", "/", "--volatile=yes", "--register=no", "--keep-unit"])
-        .args(["--console=read-only", "--capability=CAP_IPC_LOCK"])
-        .arg(bind(&units, "/etc/systemd/system"))
-        .arg(bind(&bin, "/opt/corra/bin"))
-        .arg(bind(&etc, "/etc/corra"))
-        .arg(bind(&deploy.join("systemd/corra-tmpfiles.conf"), "/etc/tmpfiles.d/corra.conf"))
-        .arg(bind(&deploy.join("systemd/corra-sysusers.conf"), "/etc/sysusers.d/corra.conf"))
-        .arg(format!("--bind={}:/out", out.display()))
-        .args(["-b", "--", "systemd.unit=corra-test.target", "systemd.firstboot=off"])
-        .stdout(std::fs::File::create(stage.join("console.log")).expect("log"))
-        .stderr(std::fs::File::create(stage.join("console.err")).expect("log"));
+    cmd.args([
+        "-q",
+        "-D",
+        "/",
+        "--volatile=yes",
+        "--register=no",
+        "--keep-unit",
+    ])
+    .args(["--console=read-only", "--capability=CAP_IPC_LOCK"])
+    .arg(bind(&units, "/etc/systemd/system"))
+    .arg(bind(&bin, "/opt/corra/bin"))
+    .arg(bind(&etc, "/etc/corra"))
+    .arg(bind(
+        &deploy.join("systemd/corra-tmpfiles.conf"),
+        "/etc/tmpfiles.d/corra.conf",
+    ))
+    .arg(bind(
+        &deploy.join("systemd/corra-sysusers.conf"),
+        "/etc/sysusers.d/corra.conf",
+    ))
+    .arg(format!("--bind={}:/out", out.display()))
+    .args([
+        "-b",
+        "--",
+        "systemd.unit=corra-test.target",
+        "systemd.firstboot=off",
+    ])
+    .stdout(std::fs::File::create(stage.join("console.log")).expect("log"))
+    .stderr(std::fs::File::create(stage.join("console.err")).expect("log"));
     let started = Instant::now();
     let mut child = cmd.spawn().expect("systemd-nspawn starts");
     let status = loop {
@@ -171,38 +199,79 @@ fn nspawn_restarts_watchdog_and_target_stop() {
         "facts: {f:#?}\nnspawn stderr:\n{console}\n(journal and snapshots in {})",
         out.display()
     );
-    assert!(status.is_some(), "the container did not power off within {BOOT_TIMEOUT:?}\n{context}");
-    eprintln!("nspawn test: container ran {:.1} s", started.elapsed().as_secs_f64());
-    assert_eq!(f.get("done").map(String::as_str), Some("1"), "scenario did not finish\n{context}");
+    assert!(
+        status.is_some(),
+        "the container did not power off within {BOOT_TIMEOUT:?}\n{context}"
+    );
+    eprintln!(
+        "nspawn test: container ran {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+    assert_eq!(
+        f.get("done").map(String::as_str),
+        Some("1"),
+        "scenario did not finish\n{context}"
+    );
     for s in SERVICES {
-        assert_eq!(f.get(&format!("started_{s}")).map(String::as_str), Some("active"), "{s}\n{context}");
+        assert_eq!(
+            f.get(&format!("started_{s}")).map(String::as_str),
+            Some("active"),
+            "{s}\n{context}"
+        );
     }
 
     // 1. Bridge SIGKILL: only the bridge restarts; the controller keeps commanding.
     let g = |k: &str| f.get(k).cloned().unwrap_or_default();
-    assert_ne!(g("bridge_pid_after"), g("bridge_pid_before"), "bridge not restarted\n{context}");
-    assert_ne!(g("bridge_pid_after"), "0", "bridge not running again\n{context}");
+    assert_ne!(
+        g("bridge_pid_after"),
+        g("bridge_pid_before"),
+        "bridge not restarted\n{context}"
+    );
+    assert_ne!(
+        g("bridge_pid_after"),
+        "0",
+        "bridge not running again\n{context}"
+    );
     assert_eq!(g("bridge_nrestarts"), "1", "{context}");
-    assert_eq!(g("ctl_pid_after_bridge_kill"), g("ctl_pid_before"), "controller restarted\n{context}");
+    assert_eq!(
+        g("ctl_pid_after_bridge_kill"),
+        g("ctl_pid_before"),
+        "controller restarted\n{context}"
+    );
     assert_eq!(g("ctl_nrestarts_after_bridge_kill"), "0", "{context}");
-    assert_eq!(g("ingest_pid_after_bridge_kill"), g("ingest_pid_before"), "ingest restarted\n{context}");
+    assert_eq!(
+        g("ingest_pid_after_bridge_kill"),
+        g("ingest_pid_before"),
+        "ingest restarted\n{context}"
+    );
     let ctl_pid: u64 = g("ctl_pid_before").parse().expect("controller pid");
     let mut last_seq = 0u64;
     for i in 1..=8 {
         let s = snapshot(&out, &format!("kill_{i}"))
             .unwrap_or_else(|| panic!("snapshot kill_{i} missing or not JSON\n{context}"));
-        assert_eq!(controller_pid(&s), Some(ctl_pid), "kill_{i}: controller health pid\n{context}");
+        assert_eq!(
+            controller_pid(&s),
+            Some(ctl_pid),
+            "kill_{i}: controller health pid\n{context}"
+        );
         let seq = s["command"]["seq"]
             .as_u64()
             .unwrap_or_else(|| panic!("kill_{i}: no command\n{s}"));
         let age = s["command"]["age_ms"].as_f64().unwrap_or(f64::INFINITY);
-        assert!(seq > last_seq, "kill_{i}: command seq {seq} after {last_seq}: interrupted\n{s}");
+        assert!(
+            seq > last_seq,
+            "kill_{i}: command seq {seq} after {last_seq}: interrupted\n{s}"
+        );
         assert!(age < 200.0, "kill_{i}: newest command is {age} ms old\n{s}");
         last_seq = seq;
     }
 
     // 2. Watchdog: the stopped controller was replaced by a new process.
-    assert_ne!(g("ctl_pid_after_hang"), g("ctl_pid_before"), "hung controller not restarted\n{context}");
+    assert_ne!(
+        g("ctl_pid_after_hang"),
+        g("ctl_pid_before"),
+        "hung controller not restarted\n{context}"
+    );
     assert_ne!(g("ctl_pid_after_hang"), "0", "{context}");
     assert_eq!(g("ctl_nrestarts_after_hang"), "1", "{context}");
     let journal = std::fs::read_to_string(out.join("journal.txt")).unwrap_or_default();
@@ -210,18 +279,32 @@ fn nspawn_restarts_watchdog_and_target_stop() {
         journal.contains("corra-controller.service: Watchdog timeout"),
         "the restart was not the watchdog's\n{context}"
     );
-    if let (Ok(a), Ok(b)) = (g("ctl_stopped_at").parse::<f64>(), g("ctl_restarted_at").parse::<f64>()) {
+    if let (Ok(a), Ok(b)) = (
+        g("ctl_stopped_at").parse::<f64>(),
+        g("ctl_restarted_at").parse::<f64>(),
+    ) {
         eprintln!("nspawn test: watchdog restart {:.2} s after SIGSTOP", b - a);
     }
-    let after = snapshot(&out, "after_hang").unwrap_or_else(|| panic!("after_hang missing\n{context}"));
+    let after =
+        snapshot(&out, "after_hang").unwrap_or_else(|| panic!("after_hang missing\n{context}"));
     let new_pid: u64 = g("ctl_pid_after_hang").parse().expect("pid");
-    assert_eq!(controller_pid(&after), Some(new_pid), "new controller publishes no health\n{after}");
-    assert!(after["command"]["age_ms"].as_f64().unwrap_or(f64::INFINITY) < 200.0, "{after}");
+    assert_eq!(
+        controller_pid(&after),
+        Some(new_pid),
+        "new controller publishes no health\n{after}"
+    );
+    assert!(
+        after["command"]["age_ms"].as_f64().unwrap_or(f64::INFINITY) < 200.0,
+        "{after}"
+    );
 
     // 3. Target stop stops everything.
     for s in SERVICES {
         let state = g(&format!("stopped_{s}"));
-        assert!(state == "inactive", "{s} is {state:?} after stopping corra.target\n{context}");
+        assert!(
+            state == "inactive",
+            "{s} is {state:?} after stopping corra.target\n{context}"
+        );
     }
     let _ = std::fs::remove_dir_all(&stage);
 }

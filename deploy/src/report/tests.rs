@@ -109,34 +109,36 @@ fn cmd(t: f64, seq: u64, lambdas: &[(u32, i32, u32, u32)]) -> CommandRec {
 #[test]
 fn lambda_segments_sequence_gaps_and_resets() {
     use shm_types::{LREASON_NOT_LLM, LREASON_USED};
-    let mut rec = Recording::default();
-    rec.commands = vec![
-        cmd(
-            0.0,
-            1,
-            &[
-                (1, 1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
-                (2, -1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
-            ],
-        ),
-        cmd(
-            1.0,
-            2,
-            &[
-                (1, 1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
-                (2, -1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
-            ],
-        ),
-        cmd(
-            2.0,
-            5,
-            &[
-                (1, -1, LAMBDA_SRC_LLM, LREASON_USED),
-                (2, -1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
-            ],
-        ),
-        cmd(3.0, 1, &[(1, -1, LAMBDA_SRC_LLM, LREASON_USED)]),
-    ];
+    let rec = Recording {
+        commands: vec![
+            cmd(
+                0.0,
+                1,
+                &[
+                    (1, 1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
+                    (2, -1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
+                ],
+            ),
+            cmd(
+                1.0,
+                2,
+                &[
+                    (1, 1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
+                    (2, -1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
+                ],
+            ),
+            cmd(
+                2.0,
+                5,
+                &[
+                    (1, -1, LAMBDA_SRC_LLM, LREASON_USED),
+                    (2, -1, LAMBDA_SRC_RULES, LREASON_NOT_LLM),
+                ],
+            ),
+            cmd(3.0, 1, &[(1, -1, LAMBDA_SRC_LLM, LREASON_USED)]),
+        ],
+        ..Default::default()
+    };
     let m = compute(&rec, &geometry());
     assert_eq!(m.commands_missed, 2);
     assert_eq!(m.controller_seq_resets, 1);
@@ -189,8 +191,10 @@ fn command_and_frame_lookup_by_time() {
     let rec = straight_run(2.0, 6.0, 1.0);
     assert_eq!(rec.frame_at(0.505).map(|f| f.seq), Some(51));
     assert!(rec.frame_at(-1.0).is_none());
-    let mut rec = Recording::default();
-    rec.commands = vec![cmd(0.0, 1, &[]), cmd(0.5, 2, &[])];
+    let rec = Recording {
+        commands: vec![cmd(0.0, 1, &[]), cmd(0.5, 2, &[])],
+        ..Default::default()
+    };
     assert_eq!(rec.command_at(0.7).map(|c| c.seq), Some(2));
     assert_eq!(rec.command_at(0.49).map(|c| c.seq), Some(1));
 }

@@ -10,10 +10,13 @@ now() { date +%s.%N; }
 prop() { systemctl show -p "$2" --value "$1"; }
 fact() { echo "$1=$2" >> "$out/facts.txt"; }
 # corra top as the service user (root-owned iceoryx2 files would lock the services out).
+# (setpriv, not runuser/su: no PAM session in the throwaway system).
 snap() {
-  runuser -u corra -- /opt/corra/bin/corra top --config "$cfg" --once --json --listen-ms 500 \
-    > "$out/snap_$1.json" 2>> "$out/top.err"
-  echo "$1 $(now) rc=$?" >> "$out/snaps.txt"
+  local rc=0
+  setpriv --reuid="$(id -u corra)" --regid="$(id -g corra)" --clear-groups -- \
+    /opt/corra/bin/corra top --config "$cfg" --once --json --listen-ms 500 \
+    > "$out/snap_$1.json" 2>> "$out/top.err" || rc=$?
+  echo "$1 $(now) rc=$rc" >> "$out/snaps.txt"
 }
 wait_for() { # wait_for SECONDS COMMAND...: polls every 0.1 s
   local n=$(( $1 * 10 )); shift
@@ -61,9 +64,9 @@ snap after_hang
 
 # 3. Stopping the target stops all three.
 systemctl stop corra.target
+stopped() { case "$(systemctl is-active "$1")" in inactive|failed) return 0 ;; *) return 1 ;; esac; }
 for s in $services; do
-  inactive() { ! active "$1"; }
-  wait_for 10 inactive "$s"
+  wait_for 10 stopped "$s"
   fact "stopped_$s" "$(systemctl is-active "$s")"
 done
 fact done 1
