@@ -10,4 +10,4 @@ out=(--out target/corra-demo)
 for a in "$@"; do
   case "$a" in --out|--out=*) out=() ;; esac
 done
-exec target/release/corra demo "${out[@]}" "$@"
+exec "${CARGO_TARGET_DIR:-target}/release/corra" demo "${out[@]}" "$@"
