@@ -221,6 +221,10 @@ fn sim_mode_publishes_frames_that_match_the_scenario_and_follows_commands() {
     let fr = h.get("frame_rate_hz").unwrap();
     assert!((fr - 100.0).abs() < 15.0, "health frame rate {fr}");
     assert_eq!(h.get("rejected_total"), Some(0.0));
+    let vr = h.get("vicon_frame_rate_hz").unwrap();
+    assert!((vr - 100.0).abs() < 15.0, "vicon frame rate {vr}");
+    let age = h.get("last_frame_age_ms").unwrap();
+    assert!((0.0..50.0).contains(&age), "last frame age {age} ms");
 
     // Phase 2: a controller command ux = 2 m/s^2 reaches the simulated ego.
     let start_v = got.last().unwrap().ego.vx;

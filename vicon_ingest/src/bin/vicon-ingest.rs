@@ -330,6 +330,8 @@ fn run(args: &Args) -> Result<()> {
     let mut record_errors = 0u64;
     // Allocations on the datagram path (recv to publish), for the health record.
     let (mut path_allocs, mut path_datagrams) = (0u64, 0u64);
+    // Vicon frame numbers per second of wall time (to compare with vicon.rate_hz).
+    let (mut prev_rate_frame, mut prev_rate_ns) = (0u64, start);
 
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -349,7 +351,23 @@ fn run(args: &Args) -> Result<()> {
             break;
         }
         if now >= next_health {
+            let last = asm.last_frame();
+            let (vicon_rate, frame_age_ms) = if asm.stats().frames == 0 {
+                (0.0, -1.0)
+            } else {
+                let dt = now.saturating_sub(prev_rate_ns) as f64 * 1e-9;
+                let rate = if prev_rate_frame > 0 && dt > 0.0 {
+                    last.vicon_frame.saturating_sub(prev_rate_frame) as f64 / dt
+                } else {
+                    0.0
+                };
+                (rate, now.saturating_sub(last.stamp_ns) as f64 * 1e-6)
+            };
+            prev_rate_frame = last.vicon_frame;
+            prev_rate_ns = now;
             let extra = [
+                ("vicon_frame_rate_hz", vicon_rate),
+                ("last_frame_age_ms", frame_age_ms),
                 (
                     "allocs_per_datagram",
                     path_allocs as f64 / path_datagrams.max(1) as f64,
