@@ -181,6 +181,21 @@ fn theoretical_velocity_sigma(w: usize, rate: f64, sigma: f64) -> f64 {
     sigma * rate * inverse(ata)[1][1].sqrt()
 }
 
+/// Same for the acceleration: 2 sigma rate^2 sqrt((A^T A)^-1_22).
+fn theoretical_accel_sigma(w: usize, rate: f64, sigma: f64) -> f64 {
+    let mut ata = vec![vec![0.0; 3]; 3];
+    for i in 0..w {
+        let tau = -(i as f64);
+        let row = [1.0, tau, tau * tau];
+        for r in 0..3 {
+            for c in 0..3 {
+                ata[r][c] += row[r] * row[c];
+            }
+        }
+    }
+    2.0 * sigma * rate * rate * inverse(ata)[2][2].sqrt()
+}
+
 /// Stated accuracy: with white position noise sigma per axis, the velocity error of the
 /// fit is unbiased with standard deviation sigma_v = sigma * rate * sqrt((A^T A)^-1_11)
 /// (window 5 at 100 Hz: 1.115 * sigma / 0.01 s, i.e. 0.223 m/s per 2 mm), and its RMS over a
@@ -202,7 +217,9 @@ fn velocity_error_on_noisy_trajectories_meets_the_stated_bound() {
         let mut track = Track::default();
         let mut rng = Rng::new(window as u64 * 7 + 1);
         let sv = theoretical_velocity_sigma(window, 100.0, sigma);
+        let sa = theoretical_accel_sigma(window, 100.0, sigma);
         let (mut sum2, mut n, mut worst, mut bias) = (0.0, 0usize, 0.0f64, 0.0);
+        let mut acc2 = 0.0;
         for f in 1..20_000u64 {
             let time = f as f64 / 100.0;
             // Speed 10 m/s with a slow sinusoidal acceleration (the fit's model error is
@@ -211,6 +228,8 @@ fn velocity_error_on_noisy_trajectories_meets_the_stated_bound() {
             let vx = 10.0 + 0.1 * (0.2 * time).cos();
             let y = 6.0 + 0.05 * (0.3 * time).sin();
             let vy = 0.015 * (0.3 * time).cos();
+            let ax = -0.02 * (0.2 * time).sin();
+            let ay = -0.0045 * (0.3 * time).sin();
             let nx = x + sigma * rng.normal();
             let ny = y + sigma * rng.normal();
             let (wx, wy) = t.to_world(nx, ny);
@@ -225,6 +244,7 @@ fn velocity_error_on_noisy_trajectories_meets_the_stated_bound() {
                 let ex = e.vx - vx;
                 let ey = e.vy - vy;
                 sum2 += ex * ex + ey * ey;
+                acc2 += (e.ax - ax).powi(2) + (e.ay - ay).powi(2);
                 bias += ex;
                 n += 2;
                 worst = worst.max(ex.abs()).max(ey.abs());
@@ -238,10 +258,19 @@ fn velocity_error_on_noisy_trajectories_meets_the_stated_bound() {
         assert!((rms / sv - 1.0).abs() < 0.1, "rms {rms} vs theory {sv}");
         assert!(worst < 5.5 * sv, "worst {worst} vs {sv}");
         assert!(mean.abs() < 0.05 * sv, "bias {mean}");
+        let arms = (acc2 / n as f64).sqrt();
+        println!("  acceleration: theory {sa:.3} m/s^2, rms {arms:.3}");
+        assert!(
+            (arms / sa - 1.0).abs() < 0.1,
+            "accel rms {arms} vs theory {sa}"
+        );
     }
     // The figure quoted in docs/ingest.md.
     let s = theoretical_velocity_sigma(5, 100.0, 0.002);
     assert!((s - 0.223).abs() < 0.001, "{s}");
+    let a = theoretical_accel_sigma(5, 100.0, 0.002);
+    assert!((a - 10.69).abs() < 0.01, "{a}");
+    assert!((a - 2.0 * 0.002 * 1e4 / 14f64.sqrt()).abs() < 1e-9);
 }
 
 #[test]
