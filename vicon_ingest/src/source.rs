@@ -178,3 +178,100 @@ impl Allowlist {
         self.ips.is_empty() || self.ips.contains(&ip)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::Recorder;
+    use std::time::Instant;
+
+    fn log_file(tag: &str, times_ms: &[u64]) -> std::path::PathBuf {
+        let p = std::env::temp_dir().join(format!("vi_src_{}_{tag}.vdl", std::process::id()));
+        let mut r = Recorder::create(&p).unwrap();
+        for (i, t) in times_ms.iter().enumerate() {
+            r.write(
+                1_000 + t * 1_000_000,
+                "10.0.0.9:51001".parse().unwrap(),
+                &[i as u8; 7],
+            )
+            .unwrap();
+        }
+        r.flush().unwrap();
+        p
+    }
+
+    fn drain(src: &mut ReplaySource) -> Vec<(u8, SocketAddr)> {
+        let mut buf = [0u8; 64];
+        let mut out = Vec::new();
+        loop {
+            match src.recv(&mut buf, Duration::from_millis(20)).unwrap() {
+                Received::Datagram { len, from } => {
+                    assert_eq!(len, 7);
+                    out.push((buf[0], from));
+                }
+                Received::Timeout => {}
+                Received::End => return out,
+            }
+        }
+    }
+
+    #[test]
+    fn replay_keeps_the_recorded_timing_or_runs_flat_out() {
+        let p = log_file("timing", &[0, 60, 150]);
+        let mut src = ReplaySource::open(&p, 1.0).unwrap();
+        assert_eq!(src.len(), 3);
+        let t0 = Instant::now();
+        let got = drain(&mut src);
+        let el = t0.elapsed();
+        assert_eq!(got.iter().map(|g| g.0).collect::<Vec<_>>(), vec![0, 1, 2]);
+        assert_eq!(got[0].1, "10.0.0.9:51001".parse::<SocketAddr>().unwrap());
+        assert!(
+            el >= Duration::from_millis(150) && el < Duration::from_secs(2),
+            "{el:?}"
+        );
+        let mut fast = ReplaySource::open(&p, 0.0).unwrap();
+        let t0 = Instant::now();
+        assert_eq!(drain(&mut fast).len(), 3);
+        assert!(t0.elapsed() < Duration::from_millis(100));
+        let _ = std::fs::remove_file(p);
+    }
+
+    #[test]
+    fn allowlist_matches_ips_including_v4_mapped() {
+        let any = Allowlist::new(&[]);
+        assert!(any.allows(&"1.2.3.4:1".parse().unwrap()));
+        let one = Allowlist::new(&["192.168.10.1".to_string()]);
+        assert!(one.allows(&"192.168.10.1:51001".parse().unwrap()));
+        assert!(one.allows(&"[::ffff:192.168.10.1]:5".parse().unwrap()));
+        assert!(!one.allows(&"192.168.10.2:51001".parse().unwrap()));
+    }
+
+    #[test]
+    fn udp_source_receives_and_times_out() {
+        let mut src = UdpSource::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+        let to = src.local_addr().unwrap();
+        let mut buf = [0u8; 16];
+        let t0 = Instant::now();
+        assert_eq!(
+            src.recv(&mut buf, Duration::from_millis(30)).unwrap(),
+            Received::Timeout
+        );
+        assert!(t0.elapsed() >= Duration::from_millis(25));
+        let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
+        tx.send_to(
+            &[
+                1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18,
+            ],
+            to,
+        )
+        .unwrap();
+        match src.recv(&mut buf, Duration::from_millis(500)).unwrap() {
+            Received::Datagram { len, from } => {
+                assert_eq!(len, 16, "cut to the buffer");
+                assert_eq!(from, tx.local_addr().unwrap());
+                assert_eq!(buf[15], 16);
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+}
