@@ -32,7 +32,12 @@ pub struct DemoArgs {
     pub seconds: f64,
     /// Seconds to keep running after the ego has passed every obstacle (negative: never
     /// stop early).
-    #[arg(long, default_value_t = 2.0, value_name = "S")]
+    #[arg(
+        long,
+        default_value_t = 2.0,
+        value_name = "S",
+        allow_negative_numbers = true
+    )]
     pub after_pass: f64,
     /// Report folder (default: ./corra-demo-<unix time>).
     #[arg(long, value_name = "DIR")]
@@ -68,7 +73,11 @@ impl Proc {
             .open(&self.log)
             .with_context(|| format!("opening log {}", self.log.display()))?;
         let err = log.try_clone()?;
+        // Own process group: a terminal's Ctrl-C reaches only the demo, which then stops
+        // the processes itself (and does not mistake their exit for a crash).
+        use std::os::unix::process::CommandExt;
         let child = Command::new(&self.path)
+            .process_group(0)
             .arg("--config")
             .arg(&self.config)
             .stdin(Stdio::null())
@@ -388,6 +397,9 @@ fn run_inner(
             break;
         }
         // Supervision: the bridge is restarted, the others must not die.
+        if stop.load(Ordering::Relaxed) {
+            continue;
+        }
         for p in procs.iter_mut() {
             if let Some(status) = p.exited() {
                 if p.name == "llm-bridge" {
