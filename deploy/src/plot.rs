@@ -157,7 +157,11 @@ pub fn write_report(rec: &Recording, cfg: &Config, out: &Path, title: &str) -> R
         serde_json::to_string_pretty(&metrics)?,
     )?;
     report::write_csv(rec, out)?;
-    let summary = report::summary_text(&metrics);
+    let summary = report::summary_text(&metrics).replacen(
+        "corra demo summary",
+        "corra flight recording summary",
+        1,
+    );
     std::fs::write(out.join("summary.txt"), &summary)?;
     let files = report::plots::write_all(
         &report::plots::PlotInput {

@@ -564,19 +564,69 @@ pub fn summary_text(m: &Metrics) -> String {
         opt(m.solve_us_max, " us", 0)
     );
     if let Some(h) = m.health.get("corra-controller") {
-        let figs: Vec<String> = h
-            .iter()
-            .map(|(k, v)| format!("{k}={}", fmt_num(*v)))
-            .collect();
+        let _ = writeln!(s, "controller loop (last health record):");
+        let known = controller_loop_lines(h);
+        if known.is_empty() {
+            let figs: Vec<String> = h
+                .iter()
+                .map(|(k, v)| format!("{k}={}", fmt_num(*v)))
+                .collect();
+            let _ = writeln!(s, "  {}", figs.join(" "));
+        }
+        for l in known {
+            let _ = writeln!(s, "  {l}");
+        }
         let _ = writeln!(
             s,
-            "controller loop (last health record): {}",
-            figs.join(" ")
+            "  (every metric of every process: metrics.json, key \"health\")"
         );
     } else {
         let _ = writeln!(s, "controller loop: no health record received");
     }
     s
+}
+
+/// The controller's loop figures as short lines (only the groups whose metrics exist).
+fn controller_loop_lines(h: &BTreeMap<String, f64>) -> Vec<String> {
+    let g = |k: &str| h.get(k).map(|v| fmt_num(*v));
+    let quad = |label: &str, keys: [&str; 4]| -> Option<String> {
+        let v = keys.map(|k| g(k).unwrap_or_else(|| "?".into()));
+        let [p50, p99, p999, max] = v;
+        keys.iter()
+            .any(|k| h.contains_key(*k))
+            .then(|| format!("{label} p50 {p50} / p99 {p99} / p99.9 {p999} / max {max} us"))
+    };
+    let mut out = Vec::new();
+    out.extend(quad(
+        "wake-up latency",
+        ["wake_p50_us", "wake_p99_us", "wake_p999_us", "wake_max_us"],
+    ));
+    out.extend(quad(
+        "compute time   ",
+        [
+            "compute_p50_us",
+            "compute_p99_us",
+            "compute_p999_us",
+            "compute_max_us",
+        ],
+    ));
+    let counts: Vec<String> = [
+        ("cycles", "cycles"),
+        ("deadline_misses", "deadline misses"),
+        ("skipped_periods", "skipped periods"),
+        ("rt_allocs", "allocations in the loop"),
+        ("rt_minflt", "minor faults"),
+        ("rt_majflt", "major faults"),
+        ("rt_fifo", "SCHED_FIFO (1 = on)"),
+        ("rt_mlock", "mlockall (1 = on)"),
+    ]
+    .iter()
+    .filter_map(|(k, label)| g(k).map(|v| format!("{label} {v}")))
+    .collect();
+    if !counts.is_empty() {
+        out.push(counts.join(", "));
+    }
+    out
 }
 
 /// A number with few digits for tables.

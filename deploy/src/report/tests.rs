@@ -198,3 +198,30 @@ fn command_and_frame_lookup_by_time() {
     assert_eq!(rec.command_at(0.7).map(|c| c.seq), Some(2));
     assert_eq!(rec.command_at(0.49).map(|c| c.seq), Some(1));
 }
+
+#[test]
+fn controller_loop_figures_are_grouped_in_the_summary() {
+    let mut rec = straight_run(2.0, 6.0, 1.0);
+    let h: BTreeMap<String, f64> = [
+        ("wake_p50_us", 77.25),
+        ("wake_p99_us", 913.9),
+        ("wake_max_us", 7970.8),
+        ("deadline_misses", 0.0),
+        ("rt_allocs", 0.0),
+        ("cycles", 1493.0),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    rec.health.insert("corra-controller".into(), h);
+    let text = summary_text(&compute(&rec, &geometry()));
+    assert!(
+        text.contains("wake-up latency p50 77.250 / p99 913.9 / p99.9 ? / max 7970.8 us"),
+        "{text}"
+    );
+    assert!(
+        text.contains("cycles 1493, deadline misses 0, allocations in the loop 0"),
+        "{text}"
+    );
+    assert!(!text.contains("compute time"), "{text}");
+}
