@@ -10,6 +10,13 @@
 //! The reader loads the file once and checks every record's framing; a damaged file gives
 //! an error naming the offset, never a panic.
 
+#![deny(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
 use std::io::Write;
 use std::net::{IpAddr, Ipv6Addr, SocketAddr};
 use std::path::Path;
@@ -82,6 +89,7 @@ impl ReplayLog {
         if head.get(..8) != Some(MAGIC.as_slice()) {
             return Err(ReplayError::BadMagic);
         }
+        let head: [u8; HEADER_LEN] = head.try_into().map_err(|_| ReplayError::BadMagic)?;
         let version = u32::from_le_bytes([head[8], head[9], head[10], head[11]]);
         if version != VERSION {
             return Err(ReplayError::BadVersion(version));
@@ -147,10 +155,17 @@ impl<'a> Records<'a> {
                 need: RECORD_HEADER_LEN,
                 have: rest.len(),
             })?;
-        let mut t = [0u8; 8];
-        t.copy_from_slice(&h[..8]);
+        let h: [u8; RECORD_HEADER_LEN] = h.try_into().map_err(|_| ReplayError::Truncated {
+            what: "record header",
+            offset: self.at,
+            need: RECORD_HEADER_LEN,
+            have: rest.len(),
+        })?;
+        let t = [h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7]];
         let mut ip = [0u8; 16];
-        ip.copy_from_slice(&h[8..24]);
+        for (o, b) in ip.iter_mut().zip(h.iter().skip(8)) {
+            *o = *b;
+        }
         let port = u16::from_le_bytes([h[24], h[25]]);
         let len = u16::from_le_bytes([h[26], h[27]]) as usize;
         let data =
@@ -230,6 +245,12 @@ impl<W: Write> Recorder<W> {
 }
 
 #[cfg(test)]
+#[allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 mod tests {
     use super::*;
     use proptest::prelude::*;
