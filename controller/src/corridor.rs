@@ -34,9 +34,13 @@ pub struct Lateral {
     /// Upper boundary y~l_k(x) (min over obstacles with lambda = +1 and y_hi).
     pub upper: f64,
     pub d_upper: f64,
+    /// d^2 y~l / dx^2.
+    pub dd_upper: f64,
     /// Lower boundary y~r_k(x) (max over obstacles with lambda = -1 and y_lo).
     pub lower: f64,
     pub d_lower: f64,
+    /// d^2 y~r / dx^2.
+    pub dd_lower: f64,
     /// Index (into the obstacles given to `build`) defining the upper / lower boundary;
     /// `usize::MAX` when the road edge margin defines it.
     pub upper_by: usize,
@@ -51,6 +55,10 @@ pub struct StageBounds {
     pub hi: [f64; 2],
     pub d_lo: [[f64; 4]; 2],
     pub d_hi: [[f64; 4]; 2],
+    /// Second derivatives w.r.t. x (the only non-zero second derivatives: the bounds are
+    /// affine in y, vx, vy).
+    pub dd_lo_x: [f64; 2],
+    pub dd_hi_x: [f64; 2],
 }
 
 impl StageBounds {
@@ -279,9 +287,9 @@ impl Corridor {
         self.n_obs
     }
 
-    /// The pulse p_{i,k}(x) of the `j`-th shaping obstacle and dp/dx.
+    /// The pulse p_{i,k}(x) of the `j`-th shaping obstacle, dp/dx and d^2p/dx^2.
     #[inline]
-    fn pulse(&self, k: usize, j: usize, x: f64) -> Option<(f64, f64)> {
+    fn pulse(&self, k: usize, j: usize, x: f64) -> Option<(f64, f64, f64)> {
         let swp1 = *self.swp1.get(k)?.get(j)?;
         let z1 = self.slope * (x - swp1);
         let z2 = z1 - self.width_z;
@@ -299,8 +307,11 @@ impl Corridor {
         // s1 - s2 computed as c2 - c1 would be the same number; use the better conditioned
         // form: when both are near 1 the complements carry the precision.
         let pv = if s2 > 0.5 { c2 - c1 } else { s1 - s2 };
-        let dp = self.slope * (s1 * c1 - s2 * c2);
-        Some((pv, dp))
+        let (d1, d2) = (s1 * c1, s2 * c2);
+        let dp = self.slope * (d1 - d2);
+        // d/dz [s (1 - s)] = s (1 - s) ((1 - s) - s)
+        let ddp = self.slope * self.slope * (d1 * (c1 - s1) - d2 * (c2 - s2));
+        Some((pv, dp, ddp))
     }
 
     /// The lateral boundaries at stage `k` (time k T) and longitudinal position `x`.
@@ -308,13 +319,15 @@ impl Corridor {
         let mut out = Lateral {
             upper: self.y_hi,
             d_upper: 0.0,
+            dd_upper: 0.0,
             lower: self.y_lo,
             d_lower: 0.0,
+            dd_lower: 0.0,
             upper_by: usize::MAX,
             lower_by: usize::MAX,
         };
         for j in 0..self.n_obs {
-            let Some((pv, dp)) = self.pulse(k, j, x) else {
+            let Some((pv, dp, ddp)) = self.pulse(k, j, x) else {
                 continue;
             };
             let amp = self.amp.get(j).copied().unwrap_or(0.0);
@@ -324,6 +337,7 @@ impl Corridor {
                 if v < out.upper {
                     out.upper = v;
                     out.d_upper = -amp * dp;
+                    out.dd_upper = -amp * ddp;
                     out.upper_by = src;
                 }
             } else {
@@ -331,6 +345,7 @@ impl Corridor {
                 if v > out.lower {
                     out.lower = v;
                     out.d_lower = amp * dp;
+                    out.dd_lower = amp * ddp;
                     out.lower_by = src;
                 }
             }
@@ -362,6 +377,7 @@ impl Corridor {
         } else {
             b.hi[1] = hi;
             b.d_hi[1] = [g * lat.d_upper, -g, 0.0, -2.0 / t];
+            b.dd_hi_x[1] = g * lat.dd_upper;
         }
         let lo = g * ((lat.lower - y) - vy * t);
         if lo < self.uy_min {
@@ -369,6 +385,7 @@ impl Corridor {
         } else {
             b.lo[1] = lo;
             b.d_lo[1] = [g * lat.d_lower, -g, 0.0, -2.0 / t];
+            b.dd_lo_x[1] = g * lat.dd_lower;
         }
         b
     }

@@ -46,6 +46,8 @@ const MIN_STEP: f64 = 1.0 / 1024.0;
 /// Regularisation after the first failure, and its cap.
 const MU_START: f64 = 1e-6;
 const MU_MAX: f64 = 1e12;
+/// The bounds' curvature enters the backward pass after a full step shorter than this.
+const CURV_STEP: f64 = 1.0;
 
 /// One trajectory with its bounds, cost and crossing.
 #[derive(Clone)]
@@ -85,6 +87,11 @@ pub struct SolveStats {
 
 /// The solver and its workspace.
 pub struct Ddp {
+    /// Use the active uy bounds' curvature in the backward pass (Hessian of the Lagrangian).
+    pub curvature: bool,
+    /// Per-iteration trace of the last solve: (cost, step norm, alpha, mu); alpha = 0 when
+    /// no step was accepted.
+    pub trace: [(f64, f64, f64, f64); 64],
     nom: Box<Traj>,
     trial: Box<Traj>,
     kff: Box<[Vector2<f64>; MAX_HORIZON]>,
@@ -200,6 +207,8 @@ impl Ddp {
     /// Allocates the workspace (the only allocation of the solver).
     pub fn new() -> Self {
         Self {
+            curvature: true,
+            trace: [(0.0, 0.0, 0.0, 0.0); 64],
             nom: Box::default(),
             trial: Box::default(),
             kff: Box::new([Vector2::zeros(); MAX_HORIZON]),
@@ -257,8 +266,9 @@ impl Ddp {
         self.stats.rollouts += 1;
     }
 
-    /// Backward pass about `nom` with regularisation `mu`; writes the gains.
-    fn backward(&mut self, p: &Params, n: usize, mu: f64) {
+    /// Backward pass about `nom` with regularisation `mu`; writes the gains. False when
+    /// `Quu + mu I` is not positive definite at some stage (raise `mu`).
+    fn backward(&mut self, p: &Params, n: usize, mu: f64, curvature: bool) -> bool {
         let t = p.dt;
         let h = 0.5 * t * t;
         #[rustfmt::skip]
@@ -343,7 +353,18 @@ impl Ddp {
                     *v = aj;
                 }
             }
+            if !(hreg.m11 > 0.0 && hreg.m11 * hreg.m22 - hreg.m12 * hreg.m21 > 0.0) {
+                return false;
+            }
             let (k, kk) = gains(&hreg, &qu, &qux, bd, active, d);
+            // Curvature of an active uy bound (it depends on x through the sigmoids): add
+            // its multiplier times its second derivative, the Hessian of the Lagrangian.
+            let grad_uy = qu.y + hreg.m21 * d[0] + hreg.m22 * d[1];
+            match if curvature { active[1] } else { 0 } {
+                1 => qxx.m11 -= (-grad_uy).max(0.0) * bd.dd_hi_x[1],
+                -1 => qxx.m11 += grad_uy.max(0.0) * bd.dd_lo_x[1],
+                _ => {}
+            }
             *kf = k;
             *kb = kk;
             let kt = kk.transpose();
@@ -354,6 +375,7 @@ impl Ddp {
             vxx = (vxx + vxx.transpose()) * 0.5;
         }
         self.stats.backward_passes += 1;
+        true
     }
 
     /// Solves from `x0` with the corridor `corr`, starting from `init` (missing controls
@@ -386,13 +408,20 @@ impl Ddp {
         let mut iterations = 0u32;
         let mut status = SolveStatus::IterationCap;
         let max_it = p.max_iterations.max(1);
+        let mut use_curv = false;
         while iterations < max_it {
             iterations += 1;
-            self.backward(p, n, mu);
+            let mut ok = self.backward(p, n, mu, use_curv);
+            if !ok && use_curv {
+                ok = self.backward(p, n, mu, false);
+            }
             let mut alpha = 1.0;
             let mut accepted = false;
             let mut converged = false;
             loop {
+                if !ok {
+                    break;
+                }
                 self.forward(p, corr, x0, n, alpha);
                 let step = step_norm(&self.trial.us, &self.nom.us, n);
                 self.stats.last_step_norm = step;
@@ -413,6 +442,18 @@ impl Ddp {
             }
             if accepted {
                 std::mem::swap(&mut self.nom, &mut self.trial);
+            }
+            // Near the solution (full steps, short) the multipliers are meaningful: use the
+            // bounds' curvature from then on (Newton on the Lagrangian).
+            use_curv =
+                self.curvature && accepted && alpha == 1.0 && self.stats.last_step_norm < CURV_STEP;
+            if let Some(t) = self.trace.get_mut(iterations as usize - 1) {
+                *t = (
+                    self.nom.cost,
+                    self.stats.last_step_norm,
+                    if accepted { alpha } else { 0.0 },
+                    mu,
+                );
             }
             if converged {
                 status = SolveStatus::Converged;

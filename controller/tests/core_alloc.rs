@@ -1,6 +1,7 @@
 //! Zero heap allocations inside `Ddp::solve`, `Mpc::step`, `rules_lambda` and
 //! `check_lambda`, counted by a global allocator over thousands of calls (this test binary
 //! only: each integration test file is its own binary).
+#![allow(clippy::needless_range_loop, clippy::field_reassign_with_default)]
 
 mod core_common;
 

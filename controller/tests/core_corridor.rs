@@ -1,5 +1,6 @@
 //! Corridor geometry: finite-difference checks of every derivative, the contract's formulas
 //! evaluated independently, saturation and extreme slopes.
+#![allow(clippy::needless_range_loop, clippy::field_reassign_with_default)]
 
 mod core_common;
 
@@ -106,6 +107,17 @@ fn fd_check(p: &Params, o: &[Obstacle], l: &[i8], k: usize, s: [f64; 4]) {
             }
         }
         if i == 0 {
+            // Second derivatives of the uy bounds w.r.t. x (the only non-zero ones).
+            for (name, vp, vm, an) in [
+                ("lo", bp.d_lo[1][0], bm.d_lo[1][0], b.dd_lo_x[1]),
+                ("hi", bp.d_hi[1][0], bm.d_hi[1][0], b.dd_hi_x[1]),
+            ] {
+                let fd = (vp - vm) / (2.0 * h);
+                assert!(
+                    (fd - an).abs() <= 1e-4 * (1.0 + an.abs().max(fd.abs())),
+                    "d2 {name}/dx2 at k {k} s {s:?}: analytic {an}, fd {fd}"
+                );
+            }
             let fdu = (lp.upper - lm.upper) / (2.0 * h);
             let fdl = (lp.lower - lm.lower) / (2.0 * h);
             assert!((fdu - lat.d_upper).abs() <= 1e-6 * (1.0 + fdu.abs()));

@@ -1,4 +1,5 @@
 //! Lambda rules and checks: the reference cases A and B of ocp.md, static rule, checks.
+#![allow(clippy::needless_range_loop, clippy::field_reassign_with_default)]
 
 use controller::lambda::{LambdaIssue, check_lambda, free_space, rules_lambda, static_rule};
 use controller::{Obstacle, Params};

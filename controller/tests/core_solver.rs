@@ -2,6 +2,7 @@
 //! dense KKT (Cholesky) solve, constrained scenarios against an SQP reference that solves
 //! the bound-linearised QP subproblems with Clarabel; feasibility of every iterate; honest
 //! statuses on infeasible corridors; the MPC warm start.
+#![allow(clippy::needless_range_loop, clippy::field_reassign_with_default)]
 
 mod core_common;
 
@@ -13,6 +14,7 @@ use controller::mpc::{Mpc, NoClock, Plan, SolveStatus};
 use controller::{Obstacle, Params, State};
 use core_common::{Dense, check_plan, dense_cost, obs, params};
 use nalgebra::DVector;
+use proptest::prelude::*;
 
 fn solve(
     p: &Params,
@@ -448,4 +450,36 @@ fn time_budget_stops_early_with_an_honest_status() {
     assert_eq!(info.status, SolveStatus::TimeBudget, "{info:?}");
     assert!(info.iterations >= 1 && info.iterations < 5);
     assert_eq!(check_plan(&p, &c, &case.x0, &plan), Ok(None));
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+    /// Random scenarios never panic, plans are clamped rollouts within every bound that
+    /// does not cross, and the status is honest: Infeasible exactly when some stage of the
+    /// returned plan has crossed bounds, never Converged with a crossing.
+    #[test]
+    fn random_scenarios_give_feasible_plans_and_honest_statuses(
+        lanes in 2u32..4,
+        n in 8usize..40,
+        y0 in 0.5f64..11.5, vx0 in 0.0f64..30.0, vy0 in -2.0f64..2.0,
+        ox in proptest::collection::vec((-30.0f64..200.0, 0.0f64..12.0, 0.0f64..25.0, any::<bool>()), 0..9),
+        cap in 1u32..12,
+    ) {
+        let mut p = params(lanes, n);
+        p.max_iterations = cap;
+        p.tolerance = 1e-4;
+        let o: Vec<Obstacle> = ox.iter().enumerate().map(|(i, t)| obs(i as u32, t.0, t.1, t.2)).collect();
+        let l: Vec<i8> = ox.iter().map(|t| if t.3 { 1 } else { -1 }).collect();
+        let x0 = [0.0, y0, vx0, vy0];
+        let (c, plan, info) = solve(&p, &x0, &o, &l);
+        let first = check_plan(&p, &c, &x0, &plan);
+        prop_assert!(first.is_ok(), "{:?}", first);
+        let first = first.unwrap();
+        match info.status {
+            SolveStatus::Infeasible { stage, axis } => prop_assert_eq!(first, Some((stage, axis))),
+            _ => prop_assert_eq!(first, None),
+        }
+        prop_assert!(info.iterations >= 1 && info.iterations <= cap);
+        prop_assert!(info.cost.is_finite());
+    }
 }

@@ -1,6 +1,6 @@
 //! Shared helpers of the core tests: scenarios, independent dense formulations of the
 //! problem, plan checks.
-#![allow(dead_code)]
+#![allow(dead_code, clippy::needless_range_loop)]
 
 use controller::corridor::Corridor;
 use controller::mpc::Plan;
