@@ -39,6 +39,9 @@ pub struct DemoArgs {
         allow_negative_numbers = true
     )]
     pub after_pass: f64,
+    /// Times of the trajectory snapshots (Fig. 3), s, comma-separated (the paper's by default).
+    #[arg(long, default_value = "1,5,7,10", value_name = "T,..")]
+    pub snapshots: String,
     /// Report folder (default: ./corra-demo-<unix time>).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -240,6 +243,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             args.seconds
         );
     }
+    let snapshots = report::plots::parse_snapshots(&args.snapshots)
+        .map_err(|e| anyhow!("--snapshots {:?}: {e}", args.snapshots))?;
     let bin_dir = match &args.bin_dir {
         Some(d) => d.clone(),
         None => std::env::current_exe()
@@ -297,7 +302,9 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let params = Params::from_config(&cfg);
     let geometry = Geometry::from_params(&params);
 
-    let result = run_inner(args, &bin_dir, &out, &cfg_path, &cfg, &params, geometry);
+    let result = run_inner(
+        args, &bin_dir, &out, &cfg_path, &cfg, &params, geometry, &snapshots,
+    );
     cleanup_ipc(&root, &prefix);
     result
 }
@@ -315,6 +322,7 @@ fn run_inner(
     cfg: &Config,
     params: &Params,
     geometry: Geometry,
+    snapshots: &[f64],
 ) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -495,6 +503,7 @@ fn run_inner(
             params,
             geometry,
             title: "corra demo",
+            snapshots,
         },
         out,
     )?;

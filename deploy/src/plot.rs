@@ -22,6 +22,9 @@ pub struct PlotArgs {
     /// built-in full-scale defaults.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
+    /// Times of the trajectory snapshots (Fig. 3), s, comma-separated.
+    #[arg(long, default_value = "1,5,7,10", value_name = "T,..")]
+    pub snapshots: String,
     /// Report folder (default: RECORDING.report next to the recording).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -101,6 +104,8 @@ pub fn load<R: Read>(mut input: R, origin: &str) -> Result<Loaded> {
 }
 
 pub fn run(args: &PlotArgs) -> Result<()> {
+    let snapshots = report::plots::parse_snapshots(&args.snapshots)
+        .map_err(|e| anyhow::anyhow!("--snapshots {:?}: {e}", args.snapshots))?;
     let cfg = match &args.config {
         Some(p) => Config::load(p)?,
         None => Config::default(),
@@ -135,6 +140,7 @@ pub fn run(args: &PlotArgs) -> Result<()> {
         &cfg,
         &out,
         &format!("recording {}", file_name(&args.recording)),
+        &snapshots,
     )?;
     Ok(())
 }
@@ -147,7 +153,13 @@ fn file_name(p: &Path) -> String {
 }
 
 /// Writes summary, metrics, CSV and plots into `out` and prints the summary.
-pub fn write_report(rec: &Recording, cfg: &Config, out: &Path, title: &str) -> Result<()> {
+pub fn write_report(
+    rec: &Recording,
+    cfg: &Config,
+    out: &Path,
+    title: &str,
+    snapshots: &[f64],
+) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let params = Params::from_config(cfg);
     let geometry = Geometry::from_params(&params);
@@ -169,6 +181,7 @@ pub fn write_report(rec: &Recording, cfg: &Config, out: &Path, title: &str) -> R
             params: &params,
             geometry,
             title,
+            snapshots,
         },
         out,
     )?;

@@ -48,8 +48,26 @@ pub fn font() -> Option<&'static Path> {
     .as_deref()
 }
 
-/// The times of the paper's Fig. 3 snapshots.
-pub const SNAPSHOT_TIMES: [f64; 4] = [1.0, 5.0, 7.0, 10.0];
+/// Parses `--snapshots`: 1 to 8 comma-separated times in seconds, each finite and >= 0.
+pub fn parse_snapshots(text: &str) -> std::result::Result<Vec<f64>, String> {
+    let times: Vec<f64> = text
+        .split(',')
+        .map(|t| {
+            t.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite() && *v >= 0.0)
+                .ok_or_else(|| format!("{t:?} is not a time in seconds (a finite number >= 0)"))
+        })
+        .collect::<std::result::Result<_, _>>()?;
+    if times.is_empty() || times.len() > 8 {
+        return Err(format!(
+            "expected 1 to 8 comma-separated times, got {}",
+            times.len()
+        ));
+    }
+    Ok(times)
+}
 
 const EGO: RGBColor = RGBColor(31, 119, 180);
 const OBST: RGBColor = RGBColor(214, 39, 40);
@@ -101,6 +119,8 @@ pub struct PlotInput<'a> {
     pub params: &'a Params,
     pub geometry: Geometry,
     pub title: &'a str,
+    /// Times of the Fig. 3 panels, s.
+    pub snapshots: &'a [f64],
 }
 
 /// Writes both figures into `dir`; returns the files written.
@@ -198,6 +218,7 @@ impl Figure for Fig3<'_> {
             params: p,
             geometry: g,
             title,
+            snapshots: times,
         } = *self.input;
         root.fill(&WHITE).map_err(e)?;
         let root = if self.text {
@@ -210,9 +231,9 @@ impl Figure for Fig3<'_> {
             root.clone()
         };
         let whole = x_range(rec, &g);
-        let panels = root.split_evenly((SNAPSHOT_TIMES.len(), 1));
+        let panels = root.split_evenly((times.len().max(1), 1));
         let end_t = rec.frames.last().map_or(0.0, |f| f.t);
-        for (panel, &t) in panels.iter().zip(SNAPSHOT_TIMES.iter()) {
+        for (panel, &t) in panels.iter().zip(times.iter()) {
             let (x0, x1) = rec.frame_at(t).map_or(whole, |f| window(rec, f, t));
             let mut b = ChartBuilder::on(panel);
             b.margin(12)
@@ -220,9 +241,12 @@ impl Figure for Fig3<'_> {
             b.y_label_area_size(if self.text { 56 } else { 0 });
             if self.text {
                 let cap = if t <= end_t {
-                    format!("t = {t:.0} s")
+                    format!("t = {} s", super::fmt_num(t))
                 } else {
-                    format!("t = {t:.0} s (the run ended at {end_t:.1} s)")
+                    format!(
+                        "t = {} s (the run ended at {end_t:.1} s)",
+                        super::fmt_num(t)
+                    )
                 };
                 b.caption(cap, ("sans-serif", 20));
             }
@@ -692,6 +716,7 @@ mod tests {
             params: &p,
             geometry: Geometry::from_params(&p),
             title: "test",
+            snapshots: &[1.0, 5.0, 7.0, 10.0],
         };
         let files = write_all(&input, &dir).expect("plots written");
         assert_eq!(files.len(), 4);
@@ -711,6 +736,15 @@ mod tests {
             assert!(svg.contains("t = 10 s"));
         }
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn snapshot_lists_are_parsed_or_refused_with_the_reason() {
+        assert_eq!(parse_snapshots("1, 5,7.5"), Ok(vec![1.0, 5.0, 7.5]));
+        assert!(parse_snapshots("1,x").is_err_and(|e| e.contains("\"x\"")));
+        assert!(parse_snapshots("-1").is_err());
+        assert!(parse_snapshots("NaN").is_err());
+        assert!(parse_snapshots("1,2,3,4,5,6,7,8,9").is_err_and(|e| e.contains("1 to 8")));
     }
 
     #[test]
