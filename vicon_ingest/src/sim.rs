@@ -119,6 +119,11 @@ pub struct Simulator {
     applied: (f64, f64),
     truth: TrafficFrame,
     buf: Vec<u8>,
+    /// Footprint half-sums (ego + obstacle): (length, width) / 2.
+    half_len: f64,
+    half_wid: f64,
+    collision_steps: u64,
+    min_gap: f64,
 }
 
 const EGO_ID: u32 = 0;
@@ -180,6 +185,10 @@ impl Simulator {
                 ..TrafficFrame::default()
             },
             buf: vec![0u8; scenario.datagram_bytes.min(MAX_DATAGRAM_BYTES)],
+            half_len: (cfg.ego.length + cfg.obstacles.length) / 2.0,
+            half_wid: (cfg.ego.width + cfg.obstacles.width) / 2.0,
+            collision_steps: 0,
+            min_gap: f64::INFINITY,
         };
         sim.fill_truth();
         Ok(sim)
@@ -213,6 +222,30 @@ impl Simulator {
     /// `vicon_frame` are the frame number, `stamp_ns` is simulated time).
     pub fn truth(&self) -> &TrafficFrame {
         &self.truth
+    }
+
+    /// Footprint gap between the ego and the nearest obstacle now, m (axis-aligned
+    /// rectangles of the `[ego]` and `[obstacles]` sizes: the larger of the longitudinal and
+    /// lateral gaps; negative = overlap). Infinite without obstacles.
+    pub fn gap(&self) -> f64 {
+        self.obstacles
+            .iter()
+            .map(|o| {
+                let dx = (o.v.x - self.ego.x).abs() - self.half_len;
+                let dy = (o.v.y - self.ego.y).abs() - self.half_wid;
+                dx.max(dy)
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Smallest [`Simulator::gap`] seen after any step so far, m.
+    pub fn min_gap(&self) -> f64 {
+        self.min_gap
+    }
+
+    /// Steps after which the ego overlapped an obstacle (ground truth).
+    pub fn collision_steps(&self) -> u64 {
+        self.collision_steps
     }
 
     /// The acceleration applied to the ego in the last step (after lag and noise).
@@ -365,6 +398,11 @@ impl Simulator {
         }
         self.step_count += 1;
         self.frame += 1;
+        let gap = self.gap();
+        self.min_gap = self.min_gap.min(gap);
+        if gap < 0.0 {
+            self.collision_steps += 1;
+        }
         self.fill_truth();
         &self.truth
     }

@@ -173,6 +173,9 @@ struct SimThread {
     handle: std::thread::JoinHandle<Result<()>>,
     done: Arc<AtomicBool>,
     commands: Arc<AtomicU64>,
+    /// Ground-truth collision steps and the smallest ego-obstacle gap (f64 bits).
+    collisions: Arc<AtomicU64>,
+    min_gap_bits: Arc<AtomicU64>,
 }
 
 /// Runs the simulator at the Vicon rate, sending its datagrams to `target` and publishing
@@ -185,6 +188,9 @@ fn spawn_sim(
 ) -> Result<SimThread> {
     let done = Arc::new(AtomicBool::new(false));
     let commands = Arc::new(AtomicU64::new(0));
+    let collisions = Arc::new(AtomicU64::new(0));
+    let min_gap_bits = Arc::new(AtomicU64::new(f64::INFINITY.to_bits()));
+    let (col2, gap2) = (collisions.clone(), min_gap_bits.clone());
     let ipc_cfg = ipc::config(&cfg.ipc.prefix, &cfg.ipc.root_path)?;
     let period_ns = (1e9 / cfg.vicon.rate_hz) as u64;
     let (d2, c2) = (done.clone(), commands.clone());
@@ -215,6 +221,8 @@ fn spawn_sim(
                         let _ = socket.send_to(d, target);
                     });
                     sim.step(last_cmd.as_ref());
+                    col2.store(sim.collision_steps(), Ordering::Relaxed);
+                    gap2.store(sim.min_gap().to_bits(), Ordering::Relaxed);
                     next += period_ns;
                     let now = monotonic_ns();
                     if next > now {
@@ -233,6 +241,8 @@ fn spawn_sim(
         handle,
         done,
         commands,
+        collisions,
+        min_gap_bits,
     })
 }
 
@@ -385,6 +395,18 @@ fn run(args: &Args) -> Result<()> {
                         .map_or(0.0, |s| s.commands.load(Ordering::Relaxed) as f64),
                 ),
                 ("record_errors", record_errors as f64),
+                (
+                    "sim_collision_steps",
+                    sim.as_ref()
+                        .map_or(0.0, |s| s.collisions.load(Ordering::Relaxed) as f64),
+                ),
+                (
+                    "sim_min_gap_m",
+                    sim.as_ref().map_or(0.0, |s| {
+                        let g = f64::from_bits(s.min_gap_bits.load(Ordering::Relaxed));
+                        if g.is_finite() { g } else { 1e9 }
+                    }),
+                ),
             ];
             let state = if asm.stats().frames == 0 || record_errors > 0 {
                 STATE_DEGRADED
@@ -467,6 +489,14 @@ fn run(args: &Args) -> Result<()> {
     );
     publish(&health_pub, h);
     print_summary(asm.stats(), &parse_lat, &publish_lat);
+    if let Some(s) = &sim {
+        eprintln!(
+            "vicon-ingest: simulator: {} new commands, {} collision steps (ground truth), min ego-obstacle gap {:.3} m",
+            s.commands.load(Ordering::Relaxed),
+            s.collisions.load(Ordering::Relaxed),
+            f64::from_bits(s.min_gap_bits.load(Ordering::Relaxed))
+        );
+    }
     if let Some(s) = sim {
         s.handle
             .join()

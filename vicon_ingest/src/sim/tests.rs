@@ -344,3 +344,35 @@ fn rng_is_deterministic_and_normal() {
     }
     assert!((s1 / 1e5).abs() < 0.01 && (s2 / 1e5 - 1.0).abs() < 0.02);
 }
+
+#[test]
+fn collisions_with_the_ground_truth_are_counted() {
+    // Obstacle 30 m ahead in the ego's lane at 10 m/s; ego at 20 m/s holding speed: the
+    // footprints (4.5 m long) touch when the centre distance is 4.5 m, after 2.55 s.
+    let obstacles = "[[obstacles]]\nname = \"c\"\nid = 1\nx = 30.0\nlane = 0\nspeed = 10.0\n";
+    let s = scenario("", obstacles);
+    let mut sim = Simulator::new(&s, &base_cfg()).unwrap();
+    assert!((sim.gap() - (30.0 - 4.5)).abs() < 1e-9);
+    for _ in 0..250 {
+        sim.step(None);
+    }
+    assert_eq!(sim.collision_steps(), 0);
+    assert!(
+        (sim.min_gap() - (25.5 - 25.0)).abs() < 1e-6,
+        "{}",
+        sim.min_gap()
+    );
+    for _ in 0..10 {
+        sim.step(None);
+    }
+    assert_eq!(sim.collision_steps(), 5, "steps 256..=260 overlap");
+    assert!(sim.min_gap() < 0.0);
+    // A neighbour in the next lane (4 m away laterally, 1.8 m wide cars) never collides.
+    let obstacles = "[[obstacles]]\nname = \"c\"\nid = 1\nx = 30.0\nlane = 1\nspeed = 10.0\n";
+    let mut sim = Simulator::new(&scenario("", obstacles), &base_cfg()).unwrap();
+    for _ in 0..1000 {
+        sim.step(None);
+    }
+    assert_eq!(sim.collision_steps(), 0);
+    assert!((sim.min_gap() - (4.0 - 1.8)).abs() < 1e-9);
+}
