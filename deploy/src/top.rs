@@ -328,30 +328,45 @@ pub fn run(args: &TopArgs) -> Result<()> {
     } else {
         Duration::from_secs(1)
     };
-    let mut next = Instant::now();
+    // The first view after the records of all processes had time to arrive (~10 Hz).
+    let mut next = Instant::now() + Duration::from_millis(300);
     let mut out = std::io::stdout();
     while !stop.load(Ordering::Relaxed) {
         w.poll();
         if Instant::now() >= next {
             next += period;
             let s = w.snapshot();
-            if args.json {
-                writeln!(out, "{}", serde_json::to_string(&s)?)?;
-            } else if tty {
-                // Clear the screen and redraw from the top.
-                write!(
-                    out,
-                    "\x1b[H\x1b[2J corra top ({}), Ctrl-C to quit\n\n{}",
-                    args.config.display(),
-                    render(&s)
-                )?;
-            } else {
-                writeln!(out, "---")?;
-                write!(out, "{}", render(&s))?;
+            match print_view(&mut out, args, tty, &s) {
+                // The reader went away (e.g. `corra top | head`): a normal end.
+                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
+                r => r?,
             }
-            out.flush()?;
         }
         std::thread::sleep(Duration::from_millis(20));
     }
+    Ok(())
+}
+
+fn print_view(
+    out: &mut std::io::Stdout,
+    args: &TopArgs,
+    tty: bool,
+    s: &Snapshot,
+) -> std::io::Result<()> {
+    if args.json {
+        writeln!(out, "{}", serde_json::to_string(s)?)?;
+    } else if tty {
+        // Clear the screen and redraw from the top.
+        write!(
+            out,
+            "\x1b[H\x1b[2J corra top ({}), Ctrl-C to quit\n\n{}",
+            args.config.display(),
+            render(s)
+        )?;
+    } else {
+        writeln!(out, "---")?;
+        write!(out, "{}", render(s))?;
+    }
+    out.flush()?;
     Ok(())
 }

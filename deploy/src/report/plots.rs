@@ -315,11 +315,14 @@ impl Figure for Fig3<'_> {
                     PathElement::new([(x, y), (x + 20, y)], LOWER.stroke_width(2))
                 });
             }
+            // Only what lies inside the window is drawn (plotters would clamp the rest onto
+            // the panel's edge).
+            let inside = |x: f64, y: f64| x.is_finite() && y.is_finite() && x >= x0 && x <= x1;
             // Obstacle traces up to t and footprints at t.
             let mut traces: BTreeMap<u32, Vec<(f64, f64)>> = BTreeMap::new();
             for f in rec.frames.iter().take_while(|f| f.t <= t) {
                 for o in &f.obstacles {
-                    if o.x.is_finite() && o.y.is_finite() {
+                    if inside(o.x, o.y) {
                         traces.entry(o.id).or_default().push((o.x, o.y));
                     }
                 }
@@ -332,11 +335,10 @@ impl Figure for Fig3<'_> {
                     ))
                     .map_err(e)?;
             }
-            for o in frame
-                .obstacles
-                .iter()
-                .filter(|o| o.x.is_finite() && o.y.is_finite())
-            {
+            for o in frame.obstacles.iter().filter(|o| {
+                inside(o.x - g.obstacle_length / 2.0, o.y)
+                    && inside(o.x + g.obstacle_length / 2.0, o.y)
+            }) {
                 let r = g.obstacle_rect(o);
                 chart
                     .draw_series(std::iter::once(Polygon::new(
@@ -366,7 +368,7 @@ impl Figure for Fig3<'_> {
                 .frames
                 .iter()
                 .take_while(|f| f.t <= t)
-                .filter(|f| f.ego.x.is_finite() && f.ego.y.is_finite())
+                .filter(|f| inside(f.ego.x, f.ego.y))
                 .map(|f| (f.ego.x, f.ego.y))
                 .collect();
             let s = chart
@@ -380,7 +382,7 @@ impl Figure for Fig3<'_> {
                 let plan: Vec<(f64, f64)> = c
                     .plan
                     .iter()
-                    .filter(|s| s[0].is_finite() && s[1].is_finite())
+                    .filter(|s| inside(s[0], s[1]))
                     .map(|s| (s[0], s[1]))
                     .collect();
                 if plan.len() > 1 {
