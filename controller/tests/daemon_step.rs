@@ -495,3 +495,88 @@ proptest::proptest! {
         proptest::prop_assert_eq!(cmd.mode, MODE_NORMAL);
     }
 }
+
+#[test]
+fn the_controllers_lambda_does_not_flip_on_measurement_noise() {
+    // A middle-lane obstacle on 3 lanes sits at y = r_w / 2, exactly where the static rule
+    // switches sides: millimetres of measurement noise flip the rules' lambda. Seen in
+    // closed loop with the simulator (paper_3lane_7): the MPC, told left/right/left...,
+    // drove straight into the obstacle. The controller keeps its previous choice.
+    let c = cfg(3);
+    let p = Params::from_config(&c);
+    let rules_of = |oy: f64| {
+        let ob = Obstacle {
+            id: 4,
+            x: 40.0,
+            y: oy,
+            vx: 13.0,
+            ..Obstacle::default()
+        };
+        let mut r = [0i8];
+        rules_lambda(&p, &[0.0, 6.0, 25.0, 0.0], &[ob], &mut r);
+        r[0]
+    };
+    let noise = [0.004, -0.004];
+    assert_ne!(
+        rules_of(6.0 + noise[0]),
+        rules_of(6.0 + noise[1]),
+        "precondition: the rules flip with the noise"
+    );
+    let mut ctl = Controller::from_config(&c);
+    let mut first = None;
+    for k in 0..40u64 {
+        let now = NOW + k * 10 * MS;
+        let oy = 6.0 + noise[(k % 2) as usize];
+        let f = frame(
+            now,
+            obj(0, 0.25 * k as f64, 6.0, 25.0),
+            &[obj(4, 40.0 + 0.13 * k as f64, oy, 13.0)],
+        );
+        let cmd = step(&mut ctl, Some(&f), None, now);
+        assert_eq!(cmd.mode, MODE_NORMAL);
+        let l = cmd.lambda[0].lambda;
+        assert_eq!(*first.get_or_insert(l), l, "cycle {k}: lambda flipped");
+        assert_eq!(cmd.lambda[0].source, LAMBDA_SRC_RULES);
+    }
+    assert!(ctl.counters().lambda_held >= 15);
+}
+
+#[test]
+fn a_held_lambda_that_becomes_infeasible_is_dropped() {
+    // Ego in the top lane, one obstacle in the middle lane: the controller passes it above
+    // (-1). Then a second obstacle appears in the top lane beside the first one: passing
+    // above the first is now impossible and the held -1 must go.
+    let c = cfg(3);
+    let mut ctl = Controller::from_config(&c);
+    let f = frame(NOW, obj(0, 0.0, 10.0, 20.0), &[obj(1, 50.0, 6.0, 10.0)]);
+    let cmd = step(&mut ctl, Some(&f), None, NOW);
+    let before = cmd.lambda[0].lambda;
+    let f = frame(
+        NOW + 10 * MS,
+        obj(0, 0.2, 10.0, 20.0),
+        &[obj(1, 50.1, 6.0, 10.0), obj(2, 50.1, 10.0, 10.0)],
+    );
+    let cmd = step(&mut ctl, Some(&f), None, NOW + 10 * MS);
+    let p = Params::from_config(&c);
+    let obs = [
+        Obstacle {
+            id: 1,
+            x: 50.1,
+            y: 6.0,
+            vx: 10.0,
+            ..Obstacle::default()
+        },
+        Obstacle {
+            id: 2,
+            x: 50.1,
+            y: 10.0,
+            vx: 10.0,
+            ..Obstacle::default()
+        },
+    ];
+    let used = [cmd.lambda[0].lambda as i8, cmd.lambda[1].lambda as i8];
+    assert!(
+        controller::lambda::check_lambda(&p, &[0.2, 10.0, 20.0, 0.0], &obs, &used).is_ok(),
+        "kept an infeasible vector: before {before}, now {used:?}"
+    );
+}

@@ -635,7 +635,7 @@ fn fill_health(
     h.uptime_ns = now.saturating_sub(start);
     let us = |ns: u64| ns as f64 / 1000.0;
     let c = &s.counters;
-    let figures: [(&str, f64); 36] = [
+    let figures: [(&str, f64); 37] = [
         ("cycles", s.cycles as f64),
         ("period_us", us(s.period_ns)),
         ("wake_p50_us", us(s.wake.p50)),
@@ -678,6 +678,7 @@ fn fill_health(
         ("cyc_no_advice", c.no_advice as f64),
         ("llm_resolved_by_rules", c.llm_resolved_by_rules as f64),
         ("obstacles_dropped", c.obstacles_dropped as f64),
+        ("cyc_lambda_held", c.lambda_held as f64),
         ("cmd_queue_drops", s.commands_dropped as f64),
     ];
     for (name, v) in figures {
@@ -927,14 +928,18 @@ mod tests {
         let path = std::env::temp_dir().join(format!("corra-wd-{}", std::process::id()));
         let _ = std::fs::remove_file(&path);
         let rx = UnixDatagram::bind(&path).unwrap();
-        rx.set_read_timeout(Some(Duration::from_millis(400))).unwrap();
+        rx.set_read_timeout(Some(Duration::from_millis(400)))
+            .unwrap();
         let shared = Shared::default();
         let n = Notifier::new(Some(path.display().to_string()));
         std::thread::scope(|s| {
             s.spawn(|| watchdog(n, Duration::from_millis(100), &shared));
             let mut buf = [0u8; 32];
             // Heartbeat frozen: no ping.
-            assert!(rx.recv(&mut buf).is_err(), "pinged without heartbeat progress");
+            assert!(
+                rx.recv(&mut buf).is_err(),
+                "pinged without heartbeat progress"
+            );
             // Heartbeat advancing: pings.
             let mut got = 0;
             for i in 1..=30u64 {
@@ -946,7 +951,10 @@ mod tests {
                     got += 1;
                 }
             }
-            assert!(got >= 3, "only {got} pings in 600 ms at a 50 ms ping period");
+            assert!(
+                got >= 3,
+                "only {got} pings in 600 ms at a 50 ms ping period"
+            );
             shared.done.store(true, Ordering::Release);
         });
         let _ = std::fs::remove_file(&path);

@@ -13,7 +13,7 @@
 //! inputs in the same order give the same command, byte for byte.
 
 use crate::config::Config;
-use crate::lambda::{LambdaIssue, check_lambda, rules_lambda};
+use crate::lambda::{LambdaIssue, check_lambda, free_space, rules_lambda};
 use crate::mpc::{Clock, Mpc, SolveStatus};
 use crate::problem::{Control, Obstacle, Params, State};
 use shm_types::{
@@ -26,6 +26,11 @@ use shm_types::{
 
 /// Natural frequency of the minimum-risk lane-hold law, rad/s (critically damped).
 pub const MRM_LATERAL_WN: f64 = 1.0;
+
+/// The rules' new vector replaces the previous cycle's choice only when it leaves this
+/// much more free space (relative, `lambda::free_space`), or when the previous choice no
+/// longer passes `check_lambda`.
+pub const LAMBDA_SWITCH_GAIN: f64 = 0.10;
 
 /// An occluded obstacle (no `OBJ_VALID`) is kept, predicted forward from its last valid
 /// state, while its age is at most this many times `controller.frame_stale_ms`; older, it
@@ -77,6 +82,9 @@ pub struct StepCounters {
     pub llm_resolved_by_rules: u64,
     /// Obstacle entries dropped (occluded too long or non-finite), summed over cycles.
     pub obstacles_dropped: u64,
+    /// Cycles where the controller's own vector kept the previous choice for some
+    /// obstacle instead of the rules' new one (hysteresis).
+    pub lambda_held: u64,
 }
 
 /// The controller's state between cycles (preallocated; `step` never allocates).
@@ -95,11 +103,29 @@ pub struct Controller {
     ids_seen: [bool; MAX_OBSTACLES],
     rules: [i8; MAX_OBSTACLES],
     llm: [i8; MAX_OBSTACLES],
+    /// The previous cycle's lambda per obstacle id (for the hysteresis).
+    held: [(u32, i8); MAX_OBSTACLES],
+    n_held: usize,
+    held_rules: [i8; MAX_OBSTACLES],
     counters: StepCounters,
 }
 
+/// Positions beyond this many metres from the origin are not believed (the road frame of
+/// a test track or a city block is far smaller; f64 precision of the solver is not).
+pub const MAX_ABS_POSITION_M: f64 = 1.0e6;
+/// Speeds beyond this are not believed, m/s.
+pub const MAX_ABS_SPEED: f64 = 200.0;
+
+/// Finite and physically plausible (see the two limits above).
 fn finite(s: &ObjectState) -> bool {
-    s.x.is_finite() && s.y.is_finite() && s.vx.is_finite() && s.vy.is_finite()
+    s.x.is_finite()
+        && s.y.is_finite()
+        && s.vx.is_finite()
+        && s.vy.is_finite()
+        && s.x.abs() <= MAX_ABS_POSITION_M
+        && s.y.abs() <= MAX_ABS_POSITION_M
+        && s.vx.abs() <= MAX_ABS_SPEED
+        && s.vy.abs() <= MAX_ABS_SPEED
 }
 
 /// Constant-velocity prediction by `dt` seconds.
@@ -151,6 +177,9 @@ impl Controller {
             ids_seen: [false; MAX_OBSTACLES],
             rules: [0; MAX_OBSTACLES],
             llm: [0; MAX_OBSTACLES],
+            held: [(0, 0); MAX_OBSTACLES],
+            n_held: 0,
+            held_rules: [0; MAX_OBSTACLES],
             counters: StepCounters::default(),
         }
     }
@@ -224,6 +253,9 @@ impl Controller {
             obstacles,
             rules,
             llm,
+            held_rules,
+            held,
+            n_held,
             ids_seen,
             ..
         } = self;
@@ -247,7 +279,22 @@ impl Controller {
             LREASON_NO_ADVICE => self.counters.no_advice += 1,
             _ => self.counters.lambda_fallback += 1,
         }
-        let chosen: &[i8] = if use_llm { llm } else { rules };
+        // The controller's own vector: the rules, with hysteresis on the previous cycle's
+        // choice (see `hold_previous`).
+        let held_rules = held_rules.get_mut(..n).unwrap_or(&mut []);
+        let holding = hold_previous(
+            params,
+            &ego,
+            obs,
+            rules,
+            held.get(..*n_held).unwrap_or(&[]),
+            held_rules,
+        );
+        if holding {
+            self.counters.lambda_held += 1;
+        }
+        let own: &[i8] = if holding { held_rules } else { rules };
+        let chosen: &[i8] = if use_llm { llm } else { own };
         write_lambda(
             out,
             obs,
@@ -267,20 +314,41 @@ impl Controller {
         let (mut u, mut info) = self.mpc.step(&ego, obs, chosen, elapsed, clock);
         let mut solve_ns = info.solve_ns;
         let mut iterations = info.iterations;
-        if use_llm && matches!(info.status, SolveStatus::Infeasible { .. }) && llm != rules {
-            // The LLM's vector passed the check but the solver still found no corridor:
-            // the rules' vector gets its own (cold) solve.
-            self.counters.llm_resolved_by_rules += 1;
+        let mut final_lambda: &[i8] = chosen;
+        if matches!(info.status, SolveStatus::Infeasible { .. }) && chosen != &*rules {
+            // The LLM's (or the held) vector passed the check but the solver still found
+            // no corridor: the rules' own vector gets its own (cold) solve.
+            if use_llm {
+                self.counters.llm_resolved_by_rules += 1;
+            }
             write_lambda(out, obs, rules, LAMBDA_SRC_RULES, LREASON_INFEASIBLE);
             self.mpc.reset();
             (u, info) = self.mpc.step(&ego, obs, rules, 0.0, clock);
             solve_ns = solve_ns.saturating_add(info.solve_ns);
             iterations = iterations.saturating_add(info.iterations);
+            final_lambda = rules;
         }
+        // Remember this cycle's choice per obstacle id for the hysteresis.
+        let mut k = 0;
+        for (slot, (o, &l)) in self.held.iter_mut().zip(obs.iter().zip(final_lambda)) {
+            *slot = (o.id, l);
+            k += 1;
+        }
+        self.n_held = k;
         out.solve_ns = solve_ns;
         out.iterations = iterations;
         out.cost = info.cost;
 
+        if !(u[0].is_finite() && u[1].is_finite()) {
+            // Never hand a non-finite control on: treat it as "no usable plan".
+            self.counters.infeasible += 1;
+            self.mpc.reset();
+            self.minimum_risk(now_ns, Some(ego), CMD_REASON_INFEASIBLE, out);
+            out.solve_status = info.status.code();
+            out.solve_ns = solve_ns;
+            out.iterations = iterations;
+            return;
+        }
         if let SolveStatus::Infeasible { stage, .. } = info.status {
             self.counters.infeasible += 1;
             self.minimum_risk(now_ns, Some(ego), CMD_REASON_INFEASIBLE, out);
@@ -444,6 +512,39 @@ pub fn mrm_control(p: &Params, l: &Limits, lane: u32, s: &State) -> Control {
         uy = 0.0;
     }
     [ux, uy]
+}
+
+/// Hysteresis on the controller's own lambda: with an obstacle exactly in the middle of the
+/// road (or an ego centred behind one), the rules' efficiency choice can flip from one cycle
+/// to the next on measurement noise, and an MPC that is told "pass left", "pass right",
+/// "pass left"... drives straight on. So the previous cycle's value is kept for every
+/// obstacle still present (new obstacles take the rules' value) while that vector passes
+/// `check_lambda` and the rules' vector does not leave `LAMBDA_SWITCH_GAIN` more free
+/// space. Writes the held vector into `out` and returns true when it differs from `rules`
+/// and is to be used.
+fn hold_previous(
+    p: &Params,
+    ego: &State,
+    obs: &[Obstacle],
+    rules: &[i8],
+    held: &[(u32, i8)],
+    out: &mut [i8],
+) -> bool {
+    let mut differs = false;
+    for ((o, &r), slot) in obs.iter().zip(rules).zip(out.iter_mut()) {
+        let prev = held.iter().find(|(id, _)| *id == o.id).map(|&(_, l)| l);
+        *slot = prev.unwrap_or(r);
+        differs |= *slot != r;
+    }
+    if !differs || check_lambda(p, ego, obs, out).is_err() {
+        return false;
+    }
+    if check_lambda(p, ego, obs, rules).is_err() {
+        return true;
+    }
+    let (f_new, _) = free_space(p, ego, obs, rules);
+    let (f_old, _) = free_space(p, ego, obs, out);
+    f_new.is_finite() && f_old.is_finite() && f_new <= f_old + LAMBDA_SWITCH_GAIN * f_old.abs()
 }
 
 fn write_lambda(
