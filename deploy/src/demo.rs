@@ -52,6 +52,9 @@ pub struct DemoArgs {
 
 /// How long the processes get to deliver the first frame.
 const STARTUP_TIMEOUT: Duration = Duration::from_secs(20);
+/// The bridge is restarted at most this often (a bridge that cannot start would otherwise
+/// be restarted three times a second for the whole run).
+const MAX_BRIDGE_RESTARTS: u32 = 20;
 /// How long a process gets to exit after SIGTERM before SIGKILL.
 const STOP_TIMEOUT: Duration = Duration::from_secs(3);
 
@@ -430,9 +433,16 @@ fn run_inner(
             && since.elapsed() > Duration::from_millis(300)
         {
             bridge_down_since = None;
-            restarts += 1;
-            if let Some(b) = procs.iter_mut().find(|p| p.name == "llm-bridge") {
-                b.spawn()?;
+            if restarts >= MAX_BRIDGE_RESTARTS {
+                eprintln!(
+                    "\ncorra demo: llm-bridge died {restarts} times, no more restarts (see {}); the controller uses its rule-based lambda",
+                    out.join("llm-bridge.log").display()
+                );
+            } else {
+                restarts += 1;
+                if let Some(b) = procs.iter_mut().find(|p| p.name == "llm-bridge") {
+                    b.spawn()?;
+                }
             }
         }
         if Instant::now() >= next_status {

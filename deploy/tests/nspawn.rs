@@ -130,20 +130,19 @@ fn nspawn_restarts_watchdog_and_target_stop() {
         &bin.join("scenario.sh"),
     );
     // The vehicle config on the simulator (a free loopback port: the container shares the
-    // host's network), without the hard real-time requirement (a container may lack it).
+    // host's network). It keeps `require_realtime = true`: the controller refuses to run
+    // unless its unit grants SCHED_FIFO and mlockall.
     let port = std::net::UdpSocket::bind("127.0.0.1:0")
         .and_then(|s| s.local_addr())
         .map(|a| a.port())
         .expect("free port");
     let cfg = std::fs::read_to_string(deploy.join("corra.toml")).expect("deploy/corra.toml");
-    let cfg = cfg
-        .replace("source = \"udp\"", "source = \"sim\"")
-        .replace(
-            "bind = \"0.0.0.0:51001\"",
-            &format!("bind = \"127.0.0.1:{port}\""),
-        )
-        .replace("require_realtime = true", "require_realtime = false");
+    let cfg = cfg.replace("source = \"udp\"", "source = \"sim\"").replace(
+        "bind = \"0.0.0.0:51001\"",
+        &format!("bind = \"127.0.0.1:{port}\""),
+    );
     assert!(cfg.contains("source = \"sim\"") && cfg.contains(&port.to_string()));
+    assert!(cfg.contains("require_realtime = true"));
     std::fs::write(etc.join("corra.toml"), cfg).expect("config");
     for c in ["openai_api_key", "deepseek_api_key"] {
         std::fs::write(etc.join("credentials").join(c), "").expect("credential");
@@ -219,6 +218,27 @@ fn nspawn_restarts_watchdog_and_target_stop() {
             "{s}\n{context}"
         );
     }
+
+    // 0. The controller unit grants real-time scheduling and memory locking.
+    let start =
+        snapshot(&out, "start").unwrap_or_else(|| panic!("snapshot start missing\n{context}"));
+    let ctl_metrics = start["processes"]
+        .as_array()
+        .and_then(|a| a.iter().find(|p| p["process"] == "corra-controller"))
+        .map(|p| p["metrics"].clone())
+        .unwrap_or_default();
+    eprintln!(
+        "nspawn test: controller under its unit: rt_fifo={} rt_mlock={} wake_p99_us={}",
+        ctl_metrics["rt_fifo"], ctl_metrics["rt_mlock"], ctl_metrics["wake_p99_us"]
+    );
+    assert_eq!(
+        ctl_metrics["rt_fifo"], 1.0,
+        "no SCHED_FIFO under the unit\n{start}"
+    );
+    assert_eq!(
+        ctl_metrics["rt_mlock"], 1.0,
+        "no mlockall under the unit\n{start}"
+    );
 
     // 1. Bridge SIGKILL: only the bridge restarts; the controller keeps commanding.
     let g = |k: &str| f.get(k).cloned().unwrap_or_default();
