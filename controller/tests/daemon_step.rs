@@ -347,7 +347,14 @@ fn invalid_ego_leads_to_the_minimum_risk_manoeuvre_and_recovers() {
     no_flag.ego.flags = OBJ_OCCLUDED;
     let mut nan = frame(NOW + 20 * MS, obj(0, 0.4, 2.0, 20.0), &[]);
     nan.ego.vy = f64::NAN;
-    for (f, now) in [(no_flag, NOW + 10 * MS), (nan, NOW + 20 * MS)] {
+    // vicon-ingest restarts its estimator after an outlier: valid, warming up, vx = 0.
+    let mut warming = frame(NOW + 25 * MS, obj(0, 0.5, 2.0, 0.0), &[]);
+    warming.ego.flags = OBJ_VALID | OBJ_WARMING_UP;
+    for (f, now) in [
+        (no_flag, NOW + 10 * MS),
+        (nan, NOW + 20 * MS),
+        (warming, NOW + 25 * MS),
+    ] {
         let cmd = step(&mut ctl, Some(&f), None, now);
         assert_eq!(
             (cmd.mode, cmd.reason),

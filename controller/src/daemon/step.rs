@@ -16,6 +16,7 @@ use crate::config::Config;
 use crate::lambda::{LambdaIssue, check_lambda, free_space, rules_lambda};
 use crate::mpc::{Clock, Mpc, SolveStatus};
 use crate::problem::{Control, Obstacle, Params, State};
+use shm_types::OBJ_WARMING_UP;
 use shm_types::{
     ADVICE_LLM, CMD_REASON_INFEASIBLE, CMD_REASON_INVALID_EGO, CMD_REASON_NO_FRAME, CMD_REASON_OK,
     CMD_REASON_STALE_FRAME, ControlCommand, LAMBDA_SRC_LLM, LAMBDA_SRC_RULES, LREASON_ID_MISMATCH,
@@ -238,7 +239,9 @@ impl Controller {
             self.minimum_risk(now_ns, None, CMD_REASON_STALE_FRAME, out);
             return;
         }
-        if !frame.ego.is_valid() || !finite(&frame.ego) {
+        // A warming-up ego estimate is not used: its velocity comes from too few samples
+        // (vicon-ingest restarts its estimator with vx = 0 after an outlier).
+        if !frame.ego.is_valid() || frame.ego.flags & OBJ_WARMING_UP != 0 || !finite(&frame.ego) {
             self.counters.invalid_ego += 1;
             self.minimum_risk(now_ns, None, CMD_REASON_INVALID_EGO, out);
             return;
