@@ -81,19 +81,159 @@ fn controller_pid(s: &serde_json::Value) -> Option<u64> {
         .as_u64()
 }
 
-#[test]
-fn nspawn_restarts_watchdog_and_target_stop() {
+/// Boots a throwaway systemd (volatile root over the host's /usr) with `args` (binds etc.)
+/// into `target`; returns the exit status, or None when it did not power off in time.
+fn boot(stage: &Path, args: &[String], target: &str) -> Option<std::process::ExitStatus> {
+    let mut child = Command::new("systemd-nspawn")
+        .args([
+            "-q",
+            "-D",
+            "/",
+            "--volatile=yes",
+            "--register=no",
+            "--keep-unit",
+        ])
+        .args(["--console=read-only", "--capability=CAP_IPC_LOCK"])
+        .args(args)
+        .args([
+            "-b",
+            "--",
+            &format!("systemd.unit={target}"),
+            "systemd.firstboot=off",
+        ])
+        .stdout(std::fs::File::create(stage.join("console.log")).expect("log"))
+        .stderr(std::fs::File::create(stage.join("console.err")).expect("log"))
+        .spawn()
+        .expect("systemd-nspawn starts");
+    let started = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().expect("wait") {
+            return Some(s);
+        }
+        if started.elapsed() > BOOT_TIMEOUT {
+            let _ = child.kill();
+            let _ = child.wait();
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// Checks the preconditions of a behaviour test; None (after SKIPPED or a CI failure)
+/// when it cannot run, else the directory of the daemon binaries.
+fn preconditions() -> Option<PathBuf> {
     if !have("systemd-nspawn") {
-        return skip_or_fail("systemd-nspawn is not installed (Debian package systemd-container)");
+        skip_or_fail("systemd-nspawn is not installed (Debian package systemd-container)");
+        return None;
     }
     // SAFETY: geteuid has no preconditions.
     if unsafe { libc::geteuid() } != 0 {
-        return skip_or_fail("systemd-nspawn needs root");
+        skip_or_fail("systemd-nspawn needs root");
+        return None;
     }
-    let Some(bins) = binary_dir() else {
-        return skip_or_fail(
+    let bins = binary_dir();
+    if bins.is_none() {
+        skip_or_fail(
             "vicon-ingest, corra-controller and llm-bridge are not built (cargo build --release --workspace --bins)",
         );
+    }
+    bins
+}
+
+#[test]
+fn nspawn_install_sh_installs_starts_and_purges() {
+    let Some(bins) = preconditions() else {
+        return;
+    };
+    let deploy = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let repo = deploy.parent().expect("repo").to_path_buf();
+    let stage = std::env::temp_dir().join(format!("corra-nspawn-install-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&stage);
+    let (units, bin, test, out) = (
+        stage.join("units"),
+        stage.join("bins"),
+        stage.join("test"),
+        stage.join("out"),
+    );
+    for d in [&units, &bin, &test, &out] {
+        std::fs::create_dir_all(d).expect("stage dir");
+    }
+    for u in ["corra-install-test.target", "corra-install-test.service"] {
+        std::fs::copy(deploy.join("tests/nspawn").join(u), units.join(u)).expect("test unit");
+    }
+    for b in BINARIES {
+        copy_exe(&bins.join(b), &bin.join(b));
+    }
+    copy_exe(Path::new(env!("CARGO_BIN_EXE_corra")), &bin.join("corra"));
+    copy_exe(
+        &deploy.join("tests/nspawn/install_scenario.sh"),
+        &test.join("install_scenario.sh"),
+    );
+    let bind = |host: &Path, guest: &str| format!("--bind-ro={}:{guest}", host.display());
+    let args = vec![
+        // The test's boot target lives in /run: /etc/systemd/system is install.sh's.
+        bind(&units, "/run/systemd/system"),
+        bind(&repo.join("deploy"), "/src/deploy"),
+        bind(&repo.join("docs"), "/src/docs"),
+        bind(&bin, "/opt/bins"),
+        bind(&test, "/opt/test"),
+        format!("--bind={}:/out", out.display()),
+        // The vehicle config binds UDP 0.0.0.0:51001: keep it off the host's network.
+        "--private-network".to_string(),
+    ];
+    let status = boot(&stage, &args, "corra-install-test.target");
+    let f = facts(&out);
+    let log = |n: &str| std::fs::read_to_string(out.join(n)).unwrap_or_default();
+    let context = format!(
+        "facts: {f:#?}\ninstall1.log:\n{}\nuninstall.log:\n{}\nnspawn stderr:\n{}",
+        log("install1.log"),
+        log("uninstall.log"),
+        std::fs::read_to_string(stage.join("console.err")).unwrap_or_default()
+    );
+    assert!(
+        status.is_some(),
+        "the container did not power off\n{context}"
+    );
+    let g = |k: &str| f.get(k).cloned().unwrap_or_default();
+    assert_eq!(g("done"), "1", "scenario did not finish\n{context}");
+    assert_eq!(g("install1_rc"), "0", "{context}");
+    for s in SERVICES {
+        assert_eq!(g(&format!("active1_{s}")), "active", "{s}\n{context}");
+        assert_eq!(
+            g(&format!("after_{s}")),
+            "inactive",
+            "{s} after uninstall\n{context}"
+        );
+    }
+    assert_eq!(g("enabled"), "enabled", "{context}");
+    assert_eq!(g("user"), "corra:/usr/sbin/nologin", "{context}");
+    assert_eq!(g("run_dir"), "corra:corra 750", "{context}");
+    assert_eq!(g("config"), "root:corra 640", "{context}");
+    assert_eq!(g("credentials"), "root:root 700", "{context}");
+    assert_eq!(
+        g("exec_start"),
+        "path=/opt/corra/bin/corra-controller",
+        "{context}"
+    );
+    assert_eq!(g("ctl_user"), "corra", "{context}");
+    assert_eq!(g("install2_rc"), "0", "{context}");
+    assert_eq!(
+        g("ctl_pid_same"),
+        "yes",
+        "a second install restarted the controller\n{context}"
+    );
+    assert_eq!(g("uninstall_rc"), "0", "{context}");
+    assert_eq!(g("units_left"), "0", "{context}");
+    assert_eq!(g("user_left"), "0", "{context}");
+    assert_eq!(g("etc_left"), "no", "{context}");
+    assert_eq!(g("bins_left"), "0", "{context}");
+    let _ = std::fs::remove_dir_all(&stage);
+}
+
+#[test]
+fn nspawn_restarts_watchdog_and_target_stop() {
+    let Some(bins) = preconditions() else {
+        return;
     };
     eprintln!("nspawn test: binaries from {}", bins.display());
 
@@ -149,49 +289,22 @@ fn nspawn_restarts_watchdog_and_target_stop() {
     }
 
     let bind = |host: &Path, guest: &str| format!("--bind-ro={}:{guest}", host.display());
-    let mut cmd = Command::new("systemd-nspawn");
-    cmd.args([
-        "-q",
-        "-D",
-        "/",
-        "--volatile=yes",
-        "--register=no",
-        "--keep-unit",
-    ])
-    .args(["--console=read-only", "--capability=CAP_IPC_LOCK"])
-    .arg(bind(&units, "/etc/systemd/system"))
-    .arg(bind(&bin, "/opt/corra/bin"))
-    .arg(bind(&etc, "/etc/corra"))
-    .arg(bind(
-        &deploy.join("systemd/corra-tmpfiles.conf"),
-        "/etc/tmpfiles.d/corra.conf",
-    ))
-    .arg(bind(
-        &deploy.join("systemd/corra-sysusers.conf"),
-        "/etc/sysusers.d/corra.conf",
-    ))
-    .arg(format!("--bind={}:/out", out.display()))
-    .args([
-        "-b",
-        "--",
-        "systemd.unit=corra-test.target",
-        "systemd.firstboot=off",
-    ])
-    .stdout(std::fs::File::create(stage.join("console.log")).expect("log"))
-    .stderr(std::fs::File::create(stage.join("console.err")).expect("log"));
+    let args = vec![
+        bind(&units, "/etc/systemd/system"),
+        bind(&bin, "/opt/corra/bin"),
+        bind(&etc, "/etc/corra"),
+        bind(
+            &deploy.join("systemd/corra-tmpfiles.conf"),
+            "/etc/tmpfiles.d/corra.conf",
+        ),
+        bind(
+            &deploy.join("systemd/corra-sysusers.conf"),
+            "/etc/sysusers.d/corra.conf",
+        ),
+        format!("--bind={}:/out", out.display()),
+    ];
     let started = Instant::now();
-    let mut child = cmd.spawn().expect("systemd-nspawn starts");
-    let status = loop {
-        if let Some(s) = child.try_wait().expect("wait") {
-            break Some(s);
-        }
-        if started.elapsed() > BOOT_TIMEOUT {
-            let _ = child.kill();
-            let _ = child.wait();
-            break None;
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    };
+    let status = boot(&stage, &args, "corra-test.target");
     let f = facts(&out);
     let console = std::fs::read_to_string(stage.join("console.err")).unwrap_or_default();
     let context = format!(
