@@ -146,7 +146,8 @@ fn free_udp_port() -> Result<u16> {
 }
 
 /// The demo's config text: the user's config (or the defaults) with private IPC names, the
-/// simulator as source on a free loopback port, the scenario, and no hard real-time
+/// simulator as source on a free loopback port, the scenario (path and text; its `[road]`
+/// `n_lanes` and `lane_width` fill in what the config leaves unset), and no hard real-time
 /// requirement (a workstation may lack the privileges). Validated like any config.
 pub fn demo_config_text(
     base: &str,
@@ -154,7 +155,7 @@ pub fn demo_config_text(
     prefix: &str,
     root_path: &str,
     port: u16,
-    scenario: Option<&Path>,
+    scenario: Option<(&Path, &str)>,
 ) -> Result<(String, Config)> {
     let mut table: toml::Table = base.parse().map_err(|e| anyhow!("config {origin}: {e}"))?;
     fn section<'a>(t: &'a mut toml::Table, name: &str) -> Result<&'a mut toml::Table> {
@@ -173,8 +174,21 @@ pub fn demo_config_text(
         "allowed_senders".into(),
         toml::Value::Array(vec!["127.0.0.1".into()]),
     );
-    if let Some(s) = scenario {
-        vicon.insert("scenario".into(), s.display().to_string().into());
+    if let Some((path, text)) = scenario {
+        vicon.insert("scenario".into(), path.display().to_string().into());
+        let scn: toml::Table = text
+            .parse()
+            .map_err(|e| anyhow!("scenario {}: {e}", path.display()))?;
+        if let Some(road) = scn.get("road").and_then(toml::Value::as_table) {
+            let cfg_road = section(&mut table, "road")?;
+            for key in ["n_lanes", "lane_width"] {
+                if let Some(v) = road.get(key)
+                    && !cfg_road.contains_key(key)
+                {
+                    cfg_road.insert(key.into(), v.clone());
+                }
+            }
+        }
     }
     let ctl = section(&mut table, "controller")?;
     ctl.insert("require_realtime".into(), false.into());
@@ -267,9 +281,13 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         }
     }
     let scenario = match &args.scenario {
-        Some(s) => Some(
-            std::fs::canonicalize(s).with_context(|| format!("scenario file {}", s.display()))?,
-        ),
+        Some(s) => {
+            let path = std::fs::canonicalize(s)
+                .with_context(|| format!("scenario file {}", s.display()))?;
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("reading scenario file {}", path.display()))?;
+            Some((path, text))
+        }
         None => None,
     };
     let (base, origin) = match &args.config {
@@ -295,7 +313,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         &prefix,
         &root_path,
         free_udp_port()?,
-        scenario.as_deref(),
+        scenario.as_ref().map(|(p, t)| (p.as_path(), t.as_str())),
     )?;
     let cfg_path = out.join("config.toml");
     std::fs::write(
@@ -539,10 +557,15 @@ mod tests {
             "corra_demo_x_",
             "/tmp/corra-demo-x/iceoryx2/",
             40001,
-            Some(Path::new("/abs/scn.toml")),
+            Some((
+                Path::new("/abs/scn.toml"),
+                "[road]\nn_lanes = 3\nlane_width = 3.5\n",
+            )),
         )
         .expect("valid");
+        // The config's n_lanes wins; the scenario fills in the unset lane width.
         assert_eq!(cfg.road.n_lanes, 2);
+        assert_eq!(cfg.road.lane_width, 3.5);
         assert_eq!(cfg.ipc.prefix, "corra_demo_x_");
         assert_eq!(cfg.ipc.root_path, "/tmp/corra-demo-x/iceoryx2/");
         assert_eq!(cfg.vicon.bind, "127.0.0.1:40001");
@@ -564,5 +587,15 @@ mod tests {
         let e = demo_config_text("ipc = 1\n", "bad.toml", "p_", "/tmp/x/", 1, None)
             .expect_err("refused");
         assert!(e.to_string().contains("[ipc] must be a table"), "{e}");
+        let e = demo_config_text(
+            "",
+            "ok.toml",
+            "p_",
+            "/tmp/x/",
+            1,
+            Some((Path::new("/s.toml"), "[road")),
+        )
+        .expect_err("refused");
+        assert!(e.to_string().contains("scenario /s.toml"), "{e}");
     }
 }

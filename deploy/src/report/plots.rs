@@ -159,22 +159,24 @@ fn x_range(rec: &Recording, g: &Geometry) -> (f64, f64) {
     (lo - m, hi + m)
 }
 
-/// The x window of a snapshot: 60 m behind the ego to the end of its plan (at least
-/// 200 m ahead), i.e. the stretch of road the controller was planning over.
-fn window(rec: &Recording, f: &FrameRec, t: f64) -> (f64, f64) {
+/// The x window of a snapshot: about 13 ego lengths (60 m at full scale) behind the ego to
+/// the end of its plan, at least 45 ego lengths (200 m) ahead: the stretch of road the
+/// controller was planning over. In ego lengths so that a 1:25 road looks the same.
+fn window(rec: &Recording, g: &Geometry, f: &FrameRec, t: f64) -> (f64, f64) {
     if !f.ego.x.is_finite() {
-        return x_range(rec, &Geometry::from_params(&Params::default()));
+        return x_range(rec, g);
     }
+    let l = g.ego_length;
     let plan_end = rec
         .command_at(t)
         .and_then(|c| c.plan.last())
         .map_or(f64::NEG_INFINITY, |s| s[0]);
     let ahead = if plan_end.is_finite() {
-        (plan_end + 20.0).max(f.ego.x + 200.0)
+        (plan_end + 4.5 * l).max(f.ego.x + 45.0 * l)
     } else {
-        f.ego.x + 200.0
+        f.ego.x + 45.0 * l
     };
-    (f.ego.x - 60.0, ahead.min(f.ego.x + 2000.0))
+    (f.ego.x - 13.0 * l, ahead.min(f.ego.x + 450.0 * l))
 }
 
 /// The obstacles of a frame with the lambdas the controller used at that time (by id;
@@ -233,8 +235,10 @@ impl Figure for Fig3<'_> {
         let whole = x_range(rec, &g);
         let panels = root.split_evenly((times.len().max(1), 1));
         let end_t = rec.frames.last().map_or(0.0, |f| f.t);
+        // Margins in lane widths, so that a 1:25 road looks like a full-scale one.
+        let ymargin = 0.125 * p.lane_width;
         for (panel, &t) in panels.iter().zip(times.iter()) {
-            let (x0, x1) = rec.frame_at(t).map_or(whole, |f| window(rec, f, t));
+            let (x0, x1) = rec.frame_at(t).map_or(whole, |f| window(rec, &g, f, t));
             let mut b = ChartBuilder::on(panel);
             b.margin(12)
                 .x_label_area_size(if self.text { 36 } else { 0 });
@@ -251,7 +255,7 @@ impl Figure for Fig3<'_> {
                 b.caption(cap, ("sans-serif", 20));
             }
             let mut chart = b
-                .build_cartesian_2d(x0..x1, -0.5..g.road_width + 0.5)
+                .build_cartesian_2d(x0..x1, -ymargin..g.road_width + ymargin)
                 .map_err(e)?;
             if self.text {
                 chart
@@ -266,7 +270,7 @@ impl Figure for Fig3<'_> {
                 chart
                     .plotting_area()
                     .draw(&Rectangle::new(
-                        [(x0, -0.5), (x1, g.road_width + 0.5)],
+                        [(x0, -ymargin), (x1, g.road_width + ymargin)],
                         BLACK.stroke_width(1),
                     ))
                     .map_err(e)?;
@@ -356,7 +360,7 @@ impl Figure for Fig3<'_> {
                             format!("{} ({:+})", o.id, lam),
                             (
                                 o.x - g.obstacle_length / 2.0,
-                                o.y + g.obstacle_width / 2.0 + 1.2,
+                                o.y + g.obstacle_width / 2.0 + 0.3 * p.lane_width,
                             ),
                             ("sans-serif", 14),
                         )))
