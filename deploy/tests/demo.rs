@@ -5,6 +5,15 @@
 //! Needs `vicon-ingest`, `corra-controller`, `llm-bridge` in target/release (else
 //! target/debug); without them it prints SKIPPED, or fails when `CI` is set.
 
+/// Prints a skip notice straight to the process's stderr: the test harness captures
+/// `eprintln!` of passing tests, and a skip must be visible without `--nocapture`.
+macro_rules! skipped {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -51,7 +60,7 @@ fn demo_restarts_the_bridge_and_reports_after_ctrl_c() {
         if std::env::var_os("CI").is_some() {
             panic!("demo test: {reason}");
         }
-        eprintln!("SKIPPED demo test: {reason}");
+        skipped!("SKIPPED demo test: {reason}");
         return;
     };
     let out = std::env::temp_dir().join(format!("corra-demo-test-{}", std::process::id()));

@@ -12,6 +12,15 @@
 //! build with `cargo build --release --workspace --bins`). When something is missing the
 //! test prints SKIPPED with the reason, unless `CI` is set: then it fails.
 
+/// Prints a skip notice straight to the process's stderr: the test harness captures
+/// `eprintln!` of passing tests, and a skip must be visible without `--nocapture`.
+macro_rules! skipped {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -26,11 +35,11 @@ const BINARIES: [&str; 3] = ["vicon-ingest", "corra-controller", "llm-bridge"];
 /// The whole boot, scenario and power-off must finish within this.
 const BOOT_TIMEOUT: Duration = Duration::from_secs(170);
 
-fn skip_or_fail(reason: &str) {
+fn skip_or_fail(test: &str, reason: &str) {
     if std::env::var_os("CI").is_some() {
-        panic!("nspawn behaviour test cannot run but CI is set: {reason}");
+        panic!("{test} cannot run but CI is set: {reason}");
     }
-    eprintln!("SKIPPED nspawn behaviour test: {reason}");
+    skipped!("SKIPPED {test}: {reason}");
 }
 
 fn have(tool: &str) -> bool {
@@ -121,19 +130,23 @@ fn boot(stage: &Path, args: &[String], target: &str) -> Option<std::process::Exi
 
 /// Checks the preconditions of a behaviour test; None (after SKIPPED or a CI failure)
 /// when it cannot run, else the directory of the daemon binaries.
-fn preconditions() -> Option<PathBuf> {
+fn preconditions(test: &str) -> Option<PathBuf> {
     if !have("systemd-nspawn") {
-        skip_or_fail("systemd-nspawn is not installed (Debian package systemd-container)");
+        skip_or_fail(
+            test,
+            "systemd-nspawn is not installed (Debian package systemd-container)",
+        );
         return None;
     }
     // SAFETY: geteuid has no preconditions.
     if unsafe { libc::geteuid() } != 0 {
-        skip_or_fail("systemd-nspawn needs root");
+        skip_or_fail(test, "systemd-nspawn needs root");
         return None;
     }
     let bins = binary_dir();
     if bins.is_none() {
         skip_or_fail(
+            test,
             "vicon-ingest, corra-controller and llm-bridge are not built (cargo build --release --workspace --bins)",
         );
     }
@@ -142,7 +155,7 @@ fn preconditions() -> Option<PathBuf> {
 
 #[test]
 fn nspawn_install_sh_installs_starts_and_purges() {
-    let Some(bins) = preconditions() else {
+    let Some(bins) = preconditions("nspawn_install_sh_installs_starts_and_purges") else {
         return;
     };
     let deploy = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
@@ -232,7 +245,7 @@ fn nspawn_install_sh_installs_starts_and_purges() {
 
 #[test]
 fn nspawn_restarts_watchdog_and_target_stop() {
-    let Some(bins) = preconditions() else {
+    let Some(bins) = preconditions("nspawn_restarts_watchdog_and_target_stop") else {
         return;
     };
     eprintln!("nspawn test: binaries from {}", bins.display());

@@ -6,6 +6,15 @@
 //! Tools that are missing make a test print SKIPPED with the reason, unless the variable
 //! `CI` is set: then a missing tool fails the test (CI installs `systemd`).
 
+/// Prints a skip notice straight to the process's stderr: the test harness captures
+/// `eprintln!` of passing tests, and a skip must be visible without `--nocapture`.
+macro_rules! skipped {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
 use iceoryx2::prelude::SemanticString;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -47,7 +56,7 @@ fn require(tool: &str, test: &str) -> bool {
             "{test}: `{tool}` is missing but CI is set (CI must install the Debian package `systemd`)"
         );
     }
-    eprintln!("SKIPPED {test}: `{tool}` is not installed (Debian package `systemd`)");
+    skipped!("SKIPPED {test}: `{tool}` is not installed (Debian package `systemd`)");
     false
 }
 
@@ -337,7 +346,7 @@ fn install_sh_is_idempotent_and_uninstalls() {
         if std::env::var_os("CI").is_some() {
             panic!("install test: neither systemd-sysusers nor useradd is installed but CI is set");
         }
-        eprintln!("SKIPPED install_sh_is_idempotent_and_uninstalls: no systemd-sysusers/useradd");
+        skipped!("SKIPPED install_sh_is_idempotent_and_uninstalls: no systemd-sysusers/useradd");
         return;
     }
     let dir = temp_dir("install");
