@@ -5,7 +5,9 @@ use anyhow::{Context, Result, anyhow};
 use clap::{Parser, Subcommand};
 use controller::config::Config;
 use controller::daemon::alloc::CountingAlloc;
-use controller::daemon::bench::{cyclictest_available, run_cyclictest, wake_table};
+use controller::daemon::bench::{
+    cyclictest_available, finish_cyclictest, run_cyclictest, spawn_cyclictest, wake_table,
+};
 use controller::daemon::notify::Notifier;
 use controller::daemon::recorder::replay_file;
 use controller::daemon::{InputKind, RunOptions, RunSummary, run};
@@ -27,8 +29,9 @@ struct Cli {
     /// corra TOML config (see configs/full_scale.toml).
     #[arg(long, global = true)]
     config: Option<PathBuf>,
-    /// Flight-record every cycle to FILE (overrides controller.recorder_path).
-    #[arg(long)]
+    /// Flight-record every cycle to FILE (overrides controller.recorder_path; run and
+    /// rt-bench).
+    #[arg(long, global = true)]
     record: Option<PathBuf>,
     #[command(subcommand)]
     cmd: Option<Cmd>,
@@ -56,6 +59,9 @@ enum Cmd {
         /// Do not run cyclictest even if installed.
         #[arg(long)]
         no_cyclictest: bool,
+        /// Run cyclictest after the loop instead of at the same time.
+        #[arg(long)]
+        sequential: bool,
     },
 }
 
@@ -80,7 +86,16 @@ fn main() {
             priority,
             obstacles,
             no_cyclictest,
-        }) => rt_bench(&cli, *seconds, *priority, *obstacles, *no_cyclictest).map(|()| 0),
+            sequential,
+        }) => rt_bench(
+            &cli,
+            *seconds,
+            *priority,
+            *obstacles,
+            *no_cyclictest,
+            *sequential,
+        )
+        .map(|()| 0),
     };
     match code {
         Ok(c) => std::process::exit(c),
@@ -180,6 +195,7 @@ fn rt_bench(
     priority: Option<u32>,
     obstacles: usize,
     no_cyclictest: bool,
+    sequential: bool,
 ) -> Result<()> {
     let mut cfg = load(&cli.config)?;
     if !(seconds.is_finite() && seconds > 0.0 && seconds <= 86_400.0) {
@@ -224,24 +240,60 @@ fn rt_bench(
         cfg.horizon.step,
         seconds
     );
-    let s = run(&cfg, &opts).map_err(|e| anyhow!("{e}"))?;
-    if let Some(f) = s.setup.failures() {
-        println!("REAL-TIME SET-UP FAILED: {f}");
-    }
-    let cyc = if no_cyclictest {
-        None
-    } else if !cyclictest_available() {
-        println!("cyclictest not installed (Debian package rt-tests): corra figures only");
-        None
+    let use_cyclictest = if no_cyclictest {
+        false
+    } else if cyclictest_available() {
+        true
     } else {
-        let loops = ((seconds * 1e6) / cc.period_us as f64).ceil().max(1.0) as u64;
-        match run_cyclictest(cc.period_us, cc.realtime_priority, loops, &cc.cpu_affinity) {
-            Ok(r) => Some(r),
+        println!("cyclictest not installed (Debian package rt-tests): corra figures only");
+        false
+    };
+    let loops = ((seconds * 1e6) / cc.period_us as f64).ceil().max(1.0) as u64;
+    // By default cyclictest measures over the same time window as the loop, so that both
+    // see the same machine (on a shared VM the noise changes from minute to minute).
+    let concurrent = if use_cyclictest && !sequential {
+        match spawn_cyclictest(cc.period_us, cc.realtime_priority, loops, &cc.cpu_affinity) {
+            Ok(c) => Some(c),
             Err(e) => {
                 println!("cyclictest: {e}");
                 None
             }
         }
+    } else {
+        None
+    };
+    let s = run(&cfg, &opts).map_err(|e| anyhow!("{e}"))?;
+    if let Some(f) = s.setup.failures() {
+        println!("REAL-TIME SET-UP FAILED: {f}");
+    }
+    let cyc_result = match concurrent {
+        Some(child) => Some(finish_cyclictest(child)),
+        None if use_cyclictest && sequential => Some(run_cyclictest(
+            cc.period_us,
+            cc.realtime_priority,
+            loops,
+            &cc.cpu_affinity,
+        )),
+        None => None,
+    };
+    let cyc = match cyc_result {
+        Some(Ok(r)) => {
+            println!(
+                "cyclictest ran {} ({} wake-ups)",
+                if sequential {
+                    "after the loop"
+                } else {
+                    "at the same time"
+                },
+                r.samples
+            );
+            Some(r)
+        }
+        Some(Err(e)) => {
+            println!("cyclictest: {e}");
+            None
+        }
+        None => None,
     };
     println!();
     print!("{}", wake_table(&s.wake, cyc.as_ref()));

@@ -82,18 +82,21 @@ pub fn cyclictest_available() -> bool {
         .unwrap_or(false)
 }
 
-/// Runs cyclictest for `loops` wake-ups at `period_us` and `priority` (0: SCHED_OTHER).
-pub fn run_cyclictest(
+/// Starts cyclictest for `loops` wake-ups at `period_us` and `priority` (0: SCHED_OTHER)
+/// in the background (so that it can measure over the same time as the loop).
+pub fn spawn_cyclictest(
     period_us: u64,
     priority: u32,
     loops: u64,
     cpus: &[usize],
-) -> Result<CyclicResult, String> {
+) -> Result<std::process::Child, String> {
     let mut cmd = Command::new("cyclictest");
     cmd.args(["-m", "-q", "-t", "1"])
         .arg(format!("-i{period_us}"))
         .arg(format!("-l{loops}"))
-        .arg(format!("-h{}", period_us.clamp(100, 100_000)));
+        .arg(format!("-h{}", period_us.clamp(100, 100_000)))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
     if priority > 0 {
         cmd.arg(format!("-p{priority}"));
     } else {
@@ -102,9 +105,14 @@ pub fn run_cyclictest(
     if let Some(c) = cpus.first() {
         cmd.arg(format!("-a{c}"));
     }
-    let out = cmd
-        .output()
-        .map_err(|e| format!("running cyclictest: {e}"))?;
+    cmd.spawn().map_err(|e| format!("running cyclictest: {e}"))
+}
+
+/// Waits for a [`spawn_cyclictest`] and parses its figures.
+pub fn finish_cyclictest(child: std::process::Child) -> Result<CyclicResult, String> {
+    let out = child
+        .wait_with_output()
+        .map_err(|e| format!("waiting for cyclictest: {e}"))?;
     if !out.status.success() {
         return Err(format!(
             "cyclictest failed ({}): {}",
@@ -113,6 +121,16 @@ pub fn run_cyclictest(
         ));
     }
     parse_cyclictest(&String::from_utf8_lossy(&out.stdout))
+}
+
+/// Runs cyclictest to completion (see [`spawn_cyclictest`]).
+pub fn run_cyclictest(
+    period_us: u64,
+    priority: u32,
+    loops: u64,
+    cpus: &[usize],
+) -> Result<CyclicResult, String> {
+    finish_cyclictest(spawn_cyclictest(period_us, priority, loops, cpus)?)
 }
 
 /// One line of the side-by-side table, µs.
