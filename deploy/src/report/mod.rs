@@ -617,11 +617,21 @@ fn controller_loop_lines(h: &BTreeMap<String, f64>) -> Vec<String> {
         ("rt_allocs", "allocations in the loop"),
         ("rt_minflt", "minor faults"),
         ("rt_majflt", "major faults"),
-        ("rt_fifo", "SCHED_FIFO (1 = on)"),
-        ("rt_mlock", "mlockall (1 = on)"),
     ]
     .iter()
     .filter_map(|(k, label)| g(k).map(|v| format!("{label} {v}")))
+    .chain(
+        [("rt_fifo", "SCHED_FIFO"), ("rt_mlock", "mlockall")]
+            .iter()
+            .filter_map(|(k, label)| {
+                // docs/controller.md: 1 ok, 0 failed, -1 not requested.
+                h.get(*k).map(|v| match *v as i64 {
+                    1 => format!("{label} on"),
+                    0 => format!("{label} FAILED"),
+                    _ => format!("{label} not requested"),
+                })
+            }),
+    )
     .collect();
     if !counts.is_empty() {
         out.push(counts.join(", "));

@@ -209,6 +209,8 @@ fn controller_loop_figures_are_grouped_in_the_summary() {
         ("deadline_misses", 0.0),
         ("rt_allocs", 0.0),
         ("cycles", 1493.0),
+        ("rt_fifo", -1.0),
+        ("rt_mlock", 0.0),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
@@ -224,4 +226,8 @@ fn controller_loop_figures_are_grouped_in_the_summary() {
         "{text}"
     );
     assert!(!text.contains("compute time"), "{text}");
+    assert!(
+        text.contains("SCHED_FIFO not requested, mlockall FAILED"),
+        "{text}"
+    );
 }
