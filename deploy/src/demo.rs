@@ -48,6 +48,10 @@ pub struct DemoArgs {
     /// Where the three binaries are (default: the directory of this executable).
     #[arg(long, value_name = "DIR")]
     pub bin_dir: Option<PathBuf>,
+    /// Also make the controller write a flight recording, DIR/flight.rec (for `corra plot`
+    /// and `corra-controller replay`).
+    #[arg(long)]
+    pub record: bool,
 }
 
 /// How long the processes get to deliver the first frame.
@@ -307,7 +311,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let prefix = format!("corra_demo_{tag}_");
     let root = std::env::temp_dir().join(format!("corra-demo-{tag}"));
     let root_path = format!("{}/", root.join("iceoryx2").display());
-    let (text, cfg) = demo_config_text(
+    let (mut text, mut cfg) = demo_config_text(
         &base,
         &origin,
         &prefix,
@@ -315,6 +319,19 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         free_udp_port()?,
         scenario.as_ref().map(|(p, t)| (p.as_path(), t.as_str())),
     )?;
+    if args.record {
+        let rec = out.join("flight.rec");
+        let _ = std::fs::remove_file(&rec);
+        let mut table: toml::Table = text.parse()?;
+        if let Some(c) = table
+            .get_mut("controller")
+            .and_then(toml::Value::as_table_mut)
+        {
+            c.insert("recorder_path".into(), rec.display().to_string().into());
+        }
+        text = toml::to_string(&table)?;
+        cfg = Config::from_toml_str(&text, &origin)?;
+    }
     let cfg_path = out.join("config.toml");
     std::fs::write(
         &cfg_path,

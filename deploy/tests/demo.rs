@@ -71,7 +71,7 @@ fn demo_restarts_the_bridge_and_reports_after_ctrl_c() {
         .arg(&bins)
         .arg("--out")
         .arg(&out)
-        .args(["--seconds", "60", "--after-pass", "-1"])
+        .args(["--seconds", "60", "--after-pass", "-1", "--record"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -168,5 +168,37 @@ fn demo_restarts_the_bridge_and_reports_after_ctrl_c() {
     ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
+
+    // The flight recording of the same run gives the same kind of report.
+    let plot = Command::new(env!("CARGO_BIN_EXE_corra"))
+        .arg("plot")
+        .arg(out.join("flight.rec"))
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(out.join("plot"))
+        .output()
+        .expect("corra plot runs");
+    assert!(
+        plot.status.success(),
+        "corra plot failed: {}",
+        String::from_utf8_lossy(&plot.stderr)
+    );
+    let pm: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("plot/metrics.json")).expect("plot metrics.json"),
+    )
+    .expect("plot metrics JSON");
+    assert!(pm["frames"].as_u64() > Some(50), "{pm}");
+    // The controller never restarted, so its recording holds (almost) every command the
+    // demo's recorder saw.
+    let (demo_cmds, rec_cmds) = (
+        m["commands"].as_u64().unwrap_or(0),
+        pm["commands"].as_u64().unwrap_or(0),
+    );
+    assert!(
+        rec_cmds + 20 >= demo_cmds,
+        "recording has {rec_cmds} commands, the demo saw {demo_cmds}"
+    );
+    assert!(out.join("plot/fig3_trajectories.png").is_file());
     let _ = std::fs::remove_dir_all(&out);
 }
