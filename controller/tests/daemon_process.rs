@@ -245,3 +245,49 @@ fn bad_command_lines_and_configs_are_clear_errors() {
     assert_eq!(out.status.code(), Some(2));
     assert!(err.contains("controller.period_us"), "{err}");
 }
+
+#[test]
+fn failed_real_time_set_up_is_loud_in_log_and_health() {
+    let sb = Sandbox::new("degraded");
+    let (cfg_path, cfg) = sb.config("cpu_affinity = [1023]");
+    let icfg = ipc::config(&cfg.ipc.prefix, &cfg.ipc.root_path).unwrap();
+    let node = ipc::node("daemon-proc-degraded", &icfg).unwrap();
+    let hsub = ipc::subscriber::<Health>(&node, service::HEALTH).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_corra-controller"))
+        .arg("--config")
+        .arg(&cfg_path)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    let mut h = None;
+    while t0.elapsed() < Duration::from_secs(10) && h.is_none() {
+        h = ipc::take_latest(&hsub).filter(|h| h.process == PROC_CONTROLLER);
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // SAFETY: plain kill(2) of our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let status = child.wait().unwrap();
+    let mut err = String::new();
+    use std::io::Read;
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    let h = h.expect("no health record");
+    assert_eq!(h.state, shm_types::STATE_DEGRADED);
+    assert!(
+        h.detail().starts_with("rt set-up failed: CPU affinity"),
+        "{}",
+        h.detail()
+    );
+    assert_eq!(h.get("rt_affinity"), Some(0.0));
+    assert!(
+        err.contains("ERROR") && err.contains("CPU affinity"),
+        "{err}"
+    );
+    assert!(status.success(), "SIGINT stops cleanly: {status:?}");
+}

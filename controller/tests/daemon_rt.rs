@@ -76,3 +76,19 @@ fn an_easy_period_has_no_misses_and_real_time_set_up_is_reported() {
     }
     assert!(s.setup.mlock.is_none() && s.setup.affinity.is_none());
 }
+
+#[test]
+fn a_failed_set_up_without_require_realtime_runs_degraded_and_says_why() {
+    let mut c = Config::default();
+    c.controller.period_us = 20_000;
+    c.controller.lock_memory = false;
+    c.controller.cpu_affinity = vec![1023];
+    c.horizon.steps = 12;
+    c.validate().unwrap();
+    let mut o = generated();
+    o.max_cycles = Some(20);
+    let s = run(&c, &o).unwrap();
+    assert_eq!(s.cycles, 20);
+    let f = s.setup.failures().expect("affinity to CPU 1023 must fail");
+    assert!(f.contains("CPU affinity"), "{f}");
+}

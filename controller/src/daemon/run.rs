@@ -481,6 +481,11 @@ fn rt_thread(
     let mut comp_h = new_hist();
     let mut health = Box::new(Health::default());
     let degraded = setup.failures();
+    // The health detail, built before the loop (formatting allocates).
+    let degraded_detail: [u8; shm_types::DETAIL_LEN] = match &degraded {
+        Some(f) => shm_types::fixed_ascii(&format!("rt set-up failed: {f}")),
+        None => [0; shm_types::DETAIL_LEN],
+    };
     let mut rec = Box::new(Record::default());
     let mut cmd = Box::new(ControlCommand::default());
     let clock = RecordingClock::default();
@@ -595,7 +600,7 @@ fn rt_thread(
                 start,
             );
             if degraded.is_some() {
-                health.set_detail("real-time set-up failed (see log)");
+                health.detail = degraded_detail;
             } else if stopping {
                 health.set_detail("stopping");
             }
