@@ -1,6 +1,6 @@
 //! The real loop (all its threads, iceoryx2 input and output) makes zero heap allocations
 //! on its real-time thread after warm-up, over 10 000+ cycles of moving traffic published
-//! from this test, including a traffic publisher that restarts mid-run (iceoryx2's
+//! from this test, including traffic and advice publishers that restart mid-run (iceoryx2's
 //! new-publisher connection allocations must land on the input thread, not the loop).
 
 use controller::Params;
@@ -69,7 +69,8 @@ fn real_loop_is_allocation_free_after_warm_up() {
             let mut fpub =
                 Some(ipc::publisher::<TrafficFrame>(&node, service::TRAFFIC_FRAME).unwrap());
             made.fetch_add(1, Ordering::Relaxed);
-            let apub = ipc::publisher::<LambdaAdvice>(&node, service::LAMBDA_ADVICE).unwrap();
+            let mut apub =
+                Some(ipc::publisher::<LambdaAdvice>(&node, service::LAMBDA_ADVICE).unwrap());
             let csub = ipc::subscriber::<ControlCommand>(&node, service::CONTROL_COMMAND).unwrap();
             let mut g = TrafficGen::new(&p, 5, 7);
             let mut u = [0.0, 0.0];
@@ -96,12 +97,19 @@ fn real_loop_is_allocation_free_after_warm_up() {
                         ipc::publisher::<TrafficFrame>(&node, service::TRAFFIC_FRAME).unwrap(),
                     );
                     made.fetch_add(1, Ordering::Relaxed);
+                    // And a "restarted LLM bridge".
+                    drop(apub.take());
+                    apub = Some(
+                        ipc::publisher::<LambdaAdvice>(&node, service::LAMBDA_ADVICE).unwrap(),
+                    );
                 }
                 if let Some(fp) = &fpub {
                     let _ = fp.send_copy(f);
                 }
-                if k.is_multiple_of(50) {
-                    let _ = apub.send_copy(g.advice(&f, now));
+                if k.is_multiple_of(50)
+                    && let Some(ap) = &apub
+                {
+                    let _ = ap.send_copy(g.advice(&f, now));
                 }
                 std::thread::sleep(Duration::from_micros(900));
             }
