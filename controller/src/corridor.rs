@@ -130,14 +130,6 @@ fn clamp_axis(lo: f64, hi: f64, v: f64, is_ux: bool) -> (f64, i8) {
     }
 }
 
-/// A numerically safe sigmoid and its complement from `t = exp(-z)` (t in (0, inf)):
-/// returns `(sig, 1 - sig)` without cancellation.
-#[inline]
-fn sig_pair(t: f64) -> (f64, f64) {
-    let s = 1.0 / (1.0 + t);
-    (s, t * s)
-}
-
 /// Predicted longitudinal position of an obstacle at time `t`.
 pub fn predict_x(p: &Params, o: &Obstacle, t: f64) -> f64 {
     match p.prediction {
@@ -182,6 +174,10 @@ pub struct Corridor {
     amp: [f64; MAX_OBSTACLES],
     /// swp1 = x_i(t_k) - d_rear per stage.
     swp1: [[f64; MAX_OBSTACLES]; MAX_HORIZON + 1],
+    /// Per stage, the shaping obstacles (indices into the arrays above) whose pulse can be
+    /// non-zero; all of them unless [`Corridor::restrict_to_reach`] narrowed the list.
+    relevant: [[u8; MAX_OBSTACLES]; MAX_HORIZON + 1],
+    n_relevant: [u8; MAX_HORIZON + 1],
 }
 
 impl Corridor {
@@ -204,6 +200,8 @@ impl Corridor {
             side: [0; MAX_OBSTACLES],
             amp: [0.0; MAX_OBSTACLES],
             swp1: [[0.0; MAX_OBSTACLES]; MAX_HORIZON + 1],
+            relevant: [[0; MAX_OBSTACLES]; MAX_HORIZON + 1],
+            n_relevant: [0; MAX_HORIZON + 1],
         };
         c.build(p, &[], &[]);
         c
@@ -275,6 +273,58 @@ impl Corridor {
             m += 1;
         }
         self.n_obs = m;
+        for (list, cnt) in self.relevant.iter_mut().zip(self.n_relevant.iter_mut()) {
+            for (j, v) in list.iter_mut().enumerate() {
+                *v = j as u8;
+            }
+            *cnt = m as u8;
+        }
+    }
+
+    /// Narrows, per stage, the obstacles evaluated to those whose pulse is not saturated
+    /// to zero somewhere in the x range the ego can reach from `ego` at that stage (any
+    /// control sequence within the ux bounds: braking at the lower bound every step gives
+    /// the least x, `ux_max` every step the largest). Evaluations at reachable x are
+    /// unchanged, bit for bit; at other x an omitted obstacle is treated as absent. The
+    /// solver only evaluates states rolled out from `ego`.
+    pub fn restrict_to_reach(&mut self, ego: &State) {
+        if !ego.iter().all(|v| v.is_finite()) {
+            return;
+        }
+        let t = self.dt;
+        let (mut x_lo, mut v_lo) = (ego[0], ego[2]);
+        let (mut x_hi, mut v_hi) = (ego[0], ego[2]);
+        let n = self.n;
+        for k in 0..=n {
+            if let (Some(list), Some(cnt), Some(row)) = (
+                self.relevant.get_mut(k),
+                self.n_relevant.get_mut(k),
+                self.swp1.get(k),
+            ) {
+                let mut c = 0usize;
+                for (j, &swp1) in row.iter().enumerate().take(self.n_obs) {
+                    let z1_max = self.slope * (x_hi - swp1);
+                    let z2_min = self.slope * (x_lo - swp1) - self.width_z;
+                    if z1_max > -SATURATED_Z && z2_min < SATURATED_Z {
+                        if let Some(v) = list.get_mut(c) {
+                            *v = j as u8;
+                        }
+                        c += 1;
+                    }
+                }
+                *cnt = c as u8;
+            }
+            // Least x: the lower ux bound every step (or ux_max where it crosses).
+            let lo_u = {
+                let l = (-v_lo / t).max(self.ux_min);
+                if l > self.ux_max { self.ux_max } else { l }
+            };
+            x_lo += v_lo * t + 0.5 * lo_u * t * t;
+            v_lo += lo_u * t;
+            let hi_u = self.ux_max;
+            x_hi += v_hi * t + 0.5 * hi_u * t * t;
+            v_hi += hi_u * t;
+        }
     }
 
     /// Stages N.
@@ -287,25 +337,28 @@ impl Corridor {
         self.n_obs
     }
 
-    /// The pulse p_{i,k}(x) of the `j`-th shaping obstacle, dp/dx and d^2p/dx^2.
+    /// The pulse p_{i,k}(x) with `swp1 = swp1_{i,k}`, dp/dx and d^2p/dx^2; None when
+    /// saturated to zero.
     #[inline]
-    fn pulse(&self, k: usize, j: usize, x: f64) -> Option<(f64, f64, f64)> {
-        let swp1 = *self.swp1.get(k)?.get(j)?;
+    fn pulse(&self, swp1: f64, x: f64) -> Option<(f64, f64, f64)> {
         let z1 = self.slope * (x - swp1);
         let z2 = z1 - self.width_z;
         if !(z1 > -SATURATED_Z && z2 < SATURATED_Z) {
             return None;
         }
+        // Here t1 < e^40 and t2 > e^-40, so (1 + t1)(1 + t2) < e^710 never overflows.
         let t1 = (-z1.clamp(-EXP_CLAMP, EXP_CLAMP)).exp();
         let t2 = if self.width_z <= ONE_EXP_MAX_A {
             t1 * self.exp_a
         } else {
             (-z2.clamp(-EXP_CLAMP, EXP_CLAMP)).exp()
         };
-        let (s1, c1) = sig_pair(t1);
-        let (s2, c2) = sig_pair(t2);
-        // s1 - s2 computed as c2 - c1 would be the same number; use the better conditioned
-        // form: when both are near 1 the complements carry the precision.
+        // One division for both sigmoids: s_i = 1/(1+t_i), c_i = 1 - s_i = t_i s_i.
+        let inv = 1.0 / ((1.0 + t1) * (1.0 + t2));
+        let s1 = (1.0 + t2) * inv;
+        let s2 = (1.0 + t1) * inv;
+        let (c1, c2) = (t1 * s1, t2 * s2);
+        // s1 - s2 = c2 - c1: when both are near 1 the complements carry the precision.
         let pv = if s2 > 0.5 { c2 - c1 } else { s1 - s2 };
         let (d1, d2) = (s1 * c1, s2 * c2);
         let dp = self.slope * (d1 - d2);
@@ -326,8 +379,16 @@ impl Corridor {
             upper_by: usize::MAX,
             lower_by: usize::MAX,
         };
-        for j in 0..self.n_obs {
-            let Some((pv, dp, ddp)) = self.pulse(k, j, x) else {
+        let (Some(row), Some(list), Some(&cnt)) = (
+            self.swp1.get(k),
+            self.relevant.get(k),
+            self.n_relevant.get(k),
+        ) else {
+            return out;
+        };
+        for &j in list.iter().take(cnt as usize) {
+            let j = j as usize;
+            let Some((pv, dp, ddp)) = row.get(j).and_then(|&sw| self.pulse(sw, x)) else {
                 continue;
             };
             let amp = self.amp.get(j).copied().unwrap_or(0.0);

@@ -16,6 +16,8 @@
 //! - Globalisation: Levenberg-Marquardt regularisation `Quu + mu I`, raised tenfold when
 //!   the line search fails and lowered after a success.
 //! - Convergence (the paper's test): `||u - u_bar||_2 < tolerance` for the full step.
+//! - An iterate that keeps crossed bounds for 8 consecutive iterations ends the solve
+//!   (status Infeasible).
 //! - Limits: `Params::max_iterations` backward passes and `Params::time_budget_ns` read
 //!   through the caller's [`Clock`]: the solve stops before an iteration that would
 //!   overrun the budget (predicted from the mean iteration time so far).
@@ -46,6 +48,10 @@ const MIN_STEP: f64 = 1.0 / 1024.0;
 /// Regularisation after the first failure, and its cap.
 const MU_START: f64 = 1e-6;
 const MU_MAX: f64 = 1e12;
+/// A solve whose iterate still has crossed bounds after this many consecutive iterations
+/// stops (status Infeasible): the crossing is a property of the corridor, not of the
+/// iterate, and creeping on it would only spend the cycle's time.
+const INFEASIBLE_PATIENCE: u32 = 8;
 /// The bounds' curvature enters the backward pass after a full step shorter than this.
 const CURV_STEP: f64 = 1.0;
 
@@ -89,8 +95,16 @@ pub struct SolveStats {
 pub struct Ddp {
     /// Use the active uy bounds' curvature in the backward pass (Hessian of the Lagrangian).
     pub curvature: bool,
-    /// Per-iteration trace of the last solve: (cost, step norm, alpha, mu); alpha = 0 when
-    /// no step was accepted.
+    /// Full-step length below which the curvature is used (default 1).
+    pub curvature_step: f64,
+    /// Globalisation tuning: regularisation after the first failed line search, its growth
+    /// factor on failure, its shrink factor on success, and the smallest line-search step.
+    pub mu_start: f64,
+    pub mu_grow: f64,
+    pub mu_shrink: f64,
+    pub min_step: f64,
+    /// Per-iteration trace of the last solve: (cost, step norm, alpha, crossing); alpha = 0
+    /// when no step was accepted.
     pub trace: [(f64, f64, f64, f64); 64],
     nom: Box<Traj>,
     trial: Box<Traj>,
@@ -208,6 +222,11 @@ impl Ddp {
     pub fn new() -> Self {
         Self {
             curvature: true,
+            curvature_step: CURV_STEP,
+            mu_start: MU_START,
+            mu_grow: 10.0,
+            mu_shrink: 0.25,
+            min_step: MIN_STEP,
             trace: [(0.0, 0.0, 0.0, 0.0); 64],
             nom: Box::default(),
             trial: Box::default(),
@@ -409,6 +428,7 @@ impl Ddp {
         let mut status = SolveStatus::IterationCap;
         let max_it = p.max_iterations.max(1);
         let mut use_curv = false;
+        let mut crossed_for = 0u32;
         while iterations < max_it {
             iterations += 1;
             let mut ok = self.backward(p, n, mu, use_curv);
@@ -436,7 +456,7 @@ impl Ddp {
                     break;
                 }
                 alpha *= 0.5;
-                if alpha < MIN_STEP {
+                if alpha < self.min_step {
                     break;
                 }
             }
@@ -445,24 +465,34 @@ impl Ddp {
             }
             // Near the solution (full steps, short) the multipliers are meaningful: use the
             // bounds' curvature from then on (Newton on the Lagrangian).
-            use_curv =
-                self.curvature && accepted && alpha == 1.0 && self.stats.last_step_norm < CURV_STEP;
+            use_curv = self.curvature
+                && accepted
+                && alpha == 1.0
+                && self.stats.last_step_norm < self.curvature_step;
             if let Some(t) = self.trace.get_mut(iterations as usize - 1) {
                 *t = (
                     self.nom.cost,
                     self.stats.last_step_norm,
                     if accepted { alpha } else { 0.0 },
-                    mu,
+                    self.nom.viol,
                 );
             }
             if converged {
                 status = SolveStatus::Converged;
                 break;
             }
-            if accepted {
-                mu = if mu > 1e-9 { mu * 0.25 } else { 0.0 };
+            crossed_for = if self.nom.viol > 0.0 {
+                crossed_for + 1
             } else {
-                mu = (mu * 10.0).max(MU_START);
+                0
+            };
+            if crossed_for >= INFEASIBLE_PATIENCE {
+                break;
+            }
+            if accepted {
+                mu = if mu > 1e-9 { mu * self.mu_shrink } else { 0.0 };
+            } else {
+                mu = (mu * self.mu_grow).max(self.mu_start);
                 if mu > MU_MAX {
                     // No descent even with a vanishing step: numerically stationary.
                     status = SolveStatus::Converged;

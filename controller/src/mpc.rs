@@ -141,6 +141,7 @@ impl Mpc {
         let p = self.params;
         let n = p.n.min(MAX_HORIZON);
         self.corridor.build(&p, obstacles, lambdas);
+        self.corridor.restrict_to_reach(ego);
         let prev_n = self.plan.n;
         let warm = prev_n > 0 && elapsed_s.is_finite() && elapsed_s > 0.0;
         let shift = if warm { elapsed_s / p.dt } else { 0.0 };

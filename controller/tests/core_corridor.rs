@@ -244,3 +244,32 @@ proptest! {
         fd_check(&p, &o, &l, k, [x, y, vx, vy]);
     }
 }
+
+proptest! {
+    /// Restricting the evaluated obstacles to the ego's reach changes nothing at states a
+    /// rollout from the ego can reach (any controls within the ux bounds).
+    #[test]
+    fn restriction_to_reach_is_exact_on_rollouts(
+        vx0 in 0.0f64..30.0, y0 in 1.0f64..11.0,
+        ux in proptest::collection::vec(-6.0f64..4.0, 48),
+        uy in proptest::collection::vec(-3.0f64..3.0, 48),
+        ox in proptest::collection::vec((-80.0f64..300.0, 0.0f64..12.0, 0.0f64..25.0, any::<bool>()), 0..12),
+        slope in 0.3f64..3.0,
+    ) {
+        let mut p = Params::default();
+        p.slope = slope;
+        let o: Vec<Obstacle> = ox.iter().enumerate().map(|(i, t)| obs(i as u32, t.0, t.1, t.2)).collect();
+        let l: Vec<i8> = ox.iter().map(|t| if t.3 { 1 } else { -1 }).collect();
+        let mut full = Corridor::new(&p);
+        full.build(&p, &o, &l);
+        let mut narrow = full.clone();
+        let mut s = [0.0, y0, vx0, 0.0];
+        narrow.restrict_to_reach(&s);
+        for k in 0..p.n {
+            let b = full.bounds(k, &s);
+            prop_assert_eq!(b, narrow.bounds(k, &s), "stage {}", k);
+            let (u, _) = b.clamp([ux[k], uy[k]]);
+            s = controller::ddp::dynamics(p.dt, &s, &u);
+        }
+    }
+}

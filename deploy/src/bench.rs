@@ -122,6 +122,8 @@ fn scenario(p: &Params, rng: &mut Rng, m: usize) -> (State, Vec<Obstacle>) {
 #[derive(Default)]
 struct Samples {
     ns: Vec<u64>,
+    /// Times of the solves whose status is not infeasible.
+    feasible_ns: Vec<u64>,
     iters: Vec<u32>,
     allocs: u64,
     statuses: [u64; 4],
@@ -130,6 +132,9 @@ struct Samples {
 impl Samples {
     fn push(&mut self, info: &SolveInfo, ns: u64) {
         self.ns.push(ns);
+        if !matches!(info.status, controller::mpc::SolveStatus::Infeasible { .. }) {
+            self.feasible_ns.push(ns);
+        }
         self.iters.push(info.iterations);
         let i = (info.status.code() as usize).saturating_sub(1).min(3);
         if let Some(s) = self.statuses.get_mut(i) {
@@ -138,6 +143,7 @@ impl Samples {
     }
     fn summary(&mut self) -> serde_json::Value {
         self.ns.sort_unstable();
+        self.feasible_ns.sort_unstable();
         self.iters.sort_unstable();
         let q = |v: &[u64], f: f64| -> f64 {
             if v.is_empty() {
@@ -153,6 +159,9 @@ impl Samples {
             "p50_us": q(&self.ns, 0.5),
             "p99_us": q(&self.ns, 0.99),
             "max_us": q(&self.ns, 1.0),
+            "feasible_p50_us": q(&self.feasible_ns, 0.5),
+            "feasible_p99_us": q(&self.feasible_ns, 0.99),
+            "feasible_max_us": q(&self.feasible_ns, 1.0),
             "mean_us": if self.ns.is_empty() { 0.0 } else { total_ns as f64 / self.ns.len() as f64 / 1000.0 },
             "iterations_p50": self.iters.get(self.iters.len() / 2).copied().unwrap_or(0),
             "iterations_max": self.iters.last().copied().unwrap_or(0),
@@ -191,10 +200,17 @@ fn cell(base: &Config, n: usize, m: usize, cold: usize, warm: usize) -> serde_js
     }
 
     let mut ws = Samples::default();
+    // Warm steps where the lambda vector or the obstacle set is the same as in the previous
+    // step (no new corridor topology).
+    let mut steady = Samples::default();
     let (mut ego, mut obs) = scenario(&p, &mut rng, m);
+    let mut prev_lam = vec![0i8; m];
+    let mut changed = true;
     mpc.reset();
     for step in 0..=warm {
         rules_lambda(&p, &ego, &obs, &mut lam);
+        changed |= lam != prev_lam;
+        prev_lam.copy_from_slice(&lam);
         let a0 = alloc_calls();
         let t0 = clock.now_ns();
         let (u, info) = mpc.step(
@@ -208,7 +224,11 @@ fn cell(base: &Config, n: usize, m: usize, cold: usize, warm: usize) -> serde_js
         if step > 0 {
             ws.allocs += alloc_calls() - a0;
             ws.push(&info, dt);
+            if !changed {
+                steady.push(&info, dt);
+            }
         }
+        changed = false;
         let h = 0.5 * period * period;
         ego = [
             ego[0] + ego[2] * period + u[0] * h,
@@ -220,6 +240,7 @@ fn cell(base: &Config, n: usize, m: usize, cold: usize, warm: usize) -> serde_js
             o.x += o.vx * period;
             if o.x < ego[0] - 60.0 {
                 *o = place(&p, &mut rng, i as u32 + 1, ego[0] + 150.0, ego[0] + 260.0);
+                changed = true;
             }
         }
     }
@@ -228,6 +249,7 @@ fn cell(base: &Config, n: usize, m: usize, cold: usize, warm: usize) -> serde_js
         "obstacles": m,
         "cold": cs.summary(),
         "warm": ws.summary(),
+        "warm_steady": steady.summary(),
     })
 }
 
@@ -295,14 +317,14 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                     f(cd, "p50_us"),
                     f(cd, "p99_us"),
                     f(cd, "max_us"),
-                    cd["iterations_p50"],
-                    cd["iterations_max"],
+                    cd["iterations_p50"].as_u64().unwrap_or(0),
+                    cd["iterations_max"].as_u64().unwrap_or(0),
                     f(cd, "us_per_iteration"),
                     f(wm, "p50_us"),
                     f(wm, "p99_us"),
                     f(wm, "max_us"),
-                    wm["iterations_p50"],
-                    wm["iterations_max"],
+                    wm["iterations_p50"].as_u64().unwrap_or(0),
+                    wm["iterations_max"].as_u64().unwrap_or(0),
                     f(wm, "us_per_iteration"),
                     cd["allocations"].as_u64().unwrap_or(0)
                         + wm["allocations"].as_u64().unwrap_or(0),
@@ -335,6 +357,26 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 "N = 48, 9 obstacles statuses: cold: {}; warm: {}",
                 s(c, "cold"),
                 s(c, "warm")
+            );
+            let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+            println!(
+                "N = 48, 9 obstacles, solves not reported infeasible: cold p50 {:.1} p99 {:.1} max {:.1}; warm p50 {:.1} p99 {:.1} max {:.1}",
+                f(&c["cold"], "feasible_p50_us"),
+                f(&c["cold"], "feasible_p99_us"),
+                f(&c["cold"], "feasible_max_us"),
+                f(&c["warm"], "feasible_p50_us"),
+                f(&c["warm"], "feasible_p99_us"),
+                f(&c["warm"], "feasible_max_us"),
+            );
+            let st = &c["warm_steady"];
+            println!(
+                "N = 48, 9 obstacles, warm steps with the same lambda and obstacles as the step before ({} steps): p50 {:.1} p99 {:.1} max {:.1}, iterations p50 {} max {}",
+                st["samples"],
+                f(st, "p50_us"),
+                f(st, "p99_us"),
+                f(st, "max_us"),
+                st["iterations_p50"],
+                st["iterations_max"]
             );
         }
     }
