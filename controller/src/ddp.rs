@@ -47,7 +47,9 @@ use shm_types::MAX_HORIZON;
 const MIN_STEP: f64 = 1.0 / 1024.0;
 /// Regularisation after the first failure, and its cap.
 const MU_START: f64 = 1e-6;
-const MU_MAX: f64 = 1e12;
+const MU_MAX: f64 = 1e16;
+/// Convergence is only declared with at most this regularisation.
+const MU_CONVERGED: f64 = 1e-3;
 /// A solve whose iterate still has crossed bounds after this many consecutive iterations
 /// stops (status Infeasible): the crossing is a property of the corridor, not of the
 /// iterate, and creeping on it would only spend the cycle's time.
@@ -447,7 +449,9 @@ impl Ddp {
                 self.stats.last_step_norm = step;
                 let better = is_better(&self.trial, &self.nom);
                 if alpha == 1.0 && step < tol {
-                    converged = true;
+                    // A short step only means convergence when the regularisation does
+                    // not shorten it; otherwise relax the regularisation and go on.
+                    converged = mu <= MU_CONVERGED;
                     accepted = better;
                     break;
                 }
@@ -489,13 +493,12 @@ impl Ddp {
             if crossed_for >= INFEASIBLE_PATIENCE {
                 break;
             }
-            if accepted {
+            if accepted || self.stats.last_step_norm < tol {
                 mu = if mu > 1e-9 { mu * self.mu_shrink } else { 0.0 };
             } else {
                 mu = (mu * self.mu_grow).max(self.mu_start);
                 if mu > MU_MAX {
-                    // No descent even with a vanishing step: numerically stationary.
-                    status = SolveStatus::Converged;
+                    // No descent even with a vanishing step: stalled, not converged.
                     break;
                 }
             }
