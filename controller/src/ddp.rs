@@ -91,6 +91,9 @@ pub struct SolveStats {
     pub rollouts: u32,
     pub final_mu: f64,
     pub last_step_norm: f64,
+    /// Derivative of the cost along the last backward pass's direction at eps = 0,
+    /// sum_k k' Q0_u with the closed-loop adjoint (diagnostics).
+    pub predicted_slope: f64,
 }
 
 /// The solver and its workspace.
@@ -99,6 +102,8 @@ pub struct Ddp {
     pub curvature: bool,
     /// Full-step length below which the curvature is used (default 1).
     pub curvature_step: f64,
+    /// Feedback of QP-free components whose nominal sits on a bound follows that bound.
+    pub follow_bounds: bool,
     /// Globalisation tuning: regularisation after the first failed line search, its growth
     /// factor on failure, its shrink factor on success, and the smallest line-search step.
     pub mu_start: f64,
@@ -225,6 +230,7 @@ impl Ddp {
         Self {
             curvature: true,
             curvature_step: CURV_STEP,
+            follow_bounds: true,
             mu_start: MU_START,
             mu_grow: 10.0,
             mu_shrink: 0.25,
@@ -307,6 +313,9 @@ impl Ddp {
             0.0, t,
         );
         let luu = Matrix2::new(p.w_ux, 0.0, 0.0, p.w_uy);
+        let mut slope = 0.0;
+        let mut vx0;
+        let follow = self.follow_bounds;
         let nom = &*self.nom;
         let (mut vx, mut vxx) = {
             let sn = nom.xs.get(n).copied().unwrap_or([0.0; 4]);
@@ -320,6 +329,7 @@ impl Ddp {
                 Matrix4::from_diagonal(&Vector4::new(0.0, 0.0, p.w_terminal_vx, p.w_terminal_vy)),
             )
         };
+        vx0 = vx;
         let stages = nom
             .xs
             .iter()
@@ -377,7 +387,39 @@ impl Ddp {
             if !(hreg.m11 > 0.0 && hreg.m11 * hreg.m22 - hreg.m12 * hreg.m21 > 0.0) {
                 return false;
             }
-            let (k, kk) = gains(&hreg, &qu, &qux, bd, active, d);
+            let (k, mut kk) = gains(&hreg, &qu, &qux, bd, active, d);
+            // A component the QP frees from the bound its nominal sits on moves inward by
+            // eps k; its feedback follows that bound, so that to first order in eps the
+            // forward pass's clamp never acts and the model stays exact.
+            if follow {
+                for (j, (&aj, &tj)) in active.iter().zip(tie.iter()).enumerate() {
+                    // On a bound: clamped there, or equal to it up to rounding.
+                    let (uj, lj, hj) = (
+                        u.get(j).copied().unwrap_or(0.0),
+                        bd.lo.get(j).copied().unwrap_or(0.0),
+                        bd.hi.get(j).copied().unwrap_or(0.0),
+                    );
+                    let tol = 1e-9 * (1.0 + uj.abs());
+                    let tj = if tj == 2 {
+                        2
+                    } else if hj - uj <= tol {
+                        1
+                    } else if uj - lj <= tol {
+                        -1
+                    } else {
+                        0
+                    };
+                    if aj == 0 && (tj == 1 || tj == -1) {
+                        let (_, g) = bd.tied(j, tj);
+                        let row = nalgebra::RowVector4::new(g[0], g[1], g[2], g[3]);
+                        if j == 0 {
+                            kk.set_row(0, &row);
+                        } else {
+                            kk.set_row(1, &row);
+                        }
+                    }
+                }
+            }
             // Curvature of an active uy bound (it depends on x through the sigmoids): add
             // its multiplier times its second derivative, the Hessian of the Lagrangian.
             let grad_uy = qu.y + hreg.m21 * d[0] + hreg.m22 * d[1];
@@ -388,6 +430,12 @@ impl Ddp {
             }
             *kf = k;
             *kb = kk;
+            // Exact directional derivative of the cost along eps (eps -> 0): the adjoint of
+            // the closed loop, V0_x = Q0_x + K' Q0_u (no eps-dependent terms).
+            let qx0 = lx + a.transpose() * vx0;
+            let qu0 = lu + b.transpose() * vx0;
+            slope += k.dot(&qu0);
+            vx0 = qx0 + kk.transpose() * qu0;
             let kt = kk.transpose();
             let quu_k = quu * k;
             vx = qx + kt * quu_k + kt * qu + qux.transpose() * k;
@@ -396,6 +444,7 @@ impl Ddp {
             vxx = (vxx + vxx.transpose()) * 0.5;
         }
         self.stats.backward_passes += 1;
+        self.stats.predicted_slope = slope;
         true
     }
 
@@ -520,6 +569,25 @@ impl Ddp {
             cost: self.nom.cost,
             solve_ns: clock.now_ns().saturating_sub(t0),
         }
+    }
+
+    /// The cost of the forward pass with step `alpha` about the last nominal and gains
+    /// (diagnostics: compare with the predicted slope).
+    pub fn trial_cost(&mut self, p: &Params, corr: &Corridor, x0: &State, alpha: f64) -> f64 {
+        let n = p.n.min(MAX_HORIZON).min(corr.stages());
+        self.forward(p, corr, x0, n, alpha);
+        self.trial.cost
+    }
+
+    /// Runs a backward pass about the nominal (diagnostics, with [`Ddp::trial_cost`]).
+    pub fn relinearise(&mut self, p: &Params, corr: &Corridor) -> bool {
+        let n = p.n.min(MAX_HORIZON).min(corr.stages());
+        self.backward(p, n, 0.0, false)
+    }
+
+    /// The cost of the nominal (last accepted) trajectory.
+    pub fn nominal_cost(&self) -> f64 {
+        self.nom.cost
     }
 
     fn write_plan(&self, n: usize, out: &mut Plan) {

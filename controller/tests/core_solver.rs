@@ -483,3 +483,40 @@ proptest! {
         prop_assert!(info.cost.is_finite());
     }
 }
+
+/// The backward pass's predicted first-order change of the cost, sum_k k' Q_u, equals the
+/// slope of the clamped-rollout cost along the DDP direction (finite difference at a tiny
+/// line-search step), at successive iterates of several constrained scenarios: the value
+/// function recursion (with the active bounds' state dependence) carries exact gradients.
+#[test]
+fn backward_pass_slope_matches_the_rollout_cost() {
+    let mut checked = 0;
+    for case in cases() {
+        let mut p = params(case.lanes, case.n);
+        let mut c = Corridor::new(&p);
+        c.build(&p, &case.o, &case.l);
+        for cap in 1..8 {
+            p.max_iterations = cap;
+            let mut ddp = Ddp::new();
+            let mut plan = Plan::default();
+            ddp.solve(&p, &c, &case.x0, &[], &mut plan, &NoClock);
+            assert!(ddp.relinearise(&p, &c));
+            let slope = ddp.stats().predicted_slope;
+            if slope.abs() < 1e-3 {
+                continue;
+            }
+            let j0 = ddp.nominal_cost();
+            let a = 1e-7;
+            let ja = ddp.trial_cost(&p, &c, &case.x0, a);
+            let ratio = (ja - j0) / (a * slope);
+            assert!(
+                (ratio - 1.0).abs() < 0.05,
+                "{} iterate {cap}: predicted slope {slope}, rollout slope {}",
+                case.name,
+                (ja - j0) / a
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked >= 10, "only {checked} iterates checked");
+}
