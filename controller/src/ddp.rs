@@ -251,7 +251,22 @@ impl Ddp {
 
     /// Forward pass from `x0`: `u = u_bar + alpha k + K (s - s_bar)`, clamped, into `trial`.
     fn forward(&mut self, p: &Params, corr: &Corridor, x0: &State, n: usize, alpha: f64) {
+        self.forward_until(p, corr, x0, n, alpha, false);
+    }
+
+    /// Forward pass; with `early_exit`, stops (and returns false) as soon as the trial can
+    /// no longer be better than the nominal (stage costs and crossings only accumulate).
+    fn forward_until(
+        &mut self,
+        p: &Params,
+        corr: &Corridor,
+        x0: &State,
+        n: usize,
+        alpha: f64,
+        early_exit: bool,
+    ) -> bool {
         let nom = &*self.nom;
+        let (nom_cost, nom_viol_floor) = (nom.cost, nom.viol - 1e-12 * (1.0 + nom.viol));
         let tr = &mut *self.trial;
         let mut s = *x0;
         let mut cost = 0.0;
@@ -278,6 +293,12 @@ impl Ddp {
                 }
             }
             cost += stage_cost(p, &s, &u);
+            if early_exit && cost >= nom_cost && viol >= nom_viol_floor {
+                tr.cost = f64::INFINITY;
+                tr.viol = f64::INFINITY;
+                self.stats.rollouts += 1;
+                return false;
+            }
             *xo = s;
             *uo = u;
             *bo = b;
@@ -291,6 +312,7 @@ impl Ddp {
         tr.viol = viol;
         tr.first_cross = first;
         self.stats.rollouts += 1;
+        true
     }
 
     /// Backward pass about `nom` with regularisation `mu`; writes the gains. False when
@@ -493,10 +515,16 @@ impl Ddp {
                 if !ok {
                     break;
                 }
-                self.forward(p, corr, x0, n, alpha);
-                let step = step_norm(&self.trial.us, &self.nom.us, n);
-                self.stats.last_step_norm = step;
-                let better = is_better(&self.trial, &self.nom);
+                let complete = self.forward_until(p, corr, x0, n, alpha, alpha < 1.0);
+                let step = if complete {
+                    step_norm(&self.trial.us, &self.nom.us, n)
+                } else {
+                    f64::INFINITY
+                };
+                if complete {
+                    self.stats.last_step_norm = step;
+                }
+                let better = complete && is_better(&self.trial, &self.nom);
                 if alpha == 1.0 && step < tol {
                     // A short step only means convergence when the regularisation does
                     // not shorten it; otherwise relax the regularisation and go on.
