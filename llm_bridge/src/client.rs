@@ -22,16 +22,13 @@ use controller::config::{LlmConfig, OutputMode, ProviderConfig};
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 
-/// Whether this build can reach `https://` providers (ureq is built without TLS here).
-pub const TLS_SUPPORTED: bool = false;
-
 /// A configured provider with its key (if any).
 #[derive(Debug, Clone)]
 pub struct Provider {
     pub name: String,
     pub cfg: ProviderConfig,
     pub key: Option<Secret>,
-    /// Why the provider cannot be asked (no key, no TLS): every query is rejected with it.
+    /// Why the provider cannot be asked (no key): every query is rejected with it.
     pub unusable: Option<Rejection>,
 }
 
@@ -45,15 +42,6 @@ impl Provider {
                 None
             }
         };
-        if cfg.base_url.starts_with("https://") && !TLS_SUPPORTED {
-            unusable = Some(Rejection::new(
-                RejectKind::Unsupported,
-                format!(
-                    "{} is https but this build has no TLS support, expected an http:// URL (e.g. a local TLS-terminating proxy)",
-                    cfg.base_url
-                ),
-            ));
-        }
         Self {
             name: name.to_string(),
             cfg,
@@ -158,6 +146,12 @@ pub fn ask(provider: &Provider, limits: &CallLimits, prompt: &str, ids: &[u32]) 
         .http_status_as_error(false)
         .timeout_connect(Some(limits.connect_timeout))
         .user_agent("corra-llm-bridge")
+        // https:// through the host's TLS library (OpenSSL on Debian) and its CA store.
+        .tls_config(
+            ureq::tls::TlsConfig::builder()
+                .provider(ureq::tls::TlsProvider::NativeTls)
+                .build(),
+        )
         .build()
         .into();
     let url = provider.url();
@@ -380,6 +374,48 @@ mod tests {
         assert!(!text.contains("sk-abcdef"), "{text}");
         assert!(p.unusable.is_none());
         assert_eq!(p.url(), "http://127.0.0.1:1/v1/chat/completions");
+    }
+
+    #[test]
+    fn https_goes_through_tls() {
+        // A plain-HTTP server on an https:// URL: the TLS handshake must fail (transport
+        // error), which shows the request really went through the TLS provider.
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+        let port = listener.local_addr().expect("addr").port();
+        let server = std::thread::spawn(move || {
+            use std::io::{Read, Write};
+            if let Ok((mut s, _)) = listener.accept() {
+                let mut buf = [0u8; 512];
+                let _ = s.read(&mut buf);
+                let _ = s.write_all(b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\n\r\n{}");
+            }
+        });
+        let cfg = ProviderConfig {
+            base_url: format!("https://127.0.0.1:{port}/v1"),
+            model: "m".into(),
+            temperature: None,
+            output: OutputMode::JsonSchema,
+            reasoning_effort: None,
+            max_completion_tokens: None,
+            reasoning_max_length: None,
+            credential: None,
+            api_key_file: None,
+            api_key_env: None,
+        };
+        let p = Provider::new("tls", cfg, Ok(None));
+        assert!(p.unusable.is_none(), "https providers are usable");
+        let limits = CallLimits {
+            connect_timeout: Duration::from_secs(2),
+            deadline: Duration::from_secs(3),
+            max_retries: 0,
+            max_body_bytes: 4096,
+        };
+        let out = ask(&p, &limits, "prompt", &[1]);
+        let err = out
+            .result
+            .expect_err("a plain-HTTP peer cannot complete a TLS handshake");
+        assert_eq!(err.kind, RejectKind::Transport, "{err:?}");
+        let _ = server.join();
     }
 
     #[test]
