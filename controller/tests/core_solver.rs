@@ -520,3 +520,27 @@ fn backward_pass_slope_matches_the_rollout_cost() {
     }
     assert!(checked >= 10, "only {checked} iterates checked");
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(32))]
+    /// Outside input never panics the MPC step or the lambda functions: non-finite and
+    /// extreme values, mismatched lambda lengths, invalid lambda values.
+    #[test]
+    fn mpc_step_survives_garbage(
+        ego in proptest::array::uniform4(prop_oneof![Just(f64::NAN), Just(f64::INFINITY), Just(-1e300), -50.0f64..250.0]),
+        ox in proptest::collection::vec(proptest::array::uniform4(prop_oneof![Just(f64::NAN), Just(f64::NEG_INFINITY), Just(1e300), -50.0f64..250.0]), 0..20),
+        lam in proptest::collection::vec(any::<i8>(), 0..20),
+        elapsed in prop_oneof![Just(f64::NAN), Just(-1.0), Just(1e9), 0.0f64..1.0],
+    ) {
+        let mut p = params(3, 16);
+        p.max_iterations = 3;
+        let o: Vec<Obstacle> = ox.iter().enumerate().map(|(i, v)| Obstacle { id: i as u32, x: v[0], y: v[1], vx: v[2], vy: v[3], ax: 0.0 }).collect();
+        let mut mpc = Mpc::new(&p);
+        let _ = mpc.step(&ego, &o, &lam, 0.0, &NoClock);
+        let _ = mpc.step(&ego, &o, &lam, elapsed, &NoClock);
+        let mut out = vec![0i8; o.len()];
+        controller::lambda::rules_lambda(&p, &ego, &o, &mut out);
+        let _ = controller::lambda::check_lambda(&p, &ego, &o, &lam);
+        let _ = controller::lambda::check_lambda(&p, &ego, &o, &out);
+    }
+}
