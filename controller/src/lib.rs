@@ -3,8 +3,8 @@
 //! system configuration shared by all processes.
 
 pub mod config;
-pub mod daemon;
 pub mod corridor;
+pub mod daemon;
 pub mod ddp;
 pub mod lambda;
 pub mod mpc;
