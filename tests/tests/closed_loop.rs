@@ -41,18 +41,28 @@ fn run_case(scenario: &str, lanes: u32, seconds: f64) -> Outcome {
     let mut sb = Sandbox::new(tag, "full_scale.toml", &overrides);
     let cfg = controller::config::Config::load(&sb.config_path).expect("sandbox config valid");
     let node = ipc::node("system_test", &sb.ipc_config()).expect("node");
-    let frames = ipc::subscriber::<TrafficFrame>(&node, service::TRAFFIC_FRAME).expect("sub frames");
-    let commands = ipc::subscriber::<ControlCommand>(&node, service::CONTROL_COMMAND).expect("sub commands");
+    let frames =
+        ipc::subscriber::<TrafficFrame>(&node, service::TRAFFIC_FRAME).expect("sub frames");
+    let commands =
+        ipc::subscriber::<ControlCommand>(&node, service::CONTROL_COMMAND).expect("sub commands");
     sb.spawn("corra-controller", &[]);
     sb.spawn("llm-bridge", &[]);
     sb.spawn("vicon-ingest", &[]);
 
     let first = wait_for(Duration::from_secs(20), || ipc::take_latest(&frames));
-    assert!(first.is_some(), "no traffic frame within 20 s; ingest log:\n{}", sb.log("vicon-ingest"));
+    assert!(
+        first.is_some(),
+        "no traffic frame within 20 s; ingest log:\n{}",
+        sb.log("vicon-ingest")
+    );
 
     let len = (cfg.ego.length + cfg.obstacles.length) / 2.0;
     let wid = (cfg.ego.width + cfg.obstacles.width) / 2.0;
-    let mut out = Outcome { min_gap: f64::INFINITY, desired: cfg.ego.desired_speed, ..Default::default() };
+    let mut out = Outcome {
+        min_gap: f64::INFINITY,
+        desired: cfg.ego.desired_speed,
+        ..Default::default()
+    };
     let start = Instant::now();
     let mut last_cmd: Option<(u64, Instant)> = None;
     while start.elapsed().as_secs_f64() < seconds {

@@ -225,7 +225,10 @@ fn sim_mode_publishes_frames_that_match_the_scenario_and_follows_commands() {
     assert!((vr - 100.0).abs() < 15.0, "vicon frame rate {vr}");
     assert_eq!(h.get("sim_collision_steps"), Some(0.0));
     let gap = h.get("sim_min_gap_m").unwrap();
-    assert!(gap > 50.0 && gap < 100.0 - 4.5, "nearest obstacle gap {gap}");
+    assert!(
+        gap > 50.0 && gap < 100.0 - 4.5,
+        "nearest obstacle gap {gap}"
+    );
     let age = h.get("last_frame_age_ms").unwrap();
     assert!((0.0..50.0).contains(&age), "last frame age {age} ms");
 
