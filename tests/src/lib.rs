@@ -9,6 +9,8 @@ use std::time::{Duration, Instant};
 
 pub use shm_types::ipc;
 
+pub mod fake_llm;
+
 /// The workspace root.
 pub fn workspace_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
