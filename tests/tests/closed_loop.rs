@@ -20,6 +20,8 @@ struct Outcome {
     /// Smallest footprint gap seen (m; negative = overlap).
     min_gap: f64,
     final_vx: f64,
+    /// The ego ended ahead of every obstacle by more than 20 m (traffic no longer limits it).
+    passed_all: bool,
     desired: f64,
     max_command_gap_ms: f64,
 }
@@ -69,6 +71,7 @@ fn run_case(scenario: &str, lanes: u32, seconds: f64) -> Outcome {
         if let Some(f) = ipc::take_latest(&frames) {
             out.frames += 1;
             out.final_vx = f.ego.vx;
+            out.passed_all = f.obstacles().iter().all(|o| f.ego.x > o.x + 20.0);
             for o in f.obstacles() {
                 let g = footprint_gap(o.x - f.ego.x, o.y - f.ego.y, len, wid);
                 out.min_gap = out.min_gap.min(g);
@@ -101,6 +104,15 @@ fn check(scenario: &str, lanes: u32) {
     assert!(o.commands > 1000, "{scenario}: too few commands: {o:?}");
     assert_eq!(o.collisions, 0, "{scenario}: collision: {o:?}");
     assert!(o.min_gap > 0.0, "{scenario}: {o:?}");
+    // Where traffic allows (every obstacle passed), the ego is back at its desired speed.
+    if o.passed_all {
+        assert!(
+            (o.final_vx - o.desired).abs() < 0.1 * o.desired,
+            "{scenario}: ego passed all obstacles but drives {:.2} m/s, desired {:.2}: {o:?}",
+            o.final_vx,
+            o.desired
+        );
+    }
 }
 
 #[test]
