@@ -165,6 +165,13 @@ impl Sandbox {
         codes
     }
 
+    /// Whether a child named `name` is still running (reaps it if it has exited).
+    pub fn is_running(&mut self, name: &str) -> bool {
+        self.children
+            .iter_mut()
+            .any(|(n, c)| n == name && matches!(c.try_wait(), Ok(None)))
+    }
+
     /// The log a child wrote so far.
     pub fn log(&self, name: &str) -> String {
         std::fs::read_to_string(self.dir.join(format!("{name}.log"))).unwrap_or_default()
