@@ -2,6 +2,7 @@
 //! (corridor geometry, lambda rules and checks, constrained DDP, MPC step), plus the
 //! system configuration shared by all processes.
 
+pub mod baseline;
 pub mod config;
 pub mod corridor;
 pub mod daemon;
