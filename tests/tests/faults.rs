@@ -8,8 +8,8 @@ use controller::config::Config;
 use shm_types::ipc::{self, Sub};
 use shm_types::{
     CMD_REASON_STALE_FRAME, ControlCommand, Health, LAMBDA_SRC_LLM, LAMBDA_SRC_RULES,
-    LREASON_INFEASIBLE, LREASON_UNSAFE, MODE_MINIMUM_RISK, MODE_NORMAL, OBJ_VALID,
-    PROC_CONTROLLER, PROC_VICON_INGEST, TrafficFrame, service,
+    LREASON_INFEASIBLE, LREASON_UNSAFE, MODE_MINIMUM_RISK, MODE_NORMAL, OBJ_VALID, PROC_CONTROLLER,
+    PROC_VICON_INGEST, TrafficFrame, service,
 };
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -148,7 +148,10 @@ impl World {
     /// Takes what is new on every subscribed service.
     fn poll(&mut self) {
         if let Some(c) = ipc::take_latest(&self.cmds)
-            && self.seen.last().is_none_or(|l| l.seq != c.seq || l.stamp_ns != c.stamp_ns)
+            && self
+                .seen
+                .last()
+                .is_none_or(|l| l.seq != c.seq || l.stamp_ns != c.stamp_ns)
         {
             self.seen.push(Cmd::of(&c));
         }
@@ -231,7 +234,9 @@ impl World {
 
 fn tail(s: &str, n: usize) -> &str {
     let start = s.len().saturating_sub(n);
-    let start = (start..s.len()).find(|&i| s.is_char_boundary(i)).unwrap_or(0);
+    let start = (start..s.len())
+        .find(|&i| s.is_char_boundary(i))
+        .unwrap_or(0);
     &s[start..]
 }
 
@@ -271,7 +276,11 @@ fn start_all(w: &mut World) {
     w.sb.spawn("llm-bridge", &[]);
     w.sb.spawn("vicon-ingest", &[]);
     let normal = w.run_until(Duration::from_secs(20), |c| c.mode == MODE_NORMAL);
-    assert!(normal.is_some(), "no MODE_NORMAL command within 20 s\n{}", w.logs());
+    assert!(
+        normal.is_some(),
+        "no MODE_NORMAL command within 20 s\n{}",
+        w.logs()
+    );
 }
 
 // ---------------------------------------------------------------------------------------
@@ -282,7 +291,11 @@ fn start_all(w: &mut World) {
 fn bridge_sigkill_repeated_commands_keep_flowing_rules_take_over_and_llm_returns() {
     let _g = heavy();
     let params = {
-        let tmp = Sandbox::new("params", "full_scale.toml", &sim_overrides("paper_2lane_5.toml", 2, ""));
+        let tmp = Sandbox::new(
+            "params",
+            "full_scale.toml",
+            &sim_overrides("paper_2lane_5.toml", 2, ""),
+        );
         controller::Params::from_config(&Config::load(&tmp.config_path).expect("config"))
     };
     let llm = FakeLlm::start(Mode::Rules, params).expect("fake llm");
@@ -315,7 +328,9 @@ fn bridge_sigkill_repeated_commands_keep_flowing_rules_take_over_and_llm_returns
         let kill_ns = ipc::monotonic_ns();
         w.sb.kill("llm-bridge");
         let from = w.seen.len();
-        w.run_for(Duration::from_millis((stale_ms + 2.0 * STALE_MARGIN_MS) as u64 + 500));
+        w.run_for(Duration::from_millis(
+            (stale_ms + 2.0 * STALE_MARGIN_MS) as u64 + 500,
+        ));
         let after: Vec<Cmd> = w.seen[from..].to_vec();
         // First command from which on every command is rules-only.
         let last_llm = after.iter().rposition(|c| c.src != Src::AllRules);
@@ -324,7 +339,10 @@ fn bridge_sigkill_repeated_commands_keep_flowing_rules_take_over_and_llm_returns
             None => after.first().copied(),
         };
         let switch = switch.unwrap_or_else(|| {
-            panic!("round {round}: still LLM lambdas at the end of the window\n{}", w.logs())
+            panic!(
+                "round {round}: still LLM lambdas at the end of the window\n{}",
+                w.logs()
+            )
         });
         let switch_ms = switch.stamp_ns.saturating_sub(kill_ns) as f64 / 1e6;
         assert!(
@@ -332,7 +350,11 @@ fn bridge_sigkill_repeated_commands_keep_flowing_rules_take_over_and_llm_returns
             "round {round}: rules took over {switch_ms:.0} ms after the kill (limit {stale_ms} + {STALE_MARGIN_MS} ms)"
         );
         assert!(
-            after.iter().filter(|c| c.stamp_ns > switch.stamp_ns).count() > 50,
+            after
+                .iter()
+                .filter(|c| c.stamp_ns > switch.stamp_ns)
+                .count()
+                > 50,
             "round {round}: too few commands after the switch: {}",
             after.len()
         );
@@ -340,7 +362,10 @@ fn bridge_sigkill_repeated_commands_keep_flowing_rules_take_over_and_llm_returns
         w.sb.spawn("llm-bridge", &[]);
         let back = w.run_until(Duration::from_secs(10), |c| c.src == Src::AllLlm);
         let back = back.unwrap_or_else(|| {
-            panic!("round {round}: LLM lambdas not used again within 10 s of the restart\n{}", w.logs())
+            panic!(
+                "round {round}: LLM lambdas not used again within 10 s of the restart\n{}",
+                w.logs()
+            )
         });
         let back_ms = back.stamp_ns.saturating_sub(restart_ns) as f64 / 1e6;
         report.push((switch_ms, back_ms));
@@ -368,13 +393,23 @@ fn bridge_sigkill_repeated_commands_keep_flowing_rules_take_over_and_llm_returns
         llm.requests(),
         llm.answers()
     );
-    assert!(gap <= MAX_CMD_GAP_MS, "command gap {gap:.1} ms > {MAX_CMD_GAP_MS} ms");
+    assert!(
+        gap <= MAX_CMD_GAP_MS,
+        "command gap {gap:.1} ms > {MAX_CMD_GAP_MS} ms"
+    );
     assert!(
         skipped <= MAX_SKIPPED_FRACTION * cycles,
         "skipped periods {skipped} of {cycles} cycles"
     );
-    assert!((rate - 100.0).abs() < 100.0 * MAX_SKIPPED_FRACTION + 1.0, "command rate {rate:.1}/s");
-    assert!(w.truth_frames > 1000, "too few truth frames: {}", w.truth_frames);
+    assert!(
+        (rate - 100.0).abs() < 100.0 * MAX_SKIPPED_FRACTION + 1.0,
+        "command rate {rate:.1}/s"
+    );
+    assert!(
+        w.truth_frames > 1000,
+        "too few truth frames: {}",
+        w.truth_frames
+    );
     assert_eq!(w.collisions, 0, "collision (min gap {:.2} m)", w.min_gap);
     assert!(w.min_gap > 0.0);
     assert_eq!(
@@ -410,7 +445,12 @@ fn ingest_sigkill_gives_minimum_risk_then_recovery_and_a_restarted_controller_pi
     let first_mrm = outage
         .iter()
         .position(|c| c.mode == MODE_MINIMUM_RISK && c.reason == CMD_REASON_STALE_FRAME)
-        .unwrap_or_else(|| panic!("no minimum-risk command after the ingest kill\n{}", w.logs()));
+        .unwrap_or_else(|| {
+            panic!(
+                "no minimum-risk command after the ingest kill\n{}",
+                w.logs()
+            )
+        });
     let mrm_ms = outage[first_mrm].stamp_ns.saturating_sub(kill_ns) as f64 / 1e6;
     assert!(
         mrm_ms <= frame_stale_ms + STALE_MARGIN_MS,
@@ -425,7 +465,10 @@ fn ingest_sigkill_gives_minimum_risk_then_recovery_and_a_restarted_controller_pi
     assert_seq_monotonic(&outage, "ingest outage");
     let outage_gap = max_consecutive_gap_ms(&outage);
     let outage_rate = command_rate(&outage);
-    assert!(outage_gap <= MAX_CMD_GAP_MS, "command gap {outage_gap:.1} ms during the outage");
+    assert!(
+        outage_gap <= MAX_CMD_GAP_MS,
+        "command gap {outage_gap:.1} ms during the outage"
+    );
     assert!(
         (outage_rate - 100.0).abs() < 100.0 * MAX_SKIPPED_FRACTION + 1.0,
         "command rate {outage_rate:.1}/s during the outage"
@@ -436,14 +479,22 @@ fn ingest_sigkill_gives_minimum_risk_then_recovery_and_a_restarted_controller_pi
     w.sb.spawn("vicon-ingest", &[]);
     let normal = w
         .run_until(Duration::from_secs(15), |c| c.mode == MODE_NORMAL)
-        .unwrap_or_else(|| panic!("no MODE_NORMAL within 15 s of the ingest restart\n{}", w.logs()));
+        .unwrap_or_else(|| {
+            panic!(
+                "no MODE_NORMAL within 15 s of the ingest restart\n{}",
+                w.logs()
+            )
+        });
     let recover_ms = normal.stamp_ns.saturating_sub(restart_ns) as f64 / 1e6;
     w.run_for(Duration::from_secs(2));
     let tail_normal = w.seen[w.seen.len().saturating_sub(150)..]
         .iter()
         .filter(|c| c.mode == MODE_NORMAL)
         .count();
-    assert!(tail_normal >= 140, "only {tail_normal} of the last 150 commands normal");
+    assert!(
+        tail_normal >= 140,
+        "only {tail_normal} of the last 150 commands normal"
+    );
 
     // 3. Controller killed and started again: it opens the running services and publishes
     //    normal commands again.
@@ -460,9 +511,18 @@ fn ingest_sigkill_gives_minimum_risk_then_recovery_and_a_restarted_controller_pi
         .run_until(Duration::from_secs(15), |c| {
             c.mode == MODE_NORMAL && c.stamp_ns > ctl_restart_ns
         })
-        .unwrap_or_else(|| panic!("restarted controller: no MODE_NORMAL within 15 s\n{}", w.logs()));
+        .unwrap_or_else(|| {
+            panic!(
+                "restarted controller: no MODE_NORMAL within 15 s\n{}",
+                w.logs()
+            )
+        });
     let ctl_back_ms = back.stamp_ns.saturating_sub(ctl_restart_ns) as f64 / 1e6;
-    let new_from = w.seen.iter().position(|c| c.stamp_ns > ctl_restart_ns).unwrap_or(0);
+    let new_from = w
+        .seen
+        .iter()
+        .position(|c| c.stamp_ns > ctl_restart_ns)
+        .unwrap_or(0);
     w.run_for(Duration::from_secs(2));
     let new_run: Vec<Cmd> = w.seen[new_from..].to_vec();
     assert_seq_monotonic(&new_run, "restarted controller");
@@ -482,16 +542,644 @@ fn ingest_sigkill_gives_minimum_risk_then_recovery_and_a_restarted_controller_pi
         w.collisions
     );
     assert!(
-        new_run.iter().rev().take(100).all(|c| c.mode == MODE_NORMAL),
+        new_run
+            .iter()
+            .rev()
+            .take(100)
+            .all(|c| c.mode == MODE_NORMAL),
         "restarted controller not in normal mode"
     );
-    assert!(new_gap <= MAX_CMD_GAP_MS, "restarted controller: command gap {new_gap:.1} ms");
+    assert!(
+        new_gap <= MAX_CMD_GAP_MS,
+        "restarted controller: command gap {new_gap:.1} ms"
+    );
     assert!(
         (new_rate - 100.0).abs() < 100.0 * MAX_SKIPPED_FRACTION + 1.0,
         "restarted controller: command rate {new_rate:.1}/s"
     );
     assert_eq!(h.pid, new_pid, "health is not the restarted controller's");
-    assert!(h.get("frames_received").unwrap_or(0.0) > 100.0, "restarted controller gets no frames");
+    assert!(
+        h.get("frames_received").unwrap_or(0.0) > 100.0,
+        "restarted controller gets no frames"
+    );
     assert_eq!(w.collisions, collisions_before, "collision after a kill");
     assert_eq!(w.collisions, 0, "collision (min gap {:.2} m)", w.min_gap);
+}
+
+// ---------------------------------------------------------------------------------------
+// An LLM that answers wrong, one that hangs, against a rules-only run
+// ---------------------------------------------------------------------------------------
+
+/// Cycle figures of one run, from the controller's health (start and end) and the
+/// observed commands.
+#[derive(Debug, Clone, Copy)]
+struct Cycle {
+    rate: f64,
+    max_gap_ms: f64,
+    cycles: f64,
+    misses: f64,
+    skipped: f64,
+    compute_p99_us: f64,
+}
+
+fn cycle_of(w: &World, start: &Health, end: &Health, from: usize) -> Cycle {
+    let d = |k: &str| end.get(k).unwrap_or(0.0) - start.get(k).unwrap_or(0.0);
+    let run = &w.seen[from..];
+    Cycle {
+        rate: command_rate(run),
+        max_gap_ms: max_consecutive_gap_ms(run),
+        cycles: d("cycles"),
+        misses: d("deadline_misses"),
+        skipped: d("skipped_periods"),
+        compute_p99_us: end.get("compute_p99_us").unwrap_or(f64::NAN),
+    }
+}
+
+#[test]
+fn wrong_and_hanging_llm_cause_no_collision_and_leave_the_cycle_unchanged() {
+    let _g = heavy();
+    let scenario = "paper_2lane_9.toml";
+    let params = {
+        let tmp = Sandbox::new("params", "full_scale.toml", &sim_overrides(scenario, 2, ""));
+        controller::Params::from_config(&Config::load(&tmp.config_path).expect("config"))
+    };
+    let wrong = FakeLlm::start(Mode::Opposite, params).expect("fake llm");
+    let hang = FakeLlm::start(Mode::Hang, params).expect("fake llm");
+    // The three runs go side by side, so they share the machine's load.
+    let mut worlds = [
+        World::new(
+            "rules_only",
+            &sim_overrides(scenario, 2, "[llm]\nprovider = \"rules\"\n"),
+        ),
+        World::new(
+            "wrong_llm",
+            &sim_overrides(scenario, 2, &wrong.config_toml(3000)),
+        ),
+        World::new(
+            "hang_llm",
+            &sim_overrides(scenario, 2, &hang.config_toml(3000)),
+        ),
+    ];
+    for w in &mut worlds {
+        w.sb.spawn("corra-controller", &[]);
+        w.sb.spawn("llm-bridge", &[]);
+        w.sb.spawn("vicon-ingest", &[]);
+    }
+    for w in &mut worlds {
+        let n = w.run_until(Duration::from_secs(20), |c| c.mode == MODE_NORMAL);
+        assert!(
+            n.is_some(),
+            "{}: no MODE_NORMAL within 20 s\n{}",
+            w.sb.dir.display(),
+            w.logs()
+        );
+    }
+    let now = ipc::monotonic_ns();
+    let starts: Vec<(Health, usize)> = worlds
+        .iter_mut()
+        .map(|w| {
+            (
+                w.fresh_health(PROC_CONTROLLER, now).expect("health"),
+                w.seen.len(),
+            )
+        })
+        .collect();
+    let end = Instant::now() + Duration::from_secs(20);
+    while Instant::now() < end {
+        for w in &mut worlds {
+            w.poll();
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let now = ipc::monotonic_ns();
+    let mut cycles = Vec::new();
+    for (w, (h0, from)) in worlds.iter_mut().zip(&starts) {
+        let h1 = w
+            .fresh_health(PROC_CONTROLLER, now)
+            .expect("health at the end");
+        cycles.push(cycle_of(w, h0, &h1, *from));
+    }
+    let names = ["rules only", "wrong LLM", "hanging LLM"];
+    for (((name, w), c), (_, from)) in names.iter().zip(&worlds).zip(&cycles).zip(&starts) {
+        let run = &w.seen[*from..];
+        let llm_used = run.iter().filter(|c| c.src == Src::AllLlm).count();
+        let refused = run.iter().filter(|c| c.llm_refused).count();
+        eprintln!(
+            "{name}: rate {:.2}/s, max gap {:.1} ms, cycles {}, deadline misses {}, skipped {}, \
+             compute p99 {:.0} us; commands {} (all-LLM {llm_used}, LLM refused {refused}); \
+             min gap {:.2} m, collisions {}",
+            c.rate,
+            c.max_gap_ms,
+            c.cycles,
+            c.misses,
+            c.skipped,
+            c.compute_p99_us,
+            run.len(),
+            w.min_gap,
+            w.collisions
+        );
+    }
+    eprintln!(
+        "wrong LLM: {} requests, {} answers; hanging LLM: {} requests, {} answers",
+        wrong.requests(),
+        wrong.answers(),
+        hang.requests(),
+        hang.answers()
+    );
+    let base = cycles[0];
+    for ((name, w), c) in names.iter().zip(&worlds).zip(&cycles) {
+        assert_eq!(
+            w.collisions, 0,
+            "{name}: collision (min gap {:.2} m)",
+            w.min_gap
+        );
+        assert!(
+            w.min_gap > 0.0 && w.truth_frames > 1000,
+            "{name}: {} truth frames",
+            w.truth_frames
+        );
+        assert!(
+            c.max_gap_ms <= MAX_CMD_GAP_MS,
+            "{name}: command gap {:.1} ms",
+            c.max_gap_ms
+        );
+        assert!(
+            c.cycles > 1500.0,
+            "{name}: only {} cycles in 20 s",
+            c.cycles
+        );
+        assert!(
+            (c.rate - base.rate).abs() <= 0.02 * base.rate,
+            "{name}: command rate {:.2}/s vs {:.2}/s rules-only",
+            c.rate,
+            base.rate
+        );
+        assert!(
+            c.misses / c.cycles <= base.misses / base.cycles + 0.01,
+            "{name}: deadline misses {} of {} cycles vs {} of {} rules-only",
+            c.misses,
+            c.cycles,
+            base.misses,
+            base.cycles
+        );
+        assert!(
+            c.skipped / c.cycles <= base.skipped / base.cycles + 0.01,
+            "{name}: skipped periods {} of {} vs {} of {} rules-only",
+            c.skipped,
+            c.cycles,
+            base.skipped,
+            base.cycles
+        );
+    }
+    // The wrong answers reached the controller and were refused there.
+    assert!(wrong.answers() > 0, "the wrong LLM was never asked");
+    let refused = worlds[1].seen[starts[1].1..]
+        .iter()
+        .filter(|c| c.llm_refused)
+        .count();
+    assert!(
+        refused > 0,
+        "no wrong LLM value was ever refused by the controller"
+    );
+    // The hanging LLM never answered; the controller ran on its rules throughout.
+    assert!(hang.requests() > 0 && hang.answers() == 0);
+    assert!(
+        worlds[2].seen[starts[2].1..]
+            .iter()
+            .all(|c| c.src == Src::AllRules || c.src == Src::None),
+        "an LLM lambda was used although the LLM never answered"
+    );
+}
+
+// ---------------------------------------------------------------------------------------
+// A flood of malformed datagrams into the live UDP ingest
+// ---------------------------------------------------------------------------------------
+
+/// xorshift64*: a seeded generator for the random datagrams (reproducible runs).
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
+    }
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n.max(1) as u64) as usize
+    }
+}
+
+/// One Vicon object item (id 0, size 72): name (24 bytes, NUL padded), translation mm,
+/// rotation rad, little-endian (layout: `/work/shared/notes/vicon.md`, docs/ingest.md).
+fn object_item(name: &[u8], t: [f64; 3], r: [f64; 3]) -> Vec<u8> {
+    let mut v = vec![0u8];
+    v.extend_from_slice(&72u16.to_le_bytes());
+    let mut n = [0u8; 24];
+    for (d, s) in n.iter_mut().zip(name) {
+        *d = *s;
+    }
+    v.extend_from_slice(&n);
+    for x in t.iter().chain(r.iter()) {
+        v.extend_from_slice(&x.to_le_bytes());
+    }
+    v
+}
+
+fn datagram(frame: u32, items: &[Vec<u8>]) -> Vec<u8> {
+    let mut v = frame.to_le_bytes().to_vec();
+    v.push(items.len() as u8);
+    for i in items {
+        v.extend_from_slice(i);
+    }
+    v
+}
+
+/// Malformed datagram kinds, each with the rejection counter it must raise.
+const KINDS: [(&str, &str); 9] = [
+    ("short header", "rej_truncated"),
+    ("cut item header", "rej_truncated"),
+    ("item overrun", "rej_item_overrun"),
+    ("short object", "rej_object_short"),
+    ("NaN translation", "rej_non_finite"),
+    ("infinite rotation", "rej_non_finite"),
+    ("empty name", "rej_empty_name"),
+    ("non-UTF-8 name", "rej_non_utf8_name"),
+    ("control character in name", "rej_nonprint_name"),
+];
+
+fn malformed(kind: usize, frame: u32) -> Vec<u8> {
+    let ok = [1.0, 2.0, 0.0];
+    let rot = [0.0; 3];
+    match kind {
+        0 => frame.to_le_bytes()[..3].to_vec(),
+        1 => {
+            let mut d = datagram(frame, &[]);
+            d[4] = 1;
+            d.extend_from_slice(&[0, 72]);
+            d
+        }
+        2 => {
+            let mut d = datagram(frame, &[object_item(b"ghost_2", ok, rot)]);
+            d.truncate(5 + 3 + 40);
+            d
+        }
+        3 => {
+            let mut item = vec![0u8];
+            item.extend_from_slice(&40u16.to_le_bytes());
+            item.extend_from_slice(&[b'g'; 40]);
+            datagram(frame, &[item])
+        }
+        4 => datagram(frame, &[object_item(b"ghost_4", [f64::NAN, 2.0, 0.0], rot)]),
+        5 => datagram(
+            frame,
+            &[object_item(b"ghost_5", ok, [0.0, f64::INFINITY, 0.0])],
+        ),
+        6 => datagram(frame, &[object_item(b"", ok, rot)]),
+        7 => datagram(frame, &[object_item(&[0xff, 0xfe, b'x'], ok, rot)]),
+        _ => datagram(frame, &[object_item(b"gh\x01st", ok, rot)]),
+    }
+}
+
+/// A datagram of well-framed items with random content: object items (id 0, size 72 or
+/// more) with random printable names never configured and random translation/rotation
+/// bits (finite, NaN, infinite, huge), and items of unknown ids with random data.
+fn random_structured(rng: &mut Rng, frame: u32) -> Vec<u8> {
+    let n = 1 + rng.below(6);
+    let mut items = Vec::new();
+    for _ in 0..n {
+        if rng.below(3) == 0 {
+            let id = 1 + rng.below(255) as u8;
+            let len = rng.below(100);
+            let mut v = vec![id];
+            v.extend_from_slice(&(len as u16).to_le_bytes());
+            v.extend((0..len).map(|_| rng.next() as u8));
+            items.push(v);
+            continue;
+        }
+        let name: Vec<u8> = b"rnd_"
+            .iter()
+            .copied()
+            .chain((0..rng.below(20)).map(|_| b'a' + rng.below(26) as u8))
+            .collect();
+        let mut vals = [0.0f64; 6];
+        for v in &mut vals {
+            *v = match rng.below(4) {
+                0 | 1 => (rng.next() as f64 / u64::MAX as f64 - 0.5) * 2e7,
+                2 => f64::from_bits(rng.next()),
+                _ => [f64::NAN, f64::INFINITY, f64::NEG_INFINITY][rng.below(3)],
+            };
+        }
+        let mut item = object_item(
+            &name,
+            [vals[0], vals[1], vals[2]],
+            [vals[3], vals[4], vals[5]],
+        );
+        let extra = if rng.below(4) == 0 { rng.below(30) } else { 0 };
+        item.extend((0..extra).map(|_| rng.next() as u8));
+        let size = (72 + extra) as u16;
+        item[1..3].copy_from_slice(&size.to_le_bytes());
+        items.push(item);
+    }
+    datagram(frame, &items)
+}
+
+#[test]
+fn malformed_datagram_flood_is_counted_survived_and_never_published_as_valid_state() {
+    let _g = heavy();
+    let port = free_udp_port();
+    let mut sb = Sandbox::new(
+        "flood",
+        "full_scale.toml",
+        &format!(
+            "[vicon]\nsource = \"udp\"\nbind = \"127.0.0.1:{port}\"\nego = \"ego\"\n\
+             obstacles = [{{ name = \"car_1\", id = 1 }}, {{ name = \"car_2\", id = 2 }}]\n"
+        ),
+    );
+    let cfg = Config::load(&sb.config_path).expect("config");
+    let scale = cfg.vicon.transform.scale;
+    assert_eq!(
+        (
+            cfg.vicon.transform.origin_x_mm,
+            cfg.vicon.transform.origin_y_mm,
+            cfg.vicon.transform.heading_rad
+        ),
+        (0.0, 0.0, 0.0),
+        "the expected road positions below assume the identity transform"
+    );
+    let node = ipc::node("flood_test", &sb.ipc_config()).expect("node");
+    let frames = ipc::subscriber::<TrafficFrame>(&node, service::TRAFFIC_FRAME).expect("sub");
+    let health = ipc::subscriber::<Health>(&node, service::HEALTH).expect("sub");
+    sb.spawn("vicon-ingest", &[]);
+    let tx = std::net::UdpSocket::bind("127.0.0.1:0").expect("sender");
+    let target = format!("127.0.0.1:{port}");
+
+    // The valid datagram of frame k: ego, car_1, car_2 moving along the road.
+    const F0: u32 = 5000;
+    let pose = |k: u32, id: u32| -> [f64; 3] {
+        let k = f64::from(k);
+        match id {
+            0 => [1000.0 + 200.0 * k, 2000.0, 0.0],
+            1 => [50_000.0 + 100.0 * k, 2000.0 + 0.5 * k, 0.0],
+            _ => [80_000.0 + 120.0 * k, 6000.0, 0.0],
+        }
+    };
+    // (vicon frame, id) -> road (x, y) of every object sent valid.
+    let mut expected: HashMap<(u64, u32), (f64, f64)> = HashMap::new();
+    let valid_datagram = |k: u32, expected: &mut HashMap<(u64, u32), (f64, f64)>| {
+        let f = F0 + k;
+        let nan_car = k % 10 == 5;
+        let mut items = Vec::new();
+        for (id, name) in [(0u32, &b"ego"[..]), (1, b"car_1"), (2, b"car_2")] {
+            let mut t = pose(k, id);
+            if id == 1 && nan_car {
+                t[0] = f64::NAN;
+            } else {
+                expected.insert((u64::from(f), id), (t[0] * scale, t[1] * scale));
+            }
+            items.push(object_item(name, t, [0.0; 3]));
+        }
+        (datagram(f, &items), nan_car)
+    };
+
+    // Wait until the ingest is up: valid frames until the first one is published.
+    let mut k = 0u32;
+    let up = wait_for(Duration::from_secs(20), || {
+        let (d, _) = valid_datagram(k, &mut expected);
+        let _ = tx.send_to(&d, &target);
+        k += 1;
+        std::thread::sleep(Duration::from_millis(10));
+        ipc::take_latest(&frames)
+    });
+    assert!(
+        up.is_some(),
+        "ingest published nothing\n{}",
+        sb.log("vicon-ingest")
+    );
+    // Datagrams sent before the socket was bound are lost: count from a health record
+    // taken once the start-up datagrams are in.
+    std::thread::sleep(Duration::from_millis(300));
+    let after_ns = ipc::monotonic_ns();
+    let mut h0: Option<Health> = None;
+    let base = wait_for(Duration::from_secs(3), || {
+        while let Ok(Some(s)) = health.receive() {
+            let h = *s.payload();
+            if h.process == PROC_VICON_INGEST && h.stamp_ns > after_ns {
+                h0 = Some(h);
+            }
+        }
+        h0
+    })
+    .expect("ingest health");
+    let base_datagrams = base.get("datagrams").unwrap_or(0.0);
+    assert_eq!(
+        base.get("rejected_total"),
+        Some(0.0),
+        "rejections before the flood"
+    );
+    let mut sent = 0u64;
+
+    let mut rng = Rng(0x9E37_79B9_7F4A_7C15);
+    let mut want: HashMap<&str, u64> = HashMap::new();
+    let mut n_structured = 0u64;
+    let (mut n_random, mut n_prefix, mut n_back, mut n_resend, mut n_nan_car) =
+        (0u64, 0u64, 0u64, 0u64, 0u64);
+    let (mut checked, mut published, mut not_valid) = (0u64, 0u64, 0u64);
+    let mut check = |f: &TrafficFrame, expected: &HashMap<(u64, u32), (f64, f64)>| {
+        published += 1;
+        for o in std::iter::once(&f.ego).chain(f.obstacles()) {
+            if o.flags & OBJ_VALID == 0 {
+                not_valid += 1;
+                continue;
+            }
+            let vals = [o.x, o.y, o.vx, o.vy, o.ax, o.ay, o.yaw];
+            assert!(
+                vals.iter().all(|v| v.is_finite()),
+                "non-finite valid object {o:?}"
+            );
+            let Some(&(x, y)) = expected.get(&(f.vicon_frame, o.id)) else {
+                panic!(
+                    "object {} published valid in frame {} that was never sent valid: {o:?}",
+                    o.id, f.vicon_frame
+                );
+            };
+            assert!(
+                (o.x - x).abs() < 1e-9 && (o.y - y).abs() < 1e-9,
+                "object {} in frame {}: published ({}, {}), sent ({x}, {y})",
+                o.id,
+                f.vicon_frame,
+                o.x,
+                o.y
+            );
+            checked += 1;
+        }
+    };
+    let n_frames = 500u32;
+    let flood_start = k;
+    for k in flood_start..flood_start + n_frames {
+        let f = F0 + k;
+        let mut burst: Vec<Vec<u8>> = Vec::new();
+        for (i, (_, reason)) in KINDS.iter().enumerate() {
+            burst.push(malformed(i, f));
+            *want.entry(reason).or_default() += 1;
+        }
+        for _ in 0..3 {
+            let len = rng.below(1025);
+            let mut d: Vec<u8> = (0..len).map(|_| rng.next() as u8).collect();
+            if d.len() >= 4 {
+                d[..4].copy_from_slice(&f.to_le_bytes());
+            }
+            burst.push(d);
+            n_random += 1;
+        }
+        for _ in 0..2 {
+            burst.push(random_structured(&mut rng, f));
+            n_structured += 1;
+        }
+        let (valid, nan_car) = valid_datagram(k, &mut expected);
+        // A strict prefix of the valid datagram: always cut inside the header or an item.
+        burst.push(valid[..rng.below(valid.len())].to_vec());
+        n_prefix += 1;
+        // A well-formed datagram 100 frames back (an ego pose far from the real one).
+        burst.push(datagram(
+            f - 100,
+            &[object_item(b"ego", [1.0, 2.0, 0.0], [0.0; 3])],
+        ));
+        n_back += 1;
+        // Shuffle the garbage, then the valid datagram, then the same bytes again.
+        for i in (1..burst.len()).rev() {
+            burst.swap(i, rng.below(i + 1));
+        }
+        burst.push(valid.clone());
+        burst.push(valid);
+        n_resend += 1;
+        if nan_car {
+            n_nan_car += 1;
+        }
+        for d in &burst {
+            let _ = tx.send_to(d, &target);
+        }
+        sent += burst.len() as u64;
+        // A frame without car_1 completes by the 5 ms timeout: wait for it, to see it.
+        std::thread::sleep(Duration::from_millis(if nan_car { 10 } else { 2 }));
+        if let Some(fr) = ipc::take_latest(&frames) {
+            check(&fr, &expected);
+        }
+    }
+    // The ingest has taken every datagram: its health says so.
+    let mut last: Option<Health> = None;
+    let done = wait_for(Duration::from_secs(5), || {
+        if let Some(fr) = ipc::take_latest(&frames) {
+            check(&fr, &expected);
+        }
+        while let Ok(Some(s)) = health.receive() {
+            let h = *s.payload();
+            if h.process == PROC_VICON_INGEST {
+                last = Some(h);
+            }
+        }
+        last.filter(|h| h.get("datagrams").unwrap_or(0.0) - base_datagrams >= sent as f64)
+    });
+    let h = done.unwrap_or_else(|| {
+        panic!(
+            "ingest health never counted the {sent} datagrams sent: {:?}\n{}",
+            last.map(|h| h.get("datagrams")),
+            sb.log("vicon-ingest")
+        )
+    });
+    let m = |k: &str| h.get(k).unwrap_or(-1.0);
+    let metrics: Vec<String> = h
+        .metrics()
+        .iter()
+        .filter(|x| {
+            x.name().starts_with("rej_")
+                || [
+                    "datagrams",
+                    "frames",
+                    "rejected_total",
+                    "unknown_items",
+                    "unknown_objects",
+                    "restarts",
+                ]
+                .contains(&x.name())
+        })
+        .map(|x| format!("{}={}", x.name(), x.value))
+        .collect();
+    eprintln!(
+        "flood: {sent} datagrams sent ({n_frames} frames: {} malformed of 9 kinds, {n_random} random, {n_structured} random-structured, \
+         {n_prefix} cut, {n_back} frame-back, {n_resend} repeated, {n_nan_car} NaN car_1); \
+         {published} frames checked, {checked} valid objects matched, {not_valid} not valid; health: {}",
+        u64::from(n_frames) * 9,
+        metrics.join(" ")
+    );
+    assert!(
+        sb.is_running("vicon-ingest"),
+        "the ingest died\n{}",
+        sb.log("vicon-ingest")
+    );
+    assert_eq!(
+        m("datagrams") - base_datagrams,
+        sent as f64,
+        "datagrams counted"
+    );
+    // Each kind's own counter (random datagrams may add to any).
+    for (reason, n) in &want {
+        let extra = match *reason {
+            "rej_non_finite" => n_nan_car,
+            _ => 0,
+        };
+        assert!(
+            m(reason) >= (*n + extra) as f64,
+            "{reason} = {} < {}",
+            m(reason),
+            n + extra
+        );
+    }
+    assert!(
+        m("rej_truncated") + m("rej_item_overrun")
+            >= (want["rej_truncated"] + want["rej_item_overrun"] + n_prefix) as f64,
+        "cut datagrams not all counted"
+    );
+    assert!(m("rej_frame_back") >= n_back as f64);
+    assert!(m("rej_late_datagram") + m("rej_dup_datagram") >= n_resend as f64);
+    let at_least: u64 = want.values().sum::<u64>() + n_nan_car + n_prefix + n_back + n_resend;
+    assert!(
+        m("rejected_total") >= at_least as f64,
+        "rejected_total {} < {at_least}",
+        m("rejected_total")
+    );
+    assert_eq!(
+        m("restarts"),
+        0.0,
+        "interleaved frame-back datagrams taken as a Tracker restart"
+    );
+    assert!(
+        m("frames") >= f64::from(n_frames),
+        "frames published {}",
+        m("frames")
+    );
+    assert!(
+        published > 100 && checked > 300,
+        "too little published to check"
+    );
+    assert!(
+        not_valid >= n_nan_car / 2,
+        "frames with the NaN car_1 not seen: {not_valid}"
+    );
+    assert!(
+        m("unknown_objects") > 0.0 && m("unknown_items") > 0.0,
+        "random items never parsed"
+    );
+    // Stops cleanly after all that.
+    sb.signal("vicon-ingest", libc::SIGTERM);
+    let codes = sb.reap("vicon-ingest", Duration::from_secs(5));
+    assert_eq!(
+        codes,
+        vec![Some(0)],
+        "exit after SIGTERM\n{}",
+        sb.log("vicon-ingest")
+    );
+    drop(frames);
+    drop(health);
+    drop(node);
 }
