@@ -8,8 +8,8 @@ use controller::config::Config;
 use shm_types::ipc::{self, Sub};
 use shm_types::{
     CMD_REASON_STALE_FRAME, ControlCommand, Health, LAMBDA_SRC_LLM, LAMBDA_SRC_RULES,
-    LREASON_INFEASIBLE, LREASON_UNSAFE, MODE_MINIMUM_RISK, MODE_NORMAL, OBJ_VALID, PROC_CONTROLLER,
-    PROC_VICON_INGEST, TrafficFrame, service,
+    LREASON_INFEASIBLE, LREASON_STALE, LREASON_UNSAFE, MODE_MINIMUM_RISK, MODE_NORMAL, OBJ_VALID,
+    PROC_CONTROLLER, PROC_VICON_INGEST, TrafficFrame, service,
 };
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -76,6 +76,8 @@ struct Cmd {
     src: Src,
     /// Some obstacle's LLM value was refused as unsafe or infeasible.
     llm_refused: bool,
+    /// Every obstacle's LLM value was refused as stale (`LREASON_STALE`).
+    all_stale: bool,
 }
 
 impl Cmd {
@@ -97,6 +99,7 @@ impl Cmd {
             mode: c.mode,
             reason: c.reason,
             src,
+            all_stale: n > 0 && used.iter().all(|l| l.reason == LREASON_STALE),
             llm_refused: used
                 .iter()
                 .any(|l| l.reason == LREASON_UNSAFE || l.reason == LREASON_INFEASIBLE),
@@ -325,6 +328,13 @@ fn bridge_sigkill_repeated_commands_keep_flowing_rules_take_over_and_llm_returns
     let mut report = Vec::new();
     for round in 0..3 {
         w.run_for(Duration::from_millis(1500));
+        let llm_before = w.seen[w.seen.len().saturating_sub(20)..]
+            .iter()
+            .all(|c| c.src == Src::AllLlm);
+        assert!(
+            llm_before,
+            "round {round}: LLM lambdas not in use before the kill"
+        );
         let kill_ns = ipc::monotonic_ns();
         w.sb.kill("llm-bridge");
         let from = w.seen.len();
@@ -345,6 +355,17 @@ fn bridge_sigkill_repeated_commands_keep_flowing_rules_take_over_and_llm_returns
             )
         });
         let switch_ms = switch.stamp_ns.saturating_sub(kill_ns) as f64 / 1e6;
+        // The advice is stale one heartbeat period (100 ms) after the last heartbeat at
+        // the earliest: rules taking over much sooner would not be the staleness rule.
+        let heartbeat_ms = 1e3 / w.cfg.llm.heartbeat_hz;
+        assert!(
+            switch_ms >= stale_ms - heartbeat_ms - 50.0,
+            "round {round}: rules took over only {switch_ms:.0} ms after the kill"
+        );
+        assert!(
+            switch.all_stale,
+            "round {round}: the switch is not for staleness: {switch:?}"
+        );
         assert!(
             switch_ms <= stale_ms + STALE_MARGIN_MS,
             "round {round}: rules took over {switch_ms:.0} ms after the kill (limit {stale_ms} + {STALE_MARGIN_MS} ms)"
@@ -398,8 +419,8 @@ fn bridge_sigkill_repeated_commands_keep_flowing_rules_take_over_and_llm_returns
         "command gap {gap:.1} ms > {MAX_CMD_GAP_MS} ms"
     );
     assert!(
-        skipped <= MAX_SKIPPED_FRACTION * cycles,
-        "skipped periods {skipped} of {cycles} cycles"
+        skipped <= MAX_SKIPPED_FRACTION * cycles && misses <= MAX_SKIPPED_FRACTION * cycles,
+        "skipped periods {skipped}, deadline misses {misses} of {cycles} cycles"
     );
     assert!(
         (rate - 100.0).abs() < 100.0 * MAX_SKIPPED_FRACTION + 1.0,
