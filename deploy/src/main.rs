@@ -2,6 +2,7 @@
 
 mod bench;
 mod demo;
+mod experiment;
 mod plot;
 mod report;
 mod solve;
@@ -34,6 +35,9 @@ enum Command {
     Top(top::TopArgs),
     /// The demo's report (summary, metrics, plots) for a controller flight recording.
     Plot(plot::PlotArgs),
+    /// The paper's tables (lambda success, solve time per horizon, travel efficiency)
+    /// for CorrA against a potential-field baseline on generated scenes.
+    Experiment(experiment::ExperimentArgs),
 }
 
 fn main() -> ExitCode {
@@ -44,6 +48,7 @@ fn main() -> ExitCode {
         Command::Demo(a) => demo::run(a),
         Command::Top(a) => top::run(a),
         Command::Plot(a) => plot::run(a),
+        Command::Experiment(a) => experiment::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

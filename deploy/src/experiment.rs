@@ -1,0 +1,997 @@
+//! `corra experiment`: the paper's comparisons, measured here. A seeded scenario generator
+//! (2-4 lanes, 5-9 obstacles, densities, speeds, human-driven lane changes and car
+//! following through the simulator's behaviours) and a batch runner that drives the
+//! simulator library in-process with each planner's command at the controller period:
+//!
+//! - Table I: lambda success rate per provider (rules, the local llama.cpp model, any
+//!   configured LLM);
+//! - Table II: solve time per horizon (N = 24/32/40/48 at T = 0.25 s) of CorrA's `Mpc`
+//!   and the potential-field baseline (`controller::baseline`) on identical inputs;
+//! - Fig. 4 comparison: closed-loop speed deficit, time to pass, collisions, minimum gaps.
+//!
+//! Outputs: the tables on stdout, CSV + JSON + plots in `--out`. Definitions in
+//! `docs/experiment.md`.
+
+mod llm;
+mod plots;
+
+use anyhow::{Context, Result, anyhow, bail};
+use controller::baseline::Baseline;
+use controller::config::Config;
+use controller::lambda::{check_lambda, rules_lambda, static_rule};
+use controller::mpc::{Mpc, NoClock, SolveInfo, SolveStatus};
+use controller::{Control, Obstacle, Params, State};
+use serde_json::{Value, json};
+use shm_types::{ControlCommand, TrafficFrame};
+use std::fmt::Write as _;
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+use std::time::Instant;
+use vicon_ingest::scenario::Scenario;
+use vicon_ingest::sim::{Rng, Simulator};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExperimentArgs {
+    /// A corra config for weights, limits, solver, footprints, lane width and the LLM
+    /// providers (default: the built-in full-scale defaults). `road.n_lanes` is set per
+    /// generated scene.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Number of generated scenes (default 20; --quick: 2).
+    #[arg(long, value_name = "N")]
+    pub runs: Option<usize>,
+    /// Seed of the scenario generator.
+    #[arg(long, default_value_t = 1, value_name = "S")]
+    pub seed: u64,
+    /// Lambda providers of Table I, comma-separated: `rules`, `local` (the llama.cpp
+    /// model of scripts/local_llm, needs target/llm-venv) or a name in [llm.providers].
+    #[arg(long, default_value = "rules", value_name = "P,..")]
+    pub providers: String,
+    /// Output folder.
+    #[arg(long, default_value = "target/corra-experiment", value_name = "DIR")]
+    pub out: PathBuf,
+    /// A small run (2 scenes of 12 s, coarser sampling) that finishes in about a minute.
+    #[arg(long)]
+    pub quick: bool,
+    /// Scene length, s (default 40; --quick: 12).
+    #[arg(long, value_name = "S")]
+    pub duration: Option<f64>,
+    /// Controller period of the closed loops, ms (default: controller.period_us; --quick: 50).
+    #[arg(long, value_name = "MS")]
+    pub period_ms: Option<f64>,
+    /// Table II: time the horizons' warm steps every this many controller periods
+    /// (default 5; --quick: 4).
+    #[arg(long, value_name = "K")]
+    pub table2_every: Option<usize>,
+    /// Table I: scenes asked per LLM provider (LLMs are slow; rules use every scene).
+    #[arg(long, default_value_t = 10, value_name = "N")]
+    pub llm_scenes: usize,
+    /// Table I: seconds of closed loop with the provider's vector held.
+    #[arg(long, default_value_t = 15.0, value_name = "S")]
+    pub hold: f64,
+}
+
+/// Horizons of Table II (T = 0.25 s: 6, 8, 10, 12 s).
+pub const HORIZONS: [usize; 4] = [24, 32, 40, 48];
+
+/// The settings after defaults and --quick.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    pub runs: usize,
+    pub seed: u64,
+    pub providers: Vec<String>,
+    pub out: PathBuf,
+    pub duration: f64,
+    pub period: f64,
+    pub table2_every: usize,
+    pub llm_scenes: usize,
+    pub hold: f64,
+}
+
+fn settings(a: &ExperimentArgs, cfg: &Config) -> Result<Settings> {
+    let runs = a.runs.unwrap_or(if a.quick { 2 } else { 20 });
+    if runs == 0 || runs > 10_000 {
+        bail!("--runs {runs}: expected 1..=10000 scenes");
+    }
+    let duration = a.duration.unwrap_or(if a.quick { 12.0 } else { 40.0 });
+    if !(duration.is_finite() && (1.0..=600.0).contains(&duration)) {
+        bail!("--duration {duration}: expected 1..=600 seconds");
+    }
+    let period_ms = a.period_ms.unwrap_or(if a.quick {
+        50.0
+    } else {
+        cfg.controller.period_us as f64 / 1000.0
+    });
+    let frame_ms = 1000.0 / cfg.vicon.rate_hz;
+    if !(period_ms.is_finite() && period_ms >= frame_ms * 0.999 && period_ms <= 1000.0) {
+        bail!(
+            "--period-ms {period_ms}: expected {frame_ms}..=1000 ms (at least one simulator frame)"
+        );
+    }
+    let table2_every = a.table2_every.unwrap_or(if a.quick { 4 } else { 5 });
+    if table2_every == 0 {
+        bail!("--table2-every 0: expected a positive number of periods");
+    }
+    if !(a.hold.is_finite() && (0.5..=600.0).contains(&a.hold)) {
+        bail!("--hold {}: expected 0.5..=600 seconds", a.hold);
+    }
+    let mut providers = Vec::new();
+    for name in a
+        .providers
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+    {
+        let known = name == "rules" || name == "local" || cfg.llm.providers.contains_key(name);
+        if !known {
+            let mut names = vec!["rules".to_string(), "local".to_string()];
+            names.extend(cfg.llm.providers.keys().cloned());
+            bail!("--providers: {name:?} is not a provider; expected some of {names:?}");
+        }
+        if !providers.iter().any(|p| p == name) {
+            providers.push(name.to_string());
+        }
+    }
+    if providers.is_empty() {
+        bail!(
+            "--providers {:?}: expected at least one provider",
+            a.providers
+        );
+    }
+    Ok(Settings {
+        runs,
+        seed: a.seed,
+        providers,
+        out: a.out.clone(),
+        duration,
+        period: period_ms / 1000.0,
+        table2_every,
+        llm_scenes: a.llm_scenes,
+        hold: a.hold,
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// Scenario generator
+
+/// One generated scene: its scenario (validated by the simulator's own parser) and the
+/// config with its lane count.
+#[derive(Debug, Clone)]
+pub struct Scene {
+    pub index: usize,
+    pub scenario: Scenario,
+    pub toml: String,
+    pub cfg: Config,
+    pub density: &'static str,
+}
+
+fn pick(rng: &mut Rng, lo: f64, hi: f64) -> f64 {
+    lo + (hi - lo) * rng.uniform()
+}
+
+fn pick_int(rng: &mut Rng, lo: u32, hi: u32) -> u32 {
+    lo + (rng.next_u64() % u64::from(hi - lo + 1)) as u32
+}
+
+/// Scene `index` of the generator seeded with `seed` (scenes are independent: scene k is
+/// the same whatever the number of runs).
+///
+/// Lanes 2-4, obstacles 5-9 at 8-18 m/s (the ego starts at 20 m/s in a random lane, its
+/// desired speed comes from the config), placed ahead one after the other with gaps drawn
+/// by density (dense 12-30 m, medium 20-50 m, sparse 35-80 m) in lanes chosen so that, at
+/// the start, no stretch of 30 m has every lane occupied. Behaviours: 60 % constant speed,
+/// 25 % a lane change to a neighbouring lane over 2.5-4 s, finished at least 1 s before an
+/// ego at 25 m/s could be 20 m behind the car (a car too close for that keeps its lane:
+/// no cut-in beside the ego), 15 % IDM car following (desired speed = its start speed).
+pub fn generate(base: &Config, seed: u64, index: usize, duration: f64) -> Result<Scene> {
+    let mut rng =
+        Rng::new(seed.wrapping_mul(0x1000_0000_01b3) ^ (index as u64).wrapping_mul(0x9e37));
+    for _ in 0..4 {
+        rng.next_u64();
+    }
+    let lanes = pick_int(&mut rng, 2, 4);
+    let n_obs = pick_int(&mut rng, 5, 9);
+    let (density, gap_lo, gap_hi) = match rng.next_u64() % 3 {
+        0 => ("dense", 12.0, 30.0),
+        1 => ("medium", 20.0, 50.0),
+        _ => ("sparse", 35.0, 80.0),
+    };
+    let ego_lane = pick_int(&mut rng, 0, lanes - 1);
+    let mut placed: Vec<(f64, u32)> = Vec::new();
+    let mut x = pick(&mut rng, 40.0, 70.0);
+    let mut t = String::new();
+    let name = format!("experiment_s{seed}_{index:03}");
+    let _ = writeln!(
+        t,
+        "# corra experiment scene {index} (seed {seed}, {density})"
+    );
+    let _ = writeln!(t, "name = \"{name}\"");
+    let _ = writeln!(t, "seed = {}", rng.next_u64() >> 12);
+    let _ = writeln!(t, "duration_s = {duration}");
+    let _ = writeln!(
+        t,
+        "\n[road]\nn_lanes = {lanes}\nlane_width = {}",
+        base.road.lane_width
+    );
+    let _ = writeln!(t, "\n[ego]\nx = 0.0\nlane = {ego_lane}\nspeed = 20.0");
+    let _ = writeln!(t, "\n[noise]\nposition_m = 0.0");
+    for id in 1..=n_obs {
+        let lane = loop {
+            let busy: Vec<u32> = placed
+                .iter()
+                .filter(|(px, _)| x - px < 30.0)
+                .map(|(_, l)| *l)
+                .collect();
+            let free: Vec<u32> = (0..lanes).filter(|l| !busy.contains(l)).collect();
+            if free.len() >= 2 || (free.len() == 1 && busy.len() + 1 < lanes as usize) {
+                break free[(rng.next_u64() % free.len() as u64) as usize];
+            }
+            x += 15.0;
+        };
+        let speed = pick(&mut rng, 8.0, 18.0);
+        let r = rng.uniform();
+        let lc_possible = (x - 20.0) / (25.0 - speed).max(0.5) - 5.0 >= 1.0;
+        let behaviour = if r < 0.6 || lanes < 2 || (r < 0.85 && !lc_possible) {
+            "{ kind = \"constant\" }".to_string()
+        } else if r < 0.85 {
+            let to = if lane == 0 {
+                1
+            } else if lane + 1 == lanes || rng.uniform() < 0.5 {
+                lane - 1
+            } else {
+                lane + 1
+            };
+            // Human drivers look before they change lanes: done well before the ego can
+            // reach them (finished 1 s before an ego at 25 m/s is 20 m behind them); a car
+            // the ego reaches sooner keeps its lane.
+            let dur = pick(&mut rng, 2.5, 4.0);
+            let t_meet = (x - 20.0) / (25.0 - speed).max(0.5);
+            let latest = t_meet - 1.0 - dur;
+            let at = pick(&mut rng, 1.0, latest.max(1.0));
+            format!(
+                "{{ kind = \"lane_change\", at_s = {at:.2}, to_lane = {to}, duration_s = {dur:.2} }}"
+            )
+        } else {
+            format!("{{ kind = \"idm\", desired_speed = {speed:.2} }}")
+        };
+        let _ = writeln!(
+            t,
+            "\n[[obstacles]]\nname = \"car_{id}\"\nid = {id}\nx = {x:.2}\nlane = {lane}\nspeed = {speed:.2}\nbehaviour = {behaviour}"
+        );
+        placed.push((x, lane));
+        x += pick(&mut rng, gap_lo, gap_hi);
+    }
+    let scenario = Scenario::from_toml_str(&t, &name).map_err(|e| anyhow!("{e}"))?;
+    let mut cfg = base.clone();
+    cfg.road.n_lanes = lanes;
+    cfg.vicon.obstacles.clear();
+    cfg.validate().map_err(|e| anyhow!("scene {index}: {e}"))?;
+    Ok(Scene {
+        index,
+        scenario,
+        toml: t,
+        cfg,
+        density,
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// Closed loop
+
+/// How CorrA gets its lambdas in a closed loop.
+#[derive(Debug, Clone)]
+pub enum LambdaMode {
+    /// `rules_lambda` every step (static rule + efficiency check), as the controller does
+    /// without LLM advice.
+    Rules,
+    /// A vector held for the whole run, matched by obstacle id (ids not in it: static rule).
+    Fixed(Vec<(u32, i8)>),
+}
+
+pub enum Planner {
+    Corra(Box<Mpc>),
+    Baseline(Box<Baseline>),
+}
+
+impl Planner {
+    pub fn new(corra: bool, p: &Params) -> Self {
+        if corra {
+            Planner::Corra(Box::new(Mpc::new(p)))
+        } else {
+            Planner::Baseline(Box::new(Baseline::new(p)))
+        }
+    }
+
+    /// One warm step; returns the control, the solver info and the wall time in s.
+    fn step(
+        &mut self,
+        ego: &State,
+        obs: &[Obstacle],
+        lam: &[i8],
+        elapsed: f64,
+    ) -> (Control, SolveInfo, f64) {
+        let t = Instant::now();
+        let (u, info) = match self {
+            Planner::Corra(m) => m.step(ego, obs, lam, elapsed, &NoClock),
+            Planner::Baseline(b) => b.step(ego, obs, elapsed, &NoClock),
+        };
+        (u, info, t.elapsed().as_secs_f64())
+    }
+}
+
+pub fn observe(f: &TrafficFrame) -> (State, Vec<Obstacle>) {
+    let e = &f.ego;
+    let ego = [e.x, e.y, e.vx, e.vy];
+    let obs = f
+        .obstacles
+        .iter()
+        .take(f.n_obstacles as usize)
+        .filter(|o| o.is_valid())
+        .map(|o| Obstacle {
+            id: o.id,
+            x: o.x,
+            y: o.y,
+            vx: o.vx,
+            vy: o.vy,
+            ax: o.ax,
+        })
+        .collect();
+    (ego, obs)
+}
+
+fn lambdas_for(p: &Params, ego: &State, obs: &[Obstacle], mode: &LambdaMode, out: &mut Vec<i8>) {
+    out.clear();
+    out.resize(obs.len(), 0);
+    match mode {
+        LambdaMode::Rules => rules_lambda(p, ego, obs, out),
+        LambdaMode::Fixed(v) => {
+            static_rule(p, obs, out);
+            for (l, o) in out.iter_mut().zip(obs) {
+                if let Some((_, g)) = v.iter().find(|(id, _)| *id == o.id) {
+                    *l = *g;
+                }
+            }
+        }
+    }
+}
+
+/// The Table II side planners: one of each kind per horizon, stepped on the primary run's
+/// inputs every `every` periods.
+struct Shadows {
+    every: usize,
+    planners: Vec<(bool, usize, Planner)>,
+    times: Vec<Vec<f64>>,
+    iterations: Vec<Vec<u32>>,
+}
+
+impl Shadows {
+    fn new(p: &Params, every: usize) -> Self {
+        let mut planners = Vec::new();
+        for corra in [true, false] {
+            for n in HORIZONS {
+                let mut q = *p;
+                q.n = n;
+                planners.push((corra, n, Planner::new(corra, &q)));
+            }
+        }
+        let k = planners.len();
+        Self {
+            every,
+            planners,
+            times: vec![Vec::new(); k],
+            iterations: vec![Vec::new(); k],
+        }
+    }
+}
+
+/// One closed-loop run.
+#[derive(Debug, Clone, Default)]
+pub struct RunResult {
+    /// Command times, s, and the ego's state then.
+    pub t: Vec<f64>,
+    pub x: Vec<f64>,
+    pub y: Vec<f64>,
+    pub vx: Vec<f64>,
+    pub solve_s: Vec<f64>,
+    pub iterations: Vec<u32>,
+    pub infeasible_steps: u64,
+    pub cap_steps: u64,
+    pub collision_steps: u64,
+    pub min_gap: f64,
+    pub time_to_pass: Option<f64>,
+    pub mean_speed_deficit: f64,
+    pub mean_speed: f64,
+}
+
+/// Drives the simulator of `scene` for `duration` s with the planner's command every
+/// `period` s; `shadows` (Table II) are stepped on the same inputs.
+fn closed_loop(
+    scene: &Scene,
+    corra: bool,
+    mode: &LambdaMode,
+    duration: f64,
+    period: f64,
+    mut shadows: Option<&mut Shadows>,
+) -> Result<RunResult> {
+    let cfg = &scene.cfg;
+    let p = Params::from_config(cfg);
+    let mut sc = scene.scenario.clone();
+    sc.duration_s = duration;
+    let mut sim = Simulator::new(&sc, cfg).map_err(|e| anyhow!("scene {}: {e}", scene.index))?;
+    let per_cmd = ((period / sim.dt()).round() as u64).max(1);
+    let mut planner = Planner::new(corra, &p);
+    let mut cmd = ControlCommand::default();
+    let mut r = RunResult {
+        min_gap: f64::INFINITY,
+        ..Default::default()
+    };
+    let half_len = (p.ego_length + p.obstacle_length) / 2.0;
+    let mut lam = Vec::new();
+    let mut frame = 0u64;
+    let mut n_cmd = 0usize;
+    while !sim.done() {
+        if frame % per_cmd == 0 {
+            let (ego, obs) = observe(sim.truth());
+            lambdas_for(&p, &ego, &obs, mode, &mut lam);
+            let elapsed = if n_cmd == 0 {
+                0.0
+            } else {
+                per_cmd as f64 * sim.dt()
+            };
+            let (u, info, secs) = planner.step(&ego, &obs, &lam, elapsed);
+            match info.status {
+                SolveStatus::Infeasible { .. } => r.infeasible_steps += 1,
+                SolveStatus::IterationCap => r.cap_steps += 1,
+                _ => {}
+            }
+            if let Some(sh) = shadows.as_deref_mut()
+                && n_cmd % sh.every == 0
+            {
+                let el = if n_cmd == 0 {
+                    0.0
+                } else {
+                    (sh.every as u64 * per_cmd) as f64 * sim.dt()
+                };
+                for (i, (_, _, pl)) in sh.planners.iter_mut().enumerate() {
+                    let (_, inf, s) = pl.step(&ego, &obs, &lam, el);
+                    // The first (cold) step is not a warm MPC step.
+                    if n_cmd > 0 {
+                        sh.times[i].push(s);
+                        sh.iterations[i].push(inf.iterations);
+                    }
+                }
+            }
+            r.t.push(sim.time_s());
+            r.x.push(ego[0]);
+            r.y.push(ego[1]);
+            r.vx.push(ego[2]);
+            r.solve_s.push(secs);
+            r.iterations.push(info.iterations);
+            if r.time_to_pass.is_none() && obs.iter().all(|o| ego[0] - o.x > half_len) {
+                r.time_to_pass = Some(sim.time_s());
+            }
+            n_cmd += 1;
+            cmd.seq += 1;
+            cmd.ux = u[0];
+            cmd.uy = u[1];
+        }
+        sim.step(Some(&cmd));
+        frame += 1;
+    }
+    r.collision_steps = sim.collision_steps();
+    r.min_gap = sim.min_gap();
+    let n = r.vx.len().max(1) as f64;
+    r.mean_speed = r.vx.iter().sum::<f64>() / n;
+    r.mean_speed_deficit = r.vx.iter().map(|v| (p.vdx - v).max(0.0)).sum::<f64>() / n;
+    Ok(r)
+}
+
+// ---------------------------------------------------------------------------------------
+// Statistics and tables
+
+pub fn quantile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let i = ((q * (s.len() - 1) as f64).round() as usize).min(s.len() - 1);
+    s[i]
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 { f64::NAN } else { s / n as f64 }
+}
+
+fn planner_name(corra: bool) -> &'static str {
+    if corra { "corra" } else { "baseline" }
+}
+
+/// Table I row of one provider.
+#[derive(Debug, Clone, Default)]
+struct LambdaRow {
+    provider: String,
+    scenes: usize,
+    valid: usize,
+    check_ok: usize,
+    no_collision: usize,
+    success: usize,
+    agrees_rules: usize,
+    latency_ms: Vec<f64>,
+    by_lanes: [(usize, usize); 5],
+}
+
+/// Progress on stderr: a bar on a terminal, plain lines otherwise.
+struct Progress {
+    total: usize,
+    done: usize,
+    tty: bool,
+    start: Instant,
+}
+
+impl Progress {
+    fn new(total: usize) -> Self {
+        Self {
+            total,
+            done: 0,
+            tty: std::io::stderr().is_terminal(),
+            start: Instant::now(),
+        }
+    }
+
+    fn tick(&mut self, what: &str) {
+        self.done += 1;
+        let el = self.start.elapsed().as_secs_f64();
+        if self.tty {
+            let w = 30;
+            let f = (self.done * w / self.total.max(1)).min(w);
+            eprint!(
+                "\r[{}{}] {}/{} {:.0}s {what:<40}",
+                "#".repeat(f),
+                " ".repeat(w - f),
+                self.done,
+                self.total,
+                el
+            );
+            if self.done >= self.total {
+                eprintln!();
+            }
+        } else {
+            eprintln!(
+                "corra experiment: [{}/{}] {what} ({el:.0} s)",
+                self.done, self.total
+            );
+        }
+        let _ = std::io::stderr().flush();
+    }
+}
+
+pub fn run(a: &ExperimentArgs) -> Result<()> {
+    let base = match &a.config {
+        Some(path) => Config::load(path).map_err(|e| anyhow!("{e}"))?,
+        None => Config::default(),
+    };
+    let st = settings(a, &base)?;
+    let summary = run_experiment(&base, &st)?;
+    print!("{}", summary.text);
+    eprintln!("corra experiment: results in {}", st.out.display());
+    Ok(())
+}
+
+pub struct Summary {
+    pub text: String,
+}
+
+pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
+    std::fs::create_dir_all(st.out.join("scenarios"))
+        .with_context(|| format!("creating {}", st.out.display()))?;
+    let scenes: Vec<Scene> = (0..st.runs)
+        .map(|i| generate(base, st.seed, i, st.duration))
+        .collect::<Result<_>>()?;
+    for s in &scenes {
+        let path = st
+            .out
+            .join("scenarios")
+            .join(format!("scene_{:03}.toml", s.index));
+        std::fs::write(&path, &s.toml).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let llm_providers: Vec<&String> = st.providers.iter().filter(|p| *p != "rules").collect();
+    let llm_n = st.llm_scenes.min(scenes.len());
+    let rules_in = st.providers.iter().any(|p| p == "rules");
+    let total =
+        scenes.len() * 2 + if rules_in { scenes.len() } else { 0 } + llm_providers.len() * llm_n;
+    let mut prog = Progress::new(total);
+
+    // Fig. 4 and Table II.
+    let p0 = Params::from_config(base);
+    let mut shadow_times: Vec<Vec<f64>> = vec![Vec::new(); HORIZONS.len() * 2];
+    let mut shadow_iters: Vec<Vec<u32>> = vec![Vec::new(); HORIZONS.len() * 2];
+    let mut runs: Vec<(usize, bool, RunResult)> = Vec::new();
+    for s in &scenes {
+        let p = Params::from_config(&s.cfg);
+        let mut sh = Shadows::new(&p, st.table2_every);
+        let rc = closed_loop(
+            s,
+            true,
+            &LambdaMode::Rules,
+            st.duration,
+            st.period,
+            Some(&mut sh),
+        )?;
+        prog.tick(&format!("scene {} corra", s.index));
+        for (i, t) in sh.times.iter().enumerate() {
+            shadow_times[i].extend_from_slice(t);
+            shadow_iters[i].extend_from_slice(&sh.iterations[i]);
+        }
+        let rb = closed_loop(s, false, &LambdaMode::Rules, st.duration, st.period, None)?;
+        prog.tick(&format!("scene {} baseline", s.index));
+        runs.push((s.index, true, rc));
+        runs.push((s.index, false, rb));
+    }
+
+    // Table I.
+    let mut rows: Vec<LambdaRow> = Vec::new();
+    let mut lambda_csv = String::from(
+        "provider,scene,lanes,obstacles,valid,check_ok,collision_steps,success,agrees_rules,latency_ms,reason\n",
+    );
+    let mut local = None;
+    for prov in &st.providers {
+        let mut row = LambdaRow {
+            provider: prov.clone(),
+            ..Default::default()
+        };
+        let asker: Option<llm::Asker> = if prov == "rules" {
+            None
+        } else if prov == "local" {
+            if local.is_none() {
+                local = Some(llm::LocalServer::start(&st.out)?);
+            }
+            match local.as_ref().and_then(|l| l.as_ref()) {
+                Some(srv) => Some(srv.asker(base)?),
+                None => {
+                    eprintln!("corra experiment: provider local skipped: {}", llm::NO_VENV);
+                    continue;
+                }
+            }
+        } else {
+            Some(llm::Asker::configured(base, prov)?)
+        };
+        let n = if asker.is_some() { llm_n } else { scenes.len() };
+        for s in scenes.iter().take(n) {
+            let p = Params::from_config(&s.cfg);
+            let sim = Simulator::new(&s.scenario, &s.cfg).map_err(|e| anyhow!("{e}"))?;
+            let frame = *sim.truth();
+            let (ego, obs) = observe(&frame);
+            let mut rl = vec![0i8; obs.len()];
+            rules_lambda(&p, &ego, &obs, &mut rl);
+            let rules_v: Vec<(u32, i8)> =
+                obs.iter().map(|o| o.id).zip(rl.iter().copied()).collect();
+            let (answer, latency_ms, reason): (Option<Vec<(u32, i8)>>, f64, String) = match &asker {
+                None => (Some(rules_v.clone()), 0.0, String::new()),
+                Some(a) => a.ask(&s.cfg, &frame),
+            };
+            row.scenes += 1;
+            let lanes = s.cfg.road.n_lanes as usize;
+            row.by_lanes[lanes.min(4)].0 += 1;
+            let mut check_ok = false;
+            let mut collisions = None;
+            let mut agrees = false;
+            let mut reason = reason;
+            if let Some(v) = &answer {
+                row.valid += 1;
+                row.latency_ms.push(latency_ms);
+                agrees = *v == rules_v;
+                let vec: Vec<i8> = obs
+                    .iter()
+                    .map(|o| {
+                        v.iter()
+                            .find(|(id, _)| *id == o.id)
+                            .map(|(_, l)| *l)
+                            .unwrap_or(0)
+                    })
+                    .collect();
+                match check_lambda(&p, &ego, &obs, &vec) {
+                    Ok(()) => {
+                        check_ok = true;
+                        let r = closed_loop(
+                            s,
+                            true,
+                            &LambdaMode::Fixed(v.clone()),
+                            st.hold,
+                            st.period,
+                            None,
+                        )?;
+                        collisions = Some(r.collision_steps);
+                    }
+                    Err(e) => reason = format!("check_lambda: {e:?}"),
+                }
+            }
+            if check_ok {
+                row.check_ok += 1;
+            }
+            if agrees {
+                row.agrees_rules += 1;
+            }
+            let success = check_ok && collisions == Some(0);
+            if collisions == Some(0) {
+                row.no_collision += 1;
+            }
+            if success {
+                row.success += 1;
+                row.by_lanes[lanes.min(4)].1 += 1;
+            }
+            let _ = writeln!(
+                lambda_csv,
+                "{prov},{},{lanes},{},{},{check_ok},{},{success},{agrees},{latency_ms},\"{}\"",
+                s.index,
+                obs.len(),
+                answer.is_some(),
+                collisions.map(|c| c.to_string()).unwrap_or_default(),
+                reason.replace('"', "'")
+            );
+            prog.tick(&format!("lambda {prov} scene {}", s.index));
+        }
+        rows.push(row);
+    }
+    drop(local);
+
+    // Outputs.
+    let mut text = String::new();
+    let mut json_rows = Vec::new();
+    let _ = writeln!(
+        text,
+        "\nTable I: lambda success rate (success = valid vector, check_lambda passes, {} s closed loop of CorrA with it held: no collision)",
+        st.hold
+    );
+    let _ = writeln!(
+        text,
+        "{:<14} {:>6} {:>7} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8} {:>11}",
+        "provider",
+        "scenes",
+        "valid",
+        "check ok",
+        "success",
+        "rate %",
+        "2-lane",
+        "3-lane",
+        "4-lane",
+        "latency p50"
+    );
+    for r in &rows {
+        let rate = 100.0 * r.success as f64 / r.scenes.max(1) as f64;
+        let lane_rate = |l: usize| {
+            let (n, k) = r.by_lanes[l];
+            if n == 0 {
+                "-".to_string()
+            } else {
+                format!("{}/{}", k, n)
+            }
+        };
+        let _ = writeln!(
+            text,
+            "{:<14} {:>6} {:>7} {:>9} {:>9} {:>9.1} {:>8} {:>8} {:>8} {:>9.0}ms",
+            r.provider,
+            r.scenes,
+            r.valid,
+            r.check_ok,
+            r.success,
+            rate,
+            lane_rate(2),
+            lane_rate(3),
+            lane_rate(4),
+            quantile(&r.latency_ms, 0.5)
+        );
+        json_rows.push(json!({
+            "provider": r.provider, "scenes": r.scenes, "valid": r.valid, "check_ok": r.check_ok,
+            "no_collision": r.no_collision, "success": r.success, "success_rate": rate / 100.0,
+            "agrees_rules": r.agrees_rules,
+            "by_lanes": (2..=4).map(|l| json!({"lanes": l, "scenes": r.by_lanes[l].0, "success": r.by_lanes[l].1})).collect::<Vec<_>>(),
+            "latency_ms_p50": finite(quantile(&r.latency_ms, 0.5)),
+        }));
+    }
+    if llm_providers.iter().any(|_| true) {
+        let _ = writeln!(text, "(LLM providers: the first {llm_n} scenes only)");
+    }
+
+    let _ = writeln!(
+        text,
+        "\nTable II: solve time of warm MPC steps, T = {} s, on identical inputs (CorrA's closed loops, every {} periods), no time budget",
+        p0.dt, st.table2_every
+    );
+    let _ = writeln!(
+        text,
+        "{:<8} {:>4} {:>8} {:>11} {:>11} {:>11} {:>12} {:>10}",
+        "horizon", "N", "planner", "p50 ms", "p99 ms", "max ms", "iter p50", "samples"
+    );
+    let mut solve_csv =
+        String::from("planner,horizon_s,n,samples,p50_ms,p99_ms,max_ms,mean_ms,iterations_p50\n");
+    let mut json_solve = Vec::new();
+    for (hi, n) in HORIZONS.iter().enumerate() {
+        for (ci, corra) in [true, false].iter().enumerate() {
+            let i = ci * HORIZONS.len() + hi;
+            let t: Vec<f64> = shadow_times[i].iter().map(|s| s * 1e3).collect();
+            let it: Vec<f64> = shadow_iters[i].iter().map(|v| *v as f64).collect();
+            let (p50, p99, mx, mn) = (
+                quantile(&t, 0.5),
+                quantile(&t, 0.99),
+                quantile(&t, 1.0),
+                mean(t.iter().copied()),
+            );
+            let hs = *n as f64 * p0.dt;
+            let _ = writeln!(
+                text,
+                "{:<8} {:>4} {:>8} {:>11.4} {:>11.4} {:>11.4} {:>12} {:>10}",
+                format!("{hs} s"),
+                n,
+                planner_name(*corra),
+                p50,
+                p99,
+                mx,
+                quantile(&it, 0.5),
+                t.len()
+            );
+            let _ = writeln!(
+                solve_csv,
+                "{},{hs},{n},{},{p50},{p99},{mx},{mn},{}",
+                planner_name(*corra),
+                t.len(),
+                quantile(&it, 0.5)
+            );
+            json_solve.push(json!({
+                "planner": planner_name(*corra), "horizon_s": hs, "n": n, "samples": t.len(),
+                "p50_ms": finite(p50), "p99_ms": finite(p99), "max_ms": finite(mx), "mean_ms": finite(mn),
+                "iterations_p50": finite(quantile(&it, 0.5)),
+            }));
+        }
+    }
+
+    let _ = writeln!(
+        text,
+        "\nFig. 4 comparison: closed loop on {} scenes of {} s, command every {} ms, N = {}, desired speed {} m/s",
+        scenes.len(),
+        st.duration,
+        st.period * 1e3,
+        p0.n,
+        p0.vdx
+    );
+    let _ = writeln!(
+        text,
+        "{:<9} {:>13} {:>11} {:>10} {:>14} {:>11} {:>12} {:>12} {:>11}",
+        "planner",
+        "speed deficit",
+        "mean speed",
+        "passed",
+        "time to pass",
+        "collisions",
+        "coll. steps",
+        "min gap",
+        "solve p50"
+    );
+    let mut runs_csv = String::from(
+        "scene,lanes,obstacles,density,planner,mean_speed_deficit,mean_speed,time_to_pass,collision_steps,collided,min_gap,solve_p50_ms,solve_p99_ms,infeasible_steps,cap_steps\n",
+    );
+    let mut json_runs = Vec::new();
+    let mut json_fig4 = Vec::new();
+    for corra in [true, false] {
+        let rs: Vec<&(usize, bool, RunResult)> = runs.iter().filter(|r| r.1 == corra).collect();
+        let passed: Vec<f64> = rs.iter().filter_map(|r| r.2.time_to_pass).collect();
+        let collided = rs.iter().filter(|r| r.2.collision_steps > 0).count();
+        let steps: u64 = rs.iter().map(|r| r.2.collision_steps).sum();
+        let deficit = mean(rs.iter().map(|r| r.2.mean_speed_deficit));
+        let speed = mean(rs.iter().map(|r| r.2.mean_speed));
+        let ttp = mean(passed.iter().copied());
+        let min_gap = rs.iter().map(|r| r.2.min_gap).fold(f64::INFINITY, f64::min);
+        let all_solves: Vec<f64> = rs
+            .iter()
+            .flat_map(|r| r.2.solve_s.iter().map(|s| s * 1e3))
+            .collect();
+        let ttp_text = if passed.is_empty() {
+            "-".to_string()
+        } else {
+            format!("{ttp:.2} s")
+        };
+        let _ = writeln!(
+            text,
+            "{:<9} {:>11.3} m/s {:>7.2} m/s {:>5}/{:<4} {:>14} {:>11} {:>12} {:>10.2} m {:>8.3} ms",
+            planner_name(corra),
+            deficit,
+            speed,
+            passed.len(),
+            rs.len(),
+            ttp_text,
+            collided,
+            steps,
+            min_gap,
+            quantile(&all_solves, 0.5)
+        );
+        json_fig4.push(json!({
+            "planner": planner_name(corra), "runs": rs.len(), "mean_speed_deficit": finite(deficit),
+            "mean_speed": finite(speed), "passed": passed.len(), "mean_time_to_pass": finite(ttp),
+            "collided_runs": collided, "collision_steps": steps, "min_gap": finite(min_gap),
+            "solve_p50_ms": finite(quantile(&all_solves, 0.5)),
+        }));
+    }
+    for (idx, corra, r) in &runs {
+        let s = &scenes[*idx];
+        let sol: Vec<f64> = r.solve_s.iter().map(|v| v * 1e3).collect();
+        let (p50, p99) = (quantile(&sol, 0.5), quantile(&sol, 0.99));
+        let _ = writeln!(
+            runs_csv,
+            "{idx},{},{},{},{},{},{},{},{},{},{},{p50},{p99},{},{}",
+            s.cfg.road.n_lanes,
+            s.scenario.obstacles.len(),
+            s.density,
+            planner_name(*corra),
+            r.mean_speed_deficit,
+            r.mean_speed,
+            r.time_to_pass.map(|t| t.to_string()).unwrap_or_default(),
+            r.collision_steps,
+            r.collision_steps > 0,
+            r.min_gap,
+            r.infeasible_steps,
+            r.cap_steps
+        );
+        json_runs.push(json!({
+            "scene": idx, "lanes": s.cfg.road.n_lanes, "obstacles": s.scenario.obstacles.len(),
+            "density": s.density, "planner": planner_name(*corra),
+            "mean_speed_deficit": finite(r.mean_speed_deficit), "mean_speed": finite(r.mean_speed),
+            "time_to_pass": r.time_to_pass, "collision_steps": r.collision_steps,
+            "collided": r.collision_steps > 0, "min_gap": finite(r.min_gap),
+            "solve_p50_ms": finite(p50), "solve_p99_ms": finite(p99),
+            "infeasible_steps": r.infeasible_steps, "cap_steps": r.cap_steps,
+        }));
+    }
+
+    let json = json!({
+        "settings": {
+            "runs": st.runs, "seed": st.seed, "providers": st.providers, "duration_s": st.duration,
+            "period_s": st.period, "table2_every": st.table2_every, "llm_scenes": llm_n, "hold_s": st.hold,
+            "dt": p0.dt, "n": p0.n, "desired_speed": p0.vdx,
+        },
+        "table1_lambda": json_rows,
+        "table2_solve": json_solve,
+        "fig4": json_fig4,
+        "runs": json_runs,
+    });
+    let w = |name: &str, body: &str| -> Result<()> {
+        let path = st.out.join(name);
+        std::fs::write(&path, body).with_context(|| format!("writing {}", path.display()))
+    };
+    w("runs.csv", &runs_csv)?;
+    w("solve_times.csv", &solve_csv)?;
+    w("lambda.csv", &lambda_csv)?;
+    w("results.json", &serde_json::to_string_pretty(&json)?)?;
+    w("tables.txt", &text)?;
+    let mut profile_csv = String::from("scene,planner,t,x,y,vx\n");
+    for (idx, corra, r) in &runs {
+        for i in 0..r.t.len() {
+            let _ = writeln!(
+                profile_csv,
+                "{idx},{},{},{},{},{}",
+                planner_name(*corra),
+                r.t[i],
+                r.x[i],
+                r.y[i],
+                r.vx[i]
+            );
+        }
+    }
+    w("profiles.csv", &profile_csv)?;
+    let files = plots::write(&st.out, &runs, &json_solve, p0.vdx)?;
+    let _ = writeln!(
+        text,
+        "\nplots: {}",
+        files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(Summary { text })
+}
+
+/// JSON has no NaN/inf: those become null.
+fn finite(v: f64) -> Value {
+    if v.is_finite() { json!(v) } else { Value::Null }
+}
