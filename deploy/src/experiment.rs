@@ -18,11 +18,14 @@ mod plots;
 use anyhow::{Context, Result, anyhow, bail};
 use controller::baseline::Baseline;
 use controller::config::Config;
+use controller::daemon::step::Controller as StepController;
 use controller::lambda::{check_lambda, rules_lambda, static_rule};
 use controller::mpc::{Mpc, NoClock, SolveInfo, SolveStatus};
 use controller::{Control, Obstacle, Params, State};
 use serde_json::{Value, json};
-use shm_types::{ControlCommand, TrafficFrame};
+use shm_types::{
+    ControlCommand, MODE_MINIMUM_RISK, SOLVE_INFEASIBLE, SOLVE_ITERATION_CAP, TrafficFrame,
+};
 use std::fmt::Write as _;
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
@@ -396,6 +399,8 @@ pub struct RunResult {
     pub iterations: Vec<u32>,
     pub infeasible_steps: u64,
     pub cap_steps: u64,
+    /// Controller cycles in the minimum-risk manoeuvre (CorrA with the rules only).
+    pub mrm_steps: u64,
     pub collision_steps: u64,
     pub min_gap: f64,
     pub time_to_pass: Option<f64>,
@@ -419,8 +424,14 @@ fn closed_loop(
     sc.duration_s = duration;
     let mut sim = Simulator::new(&sc, cfg).map_err(|e| anyhow!("scene {}: {e}", scene.index))?;
     let per_cmd = ((period / sim.dt()).round() as u64).max(1);
+    // CorrA's rules runs go through the controller's own step function (rules lambda with
+    // hysteresis, infeasibility handling, minimum-risk manoeuvre); fixed vectors and the
+    // baseline drive their planner directly.
+    let mut daemon = (corra && matches!(mode, LambdaMode::Rules))
+        .then(|| Box::new(StepController::from_config(cfg)));
     let mut planner = Planner::new(corra, &p);
     let mut cmd = ControlCommand::default();
+    let mut out = Box::<ControlCommand>::default();
     let mut r = RunResult {
         min_gap: f64::INFINITY,
         ..Default::default()
@@ -430,22 +441,52 @@ fn closed_loop(
     let mut frame = 0u64;
     let mut n_cmd = 0usize;
     while !sim.done() {
-        if frame % per_cmd == 0 {
-            let (ego, obs) = observe(sim.truth());
-            lambdas_for(&p, &ego, &obs, mode, &mut lam);
+        if frame.is_multiple_of(per_cmd) {
+            let truth = *sim.truth();
+            let (ego, obs) = observe(&truth);
             let elapsed = if n_cmd == 0 {
                 0.0
             } else {
                 per_cmd as f64 * sim.dt()
             };
-            let (u, info, secs) = planner.step(&ego, &obs, &lam, elapsed);
-            match info.status {
-                SolveStatus::Infeasible { .. } => r.infeasible_steps += 1,
-                SolveStatus::IterationCap => r.cap_steps += 1,
-                _ => {}
-            }
+            let (u, iterations, infeasible, capped, secs) = if let Some(d) = daemon.as_deref_mut() {
+                let now_ns = (sim.time_s() * 1e9).round() as u64;
+                let t = Instant::now();
+                d.step(Some(&truth), None, now_ns, &NoClock, &mut out);
+                let secs = t.elapsed().as_secs_f64();
+                if out.mode == MODE_MINIMUM_RISK {
+                    r.mrm_steps += 1;
+                }
+                // The lambdas it used, in the order of `obs`, for the Table II planners.
+                lambdas_for(&p, &ego, &obs, &LambdaMode::Rules, &mut lam);
+                let used = out.lambda.iter().take(out.n_obstacles as usize);
+                for (l, o) in lam.iter_mut().zip(&obs) {
+                    if let Some(e) = used.clone().find(|e| e.obstacle_id == o.id) {
+                        *l = e.lambda.clamp(-1, 1) as i8;
+                    }
+                }
+                (
+                    [out.ux, out.uy],
+                    out.iterations,
+                    out.solve_status == SOLVE_INFEASIBLE,
+                    out.solve_status == SOLVE_ITERATION_CAP,
+                    secs,
+                )
+            } else {
+                lambdas_for(&p, &ego, &obs, mode, &mut lam);
+                let (u, info, secs) = planner.step(&ego, &obs, &lam, elapsed);
+                (
+                    u,
+                    info.iterations,
+                    matches!(info.status, SolveStatus::Infeasible { .. }),
+                    info.status == SolveStatus::IterationCap,
+                    secs,
+                )
+            };
+            r.infeasible_steps += u64::from(infeasible);
+            r.cap_steps += u64::from(capped);
             if let Some(sh) = shadows.as_deref_mut()
-                && n_cmd % sh.every == 0
+                && n_cmd.is_multiple_of(sh.every)
             {
                 let el = if n_cmd == 0 {
                     0.0
@@ -466,7 +507,7 @@ fn closed_loop(
             r.y.push(ego[1]);
             r.vx.push(ego[2]);
             r.solve_s.push(secs);
-            r.iterations.push(info.iterations);
+            r.iterations.push(iterations);
             if r.time_to_pass.is_none() && obs.iter().all(|o| ego[0] - o.x > half_len) {
                 r.time_to_pass = Some(sim.time_s());
             }
@@ -869,7 +910,7 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         "solve p50"
     );
     let mut runs_csv = String::from(
-        "scene,lanes,obstacles,density,planner,mean_speed_deficit,mean_speed,time_to_pass,collision_steps,collided,min_gap,solve_p50_ms,solve_p99_ms,infeasible_steps,cap_steps\n",
+        "scene,lanes,obstacles,density,planner,mean_speed_deficit,mean_speed,time_to_pass,collision_steps,collided,min_gap,solve_p50_ms,solve_p99_ms,infeasible_steps,cap_steps,mrm_steps\n",
     );
     let mut json_runs = Vec::new();
     let mut json_fig4 = Vec::new();
@@ -918,7 +959,7 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         let (p50, p99) = (quantile(&sol, 0.5), quantile(&sol, 0.99));
         let _ = writeln!(
             runs_csv,
-            "{idx},{},{},{},{},{},{},{},{},{},{},{p50},{p99},{},{}",
+            "{idx},{},{},{},{},{},{},{},{},{},{},{p50},{p99},{},{},{}",
             s.cfg.road.n_lanes,
             s.scenario.obstacles.len(),
             s.density,
@@ -930,7 +971,8 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             r.collision_steps > 0,
             r.min_gap,
             r.infeasible_steps,
-            r.cap_steps
+            r.cap_steps,
+            r.mrm_steps
         );
         json_runs.push(json!({
             "scene": idx, "lanes": s.cfg.road.n_lanes, "obstacles": s.scenario.obstacles.len(),
@@ -939,7 +981,7 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             "time_to_pass": r.time_to_pass, "collision_steps": r.collision_steps,
             "collided": r.collision_steps > 0, "min_gap": finite(r.min_gap),
             "solve_p50_ms": finite(p50), "solve_p99_ms": finite(p99),
-            "infeasible_steps": r.infeasible_steps, "cap_steps": r.cap_steps,
+            "infeasible_steps": r.infeasible_steps, "cap_steps": r.cap_steps, "mrm_steps": r.mrm_steps,
         }));
     }
 

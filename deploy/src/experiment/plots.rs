@@ -149,7 +149,10 @@ impl Figure for SolveBars<'_> {
             cb.margin(15);
             if self.text {
                 cb.caption(
-                    format!("solve time {key} (ms) by horizon N"),
+                    format!(
+                        "solve time {} (ms) by horizon N",
+                        key.trim_end_matches("_ms")
+                    ),
                     ("sans-serif", 18),
                 )
                 .x_label_area_size(35)
@@ -159,11 +162,14 @@ impl Figure for SolveBars<'_> {
             if self.text {
                 ch.configure_mesh()
                     .disable_x_mesh()
-                    .x_labels(4)
+                    .x_labels(9)
                     .x_label_formatter(&|x: &f64| {
-                        let i = x.floor() as usize;
+                        let i = x.floor();
+                        if (x - i - 0.5).abs() > 1e-6 {
+                            return String::new();
+                        }
                         super::HORIZONS
-                            .get(i)
+                            .get(i as usize)
                             .map(|n| format!("N = {n}"))
                             .unwrap_or_default()
                     })

@@ -1,0 +1,203 @@
+//! `corra experiment --quick`: the outputs exist and agree with each other (JSON vs CSV,
+//! tables vs per-run rows), counts are sane, the generated scenes load with the simulator's
+//! parser, and bad options are refused with a message naming them.
+
+use serde_json::Value;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn corra() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_corra"))
+}
+
+fn csv(path: &Path) -> Vec<HashMap<String, String>> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut lines = text.lines();
+    let head: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    lines
+        .map(|l| {
+            // Only the last column (lambda.csv's reason) may be quoted text with commas.
+            let mut cells: Vec<String> = l.splitn(head.len(), ',').map(String::from).collect();
+            assert_eq!(cells.len(), head.len(), "{}: {l}", path.display());
+            let last = cells.pop().unwrap();
+            cells.push(last.trim_matches('"').to_string());
+            head.iter().cloned().zip(cells).collect()
+        })
+        .collect()
+}
+
+fn num(v: &Value) -> f64 {
+    v.as_f64().unwrap_or(f64::NAN)
+}
+
+/// serde_json's float parsing is correct to about 1 ulp, not exactly round-trip.
+fn same(a: f64, b: f64) -> bool {
+    a == b || (a - b).abs() <= 4.0 * f64::EPSILON * a.abs().max(b.abs())
+}
+
+#[test]
+fn quick_experiment_outputs_are_consistent() {
+    let out = std::env::temp_dir().join(format!("corra-experiment-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let res = corra()
+        .args(["experiment", "--quick", "--seed", "7", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&res.stdout);
+    assert!(
+        res.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    for t in ["Table I", "Table II", "Fig. 4"] {
+        assert!(stdout.contains(t), "{t} missing from:\n{stdout}");
+    }
+    for f in [
+        "runs.csv",
+        "solve_times.csv",
+        "lambda.csv",
+        "profiles.csv",
+        "results.json",
+        "tables.txt",
+        "speed_profiles.svg",
+        "speed_profiles.png",
+        "solve_times.svg",
+        "solve_times.png",
+    ] {
+        let p = out.join(f);
+        let len = std::fs::metadata(&p).map(|m| m.len()).unwrap_or(0);
+        assert!(len > 0, "{} missing or empty", p.display());
+    }
+    let json: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    let runs_n = json["settings"]["runs"].as_u64().unwrap() as usize;
+    assert_eq!(runs_n, 2);
+
+    // Generated scenes: loadable by the simulator's parser, within the generator's ranges.
+    let mut lanes_of = HashMap::new();
+    for i in 0..runs_n {
+        let p: PathBuf = out.join("scenarios").join(format!("scene_{i:03}.toml"));
+        let s = vicon_ingest::scenario::Scenario::load(&p).unwrap();
+        assert!((2..=4).contains(&s.road.n_lanes), "{}", p.display());
+        assert!((5..=9).contains(&s.obstacles.len()), "{}", p.display());
+        lanes_of.insert(i.to_string(), s.road.n_lanes);
+    }
+
+    // Per-run rows: CSV == JSON, integer collision counts, both planners on every scene.
+    let rows = csv(&out.join("runs.csv"));
+    let jruns = json["runs"].as_array().unwrap();
+    assert_eq!(rows.len(), 2 * runs_n);
+    assert_eq!(jruns.len(), rows.len());
+    for (r, j) in rows.iter().zip(jruns) {
+        assert_eq!(r["scene"], j["scene"].to_string());
+        assert_eq!(r["planner"], j["planner"].as_str().unwrap());
+        assert_eq!(r["lanes"], lanes_of[&r["scene"]].to_string());
+        for k in [
+            "mean_speed_deficit",
+            "mean_speed",
+            "min_gap",
+            "solve_p50_ms",
+        ] {
+            let c: f64 = r[k].parse().unwrap();
+            assert!(same(c, num(&j[k])), "{k}: csv {c} json {}", j[k]);
+        }
+        let steps: u64 = r["collision_steps"].parse().expect("an integer >= 0");
+        assert_eq!(Some(steps), j["collision_steps"].as_u64());
+        assert_eq!(r["collided"], (steps > 0).to_string());
+        let deficit: f64 = r["mean_speed_deficit"].parse().unwrap();
+        assert!(deficit >= 0.0 && deficit.is_finite());
+    }
+    for scene in 0..runs_n {
+        for planner in ["corra", "baseline"] {
+            assert_eq!(
+                rows.iter()
+                    .filter(|r| r["scene"] == scene.to_string() && r["planner"] == planner)
+                    .count(),
+                1
+            );
+        }
+    }
+
+    // Fig. 4 summary from the rows.
+    for f in json["fig4"].as_array().unwrap() {
+        let planner = f["planner"].as_str().unwrap();
+        let mine: Vec<_> = rows.iter().filter(|r| r["planner"] == planner).collect();
+        let collided = mine.iter().filter(|r| r["collided"] == "true").count() as u64;
+        assert_eq!(f["collided_runs"].as_u64(), Some(collided), "{planner}");
+        let steps: u64 = mine
+            .iter()
+            .map(|r| r["collision_steps"].parse::<u64>().unwrap())
+            .sum();
+        assert_eq!(f["collision_steps"].as_u64(), Some(steps));
+        let mean = mine
+            .iter()
+            .map(|r| r["mean_speed_deficit"].parse::<f64>().unwrap())
+            .sum::<f64>()
+            / mine.len() as f64;
+        assert!((num(&f["mean_speed_deficit"]) - mean).abs() <= 1e-12 * mean.max(1.0));
+    }
+
+    // Table I: the rules' success is computed from the per-scene checks.
+    let lrows = csv(&out.join("lambda.csv"));
+    let rules: Vec<_> = lrows.iter().filter(|r| r["provider"] == "rules").collect();
+    assert_eq!(rules.len(), runs_n);
+    let t1 = json["table1_lambda"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["provider"] == "rules")
+        .unwrap();
+    let success = rules.iter().filter(|r| r["success"] == "true").count() as u64;
+    assert_eq!(t1["success"].as_u64(), Some(success));
+    assert_eq!(t1["scenes"].as_u64(), Some(runs_n as u64));
+    let (valid, check) = (
+        t1["valid"].as_u64().unwrap(),
+        t1["check_ok"].as_u64().unwrap(),
+    );
+    assert!(success <= check && check <= valid && valid <= runs_n as u64);
+    assert!((num(&t1["success_rate"]) - success as f64 / runs_n as f64).abs() < 1e-12);
+    for r in &rules {
+        // Success means: checked ok and the held-vector closed loop had no collision.
+        let ok = r["check_ok"] == "true" && r["collision_steps"] == "0";
+        assert_eq!(r["success"], ok.to_string(), "{r:?}");
+    }
+
+    // Table II: 4 horizons x 2 planners, CSV == JSON, ordered quantiles.
+    let srows = csv(&out.join("solve_times.csv"));
+    let js = json["table2_solve"].as_array().unwrap();
+    assert_eq!(srows.len(), 8);
+    for r in &srows {
+        let j = js
+            .iter()
+            .find(|j| {
+                j["planner"] == r["planner"].as_str() && j["n"] == r["n"].parse::<u64>().unwrap()
+            })
+            .unwrap();
+        let (p50, p99, mx): (f64, f64, f64) = (
+            r["p50_ms"].parse().unwrap(),
+            r["p99_ms"].parse().unwrap(),
+            r["max_ms"].parse().unwrap(),
+        );
+        assert!(same(p50, num(&j["p50_ms"])), "{p50} vs {}", j["p50_ms"]);
+        assert!(0.0 < p50 && p50 <= p99 && p99 <= mx, "{r:?}");
+        assert!(r["samples"].parse::<u64>().unwrap() > 0);
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn bad_options_are_refused_by_name() {
+    for (args, needle) in [
+        (vec!["--runs", "0"], "--runs"),
+        (vec!["--providers", "nonesuch"], "nonesuch"),
+        (vec!["--duration", "nan"], "--duration"),
+        (vec!["--period-ms", "0.5"], "--period-ms"),
+    ] {
+        let res = corra().arg("experiment").args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&res.stderr);
+        assert!(!res.status.success(), "{args:?} accepted");
+        assert!(err.contains(needle), "{args:?}: {err}");
+    }
+}
