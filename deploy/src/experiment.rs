@@ -401,6 +401,9 @@ pub struct RunResult {
     pub cap_steps: u64,
     /// Controller cycles in the minimum-risk manoeuvre (CorrA with the rules only).
     pub mrm_steps: u64,
+    /// First footprint overlap: (time s, obstacle id, obstacle behind the ego = it ran
+    /// into the ego from behind).
+    pub first_collision: Option<(f64, u32, bool)>,
     pub collision_steps: u64,
     pub min_gap: f64,
     pub time_to_pass: Option<f64>,
@@ -437,6 +440,7 @@ fn closed_loop(
         ..Default::default()
     };
     let half_len = (p.ego_length + p.obstacle_length) / 2.0;
+    let half_wid = (p.ego_width + p.obstacle_width) / 2.0;
     let mut lam = Vec::new();
     let mut frame = 0u64;
     let mut n_cmd = 0usize;
@@ -518,6 +522,18 @@ fn closed_loop(
         }
         sim.step(Some(&cmd));
         frame += 1;
+        if r.first_collision.is_none() {
+            let f = sim.truth();
+            let e = f.ego;
+            let hit = f
+                .obstacles
+                .iter()
+                .take(f.n_obstacles as usize)
+                .find(|o| (o.x - e.x).abs() < half_len && (o.y - e.y).abs() < half_wid);
+            if let Some(o) = hit {
+                r.first_collision = Some((sim.time_s(), o.id, o.x < e.x));
+            }
+        }
     }
     r.collision_steps = sim.collision_steps();
     r.min_gap = sim.min_gap();
@@ -910,7 +926,7 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         "solve p50"
     );
     let mut runs_csv = String::from(
-        "scene,lanes,obstacles,density,planner,mean_speed_deficit,mean_speed,time_to_pass,collision_steps,collided,min_gap,solve_p50_ms,solve_p99_ms,infeasible_steps,cap_steps,mrm_steps\n",
+        "scene,lanes,obstacles,density,planner,mean_speed_deficit,mean_speed,time_to_pass,collision_steps,collided,min_gap,solve_p50_ms,solve_p99_ms,infeasible_steps,cap_steps,mrm_steps,first_collision_t,first_collision_id,hit_from_behind\n",
     );
     let mut json_runs = Vec::new();
     let mut json_fig4 = Vec::new();
@@ -959,7 +975,7 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         let (p50, p99) = (quantile(&sol, 0.5), quantile(&sol, 0.99));
         let _ = writeln!(
             runs_csv,
-            "{idx},{},{},{},{},{},{},{},{},{},{},{p50},{p99},{},{},{}",
+            "{idx},{},{},{},{},{},{},{},{},{},{},{p50},{p99},{},{},{},{},{},{}",
             s.cfg.road.n_lanes,
             s.scenario.obstacles.len(),
             s.density,
@@ -972,7 +988,16 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             r.min_gap,
             r.infeasible_steps,
             r.cap_steps,
-            r.mrm_steps
+            r.mrm_steps,
+            r.first_collision
+                .map(|c| c.0.to_string())
+                .unwrap_or_default(),
+            r.first_collision
+                .map(|c| c.1.to_string())
+                .unwrap_or_default(),
+            r.first_collision
+                .map(|c| c.2.to_string())
+                .unwrap_or_default()
         );
         json_runs.push(json!({
             "scene": idx, "lanes": s.cfg.road.n_lanes, "obstacles": s.scenario.obstacles.len(),
@@ -982,6 +1007,7 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             "collided": r.collision_steps > 0, "min_gap": finite(r.min_gap),
             "solve_p50_ms": finite(p50), "solve_p99_ms": finite(p99),
             "infeasible_steps": r.infeasible_steps, "cap_steps": r.cap_steps, "mrm_steps": r.mrm_steps,
+            "first_collision": r.first_collision.map(|c| json!({"t": c.0, "obstacle": c.1, "from_behind": c.2})),
         }));
     }
 
