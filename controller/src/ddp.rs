@@ -43,8 +43,11 @@ use crate::problem::{Control, Params, State};
 use nalgebra::{Matrix2, Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
 use shm_types::MAX_HORIZON;
 
-/// Smallest line-search step.
-const MIN_STEP: f64 = 1.0 / 1024.0;
+/// Smallest line-search step. Steps far below 2^-10 are often the only ones that decrease
+/// the clamped rollout's cost where a component free at the nominal reaches its bound within
+/// the step (the bound moves with the state); stopping the search at 2^-10 turned those
+/// iterations into failures and raised the regularisation.
+const MIN_STEP: f64 = 1.0 / 65536.0;
 /// Regularisation after the first failure, and its cap.
 const MU_START: f64 = 1e-6;
 const MU_MAX: f64 = 1e16;
@@ -96,6 +99,10 @@ pub struct SolveStats {
     pub predicted_slope: f64,
 }
 
+/// [`Ddp::diag_stage`]: (nominal tie, trial tie, nominal control, nominal bounds
+/// `[ux_lo, ux_hi, uy_lo, uy_hi]`, feedforward gain).
+pub type StageDiag = ([i8; 2], [i8; 2], Control, [f64; 4], [f64; 2]);
+
 /// The solver and its workspace.
 pub struct Ddp {
     /// Use the active uy bounds' curvature in the backward pass (Hessian of the Lagrangian).
@@ -113,6 +120,9 @@ pub struct Ddp {
     /// Per-iteration trace of the last solve: (cost, step norm, alpha, crossing); alpha = 0
     /// when no step was accepted.
     pub trace: [(f64, f64, f64, f64); 64],
+    /// Per iteration of the last solve: control components whose tie (free / at a bound)
+    /// changed in the accepted step (active-set changes; diagnostics).
+    pub trace_ties: [u32; 64],
     nom: Box<Traj>,
     trial: Box<Traj>,
     kff: Box<[Vector2<f64>; MAX_HORIZON]>,
@@ -236,6 +246,7 @@ impl Ddp {
             mu_shrink: 0.25,
             min_step: MIN_STEP,
             trace: [(0.0, 0.0, 0.0, 0.0); 64],
+            trace_ties: [0; 64],
             nom: Box::default(),
             trial: Box::default(),
             kff: Box::new([Vector2::zeros(); MAX_HORIZON]),
@@ -541,8 +552,20 @@ impl Ddp {
                     break;
                 }
             }
+            let mut tie_changes = 0u32;
             if accepted {
+                tie_changes = self
+                    .nom
+                    .tie
+                    .iter()
+                    .zip(self.trial.tie.iter())
+                    .take(n)
+                    .map(|(a, b)| u32::from(a[0] != b[0]) + u32::from(a[1] != b[1]))
+                    .sum();
                 std::mem::swap(&mut self.nom, &mut self.trial);
+            }
+            if let Some(t) = self.trace_ties.get_mut(iterations as usize - 1) {
+                *t = tie_changes;
             }
             // Near the solution (full steps, short) the multipliers are meaningful: use the
             // bounds' curvature from then on (Newton on the Lagrangian).
@@ -611,6 +634,39 @@ impl Ddp {
     pub fn relinearise(&mut self, p: &Params, corr: &Corridor) -> bool {
         let n = p.n.min(MAX_HORIZON).min(corr.stages());
         self.backward(p, n, 0.0, false)
+    }
+
+    /// Runs a backward pass about the nominal with regularisation `mu`, with or without the
+    /// bounds' curvature, with the solver's own feedback law (diagnostics, with
+    /// [`Ddp::trial_cost`] and [`Ddp::diag_stage`]).
+    pub fn relinearise_with(
+        &mut self,
+        p: &Params,
+        corr: &Corridor,
+        mu: f64,
+        curvature: bool,
+    ) -> bool {
+        let n = p.n.min(MAX_HORIZON).min(corr.stages());
+        self.backward(p, n, mu, curvature)
+    }
+
+    /// Diagnostics for stage `k`: (tie of the nominal, tie of the last trial, nominal
+    /// control, nominal bounds `[ux_lo, ux_hi, uy_lo, uy_hi]`, feedforward gain).
+    pub fn diag_stage(&self, k: usize) -> Option<StageDiag> {
+        let (nt, tt, u, b, kf) = (
+            self.nom.tie.get(k)?,
+            self.trial.tie.get(k)?,
+            self.nom.us.get(k)?,
+            self.nom.bnd.get(k)?,
+            self.kff.get(k)?,
+        );
+        Some((
+            *nt,
+            *tt,
+            *u,
+            [b.lo[0], b.hi[0], b.lo[1], b.hi[1]],
+            [kf.x, kf.y],
+        ))
     }
 
     /// The cost of the nominal (last accepted) trajectory.

@@ -123,6 +123,11 @@ impl Mpc {
         &self.ddp
     }
 
+    /// The solver, mutable (diagnostics: [`Ddp::relinearise`], [`Ddp::trial_cost`]).
+    pub fn solver_mut(&mut self) -> (&mut Ddp, &Corridor) {
+        (&mut self.ddp, &self.corridor)
+    }
+
     pub fn params(&self) -> &Params {
         &self.params
     }

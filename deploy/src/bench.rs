@@ -13,6 +13,7 @@
 
 use anyhow::Result;
 use controller::config::Config;
+use controller::ddp::SolveStats;
 use controller::lambda::rules_lambda;
 use controller::mpc::{Clock, Mpc, SolveInfo};
 use controller::{Obstacle, Params, State};
@@ -72,6 +73,13 @@ pub struct BenchArgs {
     /// Only these obstacle counts (comma separated), default 0,5,7,9.
     #[arg(long, value_delimiter = ',')]
     pub obstacles: Vec<usize>,
+    /// Ignore `solver.time_budget_us` (iteration counts independent of machine load).
+    #[arg(long)]
+    pub no_budget: bool,
+    /// Print the per-iteration trace (cost, step norm, accepted step, crossing) of up to
+    /// this many warm steps that hit the iteration cap (diagnostics).
+    #[arg(long, default_value_t = 0)]
+    pub trace: usize,
 }
 
 struct WallClock(Instant);
@@ -127,11 +135,15 @@ struct Samples {
     iters: Vec<u32>,
     allocs: u64,
     statuses: [u64; 4],
+    rollouts: u64,
+    backward: u64,
 }
 
 impl Samples {
-    fn push(&mut self, info: &SolveInfo, ns: u64) {
+    fn push(&mut self, info: &SolveInfo, ns: u64, st: SolveStats) {
         self.ns.push(ns);
+        self.rollouts += u64::from(st.rollouts);
+        self.backward += u64::from(st.backward_passes);
         if !matches!(info.status, controller::mpc::SolveStatus::Infeasible { .. }) {
             self.feasible_ns.push(ns);
         }
@@ -167,6 +179,8 @@ impl Samples {
             "iterations_max": self.iters.last().copied().unwrap_or(0),
             "us_per_iteration": if total_it == 0 { 0.0 } else { total_ns as f64 / total_it as f64 / 1000.0 },
             "allocations": self.allocs,
+            "rollouts_per_iteration": if self.backward == 0 { 0.0 } else { self.rollouts as f64 / self.backward as f64 },
+            "cap_percent": if self.iters.is_empty() { 0.0 } else { 100.0 * self.statuses[1] as f64 / self.iters.len() as f64 },
             "converged": self.statuses[0],
             "iteration_cap": self.statuses[1],
             "time_budget": self.statuses[2],
@@ -175,14 +189,20 @@ impl Samples {
     }
 }
 
-fn cell(base: &Config, n: usize, m: usize, cold: usize, warm: usize) -> serde_json::Value {
+fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Value {
+    let (cold, warm) = (args.cold, args.warm);
+    let mut traces = 0usize;
     let mut cfg = base.clone();
+    if args.no_budget {
+        cfg.solver.time_budget_us = 10_000_000;
+    }
     cfg.horizon.steps = n as u32;
     cfg.horizon.step = 0.25;
     let p = Params::from_config(&cfg);
     let period = cfg.controller.period_us as f64 * 1e-6;
     let mut rng = Rng(0x9E37_79B9_7F4A_7C15 ^ ((n as u64) << 8) ^ m as u64);
     let mut mpc = Mpc::new(&p);
+    tune(mpc.solver_mut().0);
     let mut lam = vec![0i8; m];
     let clock = WallClock(Instant::now());
 
@@ -196,7 +216,22 @@ fn cell(base: &Config, n: usize, m: usize, cold: usize, warm: usize) -> serde_js
         let (_, info) = mpc.step(&ego, &obs, &lam, 0.0, &clock);
         let dt = clock.now_ns() - t0;
         cs.allocs += alloc_calls() - a0;
-        cs.push(&info, dt);
+        cs.push(&info, dt, mpc.solver().stats());
+        if traces < args.trace && info.iterations >= p.max_iterations {
+            traces += 1;
+            let tr = &mpc.solver().trace;
+            let line: Vec<String> = tr
+                .iter()
+                .zip(mpc.solver().trace_ties.iter())
+                .take(info.iterations as usize)
+                .map(|(t, c)| format!("{:.0e}/{:.1e}/{c}", t.2, t.1))
+                .collect();
+            println!(
+                "cold trace (alpha/step): {}; final cost {:.6e}",
+                line.join(" "),
+                info.cost
+            );
+        }
     }
 
     let mut ws = Samples::default();
@@ -223,9 +258,61 @@ fn cell(base: &Config, n: usize, m: usize, cold: usize, warm: usize) -> serde_js
         let dt = clock.now_ns() - t0;
         if step > 0 {
             ws.allocs += alloc_calls() - a0;
-            ws.push(&info, dt);
+            let st = mpc.solver().stats();
+            ws.push(&info, dt, st);
             if !changed {
-                steady.push(&info, dt);
+                steady.push(&info, dt, st);
+            }
+            if traces < args.trace && info.iterations >= p.max_iterations {
+                traces += 1;
+                println!(
+                    "trace N = {n}, {m} obstacles, warm step {step}: {:?}, {} rollouts, final mu {:e}",
+                    info.status, st.rollouts, st.final_mu
+                );
+                for (i, t) in mpc
+                    .solver()
+                    .trace
+                    .iter()
+                    .take(info.iterations as usize)
+                    .enumerate()
+                {
+                    println!(
+                        "  it {i:>2}: cost {:.9e} step {:.3e} alpha {:.3e} crossing {:.1e}",
+                        t.0, t.1, t.2, t.3
+                    );
+                }
+                let (ddp, corr) = mpc.solver_mut();
+                let j0 = ddp.nominal_cost();
+                for curv in [false, true] {
+                    if ddp.relinearise_with(&p, corr, 0.0, curv) {
+                        let slope = ddp.stats().predicted_slope;
+                        print!(
+                            "  at the returned plan (mu = 0, curvature {curv}): slope {slope:.3e}; J(eps) - J0:"
+                        );
+                        for e in [1.0, 0.25, 1.0 / 16.0, 1.0 / 256.0, 1.0 / 4096.0, 1e-6, 1e-8] {
+                            let j = ddp.trial_cost(&p, corr, &ego, e);
+                            print!(" [{e:.1e}: {:.3e} (lin {:.3e})]", j - j0, slope * e);
+                        }
+                        println!();
+                    }
+                }
+                if ddp.relinearise_with(&p, corr, 0.0, false) {
+                    for e in [1e-6, 2.4e-4, 1e-3, 3.9e-3] {
+                        let j = ddp.trial_cost(&p, corr, &ego, e);
+                        println!("   eps {e:.1e}: dJ {:.3e}", j - j0);
+                        for k in 0..p.n {
+                            if let Some((nt, tt, u, b, kf)) = ddp.diag_stage(k) {
+                                let gap = [u[0] - b[0], b[1] - u[0], u[1] - b[2], b[3] - u[1]];
+                                if nt != tt || gap.iter().any(|g| *g < 1e-3) {
+                                    println!(
+                                        "     k {k:>2}: tie nom {nt:?} trial {tt:?} u [{:.4}, {:.4}] gaps [{:.2e} {:.2e} {:.2e} {:.2e}] kff [{:.2e}, {:.2e}]",
+                                        u[0], u[1], gap[0], gap[1], gap[2], gap[3], kf[0], kf[1]
+                                    );
+                                }
+                            }
+                        }
+                    }
+                }
             }
         }
         changed = false;
@@ -251,6 +338,38 @@ fn cell(base: &Config, n: usize, m: usize, cold: usize, warm: usize) -> serde_js
         "warm": ws.summary(),
         "warm_steady": steady.summary(),
     })
+}
+
+/// Development overrides of the solver's globalisation tunables from the environment
+/// (`CORRA_DDP_MU_START`, `_MU_GROW`, `_MU_SHRINK`, `_MIN_STEP`, `_CURVATURE_STEP`,
+/// `_CURVATURE`, `_FOLLOW` with 0/1 for the switches); unset = defaults.
+fn tune(d: &mut controller::ddp::Ddp) {
+    let get = |k: &str| -> Option<f64> {
+        std::env::var(format!("CORRA_DDP_{k}"))
+            .ok()
+            .and_then(|v| v.parse().ok())
+    };
+    if let Some(v) = get("MU_START") {
+        d.mu_start = v;
+    }
+    if let Some(v) = get("MU_GROW") {
+        d.mu_grow = v;
+    }
+    if let Some(v) = get("MU_SHRINK") {
+        d.mu_shrink = v;
+    }
+    if let Some(v) = get("MIN_STEP") {
+        d.min_step = v;
+    }
+    if let Some(v) = get("CURVATURE_STEP") {
+        d.curvature_step = v;
+    }
+    if let Some(v) = get("CURVATURE") {
+        d.curvature = v != 0.0;
+    }
+    if let Some(v) = get("FOLLOW") {
+        d.follow_bounds = v != 0.0;
+    }
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {
@@ -308,7 +427,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     }
     for &n in &horizons {
         for &m in &counts {
-            let c = cell(&base, n, m, args.cold, args.warm);
+            let c = cell(&base, n, m, args);
             if !args.json {
                 let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
                 let (cd, wm) = (&c["cold"], &c["warm"]);
@@ -367,6 +486,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 f(&c["warm"], "feasible_p50_us"),
                 f(&c["warm"], "feasible_p99_us"),
                 f(&c["warm"], "feasible_max_us"),
+            );
+            println!(
+                "N = 48, 9 obstacles: rollouts per iteration cold {:.2} warm {:.2}; at the iteration cap: cold {:.1} %, warm {:.1} %",
+                f(&c["cold"], "rollouts_per_iteration"),
+                f(&c["warm"], "rollouts_per_iteration"),
+                f(&c["cold"], "cap_percent"),
+                f(&c["warm"], "cap_percent"),
             );
             let st = &c["warm_steady"];
             println!(
