@@ -109,7 +109,11 @@ pub struct Ddp {
     pub curvature: bool,
     /// Full-step length below which the curvature is used (default 1).
     pub curvature_step: f64,
-    /// Feedback of QP-free components whose nominal sits on a bound follows that bound.
+    /// Feedback of QP-free components whose nominal sits on a bound follows that bound
+    /// (the exact first-order model of the clamped rollout at eps -> 0). Off by default:
+    /// the Q-minimising feedback makes better finite steps (measured at N = 48 with 9
+    /// obstacles: cold solves at the iteration cap 29 % -> 17 %, iterations p50 33 -> 27),
+    /// and the line search needs no exact slope (it accepts any decrease).
     pub follow_bounds: bool,
     /// Globalisation tuning: regularisation after the first failed line search, its growth
     /// factor on failure, its shrink factor on success, and the smallest line-search step.
@@ -240,7 +244,7 @@ impl Ddp {
         Self {
             curvature: true,
             curvature_step: CURV_STEP,
-            follow_bounds: true,
+            follow_bounds: false,
             mu_start: MU_START,
             mu_grow: 10.0,
             mu_shrink: 0.25,
@@ -631,9 +635,18 @@ impl Ddp {
     }
 
     /// Runs a backward pass about the nominal (diagnostics, with [`Ddp::trial_cost`]).
+    ///
+    /// This pass always uses the bound-following law (`follow_bounds = true`): the exact
+    /// first-order model of the clamped rollout, whose predicted slope
+    /// ([`SolveStats::predicted_slope`]) equals the derivative of [`Ddp::trial_cost`] at
+    /// eps = 0. The solver's own iterations use `follow_bounds` as set (default off).
     pub fn relinearise(&mut self, p: &Params, corr: &Corridor) -> bool {
         let n = p.n.min(MAX_HORIZON).min(corr.stages());
-        self.backward(p, n, 0.0, false)
+        let keep = self.follow_bounds;
+        self.follow_bounds = true;
+        let ok = self.backward(p, n, 0.0, false);
+        self.follow_bounds = keep;
+        ok
     }
 
     /// Runs a backward pass about the nominal with regularisation `mu`, with or without the
