@@ -587,3 +587,119 @@ fn a_held_lambda_that_becomes_infeasible_is_dropped() {
         "kept an infeasible vector: before {before}, now {used:?}"
     );
 }
+
+/// Footprint overlap of the ego and an obstacle (the simulator's collision test).
+fn overlaps(p: &Params, e: &[f64; 4], o: &[f64; 4]) -> bool {
+    (o[0] - e[0]).abs() < (p.ego_length + p.obstacle_length) / 2.0
+        && (o[1] - e[1]).abs() < (p.ego_width + p.obstacle_width) / 2.0
+}
+
+/// Closed loop of the step on constant-velocity traffic: the ego is a double integrator
+/// driven by the command (held for the 10 ms period, integrated in 1 ms steps, a braking
+/// ego stops instead of reversing). Returns the smallest footprint clearance seen (m,
+/// negative: overlap) and whether any overlap occurred.
+fn closed_loop_clearance(c: &Config, ego0: [f64; 4], obs0: &[(u32, [f64; 4])], secs: f64) -> f64 {
+    let p = Params::from_config(c);
+    let mut ctl = Controller::from_config(c);
+    let mut e = ego0;
+    let mut obs: Vec<(u32, [f64; 4])> = obs0.to_vec();
+    let period = 10 * MS;
+    let mut now = NOW;
+    let mut min_clear = f64::INFINITY;
+    let cycles = (secs / 0.01).round() as usize;
+    for _ in 0..cycles {
+        let objs: Vec<ObjectState> = obs
+            .iter()
+            .map(|&(id, s)| ObjectState {
+                vy: s[3],
+                ..obj(id, s[0], s[1], s[2])
+            })
+            .collect();
+        let ego = ObjectState {
+            vy: e[3],
+            ..obj(0, e[0], e[1], e[2])
+        };
+        let cmd = step(&mut ctl, Some(&frame(now, ego, &objs)), None, now);
+        for _ in 0..10 {
+            let dt = 0.001;
+            let ux = if e[2] <= 0.0 && cmd.ux < 0.0 {
+                0.0
+            } else {
+                cmd.ux
+            };
+            e = [
+                e[0] + e[2] * dt + ux * dt * dt / 2.0,
+                e[1] + e[3] * dt + cmd.uy * dt * dt / 2.0,
+                (e[2] + ux * dt).max(0.0),
+                e[3] + cmd.uy * dt,
+            ];
+            for (_, s) in obs.iter_mut() {
+                s[0] += s[2] * dt;
+                s[1] += s[3] * dt;
+            }
+            for (_, s) in &obs {
+                let cx = (s[0] - e[0]).abs() - (p.ego_length + p.obstacle_length) / 2.0;
+                let cy = (s[1] - e[1]).abs() - (p.ego_width + p.obstacle_width) / 2.0;
+                min_clear = min_clear.min(cx.max(cy));
+                assert_eq!(overlaps(&p, &e, s), cx.max(cy) < 0.0);
+            }
+        }
+        now += period;
+    }
+    min_clear
+}
+
+/// Generated scene 17 of `corra experiment` (seed 1) at t = 10.6 s, every car at constant
+/// speed from there on: a 2-lane road, the ego at 27 m/s between the lanes, car 3 (lane 0,
+/// 28 m ahead, 14.6 m/s: passed above) and car 5 (lane 1, 57 m ahead, 9.8 m/s: passed
+/// below), then cars 4 and 6 in lane 0. Before the one-step lag compensation of the
+/// corridor (`step::lag_compensate`) the closed loop slid into car 5's footprint (the
+/// bound at the ego's stage position constrains only the next stage, 5 m closer at this
+/// closing speed) with a converged, "feasible" plan every cycle.
+#[test]
+fn dense_two_lane_slalom_keeps_clear_of_every_footprint() {
+    let c = cfg(2);
+    let ego = [258.0, 5.12, 26.93, 0.30];
+    let obs = [
+        (3, [258.0 + 28.2, 2.0, 14.61, 0.0]),
+        (5, [258.0 + 56.8, 6.0, 9.76, 0.0]),
+        (4, [258.0 + 80.3, 2.0, 15.52, 0.0]),
+        (6, [258.0 + 82.8, 2.0, 8.26, 0.0]),
+    ];
+    let clear = closed_loop_clearance(&c, ego, &obs, 6.0);
+    assert!(clear > 0.0, "footprint overlap of {:.3} m", -clear);
+}
+
+/// The compensation shifts each obstacle by its closing distance over one stage and
+/// nothing else.
+#[test]
+fn lag_compensation_shifts_by_the_closing_distance_over_one_stage() {
+    use controller::daemon::step::lag_compensate;
+    let p = Params::from_config(&cfg(3));
+    let ego = [10.0, 6.0, 25.0, 0.0];
+    let obs = [
+        Obstacle {
+            id: 1,
+            x: 50.0,
+            y: 2.0,
+            vx: 10.0,
+            vy: 0.3,
+            ax: 0.1,
+        },
+        Obstacle {
+            id: 2,
+            x: 30.0,
+            y: 10.0,
+            vx: 30.0,
+            vy: 0.0,
+            ax: 0.0,
+        },
+    ];
+    let mut out = [Obstacle::default(); 2];
+    lag_compensate(&p, &ego, &obs, &mut out);
+    assert!((out[0].x - (50.0 - 15.0 * p.dt)).abs() < 1e-12);
+    assert!((out[1].x - (30.0 + 5.0 * p.dt)).abs() < 1e-12);
+    for (a, b) in out.iter().zip(&obs) {
+        assert_eq!((a.id, a.y, a.vx, a.vy, a.ax), (b.id, b.y, b.vx, b.vy, b.ax));
+    }
+}

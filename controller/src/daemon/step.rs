@@ -101,6 +101,8 @@ pub struct Controller {
     /// Dead-reckoning estimate: state, its time, and the control commanded since.
     est: Option<(State, u64, Control)>,
     obstacles: [Obstacle; MAX_OBSTACLES],
+    /// The obstacles as handed to the solver (see [`lag_compensate`]).
+    solver_obs: [Obstacle; MAX_OBSTACLES],
     ids_seen: [bool; MAX_OBSTACLES],
     rules: [i8; MAX_OBSTACLES],
     llm: [i8; MAX_OBSTACLES],
@@ -175,6 +177,7 @@ impl Controller {
             mrm_lane: None,
             est: None,
             obstacles: [Obstacle::default(); MAX_OBSTACLES],
+            solver_obs: [Obstacle::default(); MAX_OBSTACLES],
             ids_seen: [false; MAX_OBSTACLES],
             rules: [0; MAX_OBSTACLES],
             llm: [0; MAX_OBSTACLES],
@@ -254,6 +257,7 @@ impl Controller {
         let Self {
             params,
             obstacles,
+            solver_obs,
             rules,
             llm,
             held_rules,
@@ -263,6 +267,9 @@ impl Controller {
             ..
         } = self;
         let obs = obstacles.get(..n).unwrap_or(&[]);
+        let sobs = solver_obs.get_mut(..n).unwrap_or(&mut []);
+        lag_compensate(params, &ego, obs, sobs);
+        let sobs: &[Obstacle] = sobs;
         let rules = rules.get_mut(..n).unwrap_or(&mut []);
         rules_lambda(params, &ego, obs, rules);
         let llm = llm.get_mut(..n).unwrap_or(&mut []);
@@ -314,7 +321,7 @@ impl Controller {
             Some(t) => ns_to_s(now_ns.saturating_sub(t)),
             None => 0.0,
         };
-        let (mut u, mut info) = self.mpc.step(&ego, obs, chosen, elapsed, clock);
+        let (mut u, mut info) = self.mpc.step(&ego, sobs, chosen, elapsed, clock);
         let mut solve_ns = info.solve_ns;
         let mut iterations = info.iterations;
         let mut final_lambda: &[i8] = chosen;
@@ -326,7 +333,7 @@ impl Controller {
             }
             write_lambda(out, obs, rules, LAMBDA_SRC_RULES, LREASON_INFEASIBLE);
             self.mpc.reset();
-            (u, info) = self.mpc.step(&ego, obs, rules, 0.0, clock);
+            (u, info) = self.mpc.step(&ego, sobs, rules, 0.0, clock);
             solve_ns = solve_ns.saturating_add(info.solve_ns);
             iterations = iterations.saturating_add(info.iterations);
             final_lambda = rules;
@@ -473,6 +480,30 @@ impl Controller {
             }
         }
         self.est = Some((s, now_ns, u));
+    }
+}
+
+/// One-step lag compensation of the corridor (copies `obs` into `out`, shifted).
+///
+/// The contract's lateral bounds are evaluated at the stage's own position and bound the
+/// NEXT state: `y_{k+1} >= y~r_k(x_k)` with the obstacle at `x_i(t_k)`. In the frame of an
+/// obstacle the ego closes in by `(vx - vx_i) T` per stage (5 m at 20 m/s closing and
+/// `T = 0.25 s`), so the state that is beside the rising edge of the pulse is only
+/// constrained one stage later: in closed loop, re-solved every cycle, the ego may sit
+/// inside the forbidden region as long as the next stage is outside it, and the generated
+/// dense scenes showed footprint overlaps of 0.01-0.4 m while the solver reported a
+/// converged, feasible plan. Shifting each obstacle by its closing distance over one step,
+/// `x_i - (vx - vx_i) T` (ego speed of this cycle), makes the bound on `y_{k+1}` the one
+/// at the position the ego has at stage `k+1` relative to the obstacle's position at
+/// `t_{k+1}` (exact for constant speeds), on both edges of the pulse.
+pub fn lag_compensate(p: &Params, ego: &State, obs: &[Obstacle], out: &mut [Obstacle]) {
+    let vx = ego[2];
+    for (dst, o) in out.iter_mut().zip(obs) {
+        *dst = *o;
+        let shift = (vx - o.vx) * p.dt;
+        if shift.is_finite() {
+            dst.x = o.x - shift;
+        }
     }
 }
 
