@@ -12,20 +12,19 @@ use controller::mpc::{Mpc, NoClock, Plan};
 use controller::{Obstacle, State};
 use core_common::{obs, params};
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 struct Counting;
 
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
 thread_local! {
-    /// Only allocations of the thread inside `count` are counted (tests run in parallel).
+    /// Only allocations of the thread inside `count` are counted, on that thread's own
+    /// counter (tests run in parallel threads; another test's allocations never leak in).
     static COUNTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    static ALLOCS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
 }
 
 fn note() {
     if COUNTING.with(|c| c.get()) {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        ALLOCS.with(|a| a.set(a.get() + 1));
     }
 }
 
@@ -51,11 +50,11 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn count<R>(f: impl FnOnce() -> R) -> (R, u64) {
-    let before = ALLOCS.load(Ordering::SeqCst);
+    let before = ALLOCS.with(|a| a.get());
     COUNTING.with(|c| c.set(true));
     let r = f();
     COUNTING.with(|c| c.set(false));
-    (r, ALLOCS.load(Ordering::SeqCst) - before)
+    (r, ALLOCS.with(|a| a.get()) - before)
 }
 
 /// Thousands of calls in all; the solver is unoptimised in test builds, so the counts are
