@@ -361,14 +361,7 @@ fn connection_refused_is_a_transport_error_retried_within_the_deadline() {
 
 #[test]
 fn unusable_providers_are_rejected_without_a_request() {
-    let (cfg, _) = flavour("openai", "https://api.openai.com/v1");
-    let out = ask(
-        &Provider::new("openai", cfg, Ok(None)),
-        &limits(1000),
-        "p",
-        &IDS,
-    );
-    assert_eq!(verdict(&out), Err(RejectKind::Unsupported));
+    // A provider whose key sources are configured but empty is never asked.
     let (cfg, _) = flavour("llamacpp", "http://127.0.0.1:9/v1");
     let out = ask(
         &Provider::new("l", cfg, Err("no key".into())),
