@@ -182,7 +182,12 @@ fn solves_cut_by_the_time_budget_replay_identically_too() {
             r.command.solve_status == shm_types::SOLVE_TIME_BUDGET
         })
         .count();
-    assert!(budget_cut > 50, "only {budget_cut} solves hit the budget");
+    // How many solves the 10 us budget cuts depends on the machine's speed (about 24 of
+    // 200 here with the optimised test profile); a handful is enough to exercise replay.
+    assert!(
+        budget_cut >= 5,
+        "only {budget_cut} solves hit the budget: the test would not exercise budget-cut replay"
+    );
     let r = replay_file(&cfg, &rec).unwrap();
     assert!(r.is_identical(), "{r:?}");
     std::fs::remove_dir_all(&d).unwrap();
