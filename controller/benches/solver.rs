@@ -1,0 +1,333 @@
+//! Criterion benches of the solver for development: `cargo bench -p controller`.
+//!
+//! Everything runs on `configs/full_scale.toml` (N = 48, T = 0.25 s, 3 lanes) with the
+//! solver's time budget off (`NoClock`: iteration counts do not depend on machine load).
+//! Scenes come from a fixed-seed generator (the idea of `corra bench`): the ego in the
+//! right lane at 20 m/s, obstacles at lane centres 15-230 m ahead at 8-16 m/s, lambda from
+//! the rules.
+//!
+//! - `corridor_bounds/9_obstacles`: `Corridor::bounds` at one stage, at the state the
+//!   solved plan reaches there, for the stage where most pulses are unsaturated; as the
+//!   solver sees the corridor (after `restrict_to_reach`) and with every obstacle listed.
+//! - `cold_solve/N48_0_obstacles/sceneS`, `cold_solve/N48_9_obstacles/sceneS`: one
+//!   `Ddp::solve` from zero controls (corridor built outside the timing).
+//! - `warm_step/N48_9_obstacles/same_state`: after a closed-loop drive of
+//!   `WARM_DRIVE_STEPS` controller periods, `Mpc::step` repeated from the frozen state with
+//!   `elapsed = period` (the warm start is the plan of the same state shifted by one
+//!   period: a steady warm step).
+//! - `warm_step/N48_9_obstacles/closed_loop`: every timed iteration is the next step of the
+//!   continuing closed-loop drive (the world advance and the rules are not timed); the
+//!   figure is the mean over the stretch of the drive criterion happens to cover.
+//!
+//! Before each group the status and iteration count of what is timed are printed, so the
+//! times can be read against them. Speed goals are printed by `corra bench`, never here.
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use std::hint::black_box;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use controller::config::Config;
+use controller::corridor::{Corridor, SATURATED_Z, predict_x};
+use controller::ddp::Ddp;
+use controller::lambda::rules_lambda;
+use controller::mpc::{Mpc, NoClock, Plan, SolveInfo};
+use controller::{Control, Obstacle, Params, State};
+use shm_types::MAX_HORIZON;
+
+/// Closed-loop controller periods driven before the warm step is benched.
+const WARM_DRIVE_STEPS: usize = 300;
+/// Seeds of the cold-solve scenes.
+const COLD_SEEDS: [u64; 3] = [1, 2, 3];
+/// Seed of the scene used for `bounds` and the warm step.
+const DRIVE_SEED: u64 = 7;
+
+/// The shipped full-scale configuration, as every corra process reads it.
+fn full_scale() -> (Config, Params) {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/full_scale.toml");
+    let cfg = match Config::load(&path) {
+        Ok(c) => c,
+        Err(e) => panic!("bench needs {}: {e}", path.display()),
+    };
+    let p = Params::from_config(&cfg);
+    assert_eq!(
+        (p.n, p.dt, p.n_lanes),
+        (48, 0.25, 3),
+        "configs/full_scale.toml no longer has N = 48, T = 0.25 s, 3 lanes: the bench ids would lie"
+    );
+    (cfg, p)
+}
+
+/// splitmix64: deterministic scenes without a dependency.
+struct Rng(u64);
+
+impl Rng {
+    fn new(seed: u64) -> Self {
+        Self(seed.wrapping_mul(0xA076_1D64_78BD_642F) ^ 0xE703_7ED1_A0B4_28DB)
+    }
+    fn unit(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        (z >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.unit()
+    }
+}
+
+fn obstacle(p: &Params, rng: &mut Rng, id: u32, x_lo: f64, x_hi: f64) -> Obstacle {
+    let lane = ((rng.unit() * p.n_lanes as f64) as u32).min(p.n_lanes - 1);
+    Obstacle {
+        id,
+        x: rng.range(x_lo, x_hi),
+        y: p.lane_centre(lane),
+        vx: rng.range(8.0, 16.0),
+        vy: 0.0,
+        ax: 0.0,
+    }
+}
+
+/// Ego in the right lane at 20 m/s, `m` obstacles 15-230 m ahead.
+fn scene(p: &Params, seed: u64, m: usize) -> (State, Vec<Obstacle>) {
+    let mut rng = Rng::new(seed);
+    let ego = [0.0, p.lane_centre(0), 20.0, 0.0];
+    let obs = (0..m)
+        .map(|i| obstacle(p, &mut rng, i as u32 + 1, 15.0, 230.0))
+        .collect();
+    (ego, obs)
+}
+
+fn lambdas(p: &Params, ego: &State, obs: &[Obstacle]) -> Vec<i8> {
+    let mut l = vec![0i8; obs.len()];
+    rules_lambda(p, ego, obs, &mut l);
+    l
+}
+
+/// The contract's double integrator over `dt` (a braking ego stops, never reverses).
+fn advance(s: &State, u: &Control, dt: f64) -> State {
+    let ux = if s[2] <= 0.0 && u[0] < 0.0 { 0.0 } else { u[0] };
+    [
+        s[0] + s[2] * dt + 0.5 * ux * dt * dt,
+        s[1] + s[3] * dt + 0.5 * u[1] * dt * dt,
+        (s[2] + ux * dt).max(0.0),
+        s[3] + u[1] * dt,
+    ]
+}
+
+/// A closed-loop drive: the ego follows the first control of each plan, obstacles keep
+/// their speed and are placed 150-260 m ahead again once 60 m behind.
+struct Drive {
+    p: Params,
+    period: f64,
+    rng: Rng,
+    mpc: Mpc,
+    ego: State,
+    obs: Vec<Obstacle>,
+    lam: Vec<i8>,
+    u: Control,
+    steps: usize,
+}
+
+impl Drive {
+    fn new(p: &Params, period: f64, seed: u64, m: usize) -> Self {
+        let (ego, obs) = scene(p, seed, m);
+        let lam = lambdas(p, &ego, &obs);
+        Self {
+            p: *p,
+            period,
+            rng: Rng::new(seed ^ 0x5EED),
+            mpc: Mpc::new(p),
+            ego,
+            obs,
+            lam,
+            u: [0.0; 2],
+            steps: 0,
+        }
+    }
+
+    /// Moves the world one period on with the last control and takes the rules' lambda
+    /// (not part of the timed step).
+    fn advance_world(&mut self) {
+        if self.steps > 0 {
+            self.ego = advance(&self.ego, &self.u, self.period);
+            for (i, o) in self.obs.iter_mut().enumerate() {
+                o.x += o.vx * self.period;
+                if o.x < self.ego[0] - 60.0 {
+                    let x0 = self.ego[0];
+                    *o = obstacle(&self.p, &mut self.rng, i as u32 + 1, x0 + 150.0, x0 + 260.0);
+                }
+            }
+        }
+        rules_lambda(&self.p, &self.ego, &self.obs, &mut self.lam);
+    }
+
+    /// The MPC step of this period (warm after the first).
+    fn solve(&mut self) -> SolveInfo {
+        let elapsed = if self.steps == 0 { 0.0 } else { self.period };
+        let (u, info) = self
+            .mpc
+            .step(&self.ego, &self.obs, &self.lam, elapsed, &NoClock);
+        self.u = u;
+        self.steps += 1;
+        info
+    }
+}
+
+/// Unsaturated pulses at (k, x): those `Corridor::lateral` computes an `exp` for.
+fn live_pulses(p: &Params, obs: &[Obstacle], k: usize, x: f64) -> usize {
+    let a = p.slope * (p.d_rear + p.d_front);
+    obs.iter()
+        .filter(|o| {
+            let z1 = p.slope * (x - (predict_x(p, o, k as f64 * p.dt) - p.d_rear));
+            z1 > -SATURATED_Z && z1 - a < SATURATED_Z
+        })
+        .count()
+}
+
+fn bench_bounds(c: &mut Criterion) {
+    let (_, p) = full_scale();
+    let (ego, obs) = scene(&p, DRIVE_SEED, 9);
+    let lam = lambdas(&p, &ego, &obs);
+    let mut corr = Corridor::new(&p);
+    corr.build(&p, &obs, &lam);
+    corr.restrict_to_reach(&ego);
+    let mut plan = Plan::default();
+    let init = [[0.0; 2]; MAX_HORIZON];
+    let info = Ddp::new().solve(&p, &corr, &ego, &init, &mut plan, &NoClock);
+    let (k, live) = (0..p.n)
+        .map(|k| (k, live_pulses(&p, &obs, k, plan.states[k][0])))
+        .max_by_key(|&(k, n)| (n, usize::MAX - k))
+        .unwrap_or((0, 0));
+    let s = plan.states[k];
+    println!(
+        "corridor_bounds: seed {DRIVE_SEED}, 9 obstacles, lambda {lam:?}, plan {:?} in {} iterations; stage {k} at x = {:.1} m: {live} of 9 pulses unsaturated",
+        info.status, info.iterations, s[0]
+    );
+    let mut all = Corridor::new(&p);
+    all.build(&p, &obs, &lam);
+    assert_eq!(
+        corr.bounds(k, &s),
+        all.bounds(k, &s),
+        "restrict_to_reach changed the bounds at a reachable state"
+    );
+    let mut g = c.benchmark_group("corridor_bounds/9_obstacles");
+    g.bench_function("restricted", |b| {
+        b.iter(|| corr.bounds(black_box(k), black_box(&s)))
+    });
+    g.bench_function("unrestricted", |b| {
+        b.iter(|| all.bounds(black_box(k), black_box(&s)))
+    });
+    g.finish();
+}
+
+fn bench_cold(c: &mut Criterion) {
+    let (_, p) = full_scale();
+    for m in [0usize, 9] {
+        let mut g = c.benchmark_group(format!("cold_solve/N48_{m}_obstacles"));
+        for seed in COLD_SEEDS {
+            let (mut ego, obs) = scene(&p, seed, m);
+            if m == 0 {
+                // No obstacle: vary the start instead (lane, speed, lateral speed).
+                let mut r = Rng::new(seed);
+                ego = [
+                    0.0,
+                    p.lane_centre((r.unit() * 3.0) as u32 % 3),
+                    r.range(10.0, 30.0),
+                    r.range(-0.5, 0.5),
+                ];
+            }
+            let lam = lambdas(&p, &ego, &obs);
+            let mut corr = Corridor::new(&p);
+            corr.build(&p, &obs, &lam);
+            corr.restrict_to_reach(&ego);
+            let mut ddp = Ddp::new();
+            let mut plan = Plan::default();
+            let init = [[0.0; 2]; MAX_HORIZON];
+            let info = ddp.solve(&p, &corr, &ego, &init, &mut plan, &NoClock);
+            println!(
+                "cold_solve N = 48, {m} obstacles, scene{seed}: ego {ego:.2?}, lambda {lam:?}: {:?}, {} iterations, cost {:.4}",
+                info.status, info.iterations, info.cost
+            );
+            g.bench_function(format!("scene{seed}"), |b| {
+                b.iter(|| {
+                    ddp.solve(&p, &corr, black_box(&ego), &init, &mut plan, &NoClock)
+                        .iterations
+                })
+            });
+        }
+        g.finish();
+    }
+}
+
+fn bench_warm(c: &mut Criterion) {
+    let (cfg, p) = full_scale();
+    let period = cfg.controller.period_us as f64 * 1e-6;
+    let mut d = Drive::new(&p, period, DRIVE_SEED, 9);
+    let mut last = None;
+    for _ in 0..WARM_DRIVE_STEPS {
+        d.advance_world();
+        last = Some(d.solve());
+    }
+    println!(
+        "warm_step: seed {DRIVE_SEED}, 9 obstacles, after {WARM_DRIVE_STEPS} closed-loop steps of {} ms: ego {:.2?}, last step {:?}",
+        cfg.controller.period_us / 1000,
+        d.ego,
+        last.map(|i| (i.status, i.iterations))
+    );
+    let mut g = c.benchmark_group("warm_step/N48_9_obstacles");
+    {
+        // The frozen state: the first repetition is the closed loop's own next warm step,
+        // the following ones start from this state's plan shifted by one period.
+        let (ego, obs, lam) = (d.ego, d.obs.clone(), d.lam.clone());
+        let mut mpc_iters = Vec::new();
+        for _ in 0..5 {
+            let (_, i) = d.mpc.step(&ego, &obs, &lam, period, &NoClock);
+            mpc_iters.push((i.status, i.iterations));
+        }
+        println!("warm_step same_state: first five repetitions {mpc_iters:?}");
+        let mpc = &mut d.mpc;
+        g.bench_function("same_state", |b| {
+            b.iter(|| mpc.step(black_box(&ego), &obs, &lam, period, &NoClock))
+        });
+    }
+    let mut d = Drive::new(&p, period, DRIVE_SEED, 9);
+    for _ in 0..WARM_DRIVE_STEPS {
+        d.advance_world();
+        d.solve();
+    }
+    let (mut capped, mut infeasible, mut steps) = (0u64, 0u64, 0u64);
+    g.bench_function("closed_loop", |b| {
+        b.iter_custom(|iters| {
+            let mut t = Duration::ZERO;
+            for _ in 0..iters {
+                d.advance_world();
+                let t0 = Instant::now();
+                let info = black_box(d.solve());
+                t += t0.elapsed();
+                steps += 1;
+                match info.status {
+                    controller::mpc::SolveStatus::IterationCap => capped += 1,
+                    controller::mpc::SolveStatus::Infeasible { .. } => infeasible += 1,
+                    _ => {}
+                }
+            }
+            t
+        })
+    });
+    g.finish();
+    println!(
+        "warm_step closed_loop: {steps} steps timed (incl. criterion's warm-up), {capped} at the iteration cap, {infeasible} infeasible"
+    );
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default()
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(Duration::from_secs(3));
+    targets = bench_bounds, bench_cold, bench_warm
+}
+criterion_main!(benches);
