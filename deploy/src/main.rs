@@ -4,6 +4,7 @@ mod bench;
 mod demo;
 mod experiment;
 mod plot;
+mod plotting;
 mod report;
 mod solve;
 mod top;

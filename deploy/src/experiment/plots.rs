@@ -1,10 +1,10 @@
-//! The experiment's plots (SVG + PNG from one drawing routine, plotters as in
-//! `crate::report`): speed profiles CorrA vs baseline for the first scenes, and the solve
+//! The experiment's plots (SVG + PNG from one drawing routine, with the scaffolding of
+//! `crate::plotting`): speed profiles CorrA vs baseline for the first scenes, and the solve
 //! time per horizon (p50 and p99 bars).
 
 use super::RunResult;
-use crate::report::plots::font;
-use anyhow::{Result, anyhow};
+use crate::plotting::{DResult, Figure, draw_legend, e, font, line_mark, write_figure};
+use anyhow::Result;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use serde_json::Value;
@@ -12,41 +12,6 @@ use std::path::{Path, PathBuf};
 
 const CORRA: RGBColor = RGBColor(31, 119, 180);
 const BASE: RGBColor = RGBColor(214, 39, 40);
-
-type DResult = std::result::Result<(), String>;
-
-fn e<T: std::fmt::Debug>(err: T) -> String {
-    format!("{err:?}")
-}
-
-trait Figure {
-    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult;
-}
-
-fn write_figure<F: Figure>(
-    dir: &Path,
-    stem: &str,
-    size: (u32, u32),
-    fig: &F,
-) -> Result<Vec<PathBuf>> {
-    let svg = dir.join(format!("{stem}.svg"));
-    let png = dir.join(format!("{stem}.png"));
-    {
-        let root = SVGBackend::new(&svg, size).into_drawing_area();
-        fig.draw(&root)
-            .map_err(|m| anyhow!("drawing {}: {m}", svg.display()))?;
-        root.present()
-            .map_err(|m| anyhow!("writing {}: {m:?}", svg.display()))?;
-    }
-    {
-        let root = BitMapBackend::new(&png, size).into_drawing_area();
-        fig.draw(&root)
-            .map_err(|m| anyhow!("drawing {}: {m}", png.display()))?;
-        root.present()
-            .map_err(|m| anyhow!("writing {}: {m:?}", png.display()))?;
-    }
-    Ok(vec![svg, png])
-}
 
 struct Speeds<'a> {
     scenes: Vec<(usize, &'a RunResult, &'a RunResult)>,
@@ -98,9 +63,7 @@ impl Figure for Speeds<'_> {
                 ))
                 .map_err(e)?;
             if self.text {
-                s.label("CorrA").legend(|(x, y)| {
-                    PathElement::new([(x, y), (x + 20, y)], CORRA.stroke_width(2))
-                });
+                s.label("CorrA").legend(line_mark(CORRA, 2));
             }
             let s = ch
                 .draw_series(LineSeries::new(
@@ -110,13 +73,8 @@ impl Figure for Speeds<'_> {
                 .map_err(e)?;
             if self.text {
                 s.label("baseline (potential field)")
-                    .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BASE.stroke_width(2)));
-                ch.configure_series_labels()
-                    .background_style(WHITE.mix(0.8))
-                    .border_style(BLACK)
-                    .position(SeriesLabelPosition::LowerRight)
-                    .draw()
-                    .map_err(e)?;
+                    .legend(line_mark(BASE, 2));
+                draw_legend(&mut ch, SeriesLabelPosition::LowerRight, 0.8, None)?;
             }
         }
         Ok(())

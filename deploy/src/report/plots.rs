@@ -5,48 +5,22 @@
 //! - `fig4_profiles`: speed, lateral and longitudinal position and control profiles over
 //!   time, as in its Fig. 4.
 //!
-//! Text needs a TrueType font file, looked up at run time (Debian: `fonts-dejavu-core`);
-//! without one the plots are drawn without any text and a warning says so.
+//! The font lookup, the SVG + PNG writer and the legend pieces are `crate::plotting`'s
+//! (shared with the experiment's plots). Without a font file the plots are drawn without
+//! any text and a warning says so.
 
 use super::corridor::{CorridorObstacle, boundaries};
 use super::{FrameRec, Geometry, Recording};
-use anyhow::{Context, Result, anyhow};
+use crate::plotting::{DResult, Figure, draw_legend, e, line_mark, write_figure};
+use anyhow::{Context, Result};
 use controller::Params;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
 
-/// Font files tried in order (Debian/Ubuntu, Fedora, Arch, Liberation, FreeFont).
-const FONT_PATHS: &[&str] = &[
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu-sans-fonts/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
-    "/usr/share/fonts/truetype/freefont/FreeSans.ttf",
-];
-
-/// Registers the first font found as plotters' "sans-serif"; returns its path, or None
-/// when no font file exists (plots are then drawn without text).
-pub fn font() -> Option<&'static Path> {
-    static FONT: OnceLock<Option<PathBuf>> = OnceLock::new();
-    FONT.get_or_init(|| {
-        for p in FONT_PATHS {
-            let Ok(bytes) = std::fs::read(p) else {
-                continue;
-            };
-            // plotters keeps a &'static font: the bytes live as long as the process.
-            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-            if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
-                return Some(PathBuf::from(p));
-            }
-        }
-        None
-    })
-    .as_deref()
-}
+/// Re-exported for `corra demo`, which checks for a font before drawing.
+pub use crate::plotting::font;
 
 /// Parses `--snapshots`: 1 to 8 comma-separated times in seconds, each finite and >= 0.
 pub fn parse_snapshots(text: &str) -> std::result::Result<Vec<f64>, String> {
@@ -74,44 +48,6 @@ const OBST: RGBColor = RGBColor(214, 39, 40);
 const UPPER: RGBColor = RGBColor(44, 160, 44);
 const LOWER: RGBColor = RGBColor(255, 127, 14);
 const LANE: RGBColor = RGBColor(170, 170, 170);
-
-type DResult = std::result::Result<(), String>;
-
-fn e<T: std::fmt::Debug>(err: T) -> String {
-    format!("{err:?}")
-}
-
-/// A drawing routine usable with any backend (plotters' closures cannot be generic, so
-/// the routines are structs with a generic method).
-trait Figure {
-    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult;
-}
-
-/// Writes `<stem>.svg` and `<stem>.png` with the same drawing routine.
-fn write_figure<F: Figure>(
-    dir: &Path,
-    stem: &str,
-    size: (u32, u32),
-    fig: &F,
-) -> Result<Vec<PathBuf>> {
-    let svg = dir.join(format!("{stem}.svg"));
-    let png = dir.join(format!("{stem}.png"));
-    {
-        let root = SVGBackend::new(&svg, size).into_drawing_area();
-        fig.draw(&root)
-            .map_err(|m| anyhow!("drawing {}: {m}", svg.display()))?;
-        root.present()
-            .map_err(|m| anyhow!("writing {}: {m:?}", svg.display()))?;
-    }
-    {
-        let root = BitMapBackend::new(&png, size).into_drawing_area();
-        fig.draw(&root)
-            .map_err(|m| anyhow!("drawing {}: {m}", png.display()))?;
-        root.present()
-            .map_err(|m| anyhow!("writing {}: {m:?}", png.display()))?;
-    }
-    Ok(vec![svg, png])
-}
 
 /// Everything the plots need from a run.
 pub struct PlotInput<'a> {
@@ -304,9 +240,9 @@ impl Figure for Fig3<'_> {
                 ))
                 .map_err(e)?;
             if self.text {
-                upper.label("upper boundary y~l(x)").legend(|(x, y)| {
-                    PathElement::new([(x, y), (x + 20, y)], UPPER.stroke_width(2))
-                });
+                upper
+                    .label("upper boundary y~l(x)")
+                    .legend(line_mark(UPPER, 2));
             }
             let lower = chart
                 .draw_series(LineSeries::new(
@@ -315,9 +251,9 @@ impl Figure for Fig3<'_> {
                 ))
                 .map_err(e)?;
             if self.text {
-                lower.label("lower boundary y~r(x)").legend(|(x, y)| {
-                    PathElement::new([(x, y), (x + 20, y)], LOWER.stroke_width(2))
-                });
+                lower
+                    .label("lower boundary y~r(x)")
+                    .legend(line_mark(LOWER, 2));
             }
             // Only what lies inside the window is drawn (plotters would clamp the rest onto
             // the panel's edge).
@@ -379,8 +315,7 @@ impl Figure for Fig3<'_> {
                 .draw_series(LineSeries::new(traj, EGO.stroke_width(2)))
                 .map_err(e)?;
             if self.text {
-                s.label("ego trajectory")
-                    .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], EGO.stroke_width(2)));
+                s.label("ego trajectory").legend(line_mark(EGO, 2));
             }
             if let Some(c) = rec.command_at(t) {
                 let plan: Vec<(f64, f64)> = c
@@ -409,14 +344,7 @@ impl Figure for Fig3<'_> {
                     .map_err(e)?;
             }
             if self.text {
-                chart
-                    .configure_series_labels()
-                    .position(SeriesLabelPosition::UpperRight)
-                    .background_style(WHITE.mix(0.85))
-                    .border_style(BLACK)
-                    .label_font(("sans-serif", 14))
-                    .draw()
-                    .map_err(e)?;
+                draw_legend(&mut chart, SeriesLabelPosition::UpperRight, 0.85, Some(14))?;
             }
         }
         Ok(())
@@ -511,20 +439,11 @@ fn draw_panel<DB: DrawingBackend>(
             ))
             .map_err(e)?;
         if text && !s.name.is_empty() {
-            drawn.label(s.name.clone()).legend(move |(x, y)| {
-                PathElement::new([(x, y), (x + 20, y)], color.stroke_width(width))
-            });
+            drawn.label(s.name.clone()).legend(line_mark(color, width));
         }
     }
     if text && !series.is_empty() {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(e)?;
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight, 0.85, Some(14))?;
     }
     Ok(())
 }
