@@ -1,0 +1,400 @@
+//! The daemon path "the LLM's vector passes `check_lambda`, the solver then finds its
+//! corridor infeasible, so the rules' vector is solved instead" (`daemon::step`, step 7 in
+//! docs/controller.md).
+//!
+//! Why the scenes need the physical lateral limits `ego.uy_min` / `ego.uy_max`:
+//! `check_lambda` judges a vector along the constant-speed reference rollout, and without
+//! lateral limits the solver's `uy` bounds at stage k cross only where the corridor itself
+//! has no width at the stage position `x_k` (`uy` may be as large as needed to reach any
+//! `y_{k+1}`). The daemon's first solve is cold, from zero controls, i.e. exactly along
+//! the reference rollout. So with the default configuration a vector that passes the check
+//! can only become infeasible through the one-step lag compensation (the solver sees the
+//! obstacles one stage further on, so stage N of the reference, which the check does not
+//! look at, enters the horizon) or through a warm start that drove elsewhere. With
+//! `uy_max` configured, a required lateral move that the ego cannot make in time from its
+//! lateral velocity is infeasible for every control sequence, which the tests below show
+//! independently of the solver before asserting what the daemon does.
+
+use controller::config::Config;
+use controller::corridor::Corridor;
+use controller::daemon::step::{Controller, lag_compensate};
+use controller::lambda::{check_lambda, rules_lambda};
+use controller::mpc::{Mpc, NoClock, SolveInfo, SolveStatus};
+use controller::{Control, Obstacle, Params, State};
+use shm_types::*;
+
+const NOW: u64 = 1_000_000_000_000;
+const MS: u64 = 1_000_000;
+
+/// Full-scale 3 lanes with the physical lateral limits of `configs/full_scale.toml`'s
+/// commented example (+-4 m/s^2).
+fn cfg() -> Config {
+    let mut c = Config::default();
+    c.ego.uy_min = Some(-4.0);
+    c.ego.uy_max = Some(4.0);
+    c.validate().unwrap();
+    c
+}
+
+fn obj(id: u32, s: State) -> ObjectState {
+    ObjectState {
+        x: s[0],
+        y: s[1],
+        vx: s[2],
+        vy: s[3],
+        id,
+        flags: OBJ_VALID,
+        ..ObjectState::default()
+    }
+}
+
+fn frame(stamp_ns: u64, ego: State, obstacles: &[(u32, State)]) -> TrafficFrame {
+    let mut f = TrafficFrame {
+        seq: 1,
+        stamp_ns,
+        n_obstacles: obstacles.len() as u32,
+        ego: obj(0, ego),
+        ..TrafficFrame::default()
+    };
+    for (dst, &(id, s)) in f.obstacles.iter_mut().zip(obstacles) {
+        *dst = obj(id, s);
+    }
+    f
+}
+
+fn llm_advice(heartbeat_ns: u64, entries: &[(u32, i8)]) -> LambdaAdvice {
+    let mut a = LambdaAdvice {
+        seq: 9,
+        source: ADVICE_LLM,
+        heartbeat_ns,
+        decided_ns: heartbeat_ns,
+        n: entries.len() as u32,
+        ..LambdaAdvice::default()
+    };
+    for (e, &(id, l)) in a.entries.iter_mut().zip(entries) {
+        *e = LambdaEntry {
+            obstacle_id: id,
+            lambda: l as i32,
+        };
+    }
+    a
+}
+
+fn step(
+    c: &mut Controller,
+    f: &TrafficFrame,
+    a: Option<&LambdaAdvice>,
+    now: u64,
+) -> ControlCommand {
+    let mut out = ControlCommand::default();
+    c.step(Some(f), a, now, &NoClock, &mut out);
+    out
+}
+
+fn used(cmd: &ControlCommand) -> Vec<(u32, i32, u32, u32)> {
+    cmd.lambda[..cmd.n_obstacles as usize]
+        .iter()
+        .map(|l| (l.obstacle_id, l.lambda, l.source, l.reason))
+        .collect()
+}
+
+fn obstacles(scene: &[(u32, State)]) -> Vec<Obstacle> {
+    scene
+        .iter()
+        .map(|&(id, s)| Obstacle {
+            id,
+            x: s[0],
+            y: s[1],
+            vx: s[2],
+            vy: s[3],
+            ax: 0.0,
+        })
+        .collect()
+}
+
+/// A cold solve of `lambdas` as the daemon does it: fresh MPC, lag-compensated obstacles.
+fn cold_solve(
+    p: &Params,
+    ego: &State,
+    obs: &[Obstacle],
+    lambdas: &[i8],
+) -> (Control, SolveInfo, Mpc) {
+    let mut shifted = vec![Obstacle::default(); obs.len()];
+    lag_compensate(p, ego, obs, &mut shifted);
+    let mut mpc = Mpc::new(p);
+    let (u, info) = mpc.step(ego, &shifted, lambdas, 0.0, &NoClock);
+    (u, info, mpc)
+}
+
+/// A stage k at which the corridor of `lambdas` (lag-compensated, as the solver sees it)
+/// leaves no room for ANY control sequence within the contract's `ux` bounds and
+/// `[uy_min, uy_max]`: at every x the ego can reach at stage k, the lower boundary lies
+/// above the highest `y_{k+1}` it can reach, or the upper one below the lowest. Independent
+/// of the solver: reachable sets of the double integrator, boundaries from
+/// `Corridor::lateral` on a 1 cm grid (their slope is at most amplitude * slope / 4 =
+/// 2.6 m per m here, so the grid's error is below 1.3 cm; the margin asked for is 5 cm).
+fn structurally_infeasible_stage(
+    p: &Params,
+    ego: &State,
+    obs: &[Obstacle],
+    lambdas: &[i8],
+) -> Option<usize> {
+    let mut shifted = vec![Obstacle::default(); obs.len()];
+    lag_compensate(p, ego, obs, &mut shifted);
+    let mut corr = Corridor::new(p);
+    corr.build(p, &shifted, lambdas);
+    let t = p.dt;
+    let (mut x_lo, mut v_lo) = (ego[0], ego[2]);
+    let (mut x_hi, mut v_hi) = (ego[0], ego[2]);
+    for k in 0..p.n {
+        let tn = (k + 1) as f64 * t;
+        let y_max = ego[1] + ego[3] * tn + 0.5 * p.uy_max * tn * tn;
+        let y_min = ego[1] + ego[3] * tn + 0.5 * p.uy_min * tn * tn;
+        let cells = ((x_hi - x_lo) / 0.01).ceil().max(1.0) as usize;
+        let blocked = (0..=cells).all(|i| {
+            let x = x_lo + (x_hi - x_lo) * i as f64 / cells as f64;
+            let l = corr.lateral(k, x);
+            l.lower > y_max + 0.05 || l.upper < y_min - 0.05
+        });
+        if blocked {
+            return Some(k);
+        }
+        // Least x: the lower ux bound max(-vx/T, ux_min) every step; largest: ux_max.
+        let u_lo = (-v_lo / t).max(p.ux_min);
+        x_lo += v_lo * t + 0.5 * u_lo * t * t;
+        v_lo += u_lo * t;
+        x_hi += v_hi * t + 0.5 * p.ux_max * t * t;
+        v_hi += p.ux_max * t;
+    }
+    None
+}
+
+/// Ego in the middle lane halfway into a lane change to the right (vy = -2 m/s); a slow car
+/// 20 m ahead in the middle lane, 0.2 m left of its centre. The rules pass it below
+/// (+1, the side the ego is already moving to, which leaves the wider corridor); the LLM
+/// says above (-1). Along the reference rollout both leave a corridor (check passes), but
+/// with |uy| <= 4 m/s^2 the ego cannot turn its lateral velocity round and gain the 2.5 m
+/// to the left before it is beside the car, however it brakes.
+const EGO: State = [0.0, 6.0, 20.0, -2.0];
+const CAR: (u32, State) = (1, [20.0, 6.2, 5.0, 0.0]);
+
+#[test]
+fn llm_vector_that_passes_the_check_but_is_infeasible_is_resolved_with_the_rules() {
+    let c = cfg();
+    let p = Params::from_config(&c);
+    let scene = [CAR];
+    let obs = obstacles(&scene);
+    let mut rules = [0i8];
+    rules_lambda(&p, &EGO, &obs, &mut rules);
+    let llm = [-rules[0]];
+
+    // Preconditions: the scene exercises the path.
+    assert_eq!(rules, [1], "the rules should pass the car below");
+    assert_eq!(
+        check_lambda(&p, &EGO, &obs, &llm),
+        Ok(()),
+        "the LLM's vector must pass check_lambda"
+    );
+    let k_bad = structurally_infeasible_stage(&p, &EGO, &obs, &llm);
+    assert!(
+        k_bad.is_some(),
+        "the LLM's corridor must be infeasible for every control"
+    );
+    assert_eq!(structurally_infeasible_stage(&p, &EGO, &obs, &rules), None);
+    let (u_llm, llm_info, _) = cold_solve(&p, &EGO, &obs, &llm);
+    assert!(
+        matches!(llm_info.status, SolveStatus::Infeasible { .. }),
+        "the solver must report the LLM's corridor infeasible: {llm_info:?} (structurally blocked at stage {k_bad:?})"
+    );
+    let (u_rules, rules_info, rules_mpc) = cold_solve(&p, &EGO, &obs, &rules);
+    assert!(
+        !matches!(rules_info.status, SolveStatus::Infeasible { .. }),
+        "the rules' corridor must be solvable: {rules_info:?}"
+    );
+    assert_ne!(u_llm, u_rules);
+
+    // The daemon's step.
+    let mut ctl = Controller::from_config(&c);
+    let f = frame(NOW, EGO, &scene);
+    let a = llm_advice(NOW - 20 * MS, &[(1, llm[0])]);
+    let cmd = step(&mut ctl, &f, Some(&a), NOW);
+
+    // Rules' vector, marked as replacing an infeasible choice; normal control.
+    assert_eq!(
+        used(&cmd),
+        vec![(1, rules[0] as i32, LAMBDA_SRC_RULES, LREASON_INFEASIBLE)]
+    );
+    assert_eq!(
+        (cmd.mode, cmd.reason),
+        (MODE_NORMAL, CMD_REASON_OK),
+        "{cmd:?}"
+    );
+    assert_eq!(cmd.solve_status, rules_info.status.code());
+    assert_ne!(cmd.solve_status, SOLVE_INFEASIBLE);
+    assert_eq!(cmd.infeasible_stage, 0);
+    // The command is the rules' cold solve, bit for bit (same inputs, same solver), and
+    // the reported work is both solves.
+    assert_eq!([cmd.ux, cmd.uy], u_rules);
+    assert_eq!(cmd.cost, rules_info.cost);
+    assert_eq!(cmd.iterations, llm_info.iterations + rules_info.iterations);
+    let plan = rules_mpc.plan();
+    assert_eq!(cmd.horizon as usize, plan.n);
+    assert_eq!(&cmd.plan_states[..=plan.n], &plan.states[..=plan.n]);
+    assert_eq!(&cmd.plan_controls[..plan.n], &plan.controls[..plan.n]);
+    // No infeasible command: every stage of the plan sent is within its bounds, and the
+    // lateral command within the physical limits.
+    for (k, (u, b)) in plan
+        .controls
+        .iter()
+        .zip(&plan.bounds)
+        .take(plan.n)
+        .enumerate()
+    {
+        assert!(b[0] <= b[1] && b[2] <= b[3], "stage {k} crossed: {b:?}");
+        assert!(
+            u[0] >= b[0] - 1e-9 && u[0] <= b[1] + 1e-9,
+            "stage {k}: {u:?} {b:?}"
+        );
+        assert!(
+            u[1] >= b[2] - 1e-9 && u[1] <= b[3] + 1e-9,
+            "stage {k}: {u:?} {b:?}"
+        );
+        assert!(u[1] >= p.uy_min - 1e-9 && u[1] <= p.uy_max + 1e-9);
+    }
+
+    let n = ctl.counters();
+    assert_eq!(
+        (
+            n.lambda_llm,
+            n.llm_resolved_by_rules,
+            n.normal,
+            n.infeasible,
+            n.minimum_risk
+        ),
+        (1, 1, 1, 0, 0)
+    );
+}
+
+/// When the rules' vector is infeasible too, the re-solve does not rescue the cycle: the
+/// minimum-risk manoeuvre is commanded, never a control of either crossed corridor.
+#[test]
+fn when_the_rules_vector_is_infeasible_too_the_minimum_risk_manoeuvre_is_commanded() {
+    let c = cfg();
+    let p = Params::from_config(&c);
+    // The same car only 10 m ahead, the ego in its lane with no lateral speed: neither side
+    // can be reached in time (check_lambda still passes: no longitudinal overlap yet, and
+    // the corridor has width on both sides along the reference rollout).
+    let ego: State = [0.0, 6.0, 20.0, 0.0];
+    let scene = [(1, [10.0, 6.2, 5.0, 0.0])];
+    let obs = obstacles(&scene);
+    let mut rules = [0i8];
+    rules_lambda(&p, &ego, &obs, &mut rules);
+    let llm = [-rules[0]];
+    assert_eq!(check_lambda(&p, &ego, &obs, &llm), Ok(()));
+    assert!(structurally_infeasible_stage(&p, &ego, &obs, &llm).is_some());
+    assert!(structurally_infeasible_stage(&p, &ego, &obs, &rules).is_some());
+    let (_, llm_info, _) = cold_solve(&p, &ego, &obs, &llm);
+    let (_, rules_info, _) = cold_solve(&p, &ego, &obs, &rules);
+    assert!(
+        matches!(llm_info.status, SolveStatus::Infeasible { .. }),
+        "{llm_info:?}"
+    );
+    let SolveStatus::Infeasible { stage, .. } = rules_info.status else {
+        panic!("the rules' corridor must be infeasible too: {rules_info:?}");
+    };
+
+    let mut ctl = Controller::from_config(&c);
+    let a = llm_advice(NOW, &[(1, llm[0])]);
+    let cmd = step(&mut ctl, &frame(NOW, ego, &scene), Some(&a), NOW);
+    assert_eq!(
+        used(&cmd),
+        vec![(1, rules[0] as i32, LAMBDA_SRC_RULES, LREASON_INFEASIBLE)]
+    );
+    assert_eq!(
+        (cmd.mode, cmd.reason),
+        (MODE_MINIMUM_RISK, CMD_REASON_INFEASIBLE)
+    );
+    assert_eq!(cmd.solve_status, SOLVE_INFEASIBLE);
+    assert_eq!(cmd.infeasible_stage as usize, stage);
+    assert_eq!(cmd.iterations, llm_info.iterations + rules_info.iterations);
+    // The manoeuvre: brake at the configured deceleration, hold the lane (y = 6 is the
+    // middle lane's centre, no lateral speed: no lateral command).
+    assert_eq!(cmd.ux, -c.controller.minimum_risk_decel);
+    assert!(cmd.uy.abs() < 1e-12, "{}", cmd.uy);
+    let n = ctl.counters();
+    assert_eq!(
+        (
+            n.lambda_llm,
+            n.llm_resolved_by_rules,
+            n.infeasible,
+            n.minimum_risk
+        ),
+        (1, 1, 1, 1)
+    );
+}
+
+/// Closed loop: the LLM keeps advising to pass above. Until the ego is past the car's
+/// centre, every cycle either re-solves with the rules (the LLM's vector passes the check,
+/// its corridor is infeasible) or refuses the advice outright (the ego beside the car on
+/// the other side); the LLM's vector is used only once the car is behind. The commands are
+/// always normal, feasible and within the physical limits, and the ego passes the car
+/// without touching its footprint.
+#[test]
+fn closed_loop_with_a_persistently_infeasible_llm_vector_passes_the_car() {
+    let c = cfg();
+    let p = Params::from_config(&c);
+    let mut ctl = Controller::from_config(&c);
+    let mut e = EGO;
+    let mut car = CAR.1;
+    let mut min_clear = f64::INFINITY;
+    let (mut resolved, mut refused, mut used_llm) = (0u64, 0u64, 0u64);
+    for cycle in 0..300u64 {
+        let now = NOW + cycle * 10 * MS;
+        let a = llm_advice(now - 20 * MS, &[(1, -1)]);
+        let cmd = step(&mut ctl, &frame(now, e, &[(1, car)]), Some(&a), now);
+        assert_eq!(cmd.mode, MODE_NORMAL, "cycle {cycle}: {cmd:?}");
+        assert_ne!(cmd.solve_status, SOLVE_INFEASIBLE, "cycle {cycle}");
+        assert!(
+            cmd.uy >= p.uy_min - 1e-9 && cmd.uy <= p.uy_max + 1e-9,
+            "cycle {cycle}"
+        );
+        let l = cmd.lambda[0];
+        match (l.source, l.reason) {
+            (LAMBDA_SRC_RULES, LREASON_INFEASIBLE) => resolved += 1,
+            (LAMBDA_SRC_RULES, LREASON_UNSAFE) => refused += 1,
+            // Passing above is fine once the car is behind the ego's front: then the
+            // solver finds the LLM's corridor feasible and uses it.
+            (LAMBDA_SRC_LLM, LREASON_USED) if e[0] > car[0] => used_llm += 1,
+            other => panic!("cycle {cycle}: ego {e:?}, car {car:?}: {other:?}"),
+        }
+        // The ego follows the command for the period (1 ms substeps; never reverses).
+        for _ in 0..10 {
+            let dt = 0.001;
+            let ux = if e[2] <= 0.0 && cmd.ux < 0.0 {
+                0.0
+            } else {
+                cmd.ux
+            };
+            e = [
+                e[0] + e[2] * dt + 0.5 * ux * dt * dt,
+                e[1] + e[3] * dt + 0.5 * cmd.uy * dt * dt,
+                (e[2] + ux * dt).max(0.0),
+                e[3] + cmd.uy * dt,
+            ];
+            car[0] += car[2] * dt;
+            let cx = (car[0] - e[0]).abs() - (p.ego_length + p.obstacle_length) / 2.0;
+            let cy = (car[1] - e[1]).abs() - (p.ego_width + p.obstacle_width) / 2.0;
+            min_clear = min_clear.min(cx.max(cy));
+        }
+    }
+    assert!(
+        e[0] > car[0] + p.ego_length,
+        "the ego did not pass the car: {e:?} {car:?}"
+    );
+    assert!(min_clear > 0.0, "footprint overlap of {:.3} m", -min_clear);
+    assert_eq!(ctl.counters().llm_resolved_by_rules, resolved);
+    assert!(resolved >= 1, "no cycle took the re-solve path");
+    println!(
+        "re-solved with the rules in {resolved} cycles, advice refused in {refused}, used in {used_llm} (car behind)"
+    );
+}
