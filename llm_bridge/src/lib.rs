@@ -3,12 +3,14 @@
 //!
 //! Modules: [`secret`] (API keys), [`scene`] (the frame as the algorithm sees it),
 //! [`prompt`] (template and answer schema), [`client`] (one bounded HTTP query),
-//! [`validate`] (nothing the provider says is trusted).
+//! [`validate`] (nothing the provider says is trusted), [`local_server`] (the local test
+//! LLM's server, for tests and `corra experiment`).
 
 pub mod client;
 pub mod daemon;
 pub mod decide;
 pub mod decision_log;
+pub mod local_server;
 pub mod prompt;
 pub mod scene;
 pub mod secret;

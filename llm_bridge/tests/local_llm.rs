@@ -11,100 +11,18 @@
 
 mod support;
 
-use controller::config::{OutputMode, ProviderConfig};
+use controller::config::OutputMode;
 use llm_bridge::client::{CallLimits, Provider, ask};
+use llm_bridge::local_server::{LocalServer, venv_python};
 use llm_bridge::prompt::{Road, Template};
 use llm_bridge::scene::Scene;
 use llm_bridge::secret::Secret;
 use llm_bridge::validate::RejectKind;
 use shm_types::{ADVICE_FALLBACK, ADVICE_LLM, REASON_LLM_INVALID_ANSWER, ascii_str};
-use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use support::sandbox::{Sandbox, World, scene_a};
 
 const KEY: &str = "corra-local-test-key";
-
-fn workspace() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn venv_python() -> Option<PathBuf> {
-    let venv = std::env::var_os("CORRA_LLM_VENV")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace().join("target/llm-venv"));
-    let py = venv.join("bin/python");
-    py.exists().then_some(py)
-}
-
-struct LocalServer {
-    child: Child,
-    port: u16,
-}
-
-impl Drop for LocalServer {
-    fn drop(&mut self) {
-        // SAFETY: signalling our own child.
-        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-        let t = Instant::now();
-        while t.elapsed() < Duration::from_secs(3) {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn start_server(py: &PathBuf, key_file: &std::path::Path) -> LocalServer {
-    // Port 0 cannot be passed to the server: bind one, release it, hand it over.
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let mut child = Command::new(py)
-        .arg(workspace().join("scripts/local_llm/serve.py"))
-        .args(["--port", &port.to_string(), "--key-file"])
-        .arg(key_file)
-        .args(["--ready-timeout", "90"])
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("starting serve.py");
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if line.starts_with("READY") {
-                let _ = tx.send(());
-            }
-        }
-    });
-    let server = LocalServer { child, port };
-    rx.recv_timeout(Duration::from_secs(120))
-        .expect("local LLM server not ready within 120 s");
-    server
-}
-
-fn provider_cfg(port: u16, output: OutputMode) -> ProviderConfig {
-    ProviderConfig {
-        base_url: format!("http://127.0.0.1:{port}/v1"),
-        model: "smollm2".into(),
-        temperature: Some(0.0),
-        output,
-        reasoning_effort: None,
-        max_completion_tokens: Some(256),
-        reasoning_max_length: Some(150),
-        credential: None,
-        api_key_file: None,
-        api_key_env: None,
-    }
-}
 
 #[test]
 fn real_small_model_end_to_end() {
@@ -120,8 +38,7 @@ fn real_small_model_end_to_end() {
     let dir = std::env::temp_dir().join(format!("corra-local-llm-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let key_file = dir.join("key");
-    std::fs::write(&key_file, format!("{KEY}\n")).unwrap();
-    let server = start_server(&py, &key_file);
+    let server = LocalServer::start(&py, KEY, &key_file).expect("starting the local LLM server");
 
     let cfg = controller::config::Config::default();
     let params = controller::Params::from_config(&cfg);
@@ -141,8 +58,8 @@ fn real_small_model_end_to_end() {
     for output in [OutputMode::JsonSchema, OutputMode::JsonObject] {
         let p = Provider::new(
             "local",
-            provider_cfg(server.port, output),
-            Ok(Some(Secret::new(KEY))),
+            server.provider_config(output),
+            Ok(Some(server.key())),
         );
         let out = ask(&p, &limits, &prompt, &ids);
         eprintln!(
@@ -179,7 +96,7 @@ fn real_small_model_end_to_end() {
     // A wrong key: the real server says 401, not retried.
     let p = Provider::new(
         "local",
-        provider_cfg(server.port, OutputMode::JsonSchema),
+        server.provider_config(OutputMode::JsonSchema),
         Ok(Some(Secret::new("wrong"))),
     );
     let out = ask(&p, &limits, &prompt, &ids);
@@ -193,10 +110,10 @@ fn real_small_model_end_to_end() {
         "local",
         &format!(
             "[llm]\nprovider = \"local\"\nheartbeat_hz = 10.0\nmin_period_ms = 500\ndeadline_ms = 90000\n\
-             max_retries = 1\n\n[llm.providers.local]\nbase_url = \"http://127.0.0.1:{}/v1\"\n\
+             max_retries = 1\n\n[llm.providers.local]\nbase_url = \"{}\"\n\
              model = \"smollm2\"\ntemperature = 0.0\noutput = \"json_schema\"\nmax_completion_tokens = 256\n\
              reasoning_max_length = 150\napi_key_file = \"{}\"\n",
-            server.port,
+            server.base_url(),
             key_file.display()
         ),
     );

@@ -575,19 +575,8 @@ impl Figure for Fig4<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::report::{CommandRec, LambdaRec, ObjSample};
-
-    fn obj(id: u32, x: f64, y: f64, vx: f64) -> ObjSample {
-        ObjSample {
-            id,
-            x,
-            y,
-            vx,
-            vy: 0.0,
-            yaw: 0.0,
-            valid: true,
-        }
-    }
+    use crate::report::tests::obj;
+    use crate::report::{CommandRec, LambdaRec};
 
     #[test]
     fn plots_are_written_as_svg_and_png_with_the_corridor() {

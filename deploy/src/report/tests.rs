@@ -1,6 +1,7 @@
 use super::*;
 
-fn obj(id: u32, x: f64, y: f64, vx: f64) -> ObjSample {
+/// A valid object sample at (x, y) moving along x at `vx` (also used by `plots`' tests).
+pub(super) fn obj(id: u32, x: f64, y: f64, vx: f64) -> ObjSample {
     ObjSample {
         id,
         x,
