@@ -6,7 +6,7 @@
 //! - Bodies are read with a limit (`llm.max_body_bytes`), never unbounded.
 //! - Retryable: transport errors, 408, 409, 429 (not `insufficient_quota`), 5xx; at most
 //!   `llm.max_retries` retries, exponential backoff with jitter, `retry-after-ms` /
-//!   `Retry-After` honoured when they fit in the deadline. Not retried: 400, 401, 402,
+//!   `Retry-After` (seconds or an HTTP date) honoured when they fit in the deadline. Not retried: 400, 401, 402,
 //!   403, 422, other 4xx, timeouts.
 
 #![deny(
@@ -292,8 +292,16 @@ fn classify_status(status: u16, body: &[u8]) -> (RejectKind, bool, String) {
 }
 
 /// The server's requested wait: `retry-after-ms` (ms, may be fractional), else
-/// `Retry-After` in seconds. An HTTP-date or garbage gives `None` (use the backoff).
+/// `Retry-After` in seconds or as an HTTP date (the time from now until then; zero for a
+/// date in the past). A wait of more than an hour, a negative number or garbage gives
+/// `None` (use the backoff).
 pub fn retry_after(h: &ureq::http::HeaderMap) -> Option<Duration> {
+    retry_after_at(h, std::time::SystemTime::now())
+}
+
+/// [`retry_after`] with the wall clock's `now` given (HTTP dates are wall-clock times).
+pub fn retry_after_at(h: &ureq::http::HeaderMap, now: std::time::SystemTime) -> Option<Duration> {
+    const MAX_WAIT: Duration = Duration::from_secs(3600);
     let get = |k: &str| h.get(k).and_then(|v| v.to_str().ok()).map(str::trim);
     if let Some(ms) = get("retry-after-ms").and_then(|s| s.parse::<f64>().ok())
         && ms.is_finite()
@@ -301,13 +309,12 @@ pub fn retry_after(h: &ureq::http::HeaderMap) -> Option<Duration> {
     {
         return Some(Duration::from_secs_f64(ms / 1000.0));
     }
-    if let Some(s) = get("retry-after").and_then(|s| s.parse::<f64>().ok())
-        && s.is_finite()
-        && (0.0..=3600.0).contains(&s)
-    {
-        return Some(Duration::from_secs_f64(s));
+    let value = get("retry-after")?;
+    if let Ok(s) = value.parse::<f64>() {
+        return (s.is_finite() && (0.0..=MAX_WAIT.as_secs_f64()).contains(&s))
+            .then(|| Duration::from_secs_f64(s));
     }
-    None
+    crate::http_date::until(value, now).filter(|d| *d <= MAX_WAIT)
 }
 
 /// Exponential backoff with jitter: 0.5 s * 2^(n-1), capped at 8 s, times [0.5, 1).
@@ -441,13 +448,59 @@ mod tests {
         h.insert("retry-after-ms", "150.5".parse().unwrap());
         assert_eq!(retry_after(&h), Some(Duration::from_micros(150_500)));
         let mut h = ureq::http::HeaderMap::new();
+        h.insert("retry-after", "-3".parse().unwrap());
+        assert_eq!(retry_after(&h), None);
+        h.insert("retry-after", "3601".parse().unwrap());
+        assert_eq!(retry_after(&h), None);
+        h.insert("retry-after", "in a while".parse().unwrap());
+        assert_eq!(retry_after(&h), None);
+        // A date in the past: retry now.
         h.insert(
             "retry-after",
             "Wed, 21 Oct 2015 07:28:00 GMT".parse().unwrap(),
         );
-        assert_eq!(retry_after(&h), None);
-        h.insert("retry-after", "-3".parse().unwrap());
-        assert_eq!(retry_after(&h), None);
+        assert_eq!(retry_after(&h), Some(Duration::ZERO));
+    }
+
+    #[test]
+    fn retry_after_http_dates_are_the_time_left() {
+        // 2015-10-21 07:28:00 UTC.
+        let now = std::time::UNIX_EPOCH + Duration::from_secs(1_445_412_480);
+        let wait = |v: &str| {
+            let mut h = ureq::http::HeaderMap::new();
+            h.insert("retry-after", v.parse().unwrap());
+            retry_after_at(&h, now)
+        };
+        assert_eq!(
+            wait("Wed, 21 Oct 2015 07:28:07 GMT"),
+            Some(Duration::from_secs(7))
+        );
+        // The obsolete forms of RFC 9110, same instant.
+        assert_eq!(
+            wait("Wednesday, 21-Oct-15 07:28:07 GMT"),
+            Some(Duration::from_secs(7))
+        );
+        assert_eq!(
+            wait("Wed Oct 21 07:28:07 2015"),
+            Some(Duration::from_secs(7))
+        );
+        assert_eq!(wait("Wed, 21 Oct 2015 07:27:00 GMT"), Some(Duration::ZERO));
+        // An hour at most, as for seconds.
+        assert_eq!(
+            wait("Wed, 21 Oct 2015 08:28:00 GMT"),
+            Some(Duration::from_secs(3600))
+        );
+        assert_eq!(wait("Wed, 21 Oct 2015 08:28:01 GMT"), None);
+        // Not a date (wrong day name): the backoff decides.
+        assert_eq!(wait("Thu, 21 Oct 2015 07:28:07 GMT"), None);
+        // retry-after-ms still wins.
+        let mut h = ureq::http::HeaderMap::new();
+        h.insert(
+            "retry-after",
+            "Wed, 21 Oct 2015 07:28:07 GMT".parse().unwrap(),
+        );
+        h.insert("retry-after-ms", "20".parse().unwrap());
+        assert_eq!(retry_after_at(&h, now), Some(Duration::from_millis(20)));
     }
 
     #[test]

@@ -268,6 +268,27 @@ fn rate_limit_with_retry_after_is_honoured() {
         "waited only {gap:?} for Retry-After: 1"
     );
 
+    // Retry-After as an HTTP date, 2 s after the current whole second: a wait of 1 to 2 s.
+    let now = llm_bridge::http_date::unix_seconds(std::time::SystemTime::now());
+    let date = llm_bridge::http_date::format_imf_fixdate(now + 2).unwrap();
+    let limited = Act::Reply(
+        429,
+        vec![("Retry-After".into(), date.clone())],
+        b"{}".to_vec(),
+    );
+    let (out, _, server) = run(
+        "openai",
+        vec![limited, json_reply(200, &completion(good(), "stop"))],
+        4000,
+    );
+    assert_eq!((out.result.is_ok(), out.attempts), (true, 2), "{date}");
+    let seen = server.seen.lock().unwrap();
+    let gap = seen[1].at - seen[0].at;
+    assert!(
+        gap >= Duration::from_millis(900) && gap < Duration::from_millis(2500),
+        "waited {gap:?} for Retry-After: {date}"
+    );
+
     // retry-after-ms wins over Retry-After.
     let limited = Act::Reply(
         429,
