@@ -109,7 +109,7 @@ fn malformed_dates_are_refused() {
         "Sun Nov  6 08:49:37 94",
         "Sun Nov  6 08:49:37 1994 ",
         "Sun, 06 Nov 1994 08:49:37 GMT\u{e9}",
-        "Sun Nov \u{e9}6 08:49:37 1994", // non-ASCII in a fixed column
+        "Sun Nov 6\u{e9}08:49:37 1994", // 24 bytes, a column inside a character
         "Sun Nov  6 08:49:3\u{e9}1994",
         "\u{1F600}\u{1F600}\u{1F600}\u{1F600}\u{1F600}\u{1F600}", // 24 bytes
     ] {
