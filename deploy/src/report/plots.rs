@@ -233,27 +233,20 @@ impl Figure for Fig3<'_> {
                 .map(|i| x0 + (x1 - x0) * i as f64 / n as f64)
                 .collect();
             let bounds: Vec<(f64, f64)> = xs.iter().map(|&x| boundaries(p, &obs, x)).collect();
-            let upper = chart
-                .draw_series(LineSeries::new(
-                    xs.iter().zip(&bounds).map(|(&x, b)| (x, b.1)),
-                    UPPER.stroke_width(2),
-                ))
-                .map_err(e)?;
-            if self.text {
-                upper
-                    .label("upper boundary y~l(x)")
-                    .legend(line_mark(UPPER, 2));
-            }
-            let lower = chart
-                .draw_series(LineSeries::new(
-                    xs.iter().zip(&bounds).map(|(&x, b)| (x, b.0)),
-                    LOWER.stroke_width(2),
-                ))
-                .map_err(e)?;
-            if self.text {
-                lower
-                    .label("lower boundary y~r(x)")
-                    .legend(line_mark(LOWER, 2));
+            let sides: [(&str, RGBColor, fn(&(f64, f64)) -> f64); 2] = [
+                ("upper boundary y~l(x)", UPPER, |b| b.1),
+                ("lower boundary y~r(x)", LOWER, |b| b.0),
+            ];
+            for (label, color, side) in sides {
+                let drawn = chart
+                    .draw_series(LineSeries::new(
+                        xs.iter().zip(&bounds).map(|(&x, b)| (x, side(b))),
+                        color.stroke_width(2),
+                    ))
+                    .map_err(e)?;
+                if self.text {
+                    drawn.label(label).legend(line_mark(color, 2));
+                }
             }
             // Only what lies inside the window is drawn (plotters would clamp the rest onto
             // the panel's edge).
