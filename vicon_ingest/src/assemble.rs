@@ -5,6 +5,17 @@
 //! previous frame; before the first frame the ego and the configured obstacles), when a
 //! datagram of a newer frame arrives, or half a frame period after its first datagram
 //! ([`Assembler::poll`]). Fixed capacity, no allocation after construction, no panics.
+//!
+//! Frame numbers are the Tracker's u32 counter, which wraps from 0xFFFF_FFFF to 0 (after
+//! 497 days at 100 Hz, 24.8 days at 2000 Hz). They are only ever compared in serial-number
+//! arithmetic ([`serial_diff`], RFC 1982: the difference modulo 2^32 read as a signed
+//! 32-bit number), and the assembler keeps an extended (unwrapped) u64 frame count that
+//! goes on past 2^32 at a wrap: that count is what the tracks, the gap counters and the
+//! published `vicon_frame` use, so a wrap is invisible to everything downstream (its low 32
+//! bits are the datagram's number). A Tracker restart (a new numbering) is recognised by
+//! [`RESTART_RUN`] consecutive datagrams that are all out of range of the current number
+//! (more than [`REORDER_WINDOW`] behind or more than the forward-jump limit ahead) and
+//! consistent with each other; a wrap never produces such a run.
 
 #![deny(
     clippy::unwrap_used,
@@ -27,8 +38,35 @@ pub const MAX_FRAME_OBJECTS: usize = 32;
 const MAX_FRAME_DATAGRAMS: usize = 16;
 /// A datagram at most this many frames behind is "late" (reordered); further is "frame back".
 pub const REORDER_WINDOW: u64 = 50;
-/// This many consecutive frame-back datagrams mean the Tracker restarted its numbering.
+/// This many consecutive out-of-range datagrams (frame back or frame jump), consistent with
+/// each other, mean the Tracker restarted its numbering.
 pub const RESTART_RUN: u32 = 20;
+/// A forward jump of more than this many seconds' worth of frames (at `vicon.rate_hz`,
+/// capped at 2^31 - 1 frames) is not taken as a gap but as out of range ("frame jump"): a
+/// stray number, or the start of a new numbering (a restart from a number in the upper
+/// half of the u32 range looks like a forward jump in serial arithmetic).
+pub const MAX_GAP_S: f64 = 86_400.0;
+
+/// Serial-number difference `a - b` of two u32 frame numbers (RFC 1982 style): the
+/// difference modulo 2^32 read as an i32. Positive: `a` is newer than `b`, so 0 is one
+/// frame after 0xFFFF_FFFF. Exact for numbers less than 2^31 apart; the one undefined case
+/// of RFC 1982 (exactly 2^31 apart) reads as behind.
+pub fn serial_diff(a: u32, b: u32) -> i32 {
+    a.wrapping_sub(b) as i32
+}
+
+/// Where a datagram's frame number stands relative to the current frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Place {
+    /// The pending frame, a newer one, or the very first: its extended number.
+    Accept(u64),
+    /// Behind by at most [`REORDER_WINDOW`] (or the last published frame again).
+    Late,
+    /// Behind by more than [`REORDER_WINDOW`].
+    Back,
+    /// Ahead by more than the forward-jump limit.
+    Jump,
+}
 
 /// Counters of the assembly, all cumulative since start.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -54,6 +92,8 @@ pub struct Stats {
     pub timeout_frames: u64,
     /// Frame-number restarts detected (tracks reset).
     pub restarts: u64,
+    /// Wraps of the u32 frame number (0xFFFF_FFFF to 0) followed without a break.
+    pub frame_wraps: u64,
     /// Objects currently occluded or not valid in the last frame.
     pub last_not_valid: u32,
 }
@@ -84,17 +124,24 @@ pub struct Assembler {
     lim: Limits,
     timeout_ns: u64,
     source: u32,
+    /// Extended (unwrapped) frame number of the frame being assembled.
     pending_frame: Option<u64>,
     pending_first_ns: u64,
     pending: [Option<Pending>; MAX_FRAME_OBJECTS],
     n_pending: usize,
     hashes: [u64; MAX_FRAME_DATAGRAMS],
     n_hashes: usize,
+    /// Extended frame number of the last published frame.
     last_done: Option<u64>,
+    /// Largest forward step taken as a gap, frames.
+    max_jump: u64,
     /// Names present in the last completed frame (expected set without configured list).
     last_names: [Name; MAX_FRAME_OBJECTS],
     n_last_names: usize,
-    back_run: u32,
+    /// Consecutive out-of-range datagrams consistent with each other, and the newest
+    /// frame number among them.
+    jump_run: u32,
+    jump_newest: u32,
     out: TrafficFrame,
     stats: Stats,
 }
@@ -149,9 +196,11 @@ impl Assembler {
             hashes: [0; MAX_FRAME_DATAGRAMS],
             n_hashes: 0,
             last_done: None,
+            max_jump: ((rate * MAX_GAP_S) as u64).clamp(REORDER_WINDOW + 1, i32::MAX as u64),
             last_names: [[0; 24]; MAX_FRAME_OBJECTS],
             n_last_names: 0,
-            back_run: 0,
+            jump_run: 0,
+            jump_newest: 0,
             out: TrafficFrame {
                 source,
                 ..TrafficFrame::default()
@@ -186,30 +235,36 @@ impl Assembler {
                 return;
             }
         };
-        let f = dg.frame as u64;
-        // Where does this frame number stand?
+        // Where does this frame number stand? (Serial arithmetic: wrap-safe.)
         let reference = self.pending_frame.or(self.last_done);
-        if let Some(r) = reference {
-            let is_late = match self.pending_frame {
-                Some(p) => f < p,
-                None => f <= r,
-            };
-            if is_late {
-                if r - f <= REORDER_WINDOW {
-                    self.back_run = 0;
-                    self.stats.rejects.add(Reject::LateDatagram);
-                    return;
+        let f = match self.place(dg.frame) {
+            Place::Accept(f) => {
+                if reference.is_some_and(|r| f >> 32 != r >> 32) {
+                    self.stats.frame_wraps += 1;
                 }
-                self.back_run += 1;
-                if self.back_run < RESTART_RUN {
-                    self.stats.rejects.add(Reject::FrameBack);
-                    return;
-                }
-                // The numbering restarted: publish nothing old, start over.
-                self.restart();
+                f
             }
-        }
-        self.back_run = 0;
+            Place::Late => {
+                self.jump_run = 0;
+                self.stats.rejects.add(Reject::LateDatagram);
+                return;
+            }
+            out @ (Place::Back | Place::Jump) => {
+                if !self.out_of_range_run(dg.frame) {
+                    self.stats.rejects.add(if out == Place::Back {
+                        Reject::FrameBack
+                    } else {
+                        Reject::FrameJump
+                    });
+                    return;
+                }
+                // The numbering restarted: publish nothing old, start over, and follow
+                // the new numbering from this datagram's number.
+                self.restart();
+                dg.frame as u64
+            }
+        };
+        self.jump_run = 0;
         if let Some(p) = self.pending_frame
             && f > p
         {
@@ -269,6 +324,50 @@ impl Assembler {
             .map(|_| (self.pending_first_ns + self.timeout_ns).saturating_sub(now_ns))
     }
 
+    /// Classifies frame number `raw` against the pending frame (or, with none pending, the
+    /// last published one) in serial arithmetic; accepted numbers get their extended value.
+    fn place(&self, raw: u32) -> Place {
+        let (reference, pending) = match (self.pending_frame, self.last_done) {
+            (Some(p), _) => (p, true),
+            (None, Some(d)) => (d, false),
+            (None, None) => return Place::Accept(raw as u64),
+        };
+        // Truncation intended: the low 32 bits are the Tracker's number.
+        let d = serial_diff(raw, reference as u32);
+        let dist = d.unsigned_abs() as u64;
+        if d > 0 {
+            if dist > self.max_jump {
+                Place::Jump
+            } else {
+                Place::Accept(reference.saturating_add(dist))
+            }
+        } else if d == 0 && pending {
+            Place::Accept(reference)
+        } else if dist <= REORDER_WINDOW {
+            Place::Late
+        } else {
+            Place::Back
+        }
+    }
+
+    /// Counts an out-of-range datagram of frame `raw` into the current run when it is
+    /// consistent with the run (within [`REORDER_WINDOW`] behind to the forward-jump limit
+    /// ahead of the run's newest number), else starts a new run with it. True when the run
+    /// is long enough to be a new numbering.
+    fn out_of_range_run(&mut self, raw: u32) -> bool {
+        let d = serial_diff(raw, self.jump_newest) as i64;
+        if self.jump_run > 0 && d >= -(REORDER_WINDOW as i64) && d <= self.max_jump as i64 {
+            self.jump_run += 1;
+            if d > 0 {
+                self.jump_newest = raw;
+            }
+        } else {
+            self.jump_run = 1;
+            self.jump_newest = raw;
+        }
+        self.jump_run >= RESTART_RUN
+    }
+
     fn restart(&mut self) {
         self.stats.restarts += 1;
         self.pending_frame = None;
@@ -276,7 +375,7 @@ impl Assembler {
         self.n_hashes = 0;
         self.last_done = None;
         self.n_last_names = 0;
-        self.back_run = 0;
+        self.jump_run = 0;
         self.ego = Track::default();
         for s in self.slots.iter_mut().flatten() {
             s.track = Track::default();

@@ -70,7 +70,8 @@ pub enum Reject {
     NonPrintableName = 6,
     /// The same object name twice in one frame.
     DuplicateName = 7,
-    /// A frame number far behind the current one (not a reordering).
+    /// A frame number far behind the current one (not a reordering), in serial-number
+    /// arithmetic on the u32 (so a number just past the wrap is ahead, not behind).
     FrameBack = 8,
     /// A datagram from a sender not on `vicon.allowed_senders`.
     SenderNotAllowed = 9,
@@ -80,10 +81,13 @@ pub enum Reject {
     LateDatagram = 11,
     /// The same datagram twice (bytes identical) in one frame.
     DuplicateDatagram = 12,
+    /// A frame number implausibly far ahead of the current one (more than the assembler's
+    /// forward-jump limit): a stray number, or the first datagrams of a new numbering.
+    FrameJump = 13,
 }
 
 impl Reject {
-    pub const COUNT: usize = 13;
+    pub const COUNT: usize = 14;
     pub const ALL: [Reject; Self::COUNT] = [
         Reject::Truncated,
         Reject::ItemOverrun,
@@ -98,6 +102,7 @@ impl Reject {
         Reject::TooManyObjects,
         Reject::LateDatagram,
         Reject::DuplicateDatagram,
+        Reject::FrameJump,
     ];
 
     /// The health metric name of this reason's counter.
@@ -116,6 +121,7 @@ impl Reject {
             Reject::TooManyObjects => "rej_too_many_objects",
             Reject::LateDatagram => "rej_late_datagram",
             Reject::DuplicateDatagram => "rej_dup_datagram",
+            Reject::FrameJump => "rej_frame_jump",
         }
     }
 

@@ -130,6 +130,7 @@ impl HealthReporter {
         h.set("outliers", stats.outliers as f64);
         h.set("timeout_frames", stats.timeout_frames as f64);
         h.set("restarts", stats.restarts as f64);
+        h.set("frame_wraps", stats.frame_wraps as f64);
         h.set("not_valid_now", stats.last_not_valid as f64);
         h.set("parse_p50_us", parse.quantile_us(0.5));
         h.set("parse_p99_us", parse.quantile_us(0.99));

@@ -193,6 +193,11 @@ pub struct Scenario {
     /// Vicon datagram size limit, bytes (Tracker setting: 256, 512 or 1024).
     #[serde(default = "default_datagram_bytes")]
     pub datagram_bytes: usize,
+    /// Vicon frame number of the first simulated frame (u32, default 1). The simulator's
+    /// numbers wrap from 0xFFFF_FFFF to 0 like the Tracker's: a value just below the wrap
+    /// exercises it.
+    #[serde(default = "default_first_frame")]
+    pub first_frame: u32,
     pub road: ScenarioRoad,
     pub ego: ScenarioEgo,
     #[serde(default)]
@@ -205,6 +210,10 @@ pub struct Scenario {
 
 fn default_datagram_bytes() -> usize {
     1024
+}
+
+fn default_first_frame() -> u32 {
+    1
 }
 
 /// The built-in default: the paper's 3-lane, 5-obstacle case.

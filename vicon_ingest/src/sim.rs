@@ -171,7 +171,7 @@ impl Simulator {
             scenario: scenario.clone(),
             dt,
             step_count: 0,
-            frame: 1,
+            frame: u64::from(scenario.first_frame),
             tf: Transform::new(&cfg.vicon.transform),
             rng: Rng::new(scenario.seed),
             ego,
@@ -199,7 +199,8 @@ impl Simulator {
         self.step_count as f64 * self.dt
     }
 
-    /// Vicon frame number of the current state.
+    /// Vicon frame number of the current state, extended past 2^32 (the datagrams carry
+    /// its low 32 bits, as the Tracker's counter wraps).
     pub fn frame(&self) -> u64 {
         self.frame
     }
@@ -428,6 +429,7 @@ impl Simulator {
         if noise.frame_loss > 0.0 && self.rng.uniform() < noise.frame_loss {
             return;
         }
+        // The Tracker's u32 counter: wraps from 0xFFFF_FFFF to 0 (truncation intended).
         let frame = self.frame as u32;
         let mut objects = [None::<RawObject>; MAX_OBSTACLES + 1];
         let vehicles = std::iter::once(&self.ego).chain(self.obstacles.iter().map(|o| &o.v));

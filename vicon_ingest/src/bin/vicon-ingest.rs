@@ -512,12 +512,14 @@ fn print_summary(st: &Stats, parse: &Latency, publish: &Latency) {
         .map(|r| format!("{}={}", r.metric(), st.rejects.get(*r)))
         .collect();
     eprintln!(
-        "vicon-ingest: {} frames from {} datagrams; missing frames {} in {} gaps (max {}); occluded {}; outliers {}; rejected {} [{}]; parse p50/p99 {:.1}/{:.1} us; publish p50/p99 {:.1}/{:.1} us",
+        "vicon-ingest: {} frames from {} datagrams; missing frames {} in {} gaps (max {}); restarts {}; frame wraps {}; occluded {}; outliers {}; rejected {} [{}]; parse p50/p99 {:.1}/{:.1} us; publish p50/p99 {:.1}/{:.1} us",
         st.frames,
         st.datagrams,
         st.frames_missing,
         st.gap_events,
         st.max_gap_frames,
+        st.restarts,
+        st.frame_wraps,
         st.occluded,
         st.outliers,
         st.rejects.total(),
@@ -548,6 +550,7 @@ fn bench(args: &Args) -> Result<()> {
         seed: 13,
         duration_s: 1e6,
         datagram_bytes: 1024,
+        first_frame: 1,
         road: ScenarioRoad {
             n_lanes: lanes,
             lane_width: lw,

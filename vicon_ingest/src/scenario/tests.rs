@@ -104,6 +104,7 @@ fn defaults_of_a_minimal_scenario() {
     let s = Scenario::from_toml_str(MINIMAL, "t").unwrap();
     assert_eq!(s.obstacles[0].behaviour, Behaviour::Constant);
     assert_eq!(s.datagram_bytes, 1024);
+    assert_eq!(s.first_frame, 1);
     assert_eq!(s.noise, ScenarioNoise::default());
     assert_eq!(s.lane_centre(1), 6.0);
 }
@@ -141,6 +142,22 @@ fn bad_scenarios_name_the_key_and_the_expectation() {
         "duration_s = 10.0\ndatagram_bytes = 40",
     ));
     assert!(e.contains("datagram_bytes"), "{e}");
+    for bad in ["-1", "4294967296", "1.5"] {
+        let e = err(&MINIMAL.replace(
+            "duration_s = 10.0",
+            &format!("duration_s = 10.0\nfirst_frame = {bad}"),
+        ));
+        assert!(e.contains("first_frame") && e.contains("u32"), "{bad}: {e}");
+    }
+    let s = Scenario::from_toml_str(
+        &MINIMAL.replace(
+            "duration_s = 10.0",
+            "duration_s = 10.0\nfirst_frame = 4294967295",
+        ),
+        "t",
+    )
+    .unwrap();
+    assert_eq!(s.first_frame, u32::MAX);
     let e = err(&MINIMAL.replace("name = \"car_1\"", "name = \"\""));
     assert!(e.contains("obstacles[0].name"), "{e}");
 }

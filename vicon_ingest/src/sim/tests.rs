@@ -55,9 +55,10 @@ fn cfg_with_ids(s: &Scenario) -> Config {
     c
 }
 
-#[test]
-fn emitted_datagrams_round_trip_through_the_parser_to_the_truth() {
-    let s = scenario("", TWO);
+/// 400 frames of scenario `TWO` (with `extra` keys) emitted, parsed and assembled: every
+/// frame equals the truth; returns the assembler's counters.
+fn round_trip_to_the_truth(extra: &str) -> crate::assemble::Stats {
+    let s = scenario(extra, TWO);
     let mut cfg = cfg_with_ids(&s);
     // A non-trivial Vicon placement of the road.
     cfg.vicon.transform.origin_x_mm = 12_345.0;
@@ -106,6 +107,44 @@ fn emitted_datagrams_round_trip_through_the_parser_to_the_truth() {
         now += 10_000_000;
     }
     assert_eq!(asm.stats().rejects.total(), 0);
+    *asm.stats()
+}
+
+#[test]
+fn emitted_datagrams_round_trip_through_the_parser_to_the_truth() {
+    let st = round_trip_to_the_truth("");
+    assert_eq!((st.frames, st.frames_missing, st.restarts), (400, 0, 0));
+    assert_eq!(st.frame_wraps, 0);
+}
+
+#[test]
+fn the_round_trip_holds_across_the_u32_frame_number_wrap() {
+    // 196 frames before the wrap: frames 0xFFFF_FF3C ..= 0xFFFF_FFFF, then 0, 1, ...
+    let first = u32::MAX - 195;
+    let s = scenario(&format!("first_frame = {first}"), TWO);
+    let mut sim = Simulator::new(&s, &base_cfg()).unwrap();
+    assert_eq!(sim.frame(), u64::from(first));
+    let mut numbers = Vec::new();
+    for _ in 0..198 {
+        sim.emit(&mut |d| numbers.push(Datagram::parse(d).unwrap().frame));
+        sim.step(None);
+    }
+    numbers.dedup();
+    assert_eq!(
+        numbers[195..],
+        [u32::MAX, 0, 1],
+        "the datagrams wrap like the Tracker's"
+    );
+    assert_eq!(
+        sim.frame(),
+        (1u64 << 32) + 2,
+        "the truth's frame count goes on"
+    );
+    // Positions, velocities (frame-number time across the wrap) and the extended
+    // vicon_frame all equal the truth; no gap, no restart, one wrap.
+    let st = round_trip_to_the_truth(&format!("first_frame = {first}"));
+    assert_eq!((st.frames, st.frames_missing, st.gap_events), (400, 0, 0));
+    assert_eq!((st.restarts, st.frame_wraps), (0, 1));
 }
 
 #[test]
