@@ -233,14 +233,17 @@ impl Figure for Fig3<'_> {
                 .map(|i| x0 + (x1 - x0) * i as f64 / n as f64)
                 .collect();
             let bounds: Vec<(f64, f64)> = xs.iter().map(|&x| boundaries(p, &obs, x)).collect();
-            let sides: [(&str, RGBColor, fn(&(f64, f64)) -> f64); 2] = [
-                ("upper boundary y~l(x)", UPPER, |b| b.1),
-                ("lower boundary y~r(x)", LOWER, |b| b.0),
+            // (label, colour, upper?) of each boundary.
+            let sides = [
+                ("upper boundary y~l(x)", UPPER, true),
+                ("lower boundary y~r(x)", LOWER, false),
             ];
-            for (label, color, side) in sides {
+            for (label, color, upper) in sides {
                 let drawn = chart
                     .draw_series(LineSeries::new(
-                        xs.iter().zip(&bounds).map(|(&x, b)| (x, side(b))),
+                        xs.iter()
+                            .zip(&bounds)
+                            .map(|(&x, b)| (x, if upper { b.1 } else { b.0 })),
                         color.stroke_width(2),
                     ))
                     .map_err(e)?;
