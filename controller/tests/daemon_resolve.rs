@@ -2,18 +2,21 @@
 //! corridor infeasible, so the rules' vector is solved instead" (`daemon::step`, step 7 in
 //! docs/controller.md).
 //!
-//! Why the scenes need the physical lateral limits `ego.uy_min` / `ego.uy_max`:
-//! `check_lambda` judges a vector along the constant-speed reference rollout, and without
-//! lateral limits the solver's `uy` bounds at stage k cross only where the corridor itself
-//! has no width at the stage position `x_k` (`uy` may be as large as needed to reach any
-//! `y_{k+1}`). The daemon's first solve is cold, from zero controls, i.e. exactly along
-//! the reference rollout. So with the default configuration a vector that passes the check
-//! can only become infeasible through the one-step lag compensation (the solver sees the
-//! obstacles one stage further on, so stage N of the reference, which the check does not
-//! look at, enters the horizon) or through a warm start that drove elsewhere. With
-//! `uy_max` configured, a required lateral move that the ego cannot make in time from its
-//! lateral velocity is infeasible for every control sequence, which the tests below show
-//! independently of the solver before asserting what the daemon does.
+//! How a vector that passes the check can be infeasible for the solver: `check_lambda`
+//! judges it along the constant-speed reference rollout at stages 0..N-1, with the
+//! obstacles as measured. Without lateral limits (the shipped configs) the solver's `uy`
+//! bounds at stage k cross only where the corridor has no width at the stage position
+//! `x_k` (`uy` may be as large as needed), and the daemon's first solve starts from zero
+//! controls, i.e. along the reference rollout. What differs is
+//! - the one-step lag compensation: the solver sees the obstacles one stage further on, so
+//!   the reference's stage N, which the check does not look at, enters the horizon
+//!   (`shipped_config_...` below);
+//! - the warm start: a previous plan that accelerates reaches obstacle windows the
+//!   constant-speed reference does not reach within the horizon;
+//! - the physical lateral limits `ego.uy_min` / `ego.uy_max`: a lateral move the ego
+//!   cannot make in time from its lateral velocity is infeasible for every control
+//!   sequence, which the tests show independently of the solver (reachable sets) before
+//!   asserting what the daemon does.
 
 use controller::config::Config;
 use controller::corridor::Corridor;
@@ -169,6 +172,92 @@ fn structurally_infeasible_stage(
     None
 }
 
+/// The daemon's first cycle with the LLM's `llm` (whose cold solve gave `llm_info`,
+/// infeasible) on `scene`: the rules' vector is solved instead and its plan commanded.
+/// Returns the command.
+fn assert_resolved_by_rules(
+    c: &Config,
+    ego: &State,
+    scene: &[(u32, State)],
+    rules: &[i8],
+    llm: &[i8],
+    llm_info: &SolveInfo,
+) -> ControlCommand {
+    let p = Params::from_config(c);
+    let obs = obstacles(scene);
+    assert_ne!(rules, llm);
+    let (u_rules, rules_info, rules_mpc) = cold_solve(&p, ego, &obs, rules);
+    assert!(
+        !matches!(rules_info.status, SolveStatus::Infeasible { .. }),
+        "the rules' corridor must be solvable: {rules_info:?}"
+    );
+
+    // The daemon's step (fresh advice, 20 ms old).
+    let mut ctl = Controller::from_config(c);
+    let f = frame(NOW, *ego, scene);
+    let entries: Vec<(u32, i8)> = scene.iter().zip(llm).map(|(s, &l)| (s.0, l)).collect();
+    let a = llm_advice(NOW - 20 * MS, &entries);
+    let cmd = step(&mut ctl, &f, Some(&a), NOW);
+
+    // Rules' vector, every entry marked as replacing an infeasible choice; normal control.
+    let expected: Vec<_> = scene
+        .iter()
+        .zip(rules)
+        .map(|(s, &l)| (s.0, l as i32, LAMBDA_SRC_RULES, LREASON_INFEASIBLE))
+        .collect();
+    assert_eq!(used(&cmd), expected);
+    assert_eq!(
+        (cmd.mode, cmd.reason),
+        (MODE_NORMAL, CMD_REASON_OK),
+        "{cmd:?}"
+    );
+    assert_eq!(cmd.solve_status, rules_info.status.code());
+    assert_ne!(cmd.solve_status, SOLVE_INFEASIBLE);
+    assert_eq!(cmd.infeasible_stage, 0);
+    // The command is the rules' cold solve, bit for bit (same inputs, same solver), and
+    // the reported work is both solves.
+    assert_eq!([cmd.ux, cmd.uy], u_rules);
+    assert_eq!(cmd.cost, rules_info.cost);
+    assert_eq!(cmd.iterations, llm_info.iterations + rules_info.iterations);
+    let plan = rules_mpc.plan();
+    assert_eq!(cmd.horizon as usize, plan.n);
+    assert_eq!(&cmd.plan_states[..=plan.n], &plan.states[..=plan.n]);
+    assert_eq!(&cmd.plan_controls[..plan.n], &plan.controls[..plan.n]);
+    // No infeasible command: every stage of the plan sent is within its bounds (which
+    // include the physical lateral limits when configured).
+    for (k, (u, b)) in plan
+        .controls
+        .iter()
+        .zip(&plan.bounds)
+        .take(plan.n)
+        .enumerate()
+    {
+        assert!(b[0] <= b[1] && b[2] <= b[3], "stage {k} crossed: {b:?}");
+        assert!(
+            u[0] >= b[0] - 1e-9 && u[0] <= b[1] + 1e-9,
+            "stage {k}: {u:?} {b:?}"
+        );
+        assert!(
+            u[1] >= b[2] - 1e-9 && u[1] <= b[3] + 1e-9,
+            "stage {k}: {u:?} {b:?}"
+        );
+        assert!(u[1] >= p.uy_min - 1e-9 && u[1] <= p.uy_max + 1e-9);
+    }
+
+    let n = ctl.counters();
+    assert_eq!(
+        (
+            n.lambda_llm,
+            n.llm_resolved_by_rules,
+            n.normal,
+            n.infeasible,
+            n.minimum_risk
+        ),
+        (1, 1, 1, 0, 0)
+    );
+    cmd
+}
+
 /// Ego in the middle lane halfway into a lane change to the right (vy = -2 m/s); a slow car
 /// 20 m ahead in the middle lane, 0.2 m left of its centre. The rules pass it below
 /// (+1, the side the ego is already moving to, which leaves the wider corridor); the LLM
@@ -206,73 +295,80 @@ fn llm_vector_that_passes_the_check_but_is_infeasible_is_resolved_with_the_rules
         matches!(llm_info.status, SolveStatus::Infeasible { .. }),
         "the solver must report the LLM's corridor infeasible: {llm_info:?} (structurally blocked at stage {k_bad:?})"
     );
-    let (u_rules, rules_info, rules_mpc) = cold_solve(&p, &EGO, &obs, &rules);
+    let cmd = assert_resolved_by_rules(&c, &EGO, &scene, &rules, &llm, &llm_info);
+    assert_ne!([cmd.ux, cmd.uy], u_llm);
+}
+
+/// With the shipped configuration (no lateral limits) the path is reached through the
+/// one-step lag compensation. The LLM says "pass above" a slow car in the top lane, a side
+/// the road does not have (`y_i + c > y_hi`: no room wherever the car's pulse is high). At
+/// constant speed the ego meets the car's window only at stage N, which `check_lambda`
+/// (stages 0..N-1) does not look at, so the vector passes. The solver sees the obstacles
+/// one stage further on (`lag_compensate`): along its zero-control start the corridor is
+/// crossed at stage N-1, and it ends `Infeasible` there. (A feasible plan does exist,
+/// gentle braking keeps the ego out of the window, shown below: the solver does not find
+/// it from that start within its 8 crossed iterations.) The rules pass the car below.
+#[test]
+fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_resolved_with_the_rules() {
+    let c = Config::default();
+    let p = Params::from_config(&c);
+    assert!(p.uy_min == f64::NEG_INFINITY && p.uy_max == f64::INFINITY && p.n_lanes == 3);
+    let ego: State = [0.0, 6.0, 20.0, 0.0];
+    // 186 m ahead at 5 m/s: closing 15 m/s, 3.75 m per stage.
+    let scene = [(1, [186.0, 10.0, 5.0, 0.0])];
+    let obs = obstacles(&scene);
+    let mut rules = [0i8];
+    rules_lambda(&p, &ego, &obs, &mut rules);
+    let llm = [-1i8];
+
+    // Preconditions: the scene exercises the path, for the reason stated above.
+    assert_eq!(rules, [1], "the rules should pass the car below");
     assert!(
-        !matches!(rules_info.status, SolveStatus::Infeasible { .. }),
-        "the rules' corridor must be solvable: {rules_info:?}"
-    );
-    assert_ne!(u_llm, u_rules);
-
-    // The daemon's step.
-    let mut ctl = Controller::from_config(&c);
-    let f = frame(NOW, EGO, &scene);
-    let a = llm_advice(NOW - 20 * MS, &[(1, llm[0])]);
-    let cmd = step(&mut ctl, &f, Some(&a), NOW);
-
-    // Rules' vector, marked as replacing an infeasible choice; normal control.
-    assert_eq!(
-        used(&cmd),
-        vec![(1, rules[0] as i32, LAMBDA_SRC_RULES, LREASON_INFEASIBLE)]
+        obs[0].y + p.clearance > p.y_hi(),
+        "passing above must have no room"
     );
     assert_eq!(
-        (cmd.mode, cmd.reason),
-        (MODE_NORMAL, CMD_REASON_OK),
-        "{cmd:?}"
+        check_lambda(&p, &ego, &obs, &llm),
+        Ok(()),
+        "the LLM's vector must pass check_lambda"
     );
-    assert_eq!(cmd.solve_status, rules_info.status.code());
-    assert_ne!(cmd.solve_status, SOLVE_INFEASIBLE);
-    assert_eq!(cmd.infeasible_stage, 0);
-    // The command is the rules' cold solve, bit for bit (same inputs, same solver), and
-    // the reported work is both solves.
-    assert_eq!([cmd.ux, cmd.uy], u_rules);
-    assert_eq!(cmd.cost, rules_info.cost);
-    assert_eq!(cmd.iterations, llm_info.iterations + rules_info.iterations);
-    let plan = rules_mpc.plan();
-    assert_eq!(cmd.horizon as usize, plan.n);
-    assert_eq!(&cmd.plan_states[..=plan.n], &plan.states[..=plan.n]);
-    assert_eq!(&cmd.plan_controls[..plan.n], &plan.controls[..plan.n]);
-    // No infeasible command: every stage of the plan sent is within its bounds, and the
-    // lateral command within the physical limits.
-    for (k, (u, b)) in plan
-        .controls
-        .iter()
-        .zip(&plan.bounds)
-        .take(plan.n)
-        .enumerate()
-    {
-        assert!(b[0] <= b[1] && b[2] <= b[3], "stage {k} crossed: {b:?}");
+    let n = p.n;
+    let width = |corr: &Corridor, k: usize| {
+        let l = corr.lateral(k, ego[0] + ego[2] * k as f64 * p.dt);
+        l.upper - l.lower
+    };
+    let mut plain = Corridor::new(&p);
+    plain.build(&p, &obs, &llm);
+    let mut shifted_obs = vec![Obstacle::default(); 1];
+    lag_compensate(&p, &ego, &obs, &mut shifted_obs);
+    let mut shifted = Corridor::new(&p);
+    shifted.build(&p, &shifted_obs, &llm);
+    assert!(width(&plain, n - 1) > 0.0 && width(&plain, n) < 0.0);
+    assert!(width(&shifted, n - 1) < 0.0);
+    let (u_llm, llm_info, _) = cold_solve(&p, &ego, &obs, &llm);
+    assert_eq!(
+        llm_info.status,
+        SolveStatus::Infeasible {
+            stage: n - 1,
+            axis: 1
+        },
+        "the solver must report the LLM's corridor infeasible at the last stage"
+    );
+    // A feasible plan: constant braking at 0.1 m/s^2, no lateral control, every stage
+    // within the solver's (lag-compensated) bounds.
+    let mut s = ego;
+    for k in 0..n {
+        let b = shifted.bounds(k, &s);
+        let u = [-0.1, 0.0];
         assert!(
-            u[0] >= b[0] - 1e-9 && u[0] <= b[1] + 1e-9,
-            "stage {k}: {u:?} {b:?}"
+            b.lo[0] <= u[0] && u[0] <= b.hi[0] && b.lo[1] <= u[1] && u[1] <= b.hi[1],
+            "stage {k}: {b:?}"
         );
-        assert!(
-            u[1] >= b[2] - 1e-9 && u[1] <= b[3] + 1e-9,
-            "stage {k}: {u:?} {b:?}"
-        );
-        assert!(u[1] >= p.uy_min - 1e-9 && u[1] <= p.uy_max + 1e-9);
+        s = controller::ddp::dynamics(p.dt, &s, &u);
     }
 
-    let n = ctl.counters();
-    assert_eq!(
-        (
-            n.lambda_llm,
-            n.llm_resolved_by_rules,
-            n.normal,
-            n.infeasible,
-            n.minimum_risk
-        ),
-        (1, 1, 1, 0, 0)
-    );
+    let cmd = assert_resolved_by_rules(&c, &ego, &scene, &rules, &llm, &llm_info);
+    assert_ne!([cmd.ux, cmd.uy], u_llm);
 }
 
 /// When the rules' vector is infeasible too, the re-solve does not rescue the cycle: the
