@@ -457,3 +457,92 @@ fn udp_mode_counts_bad_input_by_reason_records_and_replays() {
     assert_eq!(summary(&err), live);
     assert!(Path::new(&log).metadata().unwrap().len() > 16);
 }
+
+#[test]
+fn sim_mode_runs_across_the_u32_frame_number_wrap_without_a_gap_or_a_restart() {
+    // The simulator starts 100 frames (1 s) before the Tracker counter wraps.
+    let first = u32::MAX - 99;
+    let sb = Sandbox::new("wrap");
+    let text = SCENARIO.replace(
+        "duration_s = 30.0",
+        &format!("duration_s = 2.5\nfirst_frame = {first}"),
+    );
+    let scn = sb.write("scn.toml", &text);
+    let cfg = sb.write(
+        "corra.toml",
+        &format!(
+            "{}[vicon]\nsource = \"sim\"\nscenario = \"{}\"\n",
+            sb.ipc_toml(),
+            scn.display()
+        ),
+    );
+    let node = sb.node();
+    let frames = ipc::subscriber::<TrafficFrame>(&node, service::TRAFFIC_FRAME).unwrap();
+    let health = ipc::subscriber::<Health>(&node, service::HEALTH).unwrap();
+    let proc = Proc::start(&["--config", cfg.to_str().unwrap()]);
+    let scenario = vicon_ingest::scenario::Scenario::from_toml_str(&text, "e2e").unwrap();
+    let mut got: Vec<TrafficFrame> = Vec::new();
+    let mut last_health: Option<Health> = None;
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(4000) {
+        if let Some(f) = ipc::take_latest(&frames) {
+            got.push(f);
+        }
+        while let Ok(Some(s)) = health.receive() {
+            if s.payload().process == PROC_VICON_INGEST {
+                last_health = Some(*s.payload());
+            }
+        }
+        if last_health.is_some_and(|h| h.state == shm_types::STATE_STOPPING) {
+            break;
+        }
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    let (status, err) = proc.wait();
+    assert!(status.success(), "{err}");
+    assert!(got.len() > 100, "frames received: {}", got.len());
+    for w in got.windows(2) {
+        assert!(
+            w[1].vicon_frame > w[0].vicon_frame,
+            "{} then {}",
+            w[0].vicon_frame,
+            w[1].vicon_frame
+        );
+    }
+    let wrap = 1u64 << 32;
+    assert!(got.iter().any(|f| f.vicon_frame < wrap));
+    assert!(got.iter().filter(|f| f.vicon_frame > wrap + 10).count() > 50);
+    // Every frame, on both sides of the wrap, matches the scenario at its frame time.
+    for f in got.iter().filter(|f| f.vicon_frame > u64::from(first) + 10) {
+        let t = (f.vicon_frame - u64::from(first)) as f64 / 100.0;
+        assert!(f.ego.is_valid());
+        assert!(
+            (f.ego.x - 20.0 * t).abs() < 1e-6,
+            "ego x {} at t {t}",
+            f.ego.x
+        );
+        assert!((f.ego.vx - 20.0).abs() < 1e-6, "ego vx {}", f.ego.vx);
+        for (o, s) in f.obstacles().iter().zip(&scenario.obstacles) {
+            assert!(o.is_valid() && o.id == s.id);
+            assert!(
+                (o.x - (s.x + s.speed * t)).abs() < 1e-6,
+                "{} x {}",
+                s.name,
+                o.x
+            );
+            assert!((o.vx - s.speed).abs() < 1e-6);
+        }
+    }
+    let h = last_health.expect("a health record");
+    let m = |k: &str| h.get(k).unwrap_or(-1.0);
+    assert_eq!(
+        (m("frame_wraps"), m("restarts"), m("rejected_total")),
+        (1.0, 0.0, 0.0)
+    );
+    assert_eq!((m("frames_missing"), m("gap_events")), (0.0, 0.0));
+    assert!(m("frames") >= 240.0, "frames {}", m("frames"));
+    assert!(
+        err.contains("missing frames 0 in 0 gaps") && err.contains("restarts 0; frame wraps 1"),
+        "{err}"
+    );
+}
