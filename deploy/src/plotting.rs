@@ -58,6 +58,19 @@ pub trait Figure {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult;
 }
 
+/// Fills a figure white and, when `title` is given, writes it across the top (28 px);
+/// returns the area to draw in (below the title).
+pub fn page<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    title: Option<&str>,
+) -> std::result::Result<DrawingArea<DB, Shift>, String> {
+    root.fill(&WHITE).map_err(e)?;
+    match title {
+        Some(t) => root.titled(t, ("sans-serif", 28)).map_err(e),
+        None => Ok(root.clone()),
+    }
+}
+
 /// Writes `<stem>.svg` and `<stem>.png` into `dir` with the same drawing routine; returns
 /// both paths (SVG first).
 pub fn write_figure<F: Figure>(

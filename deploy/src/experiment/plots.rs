@@ -3,7 +3,7 @@
 //! time per horizon (p50 and p99 bars).
 
 use super::RunResult;
-use crate::plotting::{DResult, Figure, draw_legend, e, font, line_mark, write_figure};
+use crate::plotting::{DResult, Figure, draw_legend, e, font, line_mark, page, write_figure};
 use anyhow::Result;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -21,7 +21,7 @@ struct Speeds<'a> {
 
 impl Figure for Speeds<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult {
-        root.fill(&WHITE).map_err(e)?;
+        let root = page(root, None)?;
         let rows = self.scenes.len().max(1);
         let panels = root.split_evenly((rows, 1));
         for (panel, (idx, c, b)) in panels.iter().zip(&self.scenes) {
@@ -88,7 +88,7 @@ struct SolveBars<'a> {
 
 impl Figure for SolveBars<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult {
-        root.fill(&WHITE).map_err(e)?;
+        let root = page(root, None)?;
         let panels = root.split_evenly((1, 2));
         for (panel, key) in panels.iter().zip(["p50_ms", "p99_ms"]) {
             let get = |planner: &str, n: usize| {

@@ -11,7 +11,7 @@
 
 use super::corridor::{CorridorObstacle, boundaries};
 use super::{FrameRec, Geometry, Recording};
-use crate::plotting::{DResult, Figure, draw_legend, e, line_mark, write_figure};
+use crate::plotting::{DResult, Figure, draw_legend, e, line_mark, page, write_figure};
 use anyhow::{Context, Result};
 use controller::Params;
 use plotters::coord::Shift;
@@ -158,16 +158,8 @@ impl Figure for Fig3<'_> {
             title,
             snapshots: times,
         } = *self.input;
-        root.fill(&WHITE).map_err(e)?;
-        let root = if self.text {
-            root.titled(
-                &format!("{title}: trajectories and sigmoid corridor boundaries"),
-                ("sans-serif", 28),
-            )
-            .map_err(e)?
-        } else {
-            root.clone()
-        };
+        let heading = format!("{title}: trajectories and sigmoid corridor boundaries");
+        let root = page(root, self.text.then_some(heading.as_str()))?;
         let whole = x_range(rec, &g);
         let panels = root.split_evenly((times.len().max(1), 1));
         let end_t = rec.frames.last().map_or(0.0, |f| f.t);
@@ -452,16 +444,8 @@ impl Figure for Fig4<'_> {
             title,
             ..
         } = *self.input;
-        root.fill(&WHITE).map_err(e)?;
-        let root = if self.text {
-            root.titled(
-                &format!("{title}: speed and position profiles"),
-                ("sans-serif", 28),
-            )
-            .map_err(e)?
-        } else {
-            root.clone()
-        };
+        let heading = format!("{title}: speed and position profiles");
+        let root = page(root, self.text.then_some(heading.as_str()))?;
         let t_end = rec.frames.last().map_or(1.0, |f| f.t);
         let ego = |f: fn(&super::ObjSample) -> f64| -> Vec<(f64, f64)> {
             rec.frames.iter().map(|fr| (fr.t, f(&fr.ego))).collect()
