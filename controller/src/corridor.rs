@@ -59,7 +59,15 @@ pub struct StageBounds {
     /// affine in y, vx, vy).
     pub dd_lo_x: [f64; 2],
     pub dd_hi_x: [f64; 2],
+    /// What defines the uy upper / lower bound: an obstacle (its index inside the
+    /// corridor), [`BY_EDGE`] (the road-edge margin) or [`BY_CLIP`] (the physical limit).
+    pub(crate) by: [u8; 2],
 }
+
+/// [`StageBounds`]' `by`: the road-edge margin defines the bound.
+pub(crate) const BY_EDGE: u8 = 254;
+/// [`StageBounds`]' `by`: the physical limit `uy_max` / `uy_min` defines the bound.
+pub(crate) const BY_CLIP: u8 = 255;
 
 impl StageBounds {
     /// The first axis whose bounds cross (lower > upper), if any.
@@ -174,10 +182,15 @@ pub struct Corridor {
     amp: [f64; MAX_OBSTACLES],
     /// swp1 = x_i(t_k) - d_rear per stage.
     swp1: [[f64; MAX_OBSTACLES]; MAX_HORIZON + 1],
-    /// Per stage, the shaping obstacles (indices into the arrays above) whose pulse can be
-    /// non-zero; all of them unless [`Corridor::restrict_to_reach`] narrowed the list.
-    relevant: [[u8; MAX_OBSTACLES]; MAX_HORIZON + 1],
-    n_relevant: [u8; MAX_HORIZON + 1],
+    /// e^a - 1 (one-exp pulses).
+    expm1_a: f64,
+    /// Per stage, the obstacles (indices into the arrays above) that pull the upper
+    /// boundary down (`up`) or push the lower one up (`dn`) and whose pulse can be non-zero
+    /// there; all of them unless [`Corridor::restrict_to_reach`] narrowed the lists.
+    up: [[u8; MAX_OBSTACLES]; MAX_HORIZON + 1],
+    n_up: [u8; MAX_HORIZON + 1],
+    dn: [[u8; MAX_OBSTACLES]; MAX_HORIZON + 1],
+    n_dn: [u8; MAX_HORIZON + 1],
 }
 
 impl Corridor {
@@ -200,8 +213,11 @@ impl Corridor {
             side: [0; MAX_OBSTACLES],
             amp: [0.0; MAX_OBSTACLES],
             swp1: [[0.0; MAX_OBSTACLES]; MAX_HORIZON + 1],
-            relevant: [[0; MAX_OBSTACLES]; MAX_HORIZON + 1],
-            n_relevant: [0; MAX_HORIZON + 1],
+            expm1_a: 0.0,
+            up: [[0; MAX_OBSTACLES]; MAX_HORIZON + 1],
+            n_up: [0; MAX_HORIZON + 1],
+            dn: [[0; MAX_OBSTACLES]; MAX_HORIZON + 1],
+            n_dn: [0; MAX_HORIZON + 1],
         };
         c.build(p, &[], &[]);
         c
@@ -220,6 +236,11 @@ impl Corridor {
         self.width_z = p.slope * (p.d_rear + p.d_front);
         self.exp_a = if self.width_z <= ONE_EXP_MAX_A {
             self.width_z.exp()
+        } else {
+            f64::INFINITY
+        };
+        self.expm1_a = if self.width_z <= ONE_EXP_MAX_A {
+            self.width_z.exp_m1()
         } else {
             f64::INFINITY
         };
@@ -273,12 +294,38 @@ impl Corridor {
             m += 1;
         }
         self.n_obs = m;
-        for (list, cnt) in self.relevant.iter_mut().zip(self.n_relevant.iter_mut()) {
-            for (j, v) in list.iter_mut().enumerate() {
+        for k in 0..=self.n {
+            self.set_lists(k, |_| true);
+        }
+    }
+
+    /// Rebuilds stage `k`'s per-side obstacle lists from the obstacles `keep` accepts.
+    fn set_lists(&mut self, k: usize, keep: impl Fn(usize) -> bool) {
+        let (Some(up), Some(n_up), Some(dn), Some(n_dn)) = (
+            self.up.get_mut(k),
+            self.n_up.get_mut(k),
+            self.dn.get_mut(k),
+            self.n_dn.get_mut(k),
+        ) else {
+            return;
+        };
+        let (mut cu, mut cd) = (0usize, 0usize);
+        for (j, &side) in self.side.iter().enumerate().take(self.n_obs) {
+            if !keep(j) {
+                continue;
+            }
+            let (list, c) = if side > 0 {
+                (&mut *up, &mut cu)
+            } else {
+                (&mut *dn, &mut cd)
+            };
+            if let Some(v) = list.get_mut(*c) {
                 *v = j as u8;
             }
-            *cnt = m as u8;
+            *c += 1;
         }
+        *n_up = cu as u8;
+        *n_dn = cd as u8;
     }
 
     /// Narrows, per stage, the obstacles evaluated to those whose pulse is not saturated
@@ -296,24 +343,14 @@ impl Corridor {
         let (mut x_hi, mut v_hi) = (ego[0], ego[2]);
         let n = self.n;
         for k in 0..=n {
-            if let (Some(list), Some(cnt), Some(row)) = (
-                self.relevant.get_mut(k),
-                self.n_relevant.get_mut(k),
-                self.swp1.get(k),
-            ) {
-                let mut c = 0usize;
-                for (j, &swp1) in row.iter().enumerate().take(self.n_obs) {
-                    let z1_max = self.slope * (x_hi - swp1);
-                    let z2_min = self.slope * (x_lo - swp1) - self.width_z;
-                    if z1_max > -SATURATED_Z && z2_min < SATURATED_Z {
-                        if let Some(v) = list.get_mut(c) {
-                            *v = j as u8;
-                        }
-                        c += 1;
-                    }
-                }
-                *cnt = c as u8;
-            }
+            let row = self.swp1.get(k).copied().unwrap_or([0.0; MAX_OBSTACLES]);
+            let (slope, width_z) = (self.slope, self.width_z);
+            self.set_lists(k, |j| {
+                let swp1 = row.get(j).copied().unwrap_or(0.0);
+                let z1_max = slope * (x_hi - swp1);
+                let z2_min = slope * (x_lo - swp1) - width_z;
+                z1_max > -SATURATED_Z && z2_min < SATURATED_Z
+            });
             // Least x: the lower ux bound every step (or ux_max where it crosses).
             let lo_u = {
                 let l = (-v_lo / t).max(self.ux_min);
@@ -335,6 +372,25 @@ impl Corridor {
     /// Obstacles that shape the corridor.
     pub fn active_obstacles(&self) -> usize {
         self.n_obs
+    }
+
+    /// The pulse value p_{i,k}(x) with `swp1 = swp1_{i,k}`; None when saturated to zero.
+    /// With one `exp`: `p = s1 - s2 = t1 (e^a - 1) / ((1 + t1)(1 + t1 e^a))`, `t1 = e^-z1`,
+    /// a sum and product of positive terms (no cancellation anywhere).
+    #[inline]
+    fn pulse_value(&self, swp1: f64, x: f64) -> Option<f64> {
+        let z1 = self.slope * (x - swp1);
+        let z2 = z1 - self.width_z;
+        if !(z1 > -SATURATED_Z && z2 < SATURATED_Z) {
+            return None;
+        }
+        if self.width_z <= ONE_EXP_MAX_A {
+            // -z1 < 40 and -z1 > -(40 + a) >= -80: no clamp needed.
+            let t1 = (-z1).exp();
+            Some(t1 * self.expm1_a / ((1.0 + t1) * (1.0 + t1 * self.exp_a)))
+        } else {
+            self.pulse(swp1, x).map(|(p, _, _)| p)
+        }
     }
 
     /// The pulse p_{i,k}(x) with `swp1 = swp1_{i,k}`, dp/dx and d^2p/dx^2; None when
@@ -367,51 +423,83 @@ impl Corridor {
         Some((pv, dp, ddp))
     }
 
-    /// The lateral boundaries at stage `k` (time k T) and longitudinal position `x`.
-    pub fn lateral(&self, k: usize, x: f64) -> Lateral {
-        let mut out = Lateral {
-            upper: self.y_hi,
-            d_upper: 0.0,
-            dd_upper: 0.0,
-            lower: self.y_lo,
-            d_lower: 0.0,
-            dd_lower: 0.0,
-            upper_by: usize::MAX,
-            lower_by: usize::MAX,
+    /// The largest `amp_j p_j(x)` over the obstacles `list` of stage `k` (0 when none is
+    /// positive) and the obstacle giving it ([`BY_EDGE`] for none).
+    #[inline]
+    fn deepest(&self, k: usize, list: &[u8], x: f64) -> (f64, u8) {
+        let mut best = 0.0;
+        let mut by = BY_EDGE;
+        let Some(row) = self.swp1.get(k) else {
+            return (best, by);
         };
-        let (Some(row), Some(list), Some(&cnt)) = (
-            self.swp1.get(k),
-            self.relevant.get(k),
-            self.n_relevant.get(k),
-        ) else {
-            return out;
-        };
-        for &j in list.iter().take(cnt as usize) {
-            let j = j as usize;
-            let Some((pv, dp, ddp)) = row.get(j).and_then(|&sw| self.pulse(sw, x)) else {
+        for &j in list {
+            let ju = j as usize;
+            let (Some(&sw), Some(&amp)) = (row.get(ju), self.amp.get(ju)) else {
                 continue;
             };
-            let amp = self.amp.get(j).copied().unwrap_or(0.0);
-            let src = self.src.get(j).copied().unwrap_or(usize::MAX);
-            if self.side.get(j).copied().unwrap_or(0) > 0 {
-                let v = self.y_hi - amp * pv;
-                if v < out.upper {
-                    out.upper = v;
-                    out.d_upper = -amp * dp;
-                    out.dd_upper = -amp * ddp;
-                    out.upper_by = src;
-                }
-            } else {
-                let v = self.y_lo + amp * pv;
-                if v > out.lower {
-                    out.lower = v;
-                    out.d_lower = amp * dp;
-                    out.dd_lower = amp * ddp;
-                    out.lower_by = src;
+            if let Some(pv) = self.pulse_value(sw, x) {
+                let v = amp * pv;
+                if v > best {
+                    best = v;
+                    by = j;
                 }
             }
         }
-        out
+        (best, by)
+    }
+
+    /// Stage `k`'s per-side obstacle lists.
+    #[inline]
+    fn lists(&self, k: usize) -> (&[u8], &[u8]) {
+        let up = match (self.up.get(k), self.n_up.get(k)) {
+            (Some(l), Some(&c)) => l.get(..c as usize).unwrap_or(&[]),
+            _ => &[],
+        };
+        let dn = match (self.dn.get(k), self.n_dn.get(k)) {
+            (Some(l), Some(&c)) => l.get(..c as usize).unwrap_or(&[]),
+            _ => &[],
+        };
+        (up, dn)
+    }
+
+    /// (amp dp/dx, amp d^2p/dx^2) of obstacle `j` at stage `k` and `x`; zeros for
+    /// [`BY_EDGE`] / [`BY_CLIP`] or a saturated pulse.
+    #[inline]
+    fn pulse_slope(&self, k: usize, j: u8, x: f64) -> (f64, f64) {
+        let ju = j as usize;
+        match (self.swp1.get(k).and_then(|r| r.get(ju)), self.amp.get(ju)) {
+            (Some(&sw), Some(&amp)) if j < BY_EDGE => match self.pulse(sw, x) {
+                Some((_, dp, ddp)) => (amp * dp, amp * ddp),
+                None => (0.0, 0.0),
+            },
+            _ => (0.0, 0.0),
+        }
+    }
+
+    /// The lateral boundaries at stage `k` (time k T) and longitudinal position `x`.
+    pub fn lateral(&self, k: usize, x: f64) -> Lateral {
+        let (up, dn) = self.lists(k);
+        let (du, bu) = self.deepest(k, up, x);
+        let (dl, bl) = self.deepest(k, dn, x);
+        let (su, ssu) = self.pulse_slope(k, bu, x);
+        let (sl, ssl) = self.pulse_slope(k, bl, x);
+        let src = |b: u8| {
+            if b < BY_EDGE {
+                self.src.get(b as usize).copied().unwrap_or(usize::MAX)
+            } else {
+                usize::MAX
+            }
+        };
+        Lateral {
+            upper: self.y_hi - du,
+            d_upper: -su,
+            dd_upper: -ssu,
+            lower: self.y_lo + dl,
+            d_lower: sl,
+            dd_lower: ssl,
+            upper_by: src(bu),
+            lower_by: src(bl),
+        }
     }
 
     /// The control bounds of stage `k` at state `s`, with gradients:
@@ -419,6 +507,17 @@ impl Corridor {
     /// `2((y~r_k(x) - y) - vy T)/T^2 <= uy <= 2((y~l_k(x) - y) - vy T)/T^2`,
     /// each intersected with `[uy_min, uy_max]`.
     pub fn bounds(&self, k: usize, s: &State) -> StageBounds {
+        let mut b = self.bounds_value(k, s);
+        self.bounds_slope(k, s[0], &mut b);
+        b
+    }
+
+    /// [`Corridor::bounds`] without the x-derivatives of the uy bounds (`d_lo[1][0]`,
+    /// `d_hi[1][0]`, `dd_lo_x`, `dd_hi_x` are 0): the values, the derivatives in y, vx, vy,
+    /// and which obstacle defines each uy bound. One `exp` per obstacle that is not
+    /// saturated and no derivative of any pulse: what a trial rollout needs.
+    /// [`Corridor::bounds_slope`] completes it.
+    pub fn bounds_value(&self, k: usize, s: &State) -> StageBounds {
         let [x, y, vx, vy] = *s;
         let t = self.dt;
         let mut b = StageBounds::default();
@@ -430,24 +529,45 @@ impl Corridor {
             b.lo[0] = self.ux_min;
         }
         b.hi[0] = self.ux_max;
-        let lat = self.lateral(k, x);
+        let (up, dn) = self.lists(k);
+        let (du, bu) = self.deepest(k, up, x);
+        let (dl, bl) = self.deepest(k, dn, x);
         let g = 2.0 / (t * t);
-        let hi = g * ((lat.upper - y) - vy * t);
+        let hi = g * (((self.y_hi - du) - y) - vy * t);
         if hi > self.uy_max {
             b.hi[1] = self.uy_max;
+            b.by[0] = BY_CLIP;
         } else {
             b.hi[1] = hi;
-            b.d_hi[1] = [g * lat.d_upper, -g, 0.0, -2.0 / t];
-            b.dd_hi_x[1] = g * lat.dd_upper;
+            b.d_hi[1] = [0.0, -g, 0.0, -2.0 / t];
+            b.by[0] = bu;
         }
-        let lo = g * ((lat.lower - y) - vy * t);
+        let lo = g * (((self.y_lo + dl) - y) - vy * t);
         if lo < self.uy_min {
             b.lo[1] = self.uy_min;
+            b.by[1] = BY_CLIP;
         } else {
             b.lo[1] = lo;
-            b.d_lo[1] = [g * lat.d_lower, -g, 0.0, -2.0 / t];
-            b.dd_lo_x[1] = g * lat.dd_lower;
+            b.d_lo[1] = [0.0, -g, 0.0, -2.0 / t];
+            b.by[1] = bl;
         }
         b
+    }
+
+    /// Completes [`Corridor::bounds_value`]`(k, s)` (with `x = s[0]`) into
+    /// [`Corridor::bounds`]`(k, s)`: the x-derivatives of the uy bounds, from the pulse of
+    /// the obstacle defining each (two pulse derivatives, not one per obstacle).
+    pub fn bounds_slope(&self, k: usize, x: f64, b: &mut StageBounds) {
+        let g = 2.0 / (self.dt * self.dt);
+        let (su, ssu) = self.pulse_slope(k, b.by[0], x);
+        let (sl, ssl) = self.pulse_slope(k, b.by[1], x);
+        if b.by[0] != BY_CLIP {
+            b.d_hi[1][0] = -g * su;
+            b.dd_hi_x[1] = -g * ssu;
+        }
+        if b.by[1] != BY_CLIP {
+            b.d_lo[1][0] = g * sl;
+            b.dd_lo_x[1] = g * ssl;
+        }
     }
 }

@@ -109,6 +109,8 @@ pub struct Ddp {
     pub curvature: bool,
     /// Full-step length below which the curvature is used (default 1).
     pub curvature_step: f64,
+    /// Use the curvature after any accepted step, not only after a full one.
+    pub curvature_any_alpha: bool,
     /// Feedback of QP-free components whose nominal sits on a bound follows that bound
     /// (the exact first-order model of the clamped rollout at eps -> 0). Off by default:
     /// the Q-minimising feedback makes better finite steps (measured at N = 48 with 9
@@ -244,6 +246,7 @@ impl Ddp {
         Self {
             curvature: true,
             curvature_step: CURV_STEP,
+            curvature_any_alpha: false,
             follow_bounds: false,
             mu_start: MU_START,
             mu_grow: 10.0,
@@ -299,7 +302,7 @@ impl Ddp {
         for (k, ((((xb, ub), (kf, kb)), (xo, uo)), (bo, to))) in stages {
             let ds = Vector4::new(s[0] - xb[0], s[1] - xb[1], s[2] - xb[2], s[3] - xb[3]);
             let du = kf * alpha + kb * ds;
-            let b = corr.bounds(k, &s);
+            let b = corr.bounds_value(k, &s);
             let (u, tie) = b.clamp([ub[0] + du.x, ub[1] + du.y]);
             if let Some(axis) = b.crossed_axis() {
                 viol += b.crossing();
@@ -330,9 +333,30 @@ impl Ddp {
         true
     }
 
+    /// Adds the bounds' x-derivatives to the nominal (trial rollouts compute values only).
+    fn complete_nominal(&mut self, corr: &Corridor, n: usize) {
+        let nom = &mut *self.nom;
+        for (k, (b, s)) in nom.bnd.iter_mut().zip(nom.xs.iter()).take(n).enumerate() {
+            corr.bounds_slope(k, s[0], b);
+        }
+    }
+
     /// Backward pass about `nom` with regularisation `mu`; writes the gains. False when
     /// `Quu + mu I` is not positive definite at some stage (raise `mu`).
     fn backward(&mut self, p: &Params, n: usize, mu: f64, curvature: bool) -> bool {
+        self.backward_with(p, n, mu, curvature, false)
+    }
+
+    /// [`Ddp::backward`]; with `want_slope` it also computes
+    /// [`SolveStats::predicted_slope`] (diagnostics).
+    fn backward_with(
+        &mut self,
+        p: &Params,
+        n: usize,
+        mu: f64,
+        curvature: bool,
+        want_slope: bool,
+    ) -> bool {
         let t = p.dt;
         let h = 0.5 * t * t;
         #[rustfmt::skip]
@@ -378,14 +402,9 @@ impl Ddp {
         for (((s, u), (bd, tie)), (kf, kb)) in stages {
             let lx = Vector4::new(0.0, 0.0, p.w_vx * (s[2] - p.vdx), p.w_vy * (s[3] - p.vdy));
             let lu = Vector2::new(p.w_ux * u[0], p.w_uy * u[1]);
-            let qx = lx + a.transpose() * vx;
-            let qu = lu + b.transpose() * vx;
-            let vxx_a = vxx * a;
-            let mut qxx = a.transpose() * vxx_a;
+            let (qx, qu, mut qxx, qux, quu) = q_expansion(t, &lx, &lu, &luu, &vx, &vxx);
             qxx.m33 += p.w_vx;
             qxx.m44 += p.w_vy;
-            let qux = b.transpose() * vxx_a;
-            let quu = luu + b.transpose() * vxx * b;
             let hreg = quu + Matrix2::identity() * mu;
 
             // Box in du: the linearised bounds at ds = 0; crossed axes are pinned.
@@ -467,18 +486,15 @@ impl Ddp {
             }
             *kf = k;
             *kb = kk;
-            // Exact directional derivative of the cost along eps (eps -> 0): the adjoint of
-            // the closed loop, V0_x = Q0_x + K' Q0_u (no eps-dependent terms).
-            let qx0 = lx + a.transpose() * vx0;
-            let qu0 = lu + b.transpose() * vx0;
-            slope += k.dot(&qu0);
-            vx0 = qx0 + kk.transpose() * qu0;
-            let kt = kk.transpose();
-            let quu_k = quu * k;
-            vx = qx + kt * quu_k + kt * qu + qux.transpose() * k;
-            let m = kt * qux;
-            vxx = qxx + kt * quu * kk + m + m.transpose();
-            vxx = (vxx + vxx.transpose()) * 0.5;
+            if want_slope {
+                // Exact directional derivative of the cost along eps (eps -> 0): the adjoint
+                // of the closed loop, V0_x = Q0_x + K' Q0_u (no eps-dependent terms).
+                let qx0 = lx + a.transpose() * vx0;
+                let qu0 = lu + b.transpose() * vx0;
+                slope += k.dot(&qu0);
+                vx0 = qx0 + kk.transpose() * qu0;
+            }
+            (vx, vxx) = value_update(&qx, &qu, &qxx, &qux, &quu, &k, &kk);
         }
         self.stats.backward_passes += 1;
         self.stats.predicted_slope = slope;
@@ -509,6 +525,7 @@ impl Ddp {
         self.kfb.iter_mut().for_each(|v| *v = Matrix2x4::zeros());
         self.forward(p, corr, x0, n, 1.0);
         std::mem::swap(&mut self.nom, &mut self.trial);
+        self.complete_nominal(corr, n);
 
         let tol = p.tolerance;
         let mut mu = 0.0f64;
@@ -567,6 +584,7 @@ impl Ddp {
                     .map(|(a, b)| u32::from(a[0] != b[0]) + u32::from(a[1] != b[1]))
                     .sum();
                 std::mem::swap(&mut self.nom, &mut self.trial);
+                self.complete_nominal(corr, n);
             }
             if let Some(t) = self.trace_ties.get_mut(iterations as usize - 1) {
                 *t = tie_changes;
@@ -575,7 +593,7 @@ impl Ddp {
             // bounds' curvature from then on (Newton on the Lagrangian).
             use_curv = self.curvature
                 && accepted
-                && alpha == 1.0
+                && (alpha == 1.0 || self.curvature_any_alpha)
                 && self.stats.last_step_norm < self.curvature_step;
             if let Some(t) = self.trace.get_mut(iterations as usize - 1) {
                 *t = (
@@ -644,7 +662,7 @@ impl Ddp {
         let n = p.n.min(MAX_HORIZON).min(corr.stages());
         let keep = self.follow_bounds;
         self.follow_bounds = true;
-        let ok = self.backward(p, n, 0.0, false);
+        let ok = self.backward_with(p, n, 0.0, false, true);
         self.follow_bounds = keep;
         ok
     }
@@ -660,7 +678,7 @@ impl Ddp {
         curvature: bool,
     ) -> bool {
         let n = p.n.min(MAX_HORIZON).min(corr.stages());
-        self.backward(p, n, mu, curvature)
+        self.backward_with(p, n, mu, curvature, true)
     }
 
     /// Diagnostics for stage `k`: (tie of the nominal, tie of the last trial, nominal
@@ -695,6 +713,117 @@ impl Ddp {
             *o = [b.lo[0], b.hi[0], b.lo[1], b.hi[1]];
         }
     }
+}
+
+/// `(Q_x, Q_u, Q_xx, Q_ux, Q_uu)` of one stage.
+type QExpansion = (
+    Vector4<f64>,
+    Vector2<f64>,
+    Matrix4<f64>,
+    Matrix2x4<f64>,
+    Matrix2<f64>,
+);
+
+/// The Q-function expansion of one stage for `s' = A s + B u` with
+/// `A = [[I, T I], [0, I]]`, `B = [[T^2/2 I], [T I]]` (state `[x, y, vx, vy]`), written out
+/// with that structure: `(Q_x, Q_u, Q_xx, Q_ux, Q_uu)` without the stage cost's `l_xx`.
+// Indices below are loop ranges 0..4 / 0..2 over fixed 4x4, 2x4 and 2x2 matrices: in
+// bounds by construction, so the indexing cannot panic.
+#[allow(clippy::indexing_slicing)]
+#[inline]
+fn q_expansion(
+    t: f64,
+    lx: &Vector4<f64>,
+    lu: &Vector2<f64>,
+    luu: &Matrix2<f64>,
+    v: &Vector4<f64>,
+    w: &Matrix4<f64>,
+) -> QExpansion {
+    let h = 0.5 * t * t;
+    let qx = Vector4::new(
+        lx[0] + v[0],
+        lx[1] + v[1],
+        lx[2] + t * v[0] + v[2],
+        lx[3] + t * v[1] + v[3],
+    );
+    let qu = Vector2::new(lu[0] + h * v[0] + t * v[2], lu[1] + h * v[1] + t * v[3]);
+    // W A: columns 0, 1 of W, then T W_0 + W_2 and T W_1 + W_3.
+    let mut wa = *w;
+    for r in 0..4 {
+        wa[(r, 2)] = t * w[(r, 0)] + w[(r, 2)];
+        wa[(r, 3)] = t * w[(r, 1)] + w[(r, 3)];
+    }
+    // A' (W A): rows 0, 1, then T row 0 + row 2 and T row 1 + row 3.
+    let mut qxx = wa;
+    for c in 0..4 {
+        qxx[(2, c)] = t * wa[(0, c)] + wa[(2, c)];
+        qxx[(3, c)] = t * wa[(1, c)] + wa[(3, c)];
+    }
+    // B' (W A): h row 0 + T row 2, h row 1 + T row 3.
+    let mut qux = Matrix2x4::zeros();
+    for c in 0..4 {
+        qux[(0, c)] = h * wa[(0, c)] + t * wa[(2, c)];
+        qux[(1, c)] = h * wa[(1, c)] + t * wa[(3, c)];
+    }
+    // B' W B = (B' W A) A^-1 B with A^-1 B = [[-T^2/2 I], [T I]]:
+    // column j of B' W B is -h Qux_j + T Qux_{j+2}.
+    let quu = Matrix2::new(
+        luu[(0, 0)] - h * qux[(0, 0)] + t * qux[(0, 2)],
+        luu[(0, 1)] - h * qux[(0, 1)] + t * qux[(0, 3)],
+        luu[(1, 0)] - h * qux[(1, 0)] + t * qux[(1, 2)],
+        luu[(1, 1)] - h * qux[(1, 1)] + t * qux[(1, 3)],
+    );
+    // Exactly symmetric (rounding may differ between the two off-diagonal formulas).
+    let off = 0.5 * (quu[(0, 1)] + quu[(1, 0)]);
+    let quu = Matrix2::new(quu[(0, 0)], off, off, quu[(1, 1)]);
+    (qx, qu, qxx, qux, quu)
+}
+
+/// The value function's expansion through the law `du = k + K ds`:
+/// `V_x = Q_x + K' Q_uu k + K' Q_u + Q_ux' k`,
+/// `V_xx = Q_xx + K' Q_uu K + K' Q_ux + Q_ux' K`, symmetrised.
+// Loop ranges 0..4 / 0..2 over fixed-size matrices and arrays (see q_expansion).
+#[allow(clippy::indexing_slicing)]
+#[inline]
+fn value_update(
+    qx: &Vector4<f64>,
+    qu: &Vector2<f64>,
+    qxx: &Matrix4<f64>,
+    qux: &Matrix2x4<f64>,
+    quu: &Matrix2<f64>,
+    k: &Vector2<f64>,
+    kk: &Matrix2x4<f64>,
+) -> (Vector4<f64>, Matrix4<f64>) {
+    // g = Q_uu k + Q_u; M = Q_uu K + Q_ux.
+    let g0 = quu[(0, 0)] * k[0] + quu[(0, 1)] * k[1] + qu[0];
+    let g1 = quu[(1, 0)] * k[0] + quu[(1, 1)] * k[1] + qu[1];
+    let mut m = [[0.0; 4]; 2];
+    for c in 0..4 {
+        m[0][c] = quu[(0, 0)] * kk[(0, c)] + quu[(0, 1)] * kk[(1, c)] + qux[(0, c)];
+        m[1][c] = quu[(1, 0)] * kk[(0, c)] + quu[(1, 1)] * kk[(1, c)] + qux[(1, c)];
+    }
+    let mut vx = Vector4::zeros();
+    for i in 0..4 {
+        vx[i] = qx[i] + kk[(0, i)] * g0 + kk[(1, i)] * g1 + qux[(0, i)] * k[0] + qux[(1, i)] * k[1];
+    }
+    let mut vxx = Matrix4::zeros();
+    for i in 0..4 {
+        for j in i..4 {
+            // K' M + Qux' K, symmetrised: 0.5 (X + X').
+            let x_ij = kk[(0, i)] * m[0][j]
+                + kk[(1, i)] * m[1][j]
+                + qux[(0, i)] * kk[(0, j)]
+                + qux[(1, i)] * kk[(1, j)];
+            let x_ji = kk[(0, j)] * m[0][i]
+                + kk[(1, j)] * m[1][i]
+                + qux[(0, j)] * kk[(0, i)]
+                + qux[(1, j)] * kk[(1, i)];
+            let v = 0.5 * (qxx[(i, j)] + qxx[(j, i)] + x_ij + x_ji);
+            vxx[(i, j)] = v;
+            vxx[(j, i)] = v;
+        }
+    }
+    (vx, vxx)
 }
 
 /// The affine law `du = k + K ds` for the active set of the box QP (see module docs).

@@ -224,10 +224,16 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
                 .iter()
                 .zip(mpc.solver().trace_ties.iter())
                 .take(info.iterations as usize)
-                .map(|(t, c)| format!("{:.0e}/{:.1e}/{c}", t.2, t.1))
+                .map(|(t, c)| {
+                    let gap = (t.0 - info.cost) / info.cost.abs().max(1e-300);
+                    format!("{:.0e}/{:.1e}/{c}/{gap:.0e}", t.2, t.1)
+                })
                 .collect();
+            if std::env::var("CORRA_DIAG").is_ok() {
+                diag(&p, &ego, &obs, &lam);
+            }
             println!(
-                "cold trace (alpha/step): {}; final cost {:.6e}",
+                "cold trace (alpha/step/tie changes/relative cost above the final): {}; final cost {:.6e}",
                 line.join(" "),
                 info.cost
             );
@@ -340,6 +346,30 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
     })
 }
 
+fn diag(p: &Params, ego: &State, obs: &[Obstacle], lam: &[i8]) {
+    for m in 1..=14u32 {
+        let mut pm = *p;
+        pm.max_iterations = m;
+        let mut mpc = Mpc::new(&pm);
+        let (_, info) = mpc.step(ego, obs, lam, 0.0, &controller::mpc::NoClock);
+        let (d, c) = mpc.solver_mut();
+        let j0 = d.nominal_cost();
+        let mu = d.stats().final_mu;
+        d.relinearise_with(&pm, c, mu, false);
+        let mut line = format!("it {m} J0 {j0:.6e} mu {mu:.0e} st {:?}:", info.status);
+        let mut a = 1.0;
+        for _ in 0..8 {
+            let j = d.trial_cost(&pm, c, ego, a);
+            let ties = (0..pm.n)
+                .filter(|&k| d.diag_stage(k).map(|s| s.0 != s.1).unwrap_or(false))
+                .count();
+            line.push_str(&format!(" {a}:{:+.1e}/{ties}", (j - j0) / j0));
+            a *= 0.5;
+        }
+        println!("{line}");
+    }
+}
+
 /// Development overrides of the solver's globalisation tunables from the environment
 /// (`CORRA_DDP_MU_START`, `_MU_GROW`, `_MU_SHRINK`, `_MIN_STEP`, `_CURVATURE_STEP`,
 /// `_CURVATURE`, `_FOLLOW` with 0/1 for the switches); unset = defaults.
@@ -366,6 +396,9 @@ fn tune(d: &mut controller::ddp::Ddp) {
     }
     if let Some(v) = get("CURVATURE") {
         d.curvature = v != 0.0;
+    }
+    if let Some(v) = get("CURVATURE_ANY") {
+        d.curvature_any_alpha = v != 0.0;
     }
     if let Some(v) = get("FOLLOW") {
         d.follow_bounds = v != 0.0;
