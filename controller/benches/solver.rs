@@ -11,10 +11,12 @@
 //!   solver sees the corridor (after `restrict_to_reach`) and with every obstacle listed.
 //! - `cold_solve/N48_0_obstacles/sceneS`, `cold_solve/N48_9_obstacles/sceneS`: one
 //!   `Ddp::solve` from zero controls (corridor built outside the timing).
-//! - `warm_step/N48_9_obstacles/same_state`: after a closed-loop drive of
-//!   `WARM_DRIVE_STEPS` controller periods, `Mpc::step` repeated from the frozen state with
-//!   `elapsed = period` (the warm start is the plan of the same state shifted by one
-//!   period: a steady warm step).
+//! - `warm_step/N48_9_obstacles/after_drive`: the closed loop's step right after a drive
+//!   of `WARM_DRIVE_STEPS` controller periods, reproduced exactly (its state, obstacles,
+//!   lambda and the warm start `Mpc::step` made from the previous plan, checked bit for bit
+//!   against the real step): corridor build, `restrict_to_reach`, `Ddp::solve`.
+//!   `typical`: the same for the first later step that needs no more iterations than the
+//!   drive's median (the early drive is dense, so `after_drive` is a harder step).
 //! - `warm_step/N48_9_obstacles/closed_loop`: every timed iteration is the next step of the
 //!   continuing closed-loop drive (the world advance and the rules are not timed); the
 //!   figure is the mean over the stretch of the drive criterion happens to cover.
@@ -22,7 +24,8 @@
 //! Before each group the status and iteration count of what is timed are printed, so the
 //! times can be read against them. Speed goals are printed by `corra bench`, never here.
 
-use criterion::{Criterion, criterion_group, criterion_main};
+use criterion::measurement::WallTime;
+use criterion::{BenchmarkGroup, Criterion, criterion_group, criterion_main};
 use std::hint::black_box;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -31,7 +34,7 @@ use controller::config::Config;
 use controller::corridor::{Corridor, SATURATED_Z, predict_x};
 use controller::ddp::Ddp;
 use controller::lambda::rules_lambda;
-use controller::mpc::{Mpc, NoClock, Plan, SolveInfo};
+use controller::mpc::{Mpc, NoClock, Plan, SolveInfo, SolveStatus};
 use controller::{Control, Obstacle, Params, State};
 use shm_types::MAX_HORIZON;
 
@@ -262,37 +265,123 @@ fn bench_cold(c: &mut Criterion) {
     }
 }
 
+/// The warm start `Mpc::step` makes from the previous plan `elapsed` seconds later: its
+/// controls shifted by `elapsed / T` stages, linearly interpolated, the last one held past
+/// its end. The bench checks against the real step that this copy still matches.
+fn shifted_controls(p: &Params, prev: &Plan, elapsed: f64) -> [Control; MAX_HORIZON] {
+    let mut init = [[0.0; 2]; MAX_HORIZON];
+    let shift = elapsed / p.dt;
+    let m = prev.n;
+    if m == 0 || shift >= m as f64 {
+        return init;
+    }
+    let last = prev.controls[m - 1];
+    let at = |j: usize| if j < m { prev.controls[j] } else { last };
+    for (k, u) in init.iter_mut().enumerate().take(p.n) {
+        let t = k as f64 + shift;
+        let j = t.floor();
+        let f = t - j;
+        let (a, b) = (at(j as usize), at(j as usize + 1));
+        *u = [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])];
+    }
+    init
+}
+
+/// One warm MPC step of the drive, reproducible: the state, obstacles and lambda of the
+/// step, and the warm start the real `Mpc::step` used.
+struct WarmCase {
+    step: usize,
+    ego: State,
+    obs: Vec<Obstacle>,
+    lam: Vec<i8>,
+    init: [Control; MAX_HORIZON],
+    info: SolveInfo,
+}
+
+impl Drive {
+    /// Runs the next step of the drive and returns it as a [`WarmCase`], after checking
+    /// that corridor build + `restrict_to_reach` + `Ddp::solve` from [`shifted_controls`]
+    /// reproduce the real `Mpc::step` bit for bit.
+    fn next_case(&mut self) -> WarmCase {
+        self.advance_world();
+        let init = shifted_controls(&self.p, self.mpc.plan(), self.period);
+        let (ego, obs, lam) = (self.ego, self.obs.clone(), self.lam.clone());
+        let real = self.solve();
+        let mut corr = Corridor::new(&self.p);
+        corr.build(&self.p, &obs, &lam);
+        corr.restrict_to_reach(&ego);
+        let mut plan = Plan::default();
+        let info = Ddp::new().solve(&self.p, &corr, &ego, &init, &mut plan, &NoClock);
+        assert!(
+            info.status == real.status
+                && info.iterations == real.iterations
+                && plan.controls == self.mpc.plan().controls,
+            "the bench's copy of the MPC warm start no longer matches Mpc::step ({info:?} vs {real:?}): update shifted_controls"
+        );
+        WarmCase {
+            step: self.steps,
+            ego,
+            obs,
+            lam,
+            init,
+            info,
+        }
+    }
+}
+
+/// Benches one warm step as `Mpc::step` does it (corridor build, restriction to the
+/// reachable range, solve from the shifted previous plan).
+fn bench_case(g: &mut BenchmarkGroup<'_, WallTime>, name: &str, p: &Params, w: &WarmCase) {
+    println!(
+        "warm_step {name}: step {} of the drive, ego {:.2?}: {:?}, {} iterations",
+        w.step, w.ego, w.info.status, w.info.iterations
+    );
+    let mut corr = Corridor::new(p);
+    let mut ddp = Ddp::new();
+    let mut plan = Plan::default();
+    g.bench_function(name, |b| {
+        b.iter(|| {
+            corr.build(p, &w.obs, &w.lam);
+            corr.restrict_to_reach(black_box(&w.ego));
+            ddp.solve(p, &corr, &w.ego, &w.init, &mut plan, &NoClock)
+                .iterations
+        })
+    });
+}
+
 fn bench_warm(c: &mut Criterion) {
     let (cfg, p) = full_scale();
     let period = cfg.controller.period_us as f64 * 1e-6;
     let mut d = Drive::new(&p, period, DRIVE_SEED, 9);
-    let mut last = None;
+    let mut iters = Vec::with_capacity(WARM_DRIVE_STEPS);
     for _ in 0..WARM_DRIVE_STEPS {
         d.advance_world();
-        last = Some(d.solve());
+        iters.push(d.solve().iterations);
     }
+    // The drive's warm steps (the first one is cold), to read the benched steps against.
+    let mut warm_iters = iters.get(1..).unwrap_or(&[]).to_vec();
+    warm_iters.sort_unstable();
+    let q = |f: f64| warm_iters[((warm_iters.len() - 1) as f64 * f).round() as usize];
+    let median = q(0.5);
     println!(
-        "warm_step: seed {DRIVE_SEED}, 9 obstacles, after {WARM_DRIVE_STEPS} closed-loop steps of {} ms: ego {:.2?}, last step {:?}",
+        "warm_step: seed {DRIVE_SEED}, 9 obstacles, {WARM_DRIVE_STEPS} closed-loop steps of {} ms: iterations of its warm steps p50 {median} p90 {} max {}",
         cfg.controller.period_us / 1000,
-        d.ego,
-        last.map(|i| (i.status, i.iterations))
+        q(0.9),
+        q(1.0),
     );
-    let mut g = c.benchmark_group("warm_step/N48_9_obstacles");
-    {
-        // The frozen state: the first repetition is the closed loop's own next warm step,
-        // the following ones start from this state's plan shifted by one period.
-        let (ego, obs, lam) = (d.ego, d.obs.clone(), d.lam.clone());
-        let mut mpc_iters = Vec::new();
-        for _ in 0..5 {
-            let (_, i) = d.mpc.step(&ego, &obs, &lam, period, &NoClock);
-            mpc_iters.push((i.status, i.iterations));
+    let next = d.next_case();
+    // A typical warm step: the first later one that needs no more than the median.
+    let mut typical = d.next_case();
+    for _ in 0..1000 {
+        if typical.info.iterations <= median {
+            break;
         }
-        println!("warm_step same_state: first five repetitions {mpc_iters:?}");
-        let mpc = &mut d.mpc;
-        g.bench_function("same_state", |b| {
-            b.iter(|| mpc.step(black_box(&ego), &obs, &lam, period, &NoClock))
-        });
+        typical = d.next_case();
     }
+    let mut g = c.benchmark_group("warm_step/N48_9_obstacles");
+    bench_case(&mut g, "after_drive", &p, &next);
+    bench_case(&mut g, "typical", &p, &typical);
+
     let mut d = Drive::new(&p, period, DRIVE_SEED, 9);
     for _ in 0..WARM_DRIVE_STEPS {
         d.advance_world();
@@ -309,8 +398,8 @@ fn bench_warm(c: &mut Criterion) {
                 t += t0.elapsed();
                 steps += 1;
                 match info.status {
-                    controller::mpc::SolveStatus::IterationCap => capped += 1,
-                    controller::mpc::SolveStatus::Infeasible { .. } => infeasible += 1,
+                    SolveStatus::IterationCap => capped += 1,
+                    SolveStatus::Infeasible { .. } => infeasible += 1,
                     _ => {}
                 }
             }
@@ -319,7 +408,8 @@ fn bench_warm(c: &mut Criterion) {
     });
     g.finish();
     println!(
-        "warm_step closed_loop: {steps} steps timed (incl. criterion's warm-up), {capped} at the iteration cap, {infeasible} infeasible"
+        "warm_step closed_loop: {steps} steps timed (incl. criterion's warm-up), {capped} at the iteration cap, {infeasible} infeasible; ego at the end {:.2?}",
+        d.ego
     );
 }
 
@@ -327,7 +417,7 @@ criterion_group! {
     name = benches;
     config = Criterion::default()
         .warm_up_time(Duration::from_secs(1))
-        .measurement_time(Duration::from_secs(3));
+        .measurement_time(Duration::from_secs(4));
     targets = bench_bounds, bench_cold, bench_warm
 }
 criterion_main!(benches);
