@@ -43,7 +43,7 @@ const WARM_DRIVE_STEPS: usize = 300;
 /// Seeds of the cold-solve scenes.
 const COLD_SEEDS: [u64; 3] = [1, 2, 3];
 /// Seed of the scene used for `bounds` and the warm step.
-const DRIVE_SEED: u64 = 7;
+const DRIVE_SEED: u64 = 9;
 
 /// The shipped full-scale configuration, as every corra process reads it.
 fn full_scale() -> (Config, Params) {
