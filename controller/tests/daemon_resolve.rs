@@ -352,7 +352,9 @@ fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_resolved_with_th
             stage: n - 1,
             axis: 1
         },
-        "the solver must report the LLM's corridor infeasible at the last stage"
+        "precondition: the solver must report the LLM's corridor infeasible at the last stage \
+         (a feasible braking plan exists: if the solver now finds it, this scene no longer \
+         reaches the path with the shipped config; the uy-limited tests still do)"
     );
     // A feasible plan: constant braking at 0.1 m/s^2, no lateral control, every stage
     // within the solver's (lag-compensated) bounds.
