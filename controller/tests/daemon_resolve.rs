@@ -12,7 +12,10 @@
 //!   the reference's stage N, which the check does not look at, enters the horizon
 //!   (`shipped_config_...` below);
 //! - the warm start: a previous plan that accelerates reaches obstacle windows the
-//!   constant-speed reference does not reach within the horizon;
+//!   constant-speed reference does not reach within the horizon (`shipped_config_a_warm_...`;
+//!   in 4000 random 2-3 lane scenes with 1-4 cars, 20 % of the LLM vectors that differ
+//!   from the rules and pass the check took this path after 20 cycles of the rules, 1 %
+//!   on the first, cold, cycle);
 //! - the physical lateral limits `ego.uy_min` / `ego.uy_max`: a lateral move the ego
 //!   cannot make in time from its lateral velocity is infeasible for every control
 //!   sequence, which the tests show independently of the solver (reachable sets) before
@@ -371,6 +374,84 @@ fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_resolved_with_th
 
     let cmd = assert_resolved_by_rules(&c, &ego, &scene, &rules, &llm, &llm_info);
     assert_ne!([cmd.ux, cmd.uy], u_llm);
+}
+
+/// With the shipped configuration the path is also reached through the warm start, and
+/// commonly: the controller's plan accelerates towards the desired speed, so it meets cars
+/// that the constant-speed reference of `check_lambda` never reaches within the horizon.
+/// Two lanes; the ego in lane 0 at 20 m/s (desired 25), a car in lane 1 40 m ahead at
+/// 21 m/s. After 20 cycles under the rules (+1, pass below: the ego stays in its lane) the
+/// LLM advises passing above the car (-1), which the road does not allow (`y_i + c >
+/// y_hi`). At the ego's current speed the car stays ahead, so the check passes; warm
+/// started from the accelerating plan the solver ends `Infeasible`, though a cold solve of
+/// the same vector from the same state is not (it stays behind the car): the rules'
+/// vector gets its cold solve.
+#[test]
+fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_resolved() {
+    let mut c = Config::default();
+    c.road.n_lanes = 2;
+    c.validate().unwrap();
+    let p = Params::from_config(&c);
+    assert!(p.uy_max == f64::INFINITY);
+    let mut e: State = [0.0, 2.0, 20.0, 0.0];
+    let mut car: State = [40.0, 6.0, 21.0, 0.0];
+    let mut ctl = Controller::from_config(&c);
+    let mut now = NOW;
+    for cycle in 0..20 {
+        let cmd = step(&mut ctl, &frame(now, e, &[(1, car)]), None, now);
+        assert_eq!(
+            (cmd.mode, cmd.lambda[0].lambda),
+            (MODE_NORMAL, 1),
+            "cycle {cycle}"
+        );
+        let dt = 0.01;
+        e = controller::ddp::dynamics(dt, &e, &[cmd.ux, cmd.uy]);
+        car[0] += car[2] * dt;
+        now += 10 * MS;
+    }
+    let scene = [(1, car)];
+    let obs = obstacles(&scene);
+    let (rules, llm) = ([1i8], [-1i8]);
+
+    // Preconditions.
+    let mut r = [0i8];
+    rules_lambda(&p, &e, &obs, &mut r);
+    assert_eq!(r, rules);
+    assert!(
+        obs[0].y + p.clearance > p.y_hi(),
+        "passing above must have no room"
+    );
+    assert!(
+        e[2] < car[2],
+        "at its current speed the ego must stay behind the car"
+    );
+    assert_eq!(check_lambda(&p, &e, &obs, &llm), Ok(()));
+    let (_, cold_llm, _) = cold_solve(&p, &e, &obs, &llm);
+    assert!(
+        !matches!(cold_llm.status, SolveStatus::Infeasible { .. }),
+        "precondition: a cold solve of the LLM's vector is not infeasible here: {cold_llm:?}"
+    );
+    let (u_rules, rules_info, rules_mpc) = cold_solve(&p, &e, &obs, &rules);
+    assert!(!matches!(rules_info.status, SolveStatus::Infeasible { .. }));
+
+    let a = llm_advice(now - 20 * MS, &[(1, -1)]);
+    let cmd = step(&mut ctl, &frame(now, e, &scene), Some(&a), now);
+    let n = ctl.counters();
+    assert_eq!(
+        (n.lambda_llm, n.llm_resolved_by_rules),
+        (1, 1),
+        "precondition: the warm solve of the LLM's vector must be infeasible"
+    );
+    assert_eq!(
+        used(&cmd),
+        vec![(1, 1, LAMBDA_SRC_RULES, LREASON_INFEASIBLE)]
+    );
+    assert_eq!((cmd.mode, cmd.reason), (MODE_NORMAL, CMD_REASON_OK));
+    assert_eq!(cmd.solve_status, rules_info.status.code());
+    assert_eq!([cmd.ux, cmd.uy], u_rules);
+    let plan = rules_mpc.plan();
+    assert_eq!(&cmd.plan_controls[..plan.n], &plan.controls[..plan.n]);
+    assert_eq!((n.infeasible, n.minimum_risk), (0, 0));
 }
 
 /// When the rules' vector is infeasible too, the re-solve does not rescue the cycle: the
