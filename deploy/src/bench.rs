@@ -269,6 +269,22 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
             if !changed {
                 steady.push(&info, dt, st);
             }
+            if std::env::var("CORRA_WARM_DIAG").is_ok() && step % 97 == 0 {
+                let tr = &mpc.solver().trace;
+                let line: Vec<String> = tr
+                    .iter()
+                    .zip(mpc.solver().trace_ties.iter())
+                    .take(info.iterations as usize)
+                    .map(|(t, c)| format!("{:.0e}/{:.1e}/{c}", t.2, t.1))
+                    .collect();
+                println!(
+                    "warm {step}: {:?} {} rollouts {:.1} us: {}",
+                    info.status,
+                    st.rollouts,
+                    dt as f64 / 1000.0,
+                    line.join(" ")
+                );
+            }
             if traces < args.trace && info.iterations >= p.max_iterations {
                 traces += 1;
                 println!(
