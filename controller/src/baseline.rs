@@ -634,36 +634,14 @@ impl Baseline {
         let p = self.p;
         let n = self.horizon();
         self.set_obstacles(obstacles);
-        let prev_n = self.plan.n;
-        let warm = prev_n > 0 && elapsed_s.is_finite() && elapsed_s > 0.0;
-        let shift = if warm { elapsed_s / p.dt } else { 0.0 };
-        if warm && shift < prev_n as f64 {
-            let last = self
-                .plan
-                .controls
-                .get(prev_n - 1)
-                .copied()
-                .unwrap_or([0.0; 2]);
-            let at = |j: usize| {
-                if j < prev_n {
-                    self.plan.controls.get(j).copied().unwrap_or(last)
-                } else {
-                    last
-                }
-            };
-            for k in 0..n {
-                let t = k as f64 + shift;
-                let j = t.floor();
-                let fr = t - j;
-                let j = j as usize;
-                let (a, b) = (at(j), at(j + 1));
-                if let Some(u) = self.warm.get_mut(k) {
-                    *u = [a[0] + fr * (b[0] - a[0]), a[1] + fr * (b[1] - a[1])];
-                }
-            }
-        } else {
-            self.warm.iter_mut().for_each(|u| *u = [0.0; 2]);
-        }
+        crate::mpc::shifted_warm_start(
+            &self.plan.controls,
+            self.plan.n,
+            elapsed_s,
+            p.dt,
+            &mut self.warm[..],
+            n,
+        );
         if !ego.iter().all(|v| v.is_finite()) {
             self.plan.n = 0;
             let info = SolveInfo {

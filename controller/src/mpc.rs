@@ -44,6 +44,43 @@ impl SolveStatus {
     }
 }
 
+/// The warm start of an MPC step: the previous plan's controls `prev[..prev_n]` shifted by
+/// `elapsed_s` (linear interpolation between stages, the last control held past the end),
+/// written into `out[..n]`. Zeros (a cold start) when there is no previous plan, when
+/// `elapsed_s` is not finite and positive, or when the shift passes the whole plan.
+pub fn shifted_warm_start(
+    prev: &[Control],
+    prev_n: usize,
+    elapsed_s: f64,
+    dt: f64,
+    out: &mut [Control],
+    n: usize,
+) {
+    let prev_n = prev_n.min(prev.len());
+    let warm = prev_n > 0 && elapsed_s.is_finite() && elapsed_s > 0.0;
+    let shift = if warm { elapsed_s / dt } else { 0.0 };
+    if !(warm && shift < prev_n as f64) {
+        out.iter_mut().for_each(|u| *u = [0.0; 2]);
+        return;
+    }
+    let last = prev.get(prev_n - 1).copied().unwrap_or([0.0; 2]);
+    let at = |j: usize| {
+        if j < prev_n {
+            prev.get(j).copied().unwrap_or(last)
+        } else {
+            last
+        }
+    };
+    for (k, u) in out.iter_mut().enumerate().take(n) {
+        let t = k as f64 + shift;
+        let j = t.floor();
+        let f = t - j;
+        let j = j as usize;
+        let (a, b) = (at(j), at(j + 1));
+        *u = [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])];
+    }
+}
+
 /// A plan over the horizon, with the bounds used at each stage.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Plan {
@@ -147,40 +184,14 @@ impl Mpc {
         let n = p.n.min(MAX_HORIZON);
         self.corridor.build(&p, obstacles, lambdas);
         self.corridor.restrict_to_reach(ego);
-        let prev_n = self.plan.n;
-        let warm = prev_n > 0 && elapsed_s.is_finite() && elapsed_s > 0.0;
-        let shift = if warm { elapsed_s / p.dt } else { 0.0 };
-        if warm && shift < prev_n as f64 {
-            let last = self
-                .plan
-                .controls
-                .get(prev_n - 1)
-                .copied()
-                .unwrap_or([0.0; 2]);
-            for (k, u) in self.init.iter_mut().enumerate().take(n) {
-                let t = k as f64 + shift;
-                let j = t.floor();
-                let f = t - j;
-                let j = j as usize;
-                let a = self
-                    .plan
-                    .controls
-                    .get(j)
-                    .filter(|_| j < prev_n)
-                    .copied()
-                    .unwrap_or(last);
-                let b = self
-                    .plan
-                    .controls
-                    .get(j + 1)
-                    .filter(|_| j + 1 < prev_n)
-                    .copied()
-                    .unwrap_or(last);
-                *u = [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])];
-            }
-        } else {
-            self.init.iter_mut().for_each(|u| *u = [0.0; 2]);
-        }
+        shifted_warm_start(
+            &self.plan.controls,
+            self.plan.n,
+            elapsed_s,
+            p.dt,
+            &mut self.init[..],
+            n,
+        );
         if !ego.iter().all(|v| v.is_finite()) {
             // Unusable state: no plan; a full brake with no lateral action.
             self.plan.n = 0;

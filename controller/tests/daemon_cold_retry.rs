@@ -8,17 +8,8 @@ use controller::daemon::step::Controller;
 use controller::mpc::NoClock;
 use shm_types::*;
 
-fn obj(id: u32, s: State) -> ObjectState {
-    ObjectState {
-        x: s[0],
-        y: s[1],
-        vx: s[2],
-        vy: s[3],
-        id,
-        flags: OBJ_VALID,
-        ..ObjectState::default()
-    }
-}
+mod daemon_common;
+use daemon_common::obj;
 
 /// Two lanes, the ego in lane 0 at 20 m/s behind a car at 20.66 m/s, three slower cars
 /// far ahead (found by a random search of 2-3 lane scenes with the rules only: here the

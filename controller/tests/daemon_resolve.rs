@@ -29,6 +29,9 @@ use controller::mpc::{Mpc, NoClock, SolveInfo, SolveStatus};
 use controller::{Control, Obstacle, Params, State};
 use shm_types::*;
 
+mod daemon_common;
+use daemon_common::{frame, used};
+
 const NOW: u64 = 1_000_000_000_000;
 const MS: u64 = 1_000_000;
 
@@ -40,32 +43,6 @@ fn cfg() -> Config {
     c.ego.uy_max = Some(4.0);
     c.validate().unwrap();
     c
-}
-
-fn obj(id: u32, s: State) -> ObjectState {
-    ObjectState {
-        x: s[0],
-        y: s[1],
-        vx: s[2],
-        vy: s[3],
-        id,
-        flags: OBJ_VALID,
-        ..ObjectState::default()
-    }
-}
-
-fn frame(stamp_ns: u64, ego: State, obstacles: &[(u32, State)]) -> TrafficFrame {
-    let mut f = TrafficFrame {
-        seq: 1,
-        stamp_ns,
-        n_obstacles: obstacles.len() as u32,
-        ego: obj(0, ego),
-        ..TrafficFrame::default()
-    };
-    for (dst, &(id, s)) in f.obstacles.iter_mut().zip(obstacles) {
-        *dst = obj(id, s);
-    }
-    f
 }
 
 fn llm_advice(heartbeat_ns: u64, entries: &[(u32, i8)]) -> LambdaAdvice {
@@ -95,13 +72,6 @@ fn step(
     let mut out = ControlCommand::default();
     c.step(Some(f), a, now, &NoClock, &mut out);
     out
-}
-
-fn used(cmd: &ControlCommand) -> Vec<(u32, i32, u32, u32)> {
-    cmd.lambda[..cmd.n_obstacles as usize]
-        .iter()
-        .map(|l| (l.obstacle_id, l.lambda, l.source, l.reason))
-        .collect()
 }
 
 fn obstacles(scene: &[(u32, State)]) -> Vec<Obstacle> {

@@ -6,9 +6,11 @@ use controller::daemon::recorder::command_bytes;
 use controller::daemon::step::{Controller, Limits, mrm_control, nearest_lane};
 use controller::daemon::traffic::TrafficGen;
 use controller::lambda::rules_lambda;
-use controller::mpc::NoClock;
 use controller::{Obstacle, Params};
 use shm_types::*;
+
+mod daemon_common;
+use daemon_common::{step, used};
 
 const NOW: u64 = 1_000_000_000_000;
 const MS: u64 = 1_000_000;
@@ -59,24 +61,6 @@ fn advice(heartbeat_ns: u64, entries: &[(u32, i32)]) -> LambdaAdvice {
         };
     }
     a
-}
-
-fn step(
-    c: &mut Controller,
-    f: Option<&TrafficFrame>,
-    a: Option<&LambdaAdvice>,
-    now: u64,
-) -> ControlCommand {
-    let mut out = ControlCommand::default();
-    c.step(f, a, now, &NoClock, &mut out);
-    out
-}
-
-fn used(cmd: &ControlCommand) -> Vec<(u32, i32, u32, u32)> {
-    cmd.lambda[..cmd.n_obstacles as usize]
-        .iter()
-        .map(|l| (l.obstacle_id, l.lambda, l.source, l.reason))
-        .collect()
 }
 
 /// A single middle-lane obstacle far ahead on 3 lanes: both sides are feasible. Returns
