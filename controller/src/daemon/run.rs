@@ -640,7 +640,7 @@ fn fill_health(
     h.uptime_ns = now.saturating_sub(start);
     let us = |ns: u64| ns as f64 / 1000.0;
     let c = &s.counters;
-    let figures: [(&str, f64); 38] = [
+    let figures: [(&str, f64); 37] = [
         ("cycles", s.cycles as f64),
         ("period_us", us(s.period_ns)),
         ("wake_p50_us", us(s.wake.p50)),
@@ -682,7 +682,6 @@ fn fill_health(
         ("cyc_lambda_fallback", c.lambda_fallback as f64),
         ("cyc_no_advice", c.no_advice as f64),
         ("llm_resolved_by_rules", c.llm_resolved_by_rules as f64),
-        ("cold_retries", c.cold_retries as f64),
         ("obstacles_dropped", c.obstacles_dropped as f64),
         ("cyc_lambda_held", c.lambda_held as f64),
         ("cmd_queue_drops", s.commands_dropped as f64),

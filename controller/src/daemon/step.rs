@@ -81,9 +81,6 @@ pub struct StepCounters {
     /// Cycles where the LLM's lambda passed the check but the solver found the corridor
     /// infeasible and the rules' lambda was solved instead.
     pub llm_resolved_by_rules: u64,
-    /// Cycles where the warm-started solve of the chosen vector came back infeasible and a
-    /// cold solve of the same vector was made.
-    pub cold_retries: u64,
     /// Obstacle entries dropped (occluded too long or non-finite), summed over cycles.
     pub obstacles_dropped: u64,
     /// Cycles where the controller's own vector kept the previous choice for some
@@ -340,15 +337,6 @@ impl Controller {
             solve_ns = solve_ns.saturating_add(info.solve_ns);
             iterations = iterations.saturating_add(info.iterations);
             final_lambda = rules;
-        } else if matches!(info.status, SolveStatus::Infeasible { .. }) && elapsed > 0.0 {
-            // The warm start (the previous plan shifted) can lead the solver into a crossed
-            // corridor that a plan from scratch avoids: one cold solve of the same vector
-            // before the minimum-risk manoeuvre.
-            self.counters.cold_retries += 1;
-            self.mpc.reset();
-            (u, info) = self.mpc.step(&ego, sobs, chosen, 0.0, clock);
-            solve_ns = solve_ns.saturating_add(info.solve_ns);
-            iterations = iterations.saturating_add(info.iterations);
         }
         // Remember this cycle's choice per obstacle id for the hysteresis.
         let mut k = 0;
