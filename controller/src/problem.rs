@@ -122,3 +122,17 @@ pub struct Obstacle {
     /// Longitudinal acceleration estimate (used by the constant-acceleration prediction).
     pub ax: f64,
 }
+
+impl From<&shm_types::ObjectState> for Obstacle {
+    /// The object as measured (no prediction to another time, fields copied as they are).
+    fn from(o: &shm_types::ObjectState) -> Self {
+        Self {
+            id: o.id,
+            x: o.x,
+            y: o.y,
+            vx: o.vx,
+            vy: o.vy,
+            ax: o.ax,
+        }
+    }
+}

@@ -247,6 +247,7 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
     let (mut ego, mut obs) = scenario(&p, &mut rng, m);
     let mut prev_lam = vec![0i8; m];
     let mut changed = true;
+    let warm_diag = std::env::var_os("CORRA_WARM_DIAG").is_some();
     mpc.reset();
     for step in 0..=warm {
         rules_lambda(&p, &ego, &obs, &mut lam);
@@ -269,7 +270,7 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
             if !changed {
                 steady.push(&info, dt, st);
             }
-            if std::env::var("CORRA_WARM_DIAG").is_ok() && step % 97 == 0 {
+            if warm_diag && step % 97 == 0 {
                 let tr = &mpc.solver().trace;
                 let line: Vec<String> = tr
                     .iter()

@@ -330,14 +330,7 @@ pub fn observe(f: &TrafficFrame) -> (State, Vec<Obstacle>) {
         .iter()
         .take(f.n_obstacles as usize)
         .filter(|o| o.is_valid())
-        .map(|o| Obstacle {
-            id: o.id,
-            x: o.x,
-            y: o.y,
-            vx: o.vx,
-            vy: o.vy,
-            ax: o.ax,
-        })
+        .map(Obstacle::from)
         .collect();
     (ego, obs)
 }
