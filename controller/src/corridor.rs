@@ -180,6 +180,11 @@ pub struct Corridor {
     side: [i8; MAX_OBSTACLES],
     /// Pulse amplitude: y_hi - (y_i - c) for +1, (y_i + c) - y_lo for -1; > 0.
     amp: [f64; MAX_OBSTACLES],
+    /// ln(amp), for the pruning bounds of [`Corridor::deepest`].
+    ln_amp: [f64; MAX_OBSTACLES],
+    /// `-ln(1/2 - e^-a)` (`a` = `width_z`), infinite for `a <= 1`: a pulse is at least
+    /// `(1/2 - e^-a) e^-d` (`d` as in [`Corridor::deepest`]), so `ln(amp p) >= key - prune_c`.
+    prune_c: f64,
     /// swp1 = x_i(t_k) - d_rear per stage.
     swp1: [[f64; MAX_OBSTACLES]; MAX_HORIZON + 1],
     /// e^a - 1 (one-exp pulses).
@@ -212,6 +217,8 @@ impl Corridor {
             src: [0; MAX_OBSTACLES],
             side: [0; MAX_OBSTACLES],
             amp: [0.0; MAX_OBSTACLES],
+            ln_amp: [0.0; MAX_OBSTACLES],
+            prune_c: f64::INFINITY,
             swp1: [[0.0; MAX_OBSTACLES]; MAX_HORIZON + 1],
             expm1_a: 0.0,
             up: [[0; MAX_OBSTACLES]; MAX_HORIZON + 1],
@@ -241,6 +248,11 @@ impl Corridor {
         };
         self.expm1_a = if self.width_z <= ONE_EXP_MAX_A {
             self.width_z.exp_m1()
+        } else {
+            f64::INFINITY
+        };
+        self.prune_c = if self.width_z > 1.0 {
+            -(0.5 - (-self.width_z).exp()).ln()
         } else {
             f64::INFINITY
         };
@@ -277,14 +289,16 @@ impl Corridor {
             if amp.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
                 continue;
             }
-            if let (Some(s), Some(sd), Some(a)) = (
+            if let (Some(s), Some(sd), Some(a), Some(la)) = (
                 self.src.get_mut(m),
                 self.side.get_mut(m),
                 self.amp.get_mut(m),
+                self.ln_amp.get_mut(m),
             ) {
                 *s = i;
                 *sd = lam;
                 *a = amp;
+                *la = amp.ln();
             }
             for (k, row) in self.swp1.iter_mut().enumerate().take(self.n + 1) {
                 if let Some(v) = row.get_mut(m) {
@@ -424,20 +438,92 @@ impl Corridor {
     }
 
     /// The largest `amp_j p_j(x)` over the obstacles `list` of stage `k` (0 when none is
-    /// positive) and the obstacle giving it ([`BY_EDGE`] for none).
-    #[inline]
+    /// positive) and the obstacle giving it ([`BY_EDGE`] for none; on a tie the earliest
+    /// in `list`).
+    ///
+    /// Exact pruning: outside its plateau a pulse is below `e^-d`, `d` the distance in `z`
+    /// from the plateau, and below 1 on it, so `ln(amp_j) - d` bounds `ln(amp_j p_j)`
+    /// without an `exp`. The obstacle with the largest bound is evaluated first; any other
+    /// whose bound is below a lower bound on `ln(best)` (read from `best`'s exponent bits)
+    /// is skipped. The result is the same, bit for bit, as evaluating every pulse in list
+    /// order, at one `exp` and one division for most stages instead of one per obstacle
+    /// within reach.
+    #[inline(always)]
     fn deepest(&self, k: usize, list: &[u8], x: f64) -> (f64, u8) {
-        let mut best = 0.0;
-        let mut by = BY_EDGE;
         let Some(row) = self.swp1.get(k) else {
+            return (0.0, BY_EDGE);
+        };
+        // Pass 1: the bounds (no exp) of the pulses not saturated at x, and the largest.
+        let mut keys = [f64::NEG_INFINITY; MAX_OBSTACLES];
+        let mut first = usize::MAX;
+        let mut first_key = f64::NEG_INFINITY;
+        for ((pos, &j), key) in list.iter().enumerate().zip(keys.iter_mut()) {
+            let ju = j as usize;
+            let (Some(&sw), Some(&ln_amp)) = (row.get(ju), self.ln_amp.get(ju)) else {
+                continue;
+            };
+            let z1 = self.slope * (x - sw);
+            let z2 = z1 - self.width_z;
+            if z1 > -SATURATED_Z && z2 < SATURATED_Z {
+                // At most one of -z1, z2 is positive (z2 < z1).
+                *key = ln_amp - (-z1).max(z2).max(0.0);
+                if *key > first_key {
+                    first_key = *key;
+                    first = pos;
+                }
+            }
+        }
+        let (mut best, mut by, mut best_pos) = (0.0, BY_EDGE, first);
+        let Some(&j0) = list.get(first) else {
             return (best, by);
         };
-        for &j in list {
+        // The first candidate's value is at least e^(first_key - prune_c) (see
+        // `prune_c`): known before its exp, so pass 2's skips do not wait for it. The
+        // margin covers the rounding of the keys (|key| < 60, relative error ~1e-16) and
+        // of the evaluated pulses (a few ulp): a skipped pulse is below best (1 - 1e-9).
+        let floor = first_key - self.prune_c - 1e-9;
+        if let (Some(&sw), Some(&amp)) = (row.get(j0 as usize), self.amp.get(j0 as usize))
+            && let Some(pv) = self.pulse_value(sw, x)
+        {
+            let v = amp * pv;
+            if v > 0.0 {
+                best = v;
+                by = j0;
+            }
+        }
+        // Pass 2: the others whose bound leaves room to beat `best`; an earlier entry
+        // wins a tie (as a single pass in list order would decide).
+        for ((pos, &j), &key) in list.iter().enumerate().zip(keys.iter()) {
+            if pos == first || key <= floor {
+                continue;
+            }
             let ju = j as usize;
             let (Some(&sw), Some(&amp)) = (row.get(ju), self.amp.get(ju)) else {
                 continue;
             };
             if let Some(pv) = self.pulse_value(sw, x) {
+                let v = amp * pv;
+                if v > best || (v == best && v > 0.0 && pos < best_pos) {
+                    best = v;
+                    by = j;
+                    best_pos = pos;
+                }
+            }
+        }
+        (best, by)
+    }
+
+    /// [`Corridor::deepest`] without pruning: every pulse evaluated in list order.
+    fn deepest_exhaustive(&self, k: usize, list: &[u8], x: f64) -> (f64, u8) {
+        let (mut best, mut by) = (0.0, BY_EDGE);
+        let Some(row) = self.swp1.get(k) else {
+            return (best, by);
+        };
+        for &j in list {
+            let ju = j as usize;
+            if let (Some(&sw), Some(&amp)) = (row.get(ju), self.amp.get(ju))
+                && let Some(pv) = self.pulse_value(sw, x)
+            {
                 let v = amp * pv;
                 if v > best {
                     best = v;
@@ -446,6 +532,25 @@ impl Corridor {
             }
         }
         (best, by)
+    }
+
+    /// For tests of the pruning in [`Corridor::deepest`]: the depths of the upper and lower
+    /// boundary at stage `k` and `x` (how far the deepest pulse pulls each from the road
+    /// edge) and the defining obstacle's index into the obstacles given to `build`
+    /// (`usize::MAX` for none), computed with (`pruned`) or without pruning.
+    #[doc(hidden)]
+    pub fn depths(&self, k: usize, x: f64, pruned: bool) -> [(f64, usize); 2] {
+        let (up, dn) = self.lists(k);
+        let src = |b: u8| self.src.get(b as usize).copied().unwrap_or(usize::MAX);
+        let f = |l: &[u8]| {
+            let (d, b) = if pruned {
+                self.deepest(k, l, x)
+            } else {
+                self.deepest_exhaustive(k, l, x)
+            };
+            (d, if b < BY_EDGE { src(b) } else { usize::MAX })
+        };
+        [f(up), f(dn)]
     }
 
     /// Stage `k`'s per-side obstacle lists.

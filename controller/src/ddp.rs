@@ -123,6 +123,9 @@ pub struct Ddp {
     pub mu_grow: f64,
     pub mu_shrink: f64,
     pub min_step: f64,
+    /// Line-search start: 0 starts every line search at the full step; `f > 0` starts it
+    /// at `min(1, f * alpha)` with `alpha` the last accepted step (development tunable).
+    pub ls_start: f64,
     /// Per-iteration trace of the last solve: (cost, step norm, alpha, crossing); alpha = 0
     /// when no step was accepted.
     pub trace: [(f64, f64, f64, f64); 64],
@@ -252,6 +255,7 @@ impl Ddp {
             mu_grow: 10.0,
             mu_shrink: 0.25,
             min_step: MIN_STEP,
+            ls_start: 0.0,
             trace: [(0.0, 0.0, 0.0, 0.0); 64],
             trace_ties: [0; 64],
             nom: Box::default(),
@@ -534,13 +538,18 @@ impl Ddp {
         let max_it = p.max_iterations.max(1);
         let mut use_curv = false;
         let mut crossed_for = 0u32;
+        let mut last_alpha = 1.0f64;
         while iterations < max_it {
             iterations += 1;
             let mut ok = self.backward(p, n, mu, use_curv);
             if !ok && use_curv {
                 ok = self.backward(p, n, mu, false);
             }
-            let mut alpha = 1.0;
+            let mut alpha = if self.ls_start > 0.0 {
+                (self.ls_start * last_alpha).min(1.0)
+            } else {
+                1.0
+            };
             let mut accepted = false;
             let mut converged = false;
             loop {
@@ -575,6 +584,7 @@ impl Ddp {
             }
             let mut tie_changes = 0u32;
             if accepted {
+                last_alpha = alpha;
                 tie_changes = self
                     .nom
                     .tie

@@ -273,3 +273,61 @@ proptest! {
         }
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(4000))]
+    /// The pruned search for the deepest pulse (bounds from the exponent-free keys, see
+    /// `Corridor::deepest`) returns exactly what evaluating every pulse returns: the same
+    /// depth bit for bit and the same defining obstacle, on clustered obstacles (many
+    /// pulses within reach of one x), over slopes from gentle to the 1:25 scale's.
+    #[test]
+    fn pruned_deepest_pulse_is_exact(
+        dx in -50.0f64..50.0, k in 0usize..48, slope in 0.05f64..40.0,
+        d in 0.2f64..15.0, centre in -20.0f64..200.0,
+        ox in proptest::collection::vec((-40.0f64..40.0, 0.0f64..12.0, 0.0f64..25.0, any::<bool>()), 0..16),
+        same_y in any::<bool>(),
+    ) {
+        let mut p = Params::default();
+        p.slope = slope;
+        p.d_rear = d;
+        p.d_front = d;
+        let o: Vec<Obstacle> = ox
+            .iter()
+            .enumerate()
+            .map(|(i, t)| obs(i as u32, centre + t.0, if same_y { 6.0 } else { t.1 }, t.2))
+            .collect();
+        let l: Vec<i8> = ox.iter().map(|t| if t.3 { 1 } else { -1 }).collect();
+        let mut c = Corridor::new(&p);
+        c.build(&p, &o, &l);
+        // Near the cluster as it is predicted at stage k (mean obstacle speed ~12 m/s).
+        let x = centre + dx + 12.0 * k as f64 * p.dt;
+        let pruned = c.depths(k, x, true);
+        let full = c.depths(k, x, false);
+        for side in 0..2 {
+            prop_assert_eq!(pruned[side].0.to_bits(), full[side].0.to_bits(), "side {} depth", side);
+            prop_assert_eq!(pruned[side].1, full[side].1, "side {} defining obstacle", side);
+        }
+    }
+}
+
+/// Equal pulses (obstacles at the same place and lateral position): the pruned search
+/// keeps the first in list order, as the exhaustive one does.
+#[test]
+fn pruned_deepest_pulse_breaks_ties_like_list_order() {
+    let p = Params::default();
+    let o = vec![
+        obs(0, 80.0, 6.0, 10.0),
+        obs(1, 40.0, 6.0, 10.0),
+        obs(2, 40.0, 6.0, 10.0),
+    ];
+    let mut c = Corridor::new(&p);
+    c.build(&p, &o, &[1, 1, 1]);
+    for x in [20.0, 35.0, 40.0, 45.0] {
+        let pruned = c.depths(0, x, true);
+        assert_eq!(pruned, c.depths(0, x, false), "x {x}");
+        assert_eq!(
+            pruned[0].1, 1,
+            "x {x}: the first of the two equal pulses defines it"
+        );
+    }
+}

@@ -417,6 +417,9 @@ fn tune(d: &mut controller::ddp::Ddp) {
     if let Some(v) = get("CURVATURE_ANY") {
         d.curvature_any_alpha = v != 0.0;
     }
+    if let Some(v) = get("LS_START") {
+        d.ls_start = v;
+    }
     if let Some(v) = get("FOLLOW") {
         d.follow_bounds = v != 0.0;
     }
