@@ -226,6 +226,33 @@ fn bench_bounds(c: &mut Criterion) {
     g.finish();
 }
 
+/// One clamped rollout (the forward pass: state, bounds, clamp, next state over 48 stages)
+/// and one backward pass, about the solved plan of the drive scene: the two parts every
+/// iteration is made of.
+fn bench_passes(c: &mut Criterion) {
+    let (_, p) = full_scale();
+    let (ego, obs) = scene(&p, DRIVE_SEED, 9);
+    let lam = lambdas(&p, &ego, &obs);
+    let mut corr = Corridor::new(&p);
+    corr.build(&p, &obs, &lam);
+    corr.restrict_to_reach(&ego);
+    let mut ddp = Ddp::new();
+    let mut plan = Plan::default();
+    let init = [[0.0; 2]; MAX_HORIZON];
+    let info = ddp.solve(&p, &corr, &ego, &init, &mut plan, &NoClock);
+    let j = ddp.trial_cost(&p, &corr, &ego, 0.5);
+    println!(
+        "passes: seed {DRIVE_SEED}, 9 obstacles: plan {:?} in {} iterations, cost {:.6}; half-step rollout cost {j:.6}",
+        info.status, info.iterations, info.cost
+    );
+    let mut g = c.benchmark_group("passes/N48_9_obstacles");
+    g.bench_function("rollout", |b| {
+        b.iter(|| ddp.trial_cost(&p, &corr, black_box(&ego), black_box(0.5)))
+    });
+    g.bench_function("backward", |b| b.iter(|| ddp.relinearise(&p, &corr)));
+    g.finish();
+}
+
 fn bench_cold(c: &mut Criterion) {
     let (_, p) = full_scale();
     for m in [0usize, 9] {
@@ -418,6 +445,6 @@ criterion_group! {
     config = Criterion::default()
         .warm_up_time(Duration::from_secs(1))
         .measurement_time(Duration::from_secs(4));
-    targets = bench_bounds, bench_cold, bench_warm
+    targets = bench_bounds, bench_passes, bench_cold, bench_warm
 }
 criterion_main!(benches);

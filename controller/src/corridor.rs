@@ -62,6 +62,10 @@ pub struct StageBounds {
     /// What defines the uy upper / lower bound: an obstacle (its index inside the
     /// corridor), [`BY_EDGE`] (the road-edge margin) or [`BY_CLIP`] (the physical limit).
     pub(crate) by: [u8; 2],
+    /// `e^-z1` of the pulse that defines each uy bound at this state (one-exp pulses
+    /// only, else unused), kept from [`Corridor::bounds_value`] so that
+    /// [`Corridor::bounds_slope`] needs no second `exp`.
+    pub(crate) t1: [f64; 2],
 }
 
 /// [`StageBounds`]' `by`: the road-edge margin defines the bound.
@@ -391,19 +395,24 @@ impl Corridor {
     /// The pulse value p_{i,k}(x) with `swp1 = swp1_{i,k}`; None when saturated to zero.
     /// With one `exp`: `p = s1 - s2 = t1 (e^a - 1) / ((1 + t1)(1 + t1 e^a))`, `t1 = e^-z1`,
     /// a sum and product of positive terms (no cancellation anywhere).
+    /// Also returns `t1 = e^-z1` for one-exp pulses (0 otherwise: never a cached value).
     #[inline]
-    fn pulse_value(&self, swp1: f64, x: f64) -> Option<f64> {
+    fn pulse_value(&self, swp1: f64, x: f64) -> Option<(f64, f64)> {
         let z1 = self.slope * (x - swp1);
         let z2 = z1 - self.width_z;
         if !(z1 > -SATURATED_Z && z2 < SATURATED_Z) {
             return None;
         }
         if self.width_z <= ONE_EXP_MAX_A {
-            // -z1 < 40 and -z1 > -(40 + a) >= -80: no clamp needed.
+            // -z1 < 40 and -z1 > -(40 + a) >= -80: no clamp needed (the clamp of
+            // `pulse` at EXP_CLAMP never acts there either: the same t1).
             let t1 = (-z1).exp();
-            Some(t1 * self.expm1_a / ((1.0 + t1) * (1.0 + t1 * self.exp_a)))
+            Some((
+                t1 * self.expm1_a / ((1.0 + t1) * (1.0 + t1 * self.exp_a)),
+                t1,
+            ))
         } else {
-            self.pulse(swp1, x).map(|(p, _, _)| p)
+            self.pulse(swp1, x).map(|(p, _, _)| (p, 0.0))
         }
     }
 
@@ -423,6 +432,12 @@ impl Corridor {
         } else {
             (-z2.clamp(-EXP_CLAMP, EXP_CLAMP)).exp()
         };
+        Some(self.pulse_parts(t1, t2))
+    }
+
+    /// (p, dp/dx, d^2p/dx^2) from `t1 = e^-z1`, `t2 = e^-z2` of a pulse not saturated.
+    #[inline]
+    fn pulse_parts(&self, t1: f64, t2: f64) -> (f64, f64, f64) {
         // One division for both sigmoids: s_i = 1/(1+t_i), c_i = 1 - s_i = t_i s_i.
         let inv = 1.0 / ((1.0 + t1) * (1.0 + t2));
         let s1 = (1.0 + t2) * inv;
@@ -434,7 +449,7 @@ impl Corridor {
         let dp = self.slope * (d1 - d2);
         // d/dz [s (1 - s)] = s (1 - s) ((1 - s) - s)
         let ddp = self.slope * self.slope * (d1 * (c1 - s1) - d2 * (c2 - s2));
-        Some((pv, dp, ddp))
+        (pv, dp, ddp)
     }
 
     /// The largest `amp_j p_j(x)` over the obstacles `list` of stage `k` (0 when none is
@@ -444,14 +459,15 @@ impl Corridor {
     /// Exact pruning: outside its plateau a pulse is below `e^-d`, `d` the distance in `z`
     /// from the plateau, and below 1 on it, so `ln(amp_j) - d` bounds `ln(amp_j p_j)`
     /// without an `exp`. The obstacle with the largest bound is evaluated first; any other
-    /// whose bound is below a lower bound on `ln(best)` (read from `best`'s exponent bits)
+    /// whose bound is below a lower bound on the first one's `ln(amp p)` (see `prune_c`)
     /// is skipped. The result is the same, bit for bit, as evaluating every pulse in list
     /// order, at one `exp` and one division for most stages instead of one per obstacle
-    /// within reach.
+    /// within reach. The third value is the defining pulse's `e^-z1` (see
+    /// [`StageBounds`]' `t1`; 0 for none).
     #[inline(always)]
-    fn deepest(&self, k: usize, list: &[u8], x: f64) -> (f64, u8) {
+    fn deepest(&self, k: usize, list: &[u8], x: f64) -> (f64, u8, f64) {
         let Some(row) = self.swp1.get(k) else {
-            return (0.0, BY_EDGE);
+            return (0.0, BY_EDGE, 0.0);
         };
         // Pass 1: the bounds (no exp) of the pulses not saturated at x, and the largest.
         let mut keys = [f64::NEG_INFINITY; MAX_OBSTACLES];
@@ -473,9 +489,9 @@ impl Corridor {
                 }
             }
         }
-        let (mut best, mut by, mut best_pos) = (0.0, BY_EDGE, first);
+        let (mut best, mut by, mut best_pos, mut best_t1) = (0.0, BY_EDGE, first, 0.0);
         let Some(&j0) = list.get(first) else {
-            return (best, by);
+            return (best, by, best_t1);
         };
         // The first candidate's value is at least e^(first_key - prune_c) (see
         // `prune_c`): known before its exp, so pass 2's skips do not wait for it. The
@@ -483,12 +499,13 @@ impl Corridor {
         // of the evaluated pulses (a few ulp): a skipped pulse is below best (1 - 1e-9).
         let floor = first_key - self.prune_c - 1e-9;
         if let (Some(&sw), Some(&amp)) = (row.get(j0 as usize), self.amp.get(j0 as usize))
-            && let Some(pv) = self.pulse_value(sw, x)
+            && let Some((pv, t1)) = self.pulse_value(sw, x)
         {
             let v = amp * pv;
             if v > 0.0 {
                 best = v;
                 by = j0;
+                best_t1 = t1;
             }
         }
         // Pass 2: the others whose bound leaves room to beat `best`; an earlier entry
@@ -501,16 +518,17 @@ impl Corridor {
             let (Some(&sw), Some(&amp)) = (row.get(ju), self.amp.get(ju)) else {
                 continue;
             };
-            if let Some(pv) = self.pulse_value(sw, x) {
+            if let Some((pv, t1)) = self.pulse_value(sw, x) {
                 let v = amp * pv;
                 if v > best || (v == best && v > 0.0 && pos < best_pos) {
                     best = v;
                     by = j;
                     best_pos = pos;
+                    best_t1 = t1;
                 }
             }
         }
-        (best, by)
+        (best, by, best_t1)
     }
 
     /// [`Corridor::deepest`] without pruning: every pulse evaluated in list order.
@@ -522,7 +540,7 @@ impl Corridor {
         for &j in list {
             let ju = j as usize;
             if let (Some(&sw), Some(&amp)) = (row.get(ju), self.amp.get(ju))
-                && let Some(pv) = self.pulse_value(sw, x)
+                && let Some((pv, _)) = self.pulse_value(sw, x)
             {
                 let v = amp * pv;
                 if v > best {
@@ -544,7 +562,8 @@ impl Corridor {
         let src = |b: u8| self.src.get(b as usize).copied().unwrap_or(usize::MAX);
         let f = |l: &[u8]| {
             let (d, b) = if pruned {
-                self.deepest(k, l, x)
+                let (d, b, _) = self.deepest(k, l, x);
+                (d, b)
             } else {
                 self.deepest_exhaustive(k, l, x)
             };
@@ -584,8 +603,8 @@ impl Corridor {
     /// The lateral boundaries at stage `k` (time k T) and longitudinal position `x`.
     pub fn lateral(&self, k: usize, x: f64) -> Lateral {
         let (up, dn) = self.lists(k);
-        let (du, bu) = self.deepest(k, up, x);
-        let (dl, bl) = self.deepest(k, dn, x);
+        let (du, bu, _) = self.deepest(k, up, x);
+        let (dl, bl, _) = self.deepest(k, dn, x);
         let (su, ssu) = self.pulse_slope(k, bu, x);
         let (sl, ssl) = self.pulse_slope(k, bl, x);
         let src = |b: u8| {
@@ -635,8 +654,8 @@ impl Corridor {
         }
         b.hi[0] = self.ux_max;
         let (up, dn) = self.lists(k);
-        let (du, bu) = self.deepest(k, up, x);
-        let (dl, bl) = self.deepest(k, dn, x);
+        let (du, bu, tu) = self.deepest(k, up, x);
+        let (dl, bl, tl) = self.deepest(k, dn, x);
         let g = 2.0 / (t * t);
         let hi = g * (((self.y_hi - du) - y) - vy * t);
         if hi > self.uy_max {
@@ -656,16 +675,30 @@ impl Corridor {
             b.d_lo[1] = [0.0, -g, 0.0, -2.0 / t];
             b.by[1] = bl;
         }
+        b.t1 = [tu, tl];
         b
     }
 
     /// Completes [`Corridor::bounds_value`]`(k, s)` (with `x = s[0]`) into
     /// [`Corridor::bounds`]`(k, s)`: the x-derivatives of the uy bounds, from the pulse of
     /// the obstacle defining each (two pulse derivatives, not one per obstacle).
+    ///
+    /// The defining pulse's `e^-z1` kept by `bounds_value` saves its `exp` (bit-identical:
+    /// the same `t1` that [`Corridor::pulse`] computes at this `x`).
     pub fn bounds_slope(&self, k: usize, x: f64, b: &mut StageBounds) {
         let g = 2.0 / (self.dt * self.dt);
-        let (su, ssu) = self.pulse_slope(k, b.by[0], x);
-        let (sl, ssl) = self.pulse_slope(k, b.by[1], x);
+        let slope = |j: u8, t1: f64| {
+            let amp = self.amp.get(j as usize).copied();
+            match amp {
+                Some(amp) if j < BY_EDGE && t1 > 0.0 && self.width_z <= ONE_EXP_MAX_A => {
+                    let (_, dp, ddp) = self.pulse_parts(t1, t1 * self.exp_a);
+                    (amp * dp, amp * ddp)
+                }
+                _ => self.pulse_slope(k, j, x),
+            }
+        };
+        let (su, ssu) = slope(b.by[0], b.t1[0]);
+        let (sl, ssl) = slope(b.by[1], b.t1[1]);
         if b.by[0] != BY_CLIP {
             b.d_hi[1][0] = -g * su;
             b.dd_hi_x[1] = -g * ssu;
