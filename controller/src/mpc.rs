@@ -55,13 +55,13 @@ pub fn shifted_warm_start(
     dt: f64,
     out: &mut [Control],
     n: usize,
-) {
+) -> bool {
     let prev_n = prev_n.min(prev.len());
     let warm = prev_n > 0 && elapsed_s.is_finite() && elapsed_s > 0.0;
     let shift = if warm { elapsed_s / dt } else { 0.0 };
     if !(warm && shift < prev_n as f64) {
         out.iter_mut().for_each(|u| *u = [0.0; 2]);
-        return;
+        return false;
     }
     let last = prev.get(prev_n - 1).copied().unwrap_or([0.0; 2]);
     let at = |j: usize| {
@@ -79,6 +79,58 @@ pub fn shifted_warm_start(
         let (a, b) = (at(j), at(j + 1));
         *u = [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])];
     }
+    true
+}
+
+/// Stages the cold start looks ahead for the corridor it steers into (3 s at T = 0.25).
+const START_LOOKAHEAD: usize = 12;
+/// The cold start's lateral law `uy = KP (y* - y) - KD vy` (critically damped, 1 rad/s)
+/// and its speed law `ux = -KV (vx - vdx)`.
+const START_KP: f64 = 1.0;
+const START_KD: f64 = 2.0;
+const START_KV: f64 = 0.5;
+
+/// A cold start inside the corridor, into `out[..n]`: a clamped rollout from `ego` that
+/// steers smoothly towards the corridor it will meet over the next [`START_LOOKAHEAD`]
+/// stages (along its current speed), instead of zero controls that drive straight into
+/// the obstacles' pulses and ride their steep flanks (where the DDP's line searches fail,
+/// see `docs/core.md`). False (and `out` untouched beyond what was written) when the
+/// rollout meets a stage whose bounds cross: then the caller starts from zero controls,
+/// as before. No allocation.
+pub fn corridor_start(
+    p: &Params,
+    corr: &Corridor,
+    ego: &State,
+    out: &mut [Control],
+    n: usize,
+) -> bool {
+    let dt = p.dt;
+    let mut s = *ego;
+    for (k, o) in out.iter_mut().enumerate().take(n) {
+        let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+        for j in k..(k + START_LOOKAHEAD).min(n) {
+            let lat = corr.lateral(j, s[0] + s[2] * (j - k) as f64 * dt);
+            lo = lo.max(lat.lower);
+            hi = hi.min(lat.upper);
+        }
+        let target = if lo <= hi {
+            s[1].clamp(lo, hi)
+        } else {
+            0.5 * (lo + hi)
+        };
+        let b = corr.bounds_value(k, &s);
+        if b.crossed_axis().is_some() {
+            return false;
+        }
+        let want = [
+            -START_KV * (s[2] - p.vdx),
+            START_KP * (target - s[1]) - START_KD * s[3],
+        ];
+        let (u, _) = b.clamp(want);
+        *o = u;
+        s = crate::ddp::dynamics(dt, &s, &u);
+    }
+    true
 }
 
 /// A plan over the horizon, with the bounds used at each stage.
@@ -130,6 +182,11 @@ impl Clock for NoClock {
 
 /// The MPC: owns the solver workspace (allocated once in `new`) and the previous plan.
 pub struct Mpc {
+    /// Cold steps start from [`corridor_start`] instead of zero controls. Off by default:
+    /// it cuts cold iterations ~2x on bench scenes, but in `corra experiment --runs 40`
+    /// (where every minimum-risk manoeuvre makes the next step cold) it gave one collided
+    /// CorrA run of 40 that zero controls do not (see `docs/core.md`).
+    pub cold_start: bool,
     params: Params,
     plan: Plan,
     corridor: Box<Corridor>,
@@ -141,6 +198,7 @@ pub struct Mpc {
 impl Mpc {
     pub fn new(params: &Params) -> Self {
         Self {
+            cold_start: false,
             params: *params,
             plan: Plan::default(),
             corridor: Box::new(Corridor::new(params)),
@@ -184,7 +242,7 @@ impl Mpc {
         let n = p.n.min(MAX_HORIZON);
         self.corridor.build(&p, obstacles, lambdas);
         self.corridor.restrict_to_reach(ego);
-        shifted_warm_start(
+        let warm = shifted_warm_start(
             &self.plan.controls,
             self.plan.n,
             elapsed_s,
@@ -202,6 +260,12 @@ impl Mpc {
                 solve_ns: 0,
             };
             return ([p.ux_min, 0.0], info);
+        }
+        if !warm
+            && self.cold_start
+            && !corridor_start(&p, &self.corridor, ego, &mut self.init[..], n)
+        {
+            self.init.iter_mut().for_each(|u| *u = [0.0; 2]);
         }
         let info = self.ddp.solve(
             &p,

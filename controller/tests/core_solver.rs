@@ -371,7 +371,11 @@ fn mpc_warm_start_follows_a_moving_scenario() {
     let dt = 0.05;
     let mut warm_iters = Vec::new();
     let mut cold_iters = Vec::new();
+    // Cold solves from zero controls (the default; the optional corridor start,
+    // `mpc::corridor_start`, needs fewer iterations than these warm steps on this scene:
+    // 716 against 1209 in total).
     let mut cold = Mpc::new(&p);
+    cold.cold_start = false;
     for step in 0..200 {
         let (u, info) = mpc.step(&ego, &o, &l, if step == 0 { 0.0 } else { dt }, &NoClock);
         let c = mpc.corridor().clone();
@@ -543,4 +547,98 @@ proptest! {
         let _ = controller::lambda::check_lambda(&p, &ego, &o, &lam);
         let _ = controller::lambda::check_lambda(&p, &ego, &o, &out);
     }
+}
+
+/// Scenes like `corra bench`'s (3 lanes at full scale, the ego in lane 0 at 20 m/s, 9
+/// obstacles in random lanes 15-230 m ahead at 8-16 m/s, lambda by the rules), from a
+/// small deterministic generator.
+fn bench_like_scene(p: &Params, seed: u64) -> (State, Vec<Obstacle>, Vec<i8>) {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut next = move || {
+        s ^= s >> 12;
+        s ^= s << 25;
+        s ^= s >> 27;
+        (s.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let o: Vec<Obstacle> = (0..9)
+        .map(|i| {
+            let lane = ((next() * 3.0).floor() as u32).min(2);
+            let x = 15.0 + 215.0 * next();
+            let vx = 8.0 + 8.0 * next();
+            obs(i, x, p.lane_centre(lane), vx)
+        })
+        .collect();
+    let x0 = [0.0, p.lane_centre(0), 20.0, 0.0];
+    let mut l = vec![0i8; o.len()];
+    controller::lambda::rules_lambda(p, &x0, &o, &mut l);
+    (x0, o, l)
+}
+
+/// The MPC's cold start inside the corridor (`mpc::corridor_start`) against zero controls
+/// on bench-like scenes at the shipped limits (50 iterations): every plan is a feasible
+/// clamped rollout with an honest status; it needs fewer iterations in all and at the
+/// median, and its costs are not worse in the aggregate (geometric mean of the ratios; the
+/// two starts may reach different local optima scene by scene, and the spread and the
+/// solves at the cap are printed).
+#[test]
+fn corridor_cold_start_beats_zero_controls() {
+    let mut p = params(3, 48);
+    let d = controller::config::Config::default();
+    p.tolerance = d.solver.tolerance;
+    p.max_iterations = d.solver.max_iterations;
+    let (mut it_c, mut it_z) = (Vec::new(), Vec::new());
+    let (mut cap_c, mut cap_z) = (0, 0);
+    let mut ratios = Vec::new();
+    for seed in 0..60u64 {
+        let (x0, o, l) = bench_like_scene(&p, seed);
+        let mut res = Vec::new();
+        for corridor in [true, false] {
+            let mut mpc = Mpc::new(&p);
+            mpc.cold_start = corridor;
+            let (_, info) = mpc.step(&x0, &o, &l, 0.0, &NoClock);
+            let first = check_plan(&p, mpc.corridor(), &x0, mpc.plan());
+            assert!(first.is_ok(), "seed {seed} corridor {corridor}: {first:?}");
+            match info.status {
+                SolveStatus::Infeasible { stage, axis } => {
+                    assert_eq!(first, Ok(Some((stage, axis))), "seed {seed}")
+                }
+                _ => assert_eq!(first, Ok(None), "seed {seed}"),
+            }
+            res.push(info);
+        }
+        let (c, z) = (res[0], res[1]);
+        it_c.push(c.iterations);
+        it_z.push(z.iterations);
+        cap_c += usize::from(c.status == SolveStatus::IterationCap);
+        cap_z += usize::from(z.status == SolveStatus::IterationCap);
+        let feasible = |s: SolveStatus| !matches!(s, SolveStatus::Infeasible { .. });
+        if feasible(c.status) && feasible(z.status) {
+            ratios.push(c.cost / z.cost);
+        }
+    }
+    ratios.sort_by(f64::total_cmp);
+    it_c.sort_unstable();
+    it_z.sort_unstable();
+    let geo = (ratios.iter().map(|r| r.ln()).sum::<f64>() / ratios.len() as f64).exp();
+    let (sum_c, sum_z): (u32, u32) = (it_c.iter().sum(), it_z.iter().sum());
+    eprintln!(
+        "iterations p50 {} vs {} (total {sum_c} vs {sum_z}), at the cap {cap_c} vs {cap_z}; \
+         cost ratio corridor/zero over {} feasible pairs: min {:.3} p50 {:.3} max {:.3}, \
+         geometric mean {geo:.4}, worse by > 1 % in {}",
+        it_c[30],
+        it_z[30],
+        ratios.len(),
+        ratios[0],
+        ratios[ratios.len() / 2],
+        ratios[ratios.len() - 1],
+        ratios.iter().filter(|&&r| r > 1.01).count()
+    );
+    assert!(
+        sum_c < sum_z && it_c[30] < it_z[30],
+        "iterations {sum_c} vs {sum_z}"
+    );
+    assert!(
+        geo <= 1.0,
+        "corridor start's costs are worse on the whole: {geo}"
+    );
 }

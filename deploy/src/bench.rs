@@ -203,6 +203,10 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
     let mut rng = Rng(0x9E37_79B9_7F4A_7C15 ^ ((n as u64) << 8) ^ m as u64);
     let mut mpc = Mpc::new(&p);
     tune(mpc.solver_mut().0);
+    // Development: cold steps from `mpc::corridor_start` (off by default, see docs/core.md).
+    if std::env::var_os("CORRA_CORRIDOR_START").is_some() {
+        mpc.cold_start = true;
+    }
     let mut lam = vec![0i8; m];
     let clock = WallClock(Instant::now());
 
