@@ -190,13 +190,20 @@ fn live_pulses(p: &Params, obs: &[Obstacle], k: usize, x: f64) -> usize {
         .count()
 }
 
+/// The drive scene with 9 obstacles and its corridor, restricted to the ego's reach (as
+/// `Mpc::step` builds it).
+fn drive_corridor(p: &Params) -> (State, Vec<Obstacle>, Vec<i8>, Corridor) {
+    let (ego, obs) = scene(p, DRIVE_SEED, 9);
+    let lam = lambdas(p, &ego, &obs);
+    let mut corr = Corridor::new(p);
+    corr.build(p, &obs, &lam);
+    corr.restrict_to_reach(&ego);
+    (ego, obs, lam, corr)
+}
+
 fn bench_bounds(c: &mut Criterion) {
     let (_, p) = full_scale();
-    let (ego, obs) = scene(&p, DRIVE_SEED, 9);
-    let lam = lambdas(&p, &ego, &obs);
-    let mut corr = Corridor::new(&p);
-    corr.build(&p, &obs, &lam);
-    corr.restrict_to_reach(&ego);
+    let (ego, obs, lam, corr) = drive_corridor(&p);
     let mut plan = Plan::default();
     let init = [[0.0; 2]; MAX_HORIZON];
     let info = Ddp::new().solve(&p, &corr, &ego, &init, &mut plan, &NoClock);
@@ -231,11 +238,7 @@ fn bench_bounds(c: &mut Criterion) {
 /// iteration is made of.
 fn bench_passes(c: &mut Criterion) {
     let (_, p) = full_scale();
-    let (ego, obs) = scene(&p, DRIVE_SEED, 9);
-    let lam = lambdas(&p, &ego, &obs);
-    let mut corr = Corridor::new(&p);
-    corr.build(&p, &obs, &lam);
-    corr.restrict_to_reach(&ego);
+    let (ego, _, _, corr) = drive_corridor(&p);
     let mut ddp = Ddp::new();
     let mut plan = Plan::default();
     let init = [[0.0; 2]; MAX_HORIZON];
