@@ -11,7 +11,7 @@
 //!   free one minimises Q given it. The value function is propagated through that law.
 //! - Forward pass: `u = u_bar + eps k + K (s - s_bar)` clamped into the bounds at the state
 //!   actually reached (every trial is a clamped rollout, hence feasible whenever the
-//!   bounds do not cross), backtracking `eps = 1, 1/2, ... , 2^-10`; a trial is accepted on
+//!   bounds do not cross), backtracking `eps = 1, 1/2, ... , 2^-16` (`MIN_STEP`); a trial is accepted on
 //!   a decrease of (total bound crossing, cost) in that order.
 //! - Globalisation: Levenberg-Marquardt regularisation `Quu + mu I`, raised tenfold when
 //!   the line search fails and lowered after a success.
