@@ -27,6 +27,10 @@
 //! they cross, the status is [`SolveStatus::Infeasible`] with the first such stage and axis,
 //! and the plan takes `ux = ux_max` (ux axis) or the midpoint of the crossed `uy` bounds.
 //!
+//! Warm starts: [`Ddp::solve`] takes initial controls (replayed open loop, clamped);
+//! [`Ddp::solve_shifted`] starts from the last solve's policy shifted in time (its controls,
+//! states and feedback gains), the optional warm start of [`crate::mpc::Mpc::track`].
+//!
 //! Workspace: two trajectories, gains and bounds for [`MAX_HORIZON`] stages (about 30 KB,
 //! two boxes allocated in [`Ddp::new`]); `solve` does not allocate.
 
@@ -97,6 +101,9 @@ pub struct SolveStats {
     /// Derivative of the cost along the last backward pass's direction at eps = 0,
     /// sum_k k' Q0_u with the closed-loop adjoint (diagnostics).
     pub predicted_slope: f64,
+    /// Cost of the solve's first rollout (the start: zero or given controls, or the
+    /// shifted policy of [`Ddp::solve_shifted`]).
+    pub start_cost: f64,
 }
 
 /// [`Ddp::diag_stage`]: (nominal tie, trial tie, nominal control, nominal bounds
@@ -136,7 +143,18 @@ pub struct Ddp {
     trial: Box<Traj>,
     kff: Box<[Vector2<f64>; MAX_HORIZON]>,
     kfb: Box<[Matrix2x4<f64>; MAX_HORIZON]>,
+    /// Horizon of the last solve (0 before the first): what [`Ddp::solve_shifted`] shifts.
+    last_n: usize,
     stats: SolveStats,
+}
+
+/// How a solve starts.
+#[derive(Clone, Copy)]
+enum Start<'a> {
+    /// These controls (missing ones are 0), open loop.
+    Controls(&'a [Control]),
+    /// The last solve's policy, shifted by this many stages.
+    Shifted(f64),
 }
 
 impl Default for Ddp {
@@ -262,6 +280,7 @@ impl Ddp {
             trial: Box::default(),
             kff: Box::new([Vector2::zeros(); MAX_HORIZON]),
             kfb: Box::new([Matrix2x4::zeros(); MAX_HORIZON]),
+            last_n: 0,
             stats: SolveStats::default(),
         }
     }
@@ -516,20 +535,104 @@ impl Ddp {
         out: &mut Plan,
         clock: &dyn Clock,
     ) -> SolveInfo {
-        let t0 = clock.now_ns();
-        self.stats = SolveStats::default();
-        let n = p.n.min(MAX_HORIZON).min(corr.stages());
-        for (k, u) in self.nom.us.iter_mut().enumerate() {
-            *u = init.get(k).copied().unwrap_or([0.0; 2]);
-            if !(u[0].is_finite() && u[1].is_finite()) {
-                *u = [0.0; 2];
+        self.solve_from(p, corr, x0, Start::Controls(init), out, clock)
+    }
+
+    /// A warm solve whose first rollout follows the last solve's policy shifted by `shift`
+    /// stages: `u = u_bar + K (s - s_bar)`, clamped, with the last plan's controls and
+    /// states interpolated at `k + shift` and the last backward pass's feedback gains of
+    /// the nearest stage (control and gain of the last stage, state of the end held beyond
+    /// it). It tracks the last plan's trajectory from `x0` where replaying its controls
+    /// open loop drifts off the bounds that plan rode. Starts from zero controls when there
+    /// is no last solve or `shift` is not finite, positive and shorter than its horizon.
+    /// Allocation-free.
+    pub fn solve_shifted(
+        &mut self,
+        p: &Params,
+        corr: &Corridor,
+        x0: &State,
+        shift: f64,
+        out: &mut Plan,
+        clock: &dyn Clock,
+    ) -> SolveInfo {
+        self.solve_from(p, corr, x0, Start::Shifted(shift), out, clock)
+    }
+
+    /// Replaces the nominal controls, states and feedback gains by the last solve's,
+    /// shifted by `shift` stages, and zeroes the feedforward (see [`Ddp::solve_shifted`]).
+    /// False (nothing changed) when there is nothing to shift.
+    fn shift_policy(&mut self, shift: f64) -> bool {
+        let last = self.last_n;
+        if !(last > 0 && shift.is_finite() && shift > 0.0 && shift < last as f64) {
+            return false;
+        }
+        let nom = &mut *self.nom;
+        // Stage k reads only indices >= k before it writes index k (j >= k since shift > 0,
+        // and the caps last - 1 and last are >= k), so the shift can be done in place.
+        for k in 0..last {
+            let t = k as f64 + shift;
+            let j = t.floor() as usize;
+            let f = t - t.floor();
+            let (ua, ub) = (
+                nom.us.get(j.min(last - 1)).copied(),
+                nom.us.get((j + 1).min(last - 1)).copied(),
+            );
+            let (xa, xb) = (
+                nom.xs.get(j.min(last)).copied(),
+                nom.xs.get((j + 1).min(last)).copied(),
+            );
+            let g = self.kfb.get((t.round() as usize).min(last - 1)).copied();
+            let (Some(ua), Some(ub), Some(xa), Some(xb), Some(g)) = (ua, ub, xa, xb, g) else {
+                return false;
+            };
+            if let (Some(u), Some(x), Some(kb)) =
+                (nom.us.get_mut(k), nom.xs.get_mut(k), self.kfb.get_mut(k))
+            {
+                *u = [ua[0] + f * (ub[0] - ua[0]), ua[1] + f * (ub[1] - ua[1])];
+                for (xi, (a, b)) in x.iter_mut().zip(xa.iter().zip(xb.iter())) {
+                    *xi = a + f * (b - a);
+                }
+                *kb = g;
             }
         }
         self.kff.iter_mut().for_each(|v| *v = Vector2::zeros());
-        self.kfb.iter_mut().for_each(|v| *v = Matrix2x4::zeros());
+        true
+    }
+
+    fn solve_from(
+        &mut self,
+        p: &Params,
+        corr: &Corridor,
+        x0: &State,
+        start: Start,
+        out: &mut Plan,
+        clock: &dyn Clock,
+    ) -> SolveInfo {
+        let t0 = clock.now_ns();
+        self.stats = SolveStats::default();
+        let n = p.n.min(MAX_HORIZON).min(corr.stages());
+        let shifted = match start {
+            Start::Shifted(shift) => self.shift_policy(shift),
+            Start::Controls(_) => false,
+        };
+        if !shifted {
+            let init = match start {
+                Start::Controls(init) => init,
+                Start::Shifted(_) => &[],
+            };
+            for (k, u) in self.nom.us.iter_mut().enumerate() {
+                *u = init.get(k).copied().unwrap_or([0.0; 2]);
+                if !(u[0].is_finite() && u[1].is_finite()) {
+                    *u = [0.0; 2];
+                }
+            }
+            self.kff.iter_mut().for_each(|v| *v = Vector2::zeros());
+            self.kfb.iter_mut().for_each(|v| *v = Matrix2x4::zeros());
+        }
         self.forward(p, corr, x0, n, 1.0);
         std::mem::swap(&mut self.nom, &mut self.trial);
         self.complete_nominal(corr, n);
+        self.stats.start_cost = self.nom.cost;
 
         let tol = p.tolerance;
         let mut mu = 0.0f64;
@@ -642,6 +745,7 @@ impl Ddp {
             }
         }
         self.stats.final_mu = mu;
+        self.last_n = n;
         if let Some((stage, axis)) = self.nom.first_cross {
             status = SolveStatus::Infeasible { stage, axis };
         }

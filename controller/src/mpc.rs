@@ -187,6 +187,12 @@ pub struct Mpc {
     /// (where every minimum-risk manoeuvre makes the next step cold) it gave one collided
     /// CorrA run of 40 that zero controls do not (see `docs/core.md`).
     pub cold_start: bool,
+    /// Warm steps start from the last solve's policy, shifted ([`Ddp::solve_shifted`]),
+    /// instead of its controls replayed open loop (the controls shifted by
+    /// [`shifted_warm_start`]). Off by default: it cuts warm iterations by about 40 % on
+    /// the bench, but in `corra experiment` (three seeds, 120 scenes) Table I fell from
+    /// 102 to 97 successes and Fig. 4 gained a collided run (see `docs/core.md`).
+    pub track: bool,
     params: Params,
     plan: Plan,
     corridor: Box<Corridor>,
@@ -199,6 +205,7 @@ impl Mpc {
     pub fn new(params: &Params) -> Self {
         Self {
             cold_start: false,
+            track: false,
             params: *params,
             plan: Plan::default(),
             corridor: Box::new(Corridor::new(params)),
@@ -267,14 +274,20 @@ impl Mpc {
         {
             self.init.iter_mut().for_each(|u| *u = [0.0; 2]);
         }
-        let info = self.ddp.solve(
-            &p,
-            &self.corridor,
-            ego,
-            self.init.as_slice(),
-            &mut self.scratch,
-            clock,
-        );
+        let info = if warm && self.track {
+            let shift = elapsed_s / p.dt;
+            self.ddp
+                .solve_shifted(&p, &self.corridor, ego, shift, &mut self.scratch, clock)
+        } else {
+            self.ddp.solve(
+                &p,
+                &self.corridor,
+                ego,
+                self.init.as_slice(),
+                &mut self.scratch,
+                clock,
+            )
+        };
         std::mem::swap(&mut self.plan, &mut *self.scratch);
         let u0 = self.plan.controls.first().copied().unwrap_or([0.0; 2]);
         (u0, info)

@@ -96,6 +96,8 @@ fn mpc_step_and_lambda_rules_do_not_allocate() {
     let mut total = 0u64;
     let mut iterations = 0u64;
     for step in 0..STEPS {
+        // Both warm starts: the shifted controls and the shifted policy (`Mpc::track`).
+        mpc.track = (step / 250) % 2 == 1;
         let (u, n) = count(|| {
             rules_lambda(&p, &ego, &o, &mut lam);
             let _ = check_lambda(&p, &ego, &o, &lam);

@@ -642,3 +642,120 @@ fn corridor_cold_start_beats_zero_controls() {
         "corridor start's costs are worse on the whole: {geo}"
     );
 }
+
+/// `Ddp::solve_shifted` by one whole stage from the state the last plan reaches after one
+/// stage, on the corridor one stage later: its first rollout is exactly that plan's tail
+/// (the feedback acts on a zero state error) with the last control held, so its cost is
+/// the open-loop cost of those controls. Without a last solve it starts from zero controls.
+#[test]
+fn shifted_policy_start_replays_the_last_plan_tail() {
+    let mut p = params(3, 32);
+    p.tolerance = 1e-4;
+    p.max_iterations = 50;
+    // Obstacles near the start only: the last stage's held control is not clamped.
+    let o = [obs(1, 30.0, 2.0, 12.0), obs(2, 45.0, 10.0, 14.0)];
+    let x0: State = [0.0, 2.0, 20.0, 0.0];
+    let mut l = [0i8; 2];
+    controller::lambda::rules_lambda(&p, &x0, &o, &mut l);
+    let mut c = Corridor::new(&p);
+    c.build(&p, &o, &l);
+    let mut ddp = Ddp::new();
+    let mut plan = Plan::default();
+    let info = ddp.solve(&p, &c, &x0, &[], &mut plan, &NoClock);
+    assert_eq!(info.status, SolveStatus::Converged, "{info:?}");
+    assert!(check_plan(&p, &c, &x0, &plan) == Ok(None));
+
+    let o1: Vec<Obstacle> = o
+        .iter()
+        .map(|oi| Obstacle {
+            x: oi.x + oi.vx * p.dt,
+            ..*oi
+        })
+        .collect();
+    let mut c1 = Corridor::new(&p);
+    c1.build(&p, &o1, &l);
+    let x1 = plan.states[1];
+    let mut tail: Vec<[f64; 2]> = plan.controls[1..p.n].to_vec();
+    tail.push(plan.controls[p.n - 1]);
+    let expected = controller::ddp::cost_of(&p, &x1, &tail);
+    let mut out = Plan::default();
+    let info1 = ddp.solve_shifted(&p, &c1, &x1, 1.0, &mut out, &NoClock);
+    let start = ddp.stats().start_cost;
+    assert!(
+        (start - expected).abs() <= 1e-9 * expected.abs(),
+        "start {start} vs tail {expected}"
+    );
+    assert!(info1.cost <= start, "{info1:?}");
+    assert!(check_plan(&p, &c1, &x1, &out) == Ok(None));
+
+    // No last solve: the same as zero controls.
+    let mut fresh = Ddp::new();
+    let a = fresh.solve_shifted(&p, &c1, &x1, 1.0, &mut out, &NoClock);
+    let b = Ddp::new().solve(&p, &c1, &x1, &[], &mut plan, &NoClock);
+    assert_eq!(
+        (a.status, a.iterations, a.cost),
+        (b.status, b.iterations, b.cost)
+    );
+}
+
+/// Warm MPC steps on bench-like scenes (100 Hz, 0.5 s each): starting from the shifted
+/// policy (`Mpc::track`, off by default) needs fewer iterations in all than replaying the
+/// shifted controls open loop, on the same states (the open-loop MPC is a shadow fed the
+/// states the tracking one drives), its first rollouts cost less above the step's result
+/// (geometric mean), and every plan of both is a consistent clamped rollout.
+#[test]
+fn shifted_policy_warm_start_beats_open_loop_controls() {
+    let mut p = params(3, 48);
+    let d = controller::config::Config::default();
+    p.tolerance = d.solver.tolerance;
+    p.max_iterations = d.solver.max_iterations;
+    let dt = 0.01;
+    let (mut sum_t, mut sum_o) = (0u32, 0u32);
+    let (mut start_t, mut start_o) = (0.0, 0.0);
+    for seed in 0..12u64 {
+        let (mut ego, mut o, l) = bench_like_scene(&p, seed);
+        let mut track = Mpc::new(&p);
+        track.track = true;
+        let mut open = Mpc::new(&p);
+        for step in 0..50 {
+            let el = if step == 0 { 0.0 } else { dt };
+            let (u, it) = track.step(&ego, &o, &l, el, &NoClock);
+            let (_, io) = open.step(&ego, &o, &l, el, &NoClock);
+            for (m, info) in [(&track, it), (&open, io)] {
+                let first = check_plan(&p, m.corridor(), &ego, m.plan());
+                match info.status {
+                    SolveStatus::Infeasible { stage, axis } => {
+                        assert_eq!(first, Ok(Some((stage, axis))), "seed {seed} step {step}")
+                    }
+                    _ => assert_eq!(first, Ok(None), "seed {seed} step {step}"),
+                }
+            }
+            if step > 0 {
+                sum_t += it.iterations;
+                sum_o += io.iterations;
+                start_t += track.solver().stats().start_cost.ln() - it.cost.ln();
+                start_o += open.solver().stats().start_cost.ln() - io.cost.ln();
+            }
+            let h = 0.5 * dt * dt;
+            ego = [
+                ego[0] + ego[2] * dt + u[0] * h,
+                ego[1] + ego[3] * dt + u[1] * h,
+                ego[2] + u[0] * dt,
+                ego[3] + u[1] * dt,
+            ];
+            for oi in o.iter_mut() {
+                oi.x += oi.vx * dt;
+            }
+        }
+    }
+    let steps = 12.0 * 49.0;
+    eprintln!(
+        "warm iterations: shifted policy {sum_t}, open-loop controls {sum_o}; start cost above \
+         the step's result, geometric mean: {:.3} vs {:.3}",
+        (start_t / steps).exp(),
+        (start_o / steps).exp()
+    );
+    assert!(sum_t < sum_o, "iterations {sum_t} vs {sum_o}");
+    // The feedback is what keeps the start near the last optimum.
+    assert!(start_t < start_o, "start cost {start_t} vs {start_o}");
+}

@@ -207,6 +207,11 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
     if std::env::var_os("CORRA_CORRIDOR_START").is_some() {
         mpc.cold_start = true;
     }
+    // Development: warm steps start from the shifted policy (`Ddp::solve_shifted`, off by
+    // default, see docs/core.md).
+    if std::env::var_os("CORRA_TRACK_WARM").is_some() {
+        mpc.track = true;
+    }
     let mut lam = vec![0i8; m];
     let clock = WallClock(Instant::now());
 
