@@ -191,7 +191,7 @@ pub struct Mpc {
     /// instead of its controls replayed open loop (the controls shifted by
     /// [`shifted_warm_start`]). Off by default: it cuts warm iterations by about 40 % on
     /// the bench, but in `corra experiment` (three seeds, 120 scenes) Table I fell from
-    /// 102 to 97 successes and Fig. 4 gained a collided run (see `docs/core.md`).
+    /// 102 to 97 successes and Fig. 4 had 2 collided runs against 0 (see `docs/core.md`).
     pub track: bool,
     params: Params,
     plan: Plan,
