@@ -736,13 +736,7 @@ fn shifted_policy_warm_start_beats_open_loop_controls() {
                 start_t += track.solver().stats().start_cost.ln() - it.cost.ln();
                 start_o += open.solver().stats().start_cost.ln() - io.cost.ln();
             }
-            let h = 0.5 * dt * dt;
-            ego = [
-                ego[0] + ego[2] * dt + u[0] * h,
-                ego[1] + ego[3] * dt + u[1] * h,
-                ego[2] + u[0] * dt,
-                ego[3] + u[1] * dt,
-            ];
+            ego = controller::ddp::dynamics(dt, &ego, &u);
             for oi in o.iter_mut() {
                 oi.x += oi.vx * dt;
             }
