@@ -44,6 +44,15 @@ impl SolveStatus {
     }
 }
 
+/// The shift, in stages, of a warm MPC step `elapsed_s` after a plan of `prev_n` stages:
+/// None (a cold step) when there is no previous plan, when `elapsed_s` is not finite and
+/// positive, or when the shift passes the whole plan.
+pub fn warm_shift(prev_n: usize, elapsed_s: f64, dt: f64) -> Option<f64> {
+    let warm = prev_n > 0 && elapsed_s.is_finite() && elapsed_s > 0.0;
+    let shift = if warm { elapsed_s / dt } else { 0.0 };
+    (warm && shift < prev_n as f64).then_some(shift)
+}
+
 /// The warm start of an MPC step: the previous plan's controls `prev[..prev_n]` shifted by
 /// `elapsed_s` (linear interpolation between stages, the last control held past the end),
 /// written into `out[..n]`. Zeros (a cold start) when there is no previous plan, when
@@ -57,12 +66,10 @@ pub fn shifted_warm_start(
     n: usize,
 ) -> bool {
     let prev_n = prev_n.min(prev.len());
-    let warm = prev_n > 0 && elapsed_s.is_finite() && elapsed_s > 0.0;
-    let shift = if warm { elapsed_s / dt } else { 0.0 };
-    if !(warm && shift < prev_n as f64) {
+    let Some(shift) = warm_shift(prev_n, elapsed_s, dt) else {
         out.iter_mut().for_each(|u| *u = [0.0; 2]);
         return false;
-    }
+    };
     let last = prev.get(prev_n - 1).copied().unwrap_or([0.0; 2]);
     let at = |j: usize| {
         if j < prev_n {
@@ -249,14 +256,17 @@ impl Mpc {
         let n = p.n.min(MAX_HORIZON);
         self.corridor.build(&p, obstacles, lambdas);
         self.corridor.restrict_to_reach(ego);
-        let warm = shifted_warm_start(
-            &self.plan.controls,
-            self.plan.n,
-            elapsed_s,
-            p.dt,
-            &mut self.init[..],
-            n,
-        );
+        // With `track` a warm step needs no shifted controls: the solver shifts its policy.
+        let tracked = warm_shift(self.plan.n, elapsed_s, p.dt).filter(|_| self.track);
+        let warm = tracked.is_some()
+            || shifted_warm_start(
+                &self.plan.controls,
+                self.plan.n,
+                elapsed_s,
+                p.dt,
+                &mut self.init[..],
+                n,
+            );
         if !ego.iter().all(|v| v.is_finite()) {
             // Unusable state: no plan; a full brake with no lateral action.
             self.plan.n = 0;
@@ -274,8 +284,7 @@ impl Mpc {
         {
             self.init.iter_mut().for_each(|u| *u = [0.0; 2]);
         }
-        let info = if warm && self.track {
-            let shift = elapsed_s / p.dt;
+        let info = if let Some(shift) = tracked {
             self.ddp
                 .solve_shifted(&p, &self.corridor, ego, shift, &mut self.scratch, clock)
         } else {
