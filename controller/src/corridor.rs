@@ -161,12 +161,17 @@ pub fn predict_x(p: &Params, o: &Obstacle, t: f64) -> f64 {
 }
 
 /// The corridor over the horizon for one set of obstacles and lambdas.
-/// Fixed size (~9 KB), no heap: build it once and rebuild it in place every cycle.
+/// Fixed size (~62 KB), no heap: build it once and rebuild it in place every cycle.
 #[derive(Debug, Clone)]
 pub struct Corridor {
     n: usize,
     n_obs: usize,
     dt: f64,
+    /// `2 / dt^2`, `-2 / dt` and `-1 / dt`: the uy bounds' scale and the constant parts
+    /// of the bounds' gradients (computed once per build, not per evaluation).
+    g: f64,
+    neg_2_dt: f64,
+    neg_1_dt: f64,
     y_lo: f64,
     y_hi: f64,
     slope: f64,
@@ -193,13 +198,37 @@ pub struct Corridor {
     swp1: [[f64; MAX_OBSTACLES]; MAX_HORIZON + 1],
     /// e^a - 1 (one-exp pulses).
     expm1_a: f64,
-    /// Per stage, the obstacles (indices into the arrays above) that pull the upper
-    /// boundary down (`up`) or push the lower one up (`dn`) and whose pulse can be non-zero
-    /// there; all of them unless [`Corridor::restrict_to_reach`] narrowed the lists.
-    up: [[u8; MAX_OBSTACLES]; MAX_HORIZON + 1],
-    n_up: [u8; MAX_HORIZON + 1],
-    dn: [[u8; MAX_OBSTACLES]; MAX_HORIZON + 1],
-    n_dn: [u8; MAX_HORIZON + 1],
+    /// Per stage, the obstacles that pull the upper boundary down (`[k][0]`) or push the
+    /// lower one up (`[k][1]`) and whose pulse can be non-zero there; all of them unless
+    /// [`Corridor::restrict_to_reach`] narrowed the lists.
+    cands: [[Cands; 2]; MAX_HORIZON + 1],
+}
+
+/// One stage's candidate obstacles for one boundary, in obstacle order, with what
+/// [`Corridor::deepest`] reads of each stored side by side (no indirection in its loops).
+#[derive(Debug, Clone, Copy)]
+struct Cands {
+    /// Index into the corridor's obstacle arrays.
+    idx: [u8; MAX_OBSTACLES],
+    /// swp1 of this stage, ln(amp) and amp of each.
+    sw: [f64; MAX_OBSTACLES],
+    ln_amp: [f64; MAX_OBSTACLES],
+    amp: [f64; MAX_OBSTACLES],
+    n: u8,
+}
+
+impl Cands {
+    const EMPTY: Self = Self {
+        idx: [0; MAX_OBSTACLES],
+        sw: [0.0; MAX_OBSTACLES],
+        ln_amp: [0.0; MAX_OBSTACLES],
+        amp: [0.0; MAX_OBSTACLES],
+        n: 0,
+    };
+
+    fn idx(&self) -> &[u8] {
+        self.idx.get(..self.n as usize).unwrap_or(&[])
+    }
 }
 
 impl Corridor {
@@ -209,6 +238,9 @@ impl Corridor {
             n: 0,
             n_obs: 0,
             dt: p.dt,
+            g: 0.0,
+            neg_2_dt: 0.0,
+            neg_1_dt: 0.0,
             y_lo: p.y_lo(),
             y_hi: p.y_hi(),
             slope: p.slope,
@@ -225,10 +257,7 @@ impl Corridor {
             prune_c: f64::INFINITY,
             swp1: [[0.0; MAX_OBSTACLES]; MAX_HORIZON + 1],
             expm1_a: 0.0,
-            up: [[0; MAX_OBSTACLES]; MAX_HORIZON + 1],
-            n_up: [0; MAX_HORIZON + 1],
-            dn: [[0; MAX_OBSTACLES]; MAX_HORIZON + 1],
-            n_dn: [0; MAX_HORIZON + 1],
+            cands: [[Cands::EMPTY; 2]; MAX_HORIZON + 1],
         };
         c.build(p, &[], &[]);
         c
@@ -241,6 +270,9 @@ impl Corridor {
     pub fn build(&mut self, p: &Params, obstacles: &[Obstacle], lambdas: &[i8]) {
         self.n = p.n.min(MAX_HORIZON);
         self.dt = p.dt;
+        self.g = 2.0 / (p.dt * p.dt);
+        self.neg_2_dt = -2.0 / p.dt;
+        self.neg_1_dt = -1.0 / p.dt;
         self.y_lo = p.y_lo();
         self.y_hi = p.y_hi();
         self.slope = p.slope;
@@ -319,31 +351,38 @@ impl Corridor {
 
     /// Rebuilds stage `k`'s per-side obstacle lists from the obstacles `keep` accepts.
     fn set_lists(&mut self, k: usize, keep: impl Fn(usize) -> bool) {
-        let (Some(up), Some(n_up), Some(dn), Some(n_dn)) = (
-            self.up.get_mut(k),
-            self.n_up.get_mut(k),
-            self.dn.get_mut(k),
-            self.n_dn.get_mut(k),
-        ) else {
+        let (Some(pair), Some(row)) = (self.cands.get_mut(k), self.swp1.get(k)) else {
             return;
         };
-        let (mut cu, mut cd) = (0usize, 0usize);
-        for (j, &side) in self.side.iter().enumerate().take(self.n_obs) {
+        let [up, dn] = pair;
+        up.n = 0;
+        dn.n = 0;
+        let obs = self
+            .side
+            .iter()
+            .zip(row.iter())
+            .zip(self.ln_amp.iter().zip(self.amp.iter()))
+            .take(self.n_obs)
+            .enumerate();
+        for (j, ((&side, &sw), (&ln_amp, &amp))) in obs {
             if !keep(j) {
                 continue;
             }
-            let (list, c) = if side > 0 {
-                (&mut *up, &mut cu)
-            } else {
-                (&mut *dn, &mut cd)
-            };
-            if let Some(v) = list.get_mut(*c) {
+            let c = if side > 0 { &mut *up } else { &mut *dn };
+            let i = c.n as usize;
+            if let (Some(v), Some(s), Some(l), Some(a)) = (
+                c.idx.get_mut(i),
+                c.sw.get_mut(i),
+                c.ln_amp.get_mut(i),
+                c.amp.get_mut(i),
+            ) {
                 *v = j as u8;
+                *s = sw;
+                *l = ln_amp;
+                *a = amp;
+                c.n += 1;
             }
-            *c += 1;
         }
-        *n_up = cu as u8;
-        *n_dn = cd as u8;
     }
 
     /// Narrows, per stage, the obstacles evaluated to those whose pulse is not saturated
@@ -465,19 +504,21 @@ impl Corridor {
     /// within reach. The third value is the defining pulse's `e^-z1` (see
     /// [`StageBounds`]' `t1`; 0 for none).
     #[inline(always)]
-    fn deepest(&self, k: usize, list: &[u8], x: f64) -> (f64, u8, f64) {
-        let Some(row) = self.swp1.get(k) else {
+    fn deepest(&self, c: &Cands, x: f64) -> (f64, u8, f64) {
+        let n = c.n as usize;
+        let (Some(sws), Some(lns), Some(amps), Some(idx)) = (
+            c.sw.get(..n),
+            c.ln_amp.get(..n),
+            c.amp.get(..n),
+            c.idx.get(..n),
+        ) else {
             return (0.0, BY_EDGE, 0.0);
         };
         // Pass 1: the bounds (no exp) of the pulses not saturated at x, and the largest.
         let mut keys = [f64::NEG_INFINITY; MAX_OBSTACLES];
         let mut first = usize::MAX;
         let mut first_key = f64::NEG_INFINITY;
-        for ((pos, &j), key) in list.iter().enumerate().zip(keys.iter_mut()) {
-            let ju = j as usize;
-            let (Some(&sw), Some(&ln_amp)) = (row.get(ju), self.ln_amp.get(ju)) else {
-                continue;
-            };
+        for (pos, ((&sw, &ln_amp), key)) in sws.iter().zip(lns).zip(keys.iter_mut()).enumerate() {
             let z1 = self.slope * (x - sw);
             let z2 = z1 - self.width_z;
             if z1 > -SATURATED_Z && z2 < SATURATED_Z {
@@ -490,7 +531,9 @@ impl Corridor {
             }
         }
         let (mut best, mut by, mut best_pos, mut best_t1) = (0.0, BY_EDGE, first, 0.0);
-        let Some(&j0) = list.get(first) else {
+        let (Some(&j0), Some(&sw0), Some(&amp0)) =
+            (idx.get(first), sws.get(first), amps.get(first))
+        else {
             return (best, by, best_t1);
         };
         // The first candidate's value is at least e^(first_key - prune_c) (see
@@ -498,10 +541,8 @@ impl Corridor {
         // margin covers the rounding of the keys (|key| < 60, relative error ~1e-16) and
         // of the evaluated pulses (a few ulp): a skipped pulse is below best (1 - 1e-9).
         let floor = first_key - self.prune_c - 1e-9;
-        if let (Some(&sw), Some(&amp)) = (row.get(j0 as usize), self.amp.get(j0 as usize))
-            && let Some((pv, t1)) = self.pulse_value(sw, x)
-        {
-            let v = amp * pv;
+        if let Some((pv, t1)) = self.pulse_value(sw0, x) {
+            let v = amp0 * pv;
             if v > 0.0 {
                 best = v;
                 by = j0;
@@ -510,14 +551,11 @@ impl Corridor {
         }
         // Pass 2: the others whose bound leaves room to beat `best`; an earlier entry
         // wins a tie (as a single pass in list order would decide).
-        for ((pos, &j), &key) in list.iter().enumerate().zip(keys.iter()) {
+        let rest = sws.iter().zip(amps).zip(idx).zip(keys.iter()).enumerate();
+        for (pos, (((&sw, &amp), &j), &key)) in rest {
             if pos == first || key <= floor {
                 continue;
             }
-            let ju = j as usize;
-            let (Some(&sw), Some(&amp)) = (row.get(ju), self.amp.get(ju)) else {
-                continue;
-            };
             if let Some((pv, t1)) = self.pulse_value(sw, x) {
                 let v = amp * pv;
                 if v > best || (v == best && v > 0.0 && pos < best_pos) {
@@ -560,12 +598,12 @@ impl Corridor {
     pub fn depths(&self, k: usize, x: f64, pruned: bool) -> [(f64, usize); 2] {
         let (up, dn) = self.lists(k);
         let src = |b: u8| self.src.get(b as usize).copied().unwrap_or(usize::MAX);
-        let f = |l: &[u8]| {
+        let f = |c: &Cands| {
             let (d, b) = if pruned {
-                let (d, b, _) = self.deepest(k, l, x);
+                let (d, b, _) = self.deepest(c, x);
                 (d, b)
             } else {
-                self.deepest_exhaustive(k, l, x)
+                self.deepest_exhaustive(k, c.idx(), x)
             };
             (d, if b < BY_EDGE { src(b) } else { usize::MAX })
         };
@@ -574,16 +612,11 @@ impl Corridor {
 
     /// Stage `k`'s per-side obstacle lists.
     #[inline]
-    fn lists(&self, k: usize) -> (&[u8], &[u8]) {
-        let up = match (self.up.get(k), self.n_up.get(k)) {
-            (Some(l), Some(&c)) => l.get(..c as usize).unwrap_or(&[]),
-            _ => &[],
-        };
-        let dn = match (self.dn.get(k), self.n_dn.get(k)) {
-            (Some(l), Some(&c)) => l.get(..c as usize).unwrap_or(&[]),
-            _ => &[],
-        };
-        (up, dn)
+    fn lists(&self, k: usize) -> (&Cands, &Cands) {
+        match self.cands.get(k) {
+            Some([up, dn]) => (up, dn),
+            None => (&Cands::EMPTY, &Cands::EMPTY),
+        }
     }
 
     /// (amp dp/dx, amp d^2p/dx^2) of obstacle `j` at stage `k` and `x`; zeros for
@@ -603,8 +636,8 @@ impl Corridor {
     /// The lateral boundaries at stage `k` (time k T) and longitudinal position `x`.
     pub fn lateral(&self, k: usize, x: f64) -> Lateral {
         let (up, dn) = self.lists(k);
-        let (du, bu, _) = self.deepest(k, up, x);
-        let (dl, bl, _) = self.deepest(k, dn, x);
+        let (du, bu, _) = self.deepest(up, x);
+        let (dl, bl, _) = self.deepest(dn, x);
         let (su, ssu) = self.pulse_slope(k, bu, x);
         let (sl, ssl) = self.pulse_slope(k, bl, x);
         let src = |b: u8| {
@@ -642,41 +675,49 @@ impl Corridor {
     /// saturated and no derivative of any pulse: what a trial rollout needs.
     /// [`Corridor::bounds_slope`] completes it.
     pub fn bounds_value(&self, k: usize, s: &State) -> StageBounds {
+        let mut b = StageBounds::default();
+        self.bounds_value_into(k, s, &mut b);
+        b
+    }
+
+    /// [`Corridor::bounds_value`] written into `b` (every field), for the solver's rollouts.
+    #[inline]
+    pub fn bounds_value_into(&self, k: usize, s: &State, b: &mut StageBounds) {
         let [x, y, vx, vy] = *s;
         let t = self.dt;
-        let mut b = StageBounds::default();
         let lo_v = -vx / t;
-        if lo_v > self.ux_min {
-            b.lo[0] = lo_v;
-            b.d_lo[0] = [0.0, 0.0, -1.0 / t, 0.0];
+        let (ux_lo, d_ux_lo) = if lo_v > self.ux_min {
+            (lo_v, [0.0, 0.0, self.neg_1_dt, 0.0])
         } else {
-            b.lo[0] = self.ux_min;
-        }
-        b.hi[0] = self.ux_max;
+            (self.ux_min, [0.0; 4])
+        };
         let (up, dn) = self.lists(k);
-        let (du, bu, tu) = self.deepest(k, up, x);
-        let (dl, bl, tl) = self.deepest(k, dn, x);
-        let g = 2.0 / (t * t);
+        let (du, bu, tu) = self.deepest(up, x);
+        let (dl, bl, tl) = self.deepest(dn, x);
+        let g = self.g;
+        let d_uy = [0.0, -g, 0.0, self.neg_2_dt];
         let hi = g * (((self.y_hi - du) - y) - vy * t);
-        if hi > self.uy_max {
-            b.hi[1] = self.uy_max;
-            b.by[0] = BY_CLIP;
+        let (uy_hi, d_uy_hi, by_hi) = if hi > self.uy_max {
+            (self.uy_max, [0.0; 4], BY_CLIP)
         } else {
-            b.hi[1] = hi;
-            b.d_hi[1] = [0.0, -g, 0.0, -2.0 / t];
-            b.by[0] = bu;
-        }
+            (hi, d_uy, bu)
+        };
         let lo = g * (((self.y_lo + dl) - y) - vy * t);
-        if lo < self.uy_min {
-            b.lo[1] = self.uy_min;
-            b.by[1] = BY_CLIP;
+        let (uy_lo, d_uy_lo, by_lo) = if lo < self.uy_min {
+            (self.uy_min, [0.0; 4], BY_CLIP)
         } else {
-            b.lo[1] = lo;
-            b.d_lo[1] = [0.0, -g, 0.0, -2.0 / t];
-            b.by[1] = bl;
-        }
-        b.t1 = [tu, tl];
-        b
+            (lo, d_uy, bl)
+        };
+        *b = StageBounds {
+            lo: [ux_lo, uy_lo],
+            hi: [self.ux_max, uy_hi],
+            d_lo: [d_ux_lo, d_uy_lo],
+            d_hi: [[0.0; 4], d_uy_hi],
+            dd_lo_x: [0.0; 2],
+            dd_hi_x: [0.0; 2],
+            by: [by_hi, by_lo],
+            t1: [tu, tl],
+        };
     }
 
     /// Completes [`Corridor::bounds_value`]`(k, s)` (with `x = s[0]`) into
@@ -686,7 +727,7 @@ impl Corridor {
     /// The defining pulse's `e^-z1` kept by `bounds_value` saves its `exp` (bit-identical:
     /// the same `t1` that [`Corridor::pulse`] computes at this `x`).
     pub fn bounds_slope(&self, k: usize, x: f64, b: &mut StageBounds) {
-        let g = 2.0 / (self.dt * self.dt);
+        let g = self.g;
         let slope = |j: u8, t1: f64| {
             let amp = self.amp.get(j as usize).copied();
             match amp {

@@ -292,11 +292,15 @@ impl Ddp {
 
     /// Forward pass from `x0`: `u = u_bar + alpha k + K (s - s_bar)`, clamped, into `trial`.
     fn forward(&mut self, p: &Params, corr: &Corridor, x0: &State, n: usize, alpha: f64) {
-        self.forward_until(p, corr, x0, n, alpha, false);
+        self.forward_until(p, corr, x0, n, alpha, f64::INFINITY);
     }
 
-    /// Forward pass; with `early_exit`, stops (and returns false) as soon as the trial can
-    /// no longer be better than the nominal (stage costs and crossings only accumulate).
+    /// Forward pass that stops (and returns false) as soon as the trial can no longer be
+    /// better than the nominal (stage costs and crossings only accumulate) once the squared
+    /// norm of its control change so far is at least `exit_after` (0: from the first stage;
+    /// infinite: never). The line search passes 0 for shortened steps and, for the full
+    /// step, a value above `tolerance^2`: such a trial cannot pass the convergence test, so
+    /// only "better" decides about it, and it is not.
     fn forward_until(
         &mut self,
         p: &Params,
@@ -304,7 +308,7 @@ impl Ddp {
         x0: &State,
         n: usize,
         alpha: f64,
-        early_exit: bool,
+        exit_after: f64,
     ) -> bool {
         let nom = &*self.nom;
         let (nom_cost, nom_viol_floor) = (nom.cost, nom.viol - 1e-12 * (1.0 + nom.viol));
@@ -313,6 +317,7 @@ impl Ddp {
         let mut cost = 0.0;
         let mut viol = 0.0;
         let mut first = None;
+        let mut moved = 0.0;
         let stages = nom
             .xs
             .iter()
@@ -325,7 +330,8 @@ impl Ddp {
         for (k, ((((xb, ub), (kf, kb)), (xo, uo)), (bo, to))) in stages {
             let ds = Vector4::new(s[0] - xb[0], s[1] - xb[1], s[2] - xb[2], s[3] - xb[3]);
             let du = kf * alpha + kb * ds;
-            let b = corr.bounds_value(k, &s);
+            corr.bounds_value_into(k, &s, bo);
+            let b = &*bo;
             let (u, tie) = b.clamp([ub[0] + du.x, ub[1] + du.y]);
             if let Some(axis) = b.crossed_axis() {
                 viol += b.crossing();
@@ -334,15 +340,17 @@ impl Ddp {
                 }
             }
             cost += stage_cost(p, &s, &u);
-            if early_exit && cost >= nom_cost && viol >= nom_viol_floor {
+            let (d0, d1) = (u[0] - ub[0], u[1] - ub[1]);
+            moved += d0 * d0 + d1 * d1;
+            if moved >= exit_after && cost >= nom_cost && viol >= nom_viol_floor {
                 tr.cost = f64::INFINITY;
                 tr.viol = f64::INFINITY;
+                self.stats.last_step_norm = moved.sqrt();
                 self.stats.rollouts += 1;
                 return false;
             }
             *xo = s;
             *uo = u;
-            *bo = b;
             *to = tie;
             s = dynamics(p.dt, &s, &u);
         }
@@ -635,6 +643,9 @@ impl Ddp {
         self.stats.start_cost = self.nom.cost;
 
         let tol = p.tolerance;
+        // A full step whose control change reaches this (squared, with a margin for the
+        // rounding of the norm) is not converged, whatever its remaining stages.
+        let full_exit = tol * tol * (1.0 + 1e-9);
         let mut mu = 0.0f64;
         let mut iterations = 0u32;
         let mut status = SolveStatus::IterationCap;
@@ -659,7 +670,8 @@ impl Ddp {
                 if !ok {
                     break;
                 }
-                let complete = self.forward_until(p, corr, x0, n, alpha, alpha < 1.0);
+                let exit_after = if alpha < 1.0 { 0.0 } else { full_exit };
+                let complete = self.forward_until(p, corr, x0, n, alpha, exit_after);
                 let step = if complete {
                     step_norm(&self.trial.us, &self.nom.us, n)
                 } else {

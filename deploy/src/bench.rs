@@ -135,6 +135,9 @@ struct Samples {
     iters: Vec<u32>,
     allocs: u64,
     statuses: [u64; 4],
+    /// A hash of every solve's cost, iterations and rollouts (see `push`): equal in two
+    /// runs exactly when the solver returned the same results (with `--no-budget`).
+    fingerprint: u64,
     rollouts: u64,
     backward: u64,
 }
@@ -142,6 +145,14 @@ struct Samples {
 impl Samples {
     fn push(&mut self, info: &SolveInfo, ns: u64, st: SolveStats) {
         self.ns.push(ns);
+        // FNV-1a over what each solve returned (cost bits, iterations, rollouts).
+        for v in [
+            info.cost.to_bits(),
+            u64::from(info.iterations),
+            u64::from(st.rollouts),
+        ] {
+            self.fingerprint = (self.fingerprint ^ v).wrapping_mul(0x0000_0100_0000_01B3);
+        }
         self.rollouts += u64::from(st.rollouts);
         self.backward += u64::from(st.backward_passes);
         if !matches!(info.status, controller::mpc::SolveStatus::Infeasible { .. }) {
@@ -185,6 +196,7 @@ impl Samples {
             "iteration_cap": self.statuses[1],
             "time_budget": self.statuses[2],
             "infeasible": self.statuses[3],
+            "fingerprint": format!("{:016x}", self.fingerprint),
         })
     }
 }
@@ -538,6 +550,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 "N = 48, 9 obstacles statuses: cold: {}; warm: {}",
                 s(c, "cold"),
                 s(c, "warm")
+            );
+            println!(
+                "N = 48, 9 obstacles result fingerprints (equal exactly when the solves returned the same costs, iterations and rollouts; with --no-budget independent of the machine): cold {} warm {}",
+                c["cold"]["fingerprint"].as_str().unwrap_or("-"),
+                c["warm"]["fingerprint"].as_str().unwrap_or("-"),
             );
             let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
             println!(
