@@ -46,6 +46,29 @@ pub fn static_rule(p: &Params, obstacles: &[Obstacle], out: &mut [i8]) {
     }
 }
 
+/// The side of obstacle `o` the ego is committed to, if any: `Some(1)` (pass below) when
+/// the ego is laterally clear below it, `Some(-1)` (pass above) when clear above, provided
+/// the ego is inside the obstacle's corridor window now, widened by half the two cars'
+/// lengths: `x_i - d_rear - L <= x <= x_i + d_front + L`, `L = (ego_length +
+/// obstacle_length) / 2`. "Laterally clear": `|y - y_i| >= (ego_width + obstacle_width) / 2`.
+///
+/// There the pulse already holds the boundary near its full depth, so the other sign asks
+/// for the far side of the obstacle within a stage or two: the only way there is through
+/// its footprint (the corridor has no lateral acceleration limit by default). In the
+/// generated scenes, a switch of the rules to the other side of a car 6 m ahead in the next
+/// lane gave a 177 m/s^2 lateral command and a collision with it (`docs/core.md`).
+pub fn committed_side(p: &Params, ego: &State, o: &Obstacle) -> Option<i8> {
+    let len = (p.ego_length + p.obstacle_length) / 2.0;
+    let wid = (p.ego_width + p.obstacle_width) / 2.0;
+    let dx = ego[0] - o.x;
+    let inside = dx >= -(p.d_rear + len) && dx <= p.d_front + len;
+    let dy = ego[1] - o.y;
+    if !inside || !(dy.abs() >= wid) {
+        return None;
+    }
+    Some(if dy < 0.0 { 1 } else { -1 })
+}
+
 /// Whether the ego fits on both sides of an obstacle at lateral position `y`
 /// (`y - c >= y_lo` and `y + c <= y_hi`): only then is either sign possible.
 pub fn either_side_possible(p: &Params, y: f64) -> bool {
@@ -168,8 +191,10 @@ fn better(a: &Score, b: &Score) -> bool {
     }
 }
 
-/// The rules' decision: the static rule, then (more than two lanes) the efficiency check
-/// over the undecided middle-lane obstacles. Writes `out[i]` for `obstacles[i]`.
+/// The rules' decision: the static rule, the side the ego is committed to for obstacles it
+/// is beside or about to pass ([`committed_side`]), then (more than two lanes) the
+/// efficiency check over the undecided middle-lane obstacles (committed ones are not
+/// searched). Writes `out[i]` for `obstacles[i]`.
 ///
 /// Undecided obstacles are those beside which the ego fits on both sides
 /// ([`either_side_possible`]) and whose pulse is non-zero somewhere along the reference
@@ -178,7 +203,22 @@ fn better(a: &Score, b: &Score) -> bool {
 pub fn rules_lambda(p: &Params, ego: &State, obstacles: &[Obstacle], out: &mut [i8]) {
     static_rule(p, obstacles, out);
     let m = obstacles.len().min(out.len()).min(MAX_OBSTACLES);
-    if p.n_lanes <= 2 || m == 0 || !ego.iter().all(|v| v.is_finite()) {
+    if m == 0 || !ego.iter().all(|v| v.is_finite()) {
+        return;
+    }
+    // Obstacles the ego is beside or about to pass keep the side it is on.
+    let mut committed = [false; MAX_OBSTACLES];
+    for ((o, l), c) in obstacles
+        .iter()
+        .zip(out.iter_mut())
+        .zip(committed.iter_mut())
+    {
+        if let Some(side) = committed_side(p, ego, o) {
+            *l = side;
+            *c = true;
+        }
+    }
+    if p.n_lanes <= 2 {
         return;
     }
     let obstacles = obstacles.get(..m).unwrap_or(&[]);
@@ -187,7 +227,10 @@ pub fn rules_lambda(p: &Params, ego: &State, obstacles: &[Obstacle], out: &mut [
     let mut cand = [(usize::MAX, 0usize); MAX_OBSTACLES];
     let mut nc = 0usize;
     for (i, o) in obstacles.iter().enumerate() {
-        if !o.y.is_finite() || !either_side_possible(p, o.y) {
+        if !o.y.is_finite()
+            || !either_side_possible(p, o.y)
+            || committed.get(i).copied().unwrap_or(false)
+        {
             continue;
         }
         let first = sweep
@@ -247,9 +290,10 @@ pub fn rules_lambda(p: &Params, ego: &State, obstacles: &[Obstacle], out: &mut [
 ///
 /// "Through an obstacle": the ego overlaps the obstacle longitudinally now
 /// (`|x - x_i| < (ego_length + obstacle_length) / 2`) and is on the side lambda forbids
-/// (lambda = +1 needs `y < y_i`, lambda = -1 needs `y > y_i`): reaching the allowed side
-/// would cross the obstacle's footprint. Feasibility: the corridor width along the
-/// reference rollout (module docs) must not be negative at any stage.
+/// (lambda = +1 needs `y < y_i`, lambda = -1 needs `y > y_i`), or lambda is not the side
+/// the ego is committed to ([`committed_side`]): reaching the allowed side would cross the
+/// obstacle's footprint. Feasibility: the corridor width along the reference rollout
+/// (module docs) must not be negative at any stage.
 pub fn check_lambda(
     p: &Params,
     ego: &State,
@@ -269,6 +313,9 @@ pub fn check_lambda(
             if wrong {
                 return Err(LambdaIssue::ThroughObstacle { obstacle_id: o.id });
             }
+        }
+        if committed_side(p, ego, o).is_some_and(|side| side != l) {
+            return Err(LambdaIssue::ThroughObstacle { obstacle_id: o.id });
         }
     }
     let m = obstacles.len().min(MAX_OBSTACLES);

@@ -94,3 +94,117 @@ fn check_refuses_bad_vectors() {
     );
     assert_eq!(check_lambda(&p, &ego, &beside, &[1]), Ok(()));
 }
+
+fn car(id: u32, x: f64, y: f64, vx: f64) -> Obstacle {
+    Obstacle {
+        id,
+        x,
+        y,
+        vx,
+        vy: 0.0,
+        ax: 0.0,
+    }
+}
+
+/// Seed 6, scene 11 of `corra experiment` at t = 4.26 s (the daemon's inputs, rounded to
+/// mm): the ego (lane 0, 21.8 m/s) is passing car 1 (lane 1, 9.2 m/s, 6.1 m ahead) on its
+/// right, car 3 has just ended a lane change into lane 1 ahead of car 2 (lane 0). The last
+/// vector (+1, -1, +1, ...) asks for y >= 4.3 beside car 2 and y <= 3.8 beside car 3, whose
+/// windows overlap: infeasible, so the daemon took the rules' vector, and the efficiency
+/// check alone passes everything on the left, car 1 included. That needs the far side of
+/// car 1 within a stage: the ego swerved through it (193 m/s^2 lateral command). Car 1
+/// must keep +1.
+#[test]
+fn rules_keep_the_side_of_a_car_being_passed() {
+    let p = Params::default();
+    let ego = [92.091, 2.237, 21.788, 0.065];
+    let o = [
+        car(1, 98.235, 6.0, 9.21),
+        car(2, 146.564, 2.0, 15.808),
+        car(3, 149.856, 6.058, 11.87),
+        car(4, 171.243, 6.0, 10.78),
+        car(5, 212.086, 6.0, 15.37),
+        car(6, 202.369, 10.0, 9.42),
+        car(7, 237.016, 2.148, 11.56),
+        car(8, 268.171, 10.0, 12.12),
+        car(9, 303.035, 6.0, 13.79),
+    ];
+    assert_eq!(controller::lambda::committed_side(&p, &ego, &o[0]), Some(1));
+    let mut l = [0i8; 9];
+    rules_lambda(&p, &ego, &o, &mut l);
+    assert_eq!(l[0], 1, "{l:?}");
+    assert_eq!(check_lambda(&p, &ego, &o, &l), Ok(()));
+    // Why the efficiency check alone wanted -1: more free space along the reference rollout.
+    let mut left = l;
+    left[0] = -1;
+    let (f_left, _) = free_space(&p, &ego, &o, &left);
+    let (f_keep, _) = free_space(&p, &ego, &o, &l);
+    assert!(f_left > f_keep, "{f_left} {f_keep}");
+    assert_eq!(
+        check_lambda(&p, &ego, &o, &left),
+        Err(LambdaIssue::ThroughObstacle { obstacle_id: 1 })
+    );
+}
+
+#[test]
+fn committed_side_window() {
+    let p = Params::default();
+    let len = (p.ego_length + p.obstacle_length) / 2.0;
+    let wid = (p.ego_width + p.obstacle_width) / 2.0;
+    let o = car(4, 50.0, 6.0, 10.0);
+    let at = |x: f64, y: f64| controller::lambda::committed_side(&p, &[x, y, 20.0, 0.0], &o);
+    // Below it (lane 0) and above it (lane 2), from d_rear + L behind to d_front + L ahead.
+    for x in [
+        50.0 - p.d_rear - len + 1e-9,
+        45.0,
+        50.0,
+        50.0 + p.d_front + len - 1e-9,
+    ] {
+        assert_eq!(at(x, 2.0), Some(1), "x {x}");
+        assert_eq!(at(x, 10.0), Some(-1), "x {x}");
+    }
+    // Outside the window, or laterally overlapping (same lane): not committed.
+    assert_eq!(at(50.0 - p.d_rear - len - 0.01, 2.0), None);
+    assert_eq!(at(50.0 + p.d_front + len + 0.01, 2.0), None);
+    assert_eq!(at(45.0, 6.0 - wid + 0.01), None);
+    assert_eq!(at(45.0, 6.0 + wid - 0.01), None);
+    assert_eq!(at(45.0, 6.0 - wid - 0.01), Some(1));
+    assert_eq!(at(f64::NAN, 2.0), None);
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(400))]
+    /// Whatever the efficiency check prefers, the rules keep every committed side, and
+    /// `check_lambda` refuses the vector with any committed sign flipped.
+    #[test]
+    fn rules_never_flip_a_committed_side(
+        lanes in 2u32..=4,
+        ego_y in 0.02f64..0.98,
+        ego_v in 5.0f64..30.0,
+        cars in proptest::collection::vec((-30.0f64..120.0, 0u32..4, 0.0f64..20.0), 1..9),
+    ) {
+        let mut cfg = controller::config::Config::default();
+        cfg.road.n_lanes = lanes;
+        let p = Params::from_config(&cfg);
+        let ego = [0.0, ego_y * p.road_width, ego_v, 0.0];
+        let o: Vec<Obstacle> = cars
+            .iter()
+            .enumerate()
+            .map(|(i, &(x, lane, v))| car(i as u32 + 1, x, p.lane_centre(lane.min(lanes - 1)), v))
+            .collect();
+        let mut l = vec![0i8; o.len()];
+        rules_lambda(&p, &ego, &o, &mut l);
+        for (i, oi) in o.iter().enumerate() {
+            if let Some(side) = controller::lambda::committed_side(&p, &ego, oi) {
+                proptest::prop_assert_eq!(l[i], side, "obstacle {} of {:?}", i, l);
+                let mut flipped = l.clone();
+                flipped[i] = -side;
+                let refused = matches!(
+                    check_lambda(&p, &ego, &o, &flipped),
+                    Err(LambdaIssue::ThroughObstacle { .. })
+                );
+                proptest::prop_assert!(refused, "flipped {:?} accepted", flipped);
+            }
+        }
+    }
+}
