@@ -187,6 +187,7 @@ impl Samples {
             "feasible_max_us": q(&self.feasible_ns, 1.0),
             "mean_us": if self.ns.is_empty() { 0.0 } else { total_ns as f64 / self.ns.len() as f64 / 1000.0 },
             "iterations_p50": self.iters.get(self.iters.len() / 2).copied().unwrap_or(0),
+            "iterations_histogram": iteration_histogram(&self.iters),
             "iterations_max": self.iters.last().copied().unwrap_or(0),
             "us_per_iteration": if total_it == 0 { 0.0 } else { total_ns as f64 / total_it as f64 / 1000.0 },
             "allocations": self.allocs,
@@ -200,6 +201,26 @@ impl Samples {
         })
     }
 }
+
+/// Solves per iteration count: 1, 2, 3, 4, 5, 6-10, 11-20, more than 20 (`ITER_BUCKETS`).
+fn iteration_histogram(iters: &[u32]) -> [u64; 8] {
+    let mut h = [0u64; 8];
+    for &i in iters {
+        let b = match i {
+            0..=5 => (i as usize).saturating_sub(1),
+            6..=10 => 5,
+            11..=20 => 6,
+            _ => 7,
+        };
+        if let Some(v) = h.get_mut(b) {
+            *v += 1;
+        }
+    }
+    h
+}
+
+/// Labels of [`iteration_histogram`]'s buckets.
+const ITER_BUCKETS: [&str; 8] = ["1", "2", "3", "4", "5", "6-10", "11-20", ">20"];
 
 fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Value {
     let (cold, warm) = (args.cold, args.warm);
@@ -572,6 +593,20 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 f(&c["warm"], "rollouts_per_iteration"),
                 f(&c["cold"], "cap_percent"),
                 f(&c["warm"], "cap_percent"),
+            );
+            let hist = |k: &str| -> String {
+                let h = &c[k]["iterations_histogram"];
+                ITER_BUCKETS
+                    .iter()
+                    .enumerate()
+                    .map(|(i, b)| format!("{b}: {}", h[i].as_u64().unwrap_or(0)))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            println!(
+                "N = 48, 9 obstacles, solves per iteration count: cold {}; warm {}",
+                hist("cold"),
+                hist("warm")
             );
             let st = &c["warm_steady"];
             println!(
