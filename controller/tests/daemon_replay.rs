@@ -168,9 +168,13 @@ fn the_replay_command_exits_0_when_identical_and_1_when_different() {
 
 #[test]
 fn solves_cut_by_the_time_budget_replay_identically_too() {
-    // A 10 us budget stops most solves on the clock: replay must feed the solver the
-    // recorded clock reads to reproduce them.
-    let text = CONFIG_TOML.replace("time_budget_us = 1500", "time_budget_us = 10");
+    // A 10 us budget at N = 48 stops most solves on the clock (a warm step there takes
+    // about 10-30 us, one iteration 5-10 us): replay must feed the solver the recorded
+    // clock reads to reproduce them. (At the other tests' N = 12 a faster solver or
+    // machine leaves too few cut solves.)
+    let text = CONFIG_TOML
+        .replace("time_budget_us = 1500", "time_budget_us = 10")
+        .replace("steps = 12", "steps = 48");
     let cfg = Config::from_toml_str(&text, "test").unwrap();
     let d = dir("budget");
     let rec = d.join("run.rec");
@@ -182,8 +186,8 @@ fn solves_cut_by_the_time_budget_replay_identically_too() {
             r.command.solve_status == shm_types::SOLVE_TIME_BUDGET
         })
         .count();
-    // How many solves the 10 us budget cuts depends on the machine's speed (about 24 of
-    // 200 here with the optimised test profile); a handful is enough to exercise replay.
+    // How many solves the 10 us budget cuts depends on the machine's speed; a handful is
+    // enough to exercise replay.
     assert!(
         budget_cut >= 5,
         "only {budget_cut} solves hit the budget: the test would not exercise budget-cut replay"

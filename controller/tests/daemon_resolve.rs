@@ -466,9 +466,11 @@ fn when_the_rules_vector_is_infeasible_too_the_minimum_risk_manoeuvre_is_command
     assert_eq!(cmd.solve_status, SOLVE_INFEASIBLE);
     assert_eq!(cmd.infeasible_stage as usize, stage);
     assert_eq!(cmd.iterations, llm_info.iterations + rules_info.iterations);
-    // The manoeuvre: brake at the configured deceleration, hold the lane (y = 6 is the
-    // middle lane's centre, no lateral speed: no lateral command).
-    assert_eq!(cmd.ux, -c.controller.minimum_risk_decel);
+    // The manoeuvre: brake at the limit (the car 10 m ahead, closing at 15 m/s, is nearer
+    // than a stop at the configured deceleration: `lead_decel`), hold the lane (y = 6 is
+    // the middle lane's centre, no lateral speed: no lateral command).
+    assert!(c.controller.minimum_risk_decel < -p.ux_min);
+    assert_eq!(cmd.ux, p.ux_min);
     assert!(cmd.uy.abs() < 1e-12, "{}", cmd.uy);
     let n = ctl.counters();
     assert_eq!(

@@ -3,7 +3,9 @@
 
 use controller::config::Config;
 use controller::daemon::recorder::command_bytes;
-use controller::daemon::step::{Controller, Limits, mrm_control, nearest_lane};
+use controller::daemon::step::{
+    Controller, Limits, MRM_LEAD_GAP_M, lead_decel, mrm_control, nearest_lane,
+};
 use controller::daemon::traffic::TrafficGen;
 use controller::lambda::rules_lambda;
 use controller::{Obstacle, Params};
@@ -276,7 +278,10 @@ fn infeasible_corridor_leads_to_the_minimum_risk_manoeuvre() {
         assert_eq!(cmd.mode, MODE_MINIMUM_RISK, "{:?}", cmd.mode);
         assert_eq!(cmd.reason, CMD_REASON_INFEASIBLE);
         assert_eq!(cmd.solve_status, SOLVE_INFEASIBLE);
-        assert_eq!(cmd.ux, -c.controller.minimum_risk_decel);
+        // The wall is nearer than a stop at minimum_risk_decel: the manoeuvre brakes at
+        // the limit (lead-vehicle braking, `lead_decel`).
+        assert!(c.controller.minimum_risk_decel < -Params::from_config(&c).ux_min);
+        assert_eq!(cmd.ux, Params::from_config(&c).ux_min);
         // Lane 0 centre is y = 2 = the ego's y, at rest laterally: no lateral command.
         assert!(cmd.uy.abs() < 1e-12, "{}", cmd.uy);
         assert!(used(&cmd).iter().all(|l| l.2 == LAMBDA_SRC_RULES));
@@ -406,7 +411,7 @@ fn minimum_risk_law_stops_in_the_lane_centre_within_the_limits() {
         let mut s = [0.0, y0, 25.0, vy0];
         let dt = 0.01;
         for _ in 0..3000 {
-            let u = mrm_control(&p, &l, lane, &s);
+            let u = mrm_control(&p, &l, lane, &s, &[], 0.0);
             assert!(u[0] >= p.ux_min && u[0] <= 0.0 && u[0] >= -s[2].max(0.0) / p.dt - 1e-12);
             let inside = s[1] >= p.y_lo() && s[1] <= p.y_hi() && s[3].abs() < 2.0;
             if inside {
@@ -427,6 +432,102 @@ fn minimum_risk_law_stops_in_the_lane_centre_within_the_limits() {
         );
         assert!(s[2] < 1e-9 && s[3].abs() < 0.02, "{s:?}");
     }
+}
+
+#[test]
+fn lead_decel_brakes_for_the_closing_car_in_the_path_only() {
+    let c = cfg(3);
+    let p = Params::from_config(&c);
+    let len = (p.ego_length + p.obstacle_length) / 2.0;
+    let ego = [100.0, 2.0, 25.0, 0.0];
+    let lane0 = p.lane_centre(0);
+    let car = |x: f64, y: f64, vx: f64| Obstacle {
+        id: 1,
+        x,
+        y,
+        vx,
+        vy: 0.0,
+        ax: 0.0,
+    };
+    // 30 m ahead in the ego's lane at 15 m/s: dv^2 / (2 (gap - margin)).
+    let want = 100.0 / (2.0 * (30.0 - len - MRM_LEAD_GAP_M));
+    let a = lead_decel(&p, &ego, lane0, &[car(130.0, 2.0, 15.0)], 0.0);
+    assert!((a - want).abs() < 1e-12, "{a} {want}");
+    // Predicted 1 s ahead: the lead is 15 m further (the ego's state is already there).
+    let a1 = lead_decel(&p, &ego, lane0, &[car(115.0, 2.0, 15.0)], 1.0);
+    assert!((a1 - want).abs() < 1e-12, "{a1} {want}");
+    // Next lane, behind, or faster: nothing to brake for.
+    assert_eq!(
+        lead_decel(&p, &ego, lane0, &[car(130.0, 6.0, 15.0)], 0.0),
+        0.0
+    );
+    assert_eq!(
+        lead_decel(&p, &ego, lane0, &[car(90.0, 2.0, 15.0)], 0.0),
+        0.0
+    );
+    assert_eq!(
+        lead_decel(&p, &ego, lane0, &[car(130.0, 2.0, 26.0)], 0.0),
+        0.0
+    );
+    // In the held lane while the ego is still beside it (changing lanes): counted.
+    let between = [100.0, 4.0, 25.0, 0.0];
+    assert!(
+        lead_decel(
+            &p,
+            &between,
+            p.lane_centre(1),
+            &[car(130.0, 6.0, 15.0)],
+            0.0
+        ) > 0.0
+    );
+    // Margin gone: infinite (the law clamps it to the braking limit).
+    let close = car(100.0 + len + 1.0, 2.0, 15.0);
+    assert_eq!(lead_decel(&p, &ego, lane0, &[close], 0.0), f64::INFINITY);
+    let u = mrm_control(&p, &Limits::from_config(&c), 0, &ego, &[close], 0.0);
+    assert_eq!(u[0], p.ux_min);
+}
+
+/// A slow car ahead in the lane: the fixed minimum-risk deceleration (3 m/s^2) runs into
+/// it, the lead-aware law stops behind it.
+#[test]
+fn minimum_risk_law_stops_behind_a_slow_lead() {
+    let c = cfg(3);
+    let p = Params::from_config(&c);
+    let l = Limits::from_config(&c);
+    let len = (p.ego_length + p.obstacle_length) / 2.0;
+    let run = |aware: bool| -> f64 {
+        let mut s = [0.0, 2.0, 25.0, 0.0];
+        let mut lead = Obstacle {
+            id: 1,
+            x: 40.0,
+            y: 2.0,
+            vx: 9.0,
+            vy: 0.0,
+            ax: 0.0,
+        };
+        let dt = 0.01;
+        let mut min_gap = f64::INFINITY;
+        for _ in 0..2000 {
+            let traffic = [lead];
+            let u = mrm_control(&p, &l, 0, &s, if aware { &traffic } else { &[] }, 0.0);
+            s = [
+                s[0] + s[2] * dt + u[0] * dt * dt / 2.0,
+                s[1] + s[3] * dt + u[1] * dt * dt / 2.0,
+                (s[2] + u[0] * dt).max(0.0),
+                s[3] + u[1] * dt,
+            ];
+            lead.x += lead.vx * dt;
+            min_gap = min_gap.min(lead.x - s[0] - len);
+        }
+        min_gap
+    };
+    let fixed = run(false);
+    let aware = run(true);
+    assert!(
+        fixed < 0.0,
+        "the fixed deceleration should run into the lead: {fixed}"
+    );
+    assert!(aware > 0.5 * MRM_LEAD_GAP_M, "lead-aware gap {aware}");
 }
 
 #[test]

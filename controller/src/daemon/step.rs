@@ -101,6 +101,10 @@ pub struct Controller {
     /// Dead-reckoning estimate: state, its time, and the control commanded since.
     est: Option<(State, u64, Control)>,
     obstacles: [Obstacle; MAX_OBSTACLES],
+    /// How many of `obstacles` the last fresh frame gave, and the time they are predicted
+    /// to (for the minimum-risk manoeuvre's lead-vehicle braking).
+    n_obstacles: usize,
+    obstacles_ns: u64,
     /// The obstacles as handed to the solver (see [`lag_compensate`]).
     solver_obs: [Obstacle; MAX_OBSTACLES],
     ids_seen: [bool; MAX_OBSTACLES],
@@ -177,6 +181,8 @@ impl Controller {
             mrm_lane: None,
             est: None,
             obstacles: [Obstacle::default(); MAX_OBSTACLES],
+            n_obstacles: 0,
+            obstacles_ns: 0,
             solver_obs: [Obstacle::default(); MAX_OBSTACLES],
             ids_seen: [false; MAX_OBSTACLES],
             rules: [0; MAX_OBSTACLES],
@@ -252,6 +258,8 @@ impl Controller {
         let age_s = ns_to_s(frame_age);
         let ego = predict(&frame.ego, age_s);
         let n = self.collect_obstacles(frame, frame_age);
+        self.n_obstacles = n;
+        self.obstacles_ns = now_ns;
         out.n_obstacles = n as u32;
 
         let Self {
@@ -459,7 +467,10 @@ impl Controller {
         };
         let p = &self.params;
         let lane = *self.mrm_lane.get_or_insert_with(|| nearest_lane(p, s[1]));
-        let u = mrm_control(p, &self.limits, lane, &s);
+        // The last fresh frame's obstacles, and how far ahead of their time `now` is.
+        let traffic = self.obstacles.get(..self.n_obstacles).unwrap_or(&[]);
+        let age = ns_to_s(now_ns.saturating_sub(self.obstacles_ns));
+        let u = mrm_control(p, &self.limits, lane, &s, traffic, age);
         out.ux = u[0];
         out.uy = u[1];
         // The manoeuvre's plan: the same law rolled out over the horizon.
@@ -470,7 +481,7 @@ impl Controller {
             *first = x;
         }
         for k in 0..steps {
-            let uk = mrm_control(p, &self.limits, lane, &x);
+            let uk = mrm_control(p, &self.limits, lane, &x, traffic, age + k as f64 * p.dt);
             x = integrate(&x, &uk, p.dt);
             if let Some(c) = out.plan_controls.get_mut(k) {
                 *c = uk;
@@ -522,11 +533,19 @@ pub fn nearest_lane(p: &Params, y: f64) -> u32 {
 /// `[ux_min, ux_max]`; uy is a critically damped law to the lane centre, within the
 /// road-edge bounds of the contract (which may exceed a comfort cap of `-ux_min`) and
 /// always within the physical limits `[uy_min, uy_max]` when configured.
-pub fn mrm_control(p: &Params, l: &Limits, lane: u32, s: &State) -> Control {
+pub fn mrm_control(
+    p: &Params,
+    l: &Limits,
+    lane: u32,
+    s: &State,
+    traffic: &[Obstacle],
+    t: f64,
+) -> Control {
     let [_, y, vx, vy] = *s;
     let stop = -(vx.max(0.0)) / p.dt;
-    let ux = (-l.mrm_decel).max(stop).clamp(p.ux_min, p.ux_max);
     let yc = p.lane_centre(lane);
+    let brake = l.mrm_decel.max(lead_decel(p, s, yc, traffic, t));
+    let ux = (-brake).max(stop).clamp(p.ux_min, p.ux_max);
     let wn = l.mrm_wn;
     let mut uy = -wn * wn * (y - yc) - 2.0 * wn * vy;
     // A comfort cap at the braking limit's magnitude; the road-edge bounds of the contract
@@ -546,6 +565,41 @@ pub fn mrm_control(p: &Params, l: &Limits, lane: u32, s: &State) -> Control {
         uy = 0.0;
     }
     [ux, uy]
+}
+
+/// Standstill gap kept to a lead vehicle by the minimum-risk manoeuvre, m (bumper to
+/// bumper).
+pub const MRM_LEAD_GAP_M: f64 = 2.0;
+
+/// The deceleration (m/s^2, >= 0) the minimum-risk manoeuvre needs for the nearest vehicle
+/// ahead in its path: among `traffic`, predicted `t` s ahead at constant velocity, those
+/// ahead of the ego whose footprint overlaps laterally the ego's or the held lane centre's
+/// (`|y_i - y| < (ego_width + obstacle_width) / 2`). Closing at `dv` with the bumper gap
+/// `g`, stopping the closing within `g - MRM_LEAD_GAP_M` takes `dv^2 / (2 (g -
+/// MRM_LEAD_GAP_M))` (the lead assumed to keep its speed); 0 when nothing is closing, and
+/// infinite once the margin is gone (the caller clamps to the braking limit).
+pub fn lead_decel(p: &Params, s: &State, lane_y: f64, traffic: &[Obstacle], t: f64) -> f64 {
+    let [x, y, vx, _] = *s;
+    let len = (p.ego_length + p.obstacle_length) / 2.0;
+    let wid = (p.ego_width + p.obstacle_width) / 2.0;
+    let mut need = 0.0f64;
+    for o in traffic {
+        let ox = o.x + o.vx * t;
+        let in_path = (o.y - y).abs() < wid || (o.y - lane_y).abs() < wid;
+        let gap = ox - x - len;
+        let dv = vx - o.vx;
+        if !(in_path && ox > x && dv > 0.0) {
+            continue;
+        }
+        let room = gap - MRM_LEAD_GAP_M;
+        let a = if room > 0.0 {
+            dv * dv / (2.0 * room)
+        } else {
+            f64::INFINITY
+        };
+        need = need.max(a);
+    }
+    need
 }
 
 /// Hysteresis on the controller's own lambda: with an obstacle exactly in the middle of the
