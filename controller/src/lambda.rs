@@ -63,7 +63,9 @@ pub fn committed_side(p: &Params, ego: &State, o: &Obstacle) -> Option<i8> {
     let dx = ego[0] - o.x;
     let inside = dx >= -(p.d_rear + len) && dx <= p.d_front + len;
     let dy = ego[1] - o.y;
-    if !inside || !(dy.abs() >= wid) {
+    // False for a NaN as well.
+    let clear = dy.abs() >= wid;
+    if !inside || !clear {
         return None;
     }
     Some(if dy < 0.0 { 1 } else { -1 })
