@@ -268,6 +268,31 @@ impl Corridor {
     /// ignored (the caller validates its inputs), as are obstacles whose pulse can never
     /// narrow the corridor (amplitude <= 0) and any beyond [`MAX_OBSTACLES`].
     pub fn build(&mut self, p: &Params, obstacles: &[Obstacle], lambdas: &[i8]) {
+        self.build_obstacles(p, obstacles, lambdas);
+        for k in 0..=self.n {
+            self.set_lists(k, |_| true);
+        }
+    }
+
+    /// [`Corridor::build`] followed by [`Corridor::restrict_to_reach`]`(ego)`, with the
+    /// per-stage lists built once (the same corridor, bit for bit).
+    pub fn build_within_reach(
+        &mut self,
+        p: &Params,
+        obstacles: &[Obstacle],
+        lambdas: &[i8],
+        ego: &State,
+    ) {
+        self.build_obstacles(p, obstacles, lambdas);
+        if !self.set_reach_lists(ego) {
+            for k in 0..=self.n {
+                self.set_lists(k, |_| true);
+            }
+        }
+    }
+
+    /// Everything of [`Corridor::build`] but the per-stage lists.
+    fn build_obstacles(&mut self, p: &Params, obstacles: &[Obstacle], lambdas: &[i8]) {
         self.n = p.n.min(MAX_HORIZON);
         self.dt = p.dt;
         self.g = 2.0 / (p.dt * p.dt);
@@ -344,9 +369,6 @@ impl Corridor {
             m += 1;
         }
         self.n_obs = m;
-        for k in 0..=self.n {
-            self.set_lists(k, |_| true);
-        }
     }
 
     /// Rebuilds stage `k`'s per-side obstacle lists from the obstacles `keep` accepts.
@@ -392,8 +414,14 @@ impl Corridor {
     /// unchanged, bit for bit; at other x an omitted obstacle is treated as absent. The
     /// solver only evaluates states rolled out from `ego`.
     pub fn restrict_to_reach(&mut self, ego: &State) {
+        self.set_reach_lists(ego);
+    }
+
+    /// The lists of [`Corridor::restrict_to_reach`]; false (nothing changed) for a
+    /// non-finite `ego`.
+    fn set_reach_lists(&mut self, ego: &State) -> bool {
         if !ego.iter().all(|v| v.is_finite()) {
-            return;
+            return false;
         }
         let t = self.dt;
         let (mut x_lo, mut v_lo) = (ego[0], ego[2]);
@@ -419,6 +447,7 @@ impl Corridor {
             x_hi += v_hi * t + 0.5 * hi_u * t * t;
             v_hi += hi_u * t;
         }
+        true
     }
 
     /// Stages N.

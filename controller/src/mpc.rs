@@ -254,8 +254,8 @@ impl Mpc {
     ) -> (Control, SolveInfo) {
         let p = self.params;
         let n = p.n.min(MAX_HORIZON);
-        self.corridor.build(&p, obstacles, lambdas);
-        self.corridor.restrict_to_reach(ego);
+        self.corridor
+            .build_within_reach(&p, obstacles, lambdas, ego);
         // With `track` a warm step needs no shifted controls: the solver shifts its policy.
         let tracked = warm_shift(self.plan.n, elapsed_s, p.dt).filter(|_| self.track);
         let warm = tracked.is_some()

@@ -265,9 +265,17 @@ proptest! {
         let mut narrow = full.clone();
         let mut s = [0.0, y0, vx0, 0.0];
         narrow.restrict_to_reach(&s);
+        // The one-pass build (what `Mpc::step` uses) gives the restricted corridor, bit for
+        // bit, at any state, reachable or not.
+        let mut once = Corridor::new(&p);
+        once.build_within_reach(&p, &o, &l, &s);
         for k in 0..p.n {
             let b = full.bounds(k, &s);
             prop_assert_eq!(b, narrow.bounds(k, &s), "stage {}", k);
+            for x in [s[0] - 150.0, s[0], s[0] + 150.0] {
+                let q = [x, s[1], s[2], s[3]];
+                prop_assert_eq!(narrow.bounds(k, &q), once.bounds(k, &q), "stage {} x {}", k, x);
+            }
             let (u, _) = b.clamp([ux[k], uy[k]]);
             s = controller::ddp::dynamics(p.dt, &s, &u);
         }
@@ -330,4 +338,29 @@ fn pruned_deepest_pulse_breaks_ties_like_list_order() {
             "x {x}: the first of the two equal pulses defines it"
         );
     }
+}
+
+/// With an unusable ego state the one-pass build lists every obstacle, as `build` does.
+#[test]
+fn build_within_reach_of_a_non_finite_ego_is_the_full_build() {
+    let p = Params::default();
+    let o = [obs(1, 40.0, 6.0, 10.0), obs(2, 400.0, 2.0, 10.0)];
+    let l = [1i8, -1];
+    let mut full = Corridor::new(&p);
+    full.build(&p, &o, &l);
+    let mut once = Corridor::new(&p);
+    once.build_within_reach(&p, &o, &l, &[f64::NAN, 2.0, 20.0, 0.0]);
+    for k in 0..p.n {
+        for x in [0.0, 40.0, 400.0] {
+            let q = [x, 2.0, 20.0, 0.0];
+            assert_eq!(full.bounds(k, &q), once.bounds(k, &q), "stage {k} x {x}");
+        }
+    }
+    // And from a real ego the far obstacle is left out where it cannot be reached.
+    let mut near = Corridor::new(&p);
+    near.build_within_reach(&p, &o, &l, &[0.0, 2.0, 20.0, 0.0]);
+    assert_ne!(
+        full.bounds(0, &[400.0, 2.0, 20.0, 0.0]),
+        near.bounds(0, &[400.0, 2.0, 20.0, 0.0])
+    );
 }
