@@ -145,6 +145,9 @@ pub struct Ddp {
     kfb: Box<[Matrix2x4<f64>; MAX_HORIZON]>,
     /// Horizon of the last solve (0 before the first): what [`Ddp::solve_shifted`] shifts.
     last_n: usize,
+    /// Whether the nominal's bounds carry their x-derivatives (a converged solve skips
+    /// them; the diagnostics' backward passes add them first).
+    nom_complete: bool,
     stats: SolveStats,
 }
 
@@ -281,6 +284,7 @@ impl Ddp {
             kff: Box::new([Vector2::zeros(); MAX_HORIZON]),
             kfb: Box::new([Matrix2x4::zeros(); MAX_HORIZON]),
             last_n: 0,
+            nom_complete: false,
             stats: SolveStats::default(),
         }
     }
@@ -366,6 +370,7 @@ impl Ddp {
 
     /// Adds the bounds' x-derivatives to the nominal (trial rollouts compute values only).
     fn complete_nominal(&mut self, corr: &Corridor, n: usize) {
+        self.nom_complete = true;
         let nom = &mut *self.nom;
         for (k, (b, s)) in nom.bnd.iter_mut().zip(nom.xs.iter()).take(n).enumerate() {
             corr.bounds_slope(k, s[0], b);
@@ -709,7 +714,13 @@ impl Ddp {
                     .map(|(a, b)| u32::from(a[0] != b[0]) + u32::from(a[1] != b[1]))
                     .sum();
                 std::mem::swap(&mut self.nom, &mut self.trial);
-                self.complete_nominal(corr, n);
+                // The x-derivatives are for the next backward pass: a converged solve has
+                // none (the plan reads only the bounds' values; the diagnostics complete it).
+                if converged {
+                    self.nom_complete = false;
+                } else {
+                    self.complete_nominal(corr, n);
+                }
             }
             if let Some(t) = self.trace_ties.get_mut(iterations as usize - 1) {
                 *t = tie_changes;
@@ -786,6 +797,9 @@ impl Ddp {
     /// eps = 0. The solver's own iterations use `follow_bounds` as set (default off).
     pub fn relinearise(&mut self, p: &Params, corr: &Corridor) -> bool {
         let n = p.n.min(MAX_HORIZON).min(corr.stages());
+        if !self.nom_complete {
+            self.complete_nominal(corr, n);
+        }
         let keep = self.follow_bounds;
         self.follow_bounds = true;
         let ok = self.backward_with(p, n, 0.0, false, true);
@@ -804,6 +818,9 @@ impl Ddp {
         curvature: bool,
     ) -> bool {
         let n = p.n.min(MAX_HORIZON).min(corr.stages());
+        if !self.nom_complete {
+            self.complete_nominal(corr, n);
+        }
         self.backward_with(p, n, mu, curvature, true)
     }
 
