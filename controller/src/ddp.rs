@@ -349,7 +349,11 @@ impl Ddp {
             if moved >= exit_after && cost >= nom_cost && viol >= nom_viol_floor {
                 tr.cost = f64::INFINITY;
                 tr.viol = f64::INFINITY;
-                self.stats.last_step_norm = moved.sqrt();
+                if exit_after > 0.0 {
+                    // A full step cut short: its norm is known to be >= tolerance, which is
+                    // all the regularisation update reads (as from the complete trial).
+                    self.stats.last_step_norm = moved.sqrt();
+                }
                 self.stats.rollouts += 1;
                 return false;
             }

@@ -56,10 +56,9 @@ pub fn static_rule(p: &Params, obstacles: &[Obstacle], out: &mut [i8]) {
 /// for the far side of the obstacle within a stage or two: the only way there is through
 /// its footprint (the corridor has no lateral acceleration limit by default). In the
 /// generated scenes, a switch of the rules to the other side of a car 6 m ahead in the next
-/// lane gave a 177 m/s^2 lateral command and a collision with it (`docs/core.md`).
+/// lane gave a 193 m/s^2 lateral command and a collision with it (`docs/core.md`).
 pub fn committed_side(p: &Params, ego: &State, o: &Obstacle) -> Option<i8> {
-    let len = (p.ego_length + p.obstacle_length) / 2.0;
-    let wid = (p.ego_width + p.obstacle_width) / 2.0;
+    let (len, wid) = p.contact_half_extents();
     let dx = ego[0] - o.x;
     let inside = dx >= -(p.d_rear + len) && dx <= p.d_front + len;
     let dy = ego[1] - o.y;
@@ -308,7 +307,7 @@ pub fn check_lambda(
     if let Some(index) = lambdas.iter().position(|&l| l != 1 && l != -1) {
         return Err(LambdaIssue::InvalidValue { index });
     }
-    let overlap = (p.ego_length + p.obstacle_length) / 2.0;
+    let (overlap, _) = p.contact_half_extents();
     for (o, &l) in obstacles.iter().zip(lambdas.iter()) {
         if (ego[0] - o.x).abs() < overlap {
             let wrong = if l > 0 { ego[1] >= o.y } else { ego[1] <= o.y };

@@ -96,6 +96,15 @@ impl Params {
     pub fn lane_centre(&self, j: u32) -> f64 {
         (j as f64 + 0.5) * self.lane_width
     }
+
+    /// Half the sums of the ego's and an obstacle's lengths and widths: the centre
+    /// distances (longitudinal, lateral) below which their footprints overlap.
+    pub fn contact_half_extents(&self) -> (f64, f64) {
+        (
+            (self.ego_length + self.obstacle_length) / 2.0,
+            (self.ego_width + self.obstacle_width) / 2.0,
+        )
+    }
 }
 
 impl Default for Params {

@@ -432,8 +432,7 @@ fn closed_loop(
         min_gap: f64::INFINITY,
         ..Default::default()
     };
-    let half_len = (p.ego_length + p.obstacle_length) / 2.0;
-    let half_wid = (p.ego_width + p.obstacle_width) / 2.0;
+    let (half_len, half_wid) = p.contact_half_extents();
     let mut lam = Vec::new();
     let mut frame = 0u64;
     let mut n_cmd = 0usize;

@@ -580,8 +580,7 @@ pub const MRM_LEAD_GAP_M: f64 = 2.0;
 /// infinite once the margin is gone (the caller clamps to the braking limit).
 pub fn lead_decel(p: &Params, s: &State, lane_y: f64, traffic: &[Obstacle], t: f64) -> f64 {
     let [x, y, vx, _] = *s;
-    let len = (p.ego_length + p.obstacle_length) / 2.0;
-    let wid = (p.ego_width + p.obstacle_width) / 2.0;
+    let (len, wid) = p.contact_half_extents();
     let mut need = 0.0f64;
     for o in traffic {
         let ox = o.x + o.vx * t;
