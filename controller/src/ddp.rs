@@ -27,12 +27,19 @@
 //! they cross, the status is [`SolveStatus::Infeasible`] with the first such stage and axis,
 //! and the plan takes `ux = ux_max` (ux axis) or the midpoint of the crossed `uy` bounds.
 //!
+//! - Optional (off by default, [`Ddp::pin_sweeps`]): active-set sweeps on the linearised
+//!   problem after each backward pass, which find the whole horizon's active set instead of
+//!   deciding it stage by stage at `ds = 0`; partial backward passes from the last changed
+//!   stage; the settled set starts the next iteration and, with [`Ddp::pin_carry`], the
+//!   next MPC step.
+//!
 //! Warm starts: [`Ddp::solve`] takes initial controls (replayed open loop, clamped);
 //! [`Ddp::solve_shifted`] starts from the last solve's policy shifted in time (its controls,
 //! states and feedback gains), the optional warm start of [`crate::mpc::Mpc::track`].
 //!
-//! Workspace: two trajectories, gains and bounds for [`MAX_HORIZON`] stages (about 30 KB,
-//! two boxes allocated in [`Ddp::new`]); `solve` does not allocate.
+//! Workspace: two trajectories, gains and bounds for [`MAX_HORIZON`] stages, and the
+//! sweeps' per-stage pins, Q and value expansions (about 54 KB in boxes allocated in
+//! [`Ddp::new`]); `solve` does not allocate.
 
 #![deny(
     clippy::unwrap_used,
@@ -52,6 +59,8 @@ use shm_types::MAX_HORIZON;
 /// the step (the bound moves with the state); stopping the search at 2^-10 turned those
 /// iterations into failures and raised the regularisation.
 const MIN_STEP: f64 = 1.0 / 65536.0;
+/// [`Ddp::pin_sweeps`]: a component released from its bounds by an active-set sweep.
+const PIN_FREE: i8 = 3;
 /// Regularisation after the first failure, and its cap.
 const MU_START: f64 = 1e-6;
 const MU_MAX: f64 = 1e16;
@@ -60,9 +69,16 @@ const MU_CONVERGED: f64 = 1e-3;
 /// A solve whose iterate still has crossed bounds after this many consecutive iterations
 /// stops (status Infeasible): the crossing is a property of the corridor, not of the
 /// iterate, and creeping on it would only spend the cycle's time.
-const INFEASIBLE_PATIENCE: u32 = 8;
+pub const INFEASIBLE_PATIENCE: u32 = 8;
+/// A cap for [`Ddp::pin_sweeps`] when they are on: one sweep per stage at N = 48 (a
+/// sweep can move a contact by one stage).
+pub const PIN_SWEEPS: u32 = 48;
 /// The bounds' curvature enters the backward pass after a full step shorter than this.
 const CURV_STEP: f64 = 1.0;
+
+/// One stage of the last backward pass, for the active-set sweeps: `Q_u`, the
+/// regularised `Q_uu`, `Q_ux` and the active set the law used (as `box_qp2`'s ties).
+type StageQ = (Vector2<f64>, Matrix2<f64>, Matrix2x4<f64>, [i8; 2]);
 
 /// One trajectory with its bounds, cost and crossing.
 #[derive(Clone)]
@@ -133,6 +149,34 @@ pub struct Ddp {
     /// Line-search start: 0 starts every line search at the full step; `f > 0` starts it
     /// at `min(1, f * alpha)` with `alpha` the last accepted step (development tunable).
     pub ls_start: f64,
+    /// Active-set sweeps per iteration on the linearised problem (0 = off, the default;
+    /// [`PIN_SWEEPS`] when on): after a backward pass, the linear model's trajectory under
+    /// the new law (`ds' = A ds + B du` from `ds = 0`) is checked against every stage's
+    /// linearised bounds; components it drives past a bound are pinned to that bound,
+    /// active ones whose multiplier has the wrong sign along that trajectory are released,
+    /// and the backward pass is redone from the last changed stage, until nothing changes
+    /// (a full-horizon active set instead of one decided stage by stage at `ds = 0`) or
+    /// this many sweeps. A set that does not settle is dropped (the stage-wise law is
+    /// used); a settled one is the start of the next iteration's. Not in cold solves
+    /// ([`Ddp::next_solve_cold`]) nor while the nominal has crossed bounds. Off by
+    /// default: faster warm steps on the bench, but two collided closed-loop runs in six
+    /// experiment seeds (`docs/core.md`, session 6).
+    pub pin_sweeps: u32,
+    /// Settled pins carry over to the next solve (an MPC warm step), not only to the
+    /// next iteration of the same solve.
+    pub pin_carry: bool,
+    /// Whether `pin` holds a settled set (from the last iteration or solve).
+    pins_kept: bool,
+    /// Set by [`Ddp::next_solve_cold`] until the end of the next solve.
+    sweeps_off: bool,
+    /// Consecutive iterations with crossed bounds after which a solve stops as infeasible
+    /// (default [`INFEASIBLE_PATIENCE`]).
+    pub infeasible_patience: u32,
+    /// A line search that fails while the nominal has crossed bounds ends the solve as
+    /// infeasible at once (off by default; with `infeasible_patience = 4` it makes the
+    /// bench's infeasible warm steps ~4x cheaper, but cost Table I successes in the closed
+    /// loop, `docs/core.md` session 6).
+    pub infeasible_on_fail: bool,
     /// Per-iteration trace of the last solve: (cost, step norm, alpha, crossing); alpha = 0
     /// when no step was accepted.
     pub trace: [(f64, f64, f64, f64); 64],
@@ -143,6 +187,13 @@ pub struct Ddp {
     trial: Box<Traj>,
     kff: Box<[Vector2<f64>; MAX_HORIZON]>,
     kfb: Box<[Matrix2x4<f64>; MAX_HORIZON]>,
+    /// Pinned components per stage (0 none, -1 lower bound, +1 upper bound) and the last
+    /// backward pass's `(Q_u, H, Q_ux)` per stage, for [`Ddp::pin_sweeps`].
+    pin: Box<[[i8; 2]; MAX_HORIZON]>,
+    qstore: Box<[StageQ; MAX_HORIZON]>,
+    /// The value function's expansion `(V_x, V_xx)` at each stage of the last backward
+    /// pass (for passes that redo only the stages before the last changed pin).
+    vstore: Box<[(Vector4<f64>, Matrix4<f64>); MAX_HORIZON]>,
     /// Horizon of the last solve (0 before the first): what [`Ddp::solve_shifted`] shifts.
     last_n: usize,
     /// Whether the nominal's bounds carry their x-derivatives (a converged solve skips
@@ -277,12 +328,28 @@ impl Ddp {
             mu_shrink: 0.25,
             min_step: MIN_STEP,
             ls_start: 0.0,
+            pin_sweeps: 0,
+            pin_carry: true,
+            pins_kept: false,
+            sweeps_off: false,
+            infeasible_patience: INFEASIBLE_PATIENCE,
+            infeasible_on_fail: false,
             trace: [(0.0, 0.0, 0.0, 0.0); 64],
             trace_ties: [0; 64],
             nom: Box::default(),
             trial: Box::default(),
             kff: Box::new([Vector2::zeros(); MAX_HORIZON]),
             kfb: Box::new([Matrix2x4::zeros(); MAX_HORIZON]),
+            pin: Box::new([[0; 2]; MAX_HORIZON]),
+            qstore: Box::new(
+                [(
+                    Vector2::zeros(),
+                    Matrix2::zeros(),
+                    Matrix2x4::zeros(),
+                    [0; 2],
+                ); MAX_HORIZON],
+            ),
+            vstore: Box::new([(Vector4::zeros(), Matrix4::zeros()); MAX_HORIZON]),
             last_n: 0,
             nom_complete: false,
             stats: SolveStats::default(),
@@ -384,7 +451,7 @@ impl Ddp {
     /// Backward pass about `nom` with regularisation `mu`; writes the gains. False when
     /// `Quu + mu I` is not positive definite at some stage (raise `mu`).
     fn backward(&mut self, p: &Params, n: usize, mu: f64, curvature: bool) -> bool {
-        self.backward_with(p, n, mu, curvature, false)
+        self.backward_with(p, n, mu, curvature, false, n)
     }
 
     /// [`Ddp::backward`]; with `want_slope` it also computes
@@ -396,6 +463,7 @@ impl Ddp {
         mu: f64,
         curvature: bool,
         want_slope: bool,
+        from: usize,
     ) -> bool {
         let t = p.dt;
         let h = 0.5 * t * t;
@@ -417,8 +485,16 @@ impl Ddp {
         let mut slope = 0.0;
         let mut vx0;
         let follow = self.follow_bounds;
+        let store = self.pin_sweeps > 0;
         let nom = &*self.nom;
-        let (mut vx, mut vxx) = {
+        let stored = if from < n {
+            self.vstore.get(from).copied()
+        } else {
+            None
+        };
+        let (mut vx, mut vxx) = if let Some(v) = stored {
+            v
+        } else {
             let sn = nom.xs.get(n).copied().unwrap_or([0.0; 4]);
             (
                 Vector4::new(
@@ -437,9 +513,11 @@ impl Ddp {
             .zip(nom.us.iter())
             .zip(nom.bnd.iter().zip(nom.tie.iter()))
             .zip(self.kff.iter_mut().zip(self.kfb.iter_mut()))
-            .take(n)
+            .zip(self.pin.iter().zip(self.qstore.iter_mut()))
+            .zip(self.vstore.iter_mut())
+            .take(from.min(n))
             .rev();
-        for (((s, u), (bd, tie)), (kf, kb)) in stages {
+        for (((((s, u), (bd, tie)), (kf, kb)), (pin, qs)), vs) in stages {
             let lx = Vector4::new(0.0, 0.0, p.w_vx * (s[2] - p.vdx), p.w_vy * (s[3] - p.vdy));
             let lu = Vector2::new(p.w_ux * u[0], p.w_uy * u[1]);
             let (qx, qu, mut qxx, qux, quu) = q_expansion(t, &lx, &lu, &luu, &vx, &vxx);
@@ -465,14 +543,29 @@ impl Ddp {
                 if let (Some(lj), Some(hj)) = (lo.get_mut(j), hi.get_mut(j)) {
                     *lj = l.min(0.0);
                     *hj = hh.max(0.0);
+                    // A pinned component sits on its bound (a degenerate box); a freed
+                    // one has none.
+                    match pin.get(j).copied().unwrap_or(0) {
+                        _ if t_j == 2 => {}
+                        -1 => *hj = *lj,
+                        1 => *lj = *hj,
+                        PIN_FREE => {
+                            *lj = f64::NEG_INFINITY;
+                            *hj = f64::INFINITY;
+                        }
+                        _ => {}
+                    }
                 }
             }
             let (d, act) = box_qp2(&hreg, &qu, lo, hi);
             let mut active = [0i8; 2];
             for j in 0..2 {
                 let t_j = tie.get(j).copied().unwrap_or(0);
+                let pj = pin.get(j).copied().unwrap_or(0);
                 let aj = if t_j == 2 {
                     2
+                } else if pj == 1 || pj == -1 {
+                    pj
                 } else {
                     act.get(j).copied().unwrap_or(0)
                 };
@@ -526,6 +619,9 @@ impl Ddp {
             }
             *kf = k;
             *kb = kk;
+            if store {
+                *qs = (qu, hreg, qux, active);
+            }
             if want_slope {
                 // Exact directional derivative of the cost along eps (eps -> 0): the adjoint
                 // of the closed loop, V0_x = Q0_x + K' Q0_u (no eps-dependent terms).
@@ -535,10 +631,135 @@ impl Ddp {
                 vx0 = qx0 + kk.transpose() * qu0;
             }
             (vx, vxx) = value_update(&qx, &qu, &qxx, &qux, &quu, &k, &kk);
+            if store {
+                *vs = (vx, vxx);
+            }
         }
         self.stats.backward_passes += 1;
         self.stats.predicted_slope = slope;
         true
+    }
+
+    /// One active-set sweep (see [`Ddp::pin_sweeps`]) over the last backward pass's law:
+    /// runs the linear model `ds' = A ds + B du`, `du = k + K ds` from `ds = 0`, pins every
+    /// free component that passes its linearised bound (`b + grad b . ds`) and releases
+    /// every active one whose multiplier `(Q_u + H du + Q_ux ds)_j` pushes away from its
+    /// bound. Returns how many stages' laws must be redone (one past the last stage whose
+    /// pins changed; the later ones and their value functions stand), None when nothing
+    /// changed.
+    fn pin_sweep(&mut self, p: &Params, n: usize) -> Option<usize> {
+        let t = p.dt;
+        let h = 0.5 * t * t;
+        let mut ds = Vector4::zeros();
+        let mut changed = None;
+        let nom = &*self.nom;
+        let stages = nom
+            .us
+            .iter()
+            .zip(nom.bnd.iter().zip(nom.tie.iter()))
+            .zip(self.kff.iter().zip(self.kfb.iter()))
+            .zip(self.pin.iter_mut().zip(self.qstore.iter()))
+            .take(n);
+        for (k, (((u, (bd, tie)), (kf, kb)), (pin, (qu, hreg, qux, act)))) in stages.enumerate() {
+            let du = kf + kb * ds;
+            let grad = qu + hreg * du + qux * ds;
+            for j in 0..2 {
+                let (Some(&tj), Some(pj), Some(&aj)) = (tie.get(j), pin.get_mut(j), act.get(j))
+                else {
+                    continue;
+                };
+                if tj == 2 {
+                    continue;
+                }
+                let (Some(&uj), Some(&dj), Some(&gj)) = (u.get(j), du.get(j), grad.get(j)) else {
+                    continue;
+                };
+                let lin =
+                    |b: f64, g: [f64; 4]| b + g[0] * ds.x + g[1] * ds.y + g[2] * ds.z + g[3] * ds.w;
+                let (Some(&lo), Some(&hi), Some(&dlo), Some(&dhi)) =
+                    (bd.lo.get(j), bd.hi.get(j), bd.d_lo.get(j), bd.d_hi.get(j))
+                else {
+                    continue;
+                };
+                let v = uj + dj;
+                let tol = 1e-9 * (1.0 + v.abs());
+                match aj {
+                    0 => {
+                        if v < lin(lo, dlo) - tol {
+                            *pj = -1;
+                            changed = Some(k + 1);
+                        } else if v > lin(hi, dhi) + tol {
+                            *pj = 1;
+                            changed = Some(k + 1);
+                        }
+                    }
+                    // On the lower bound the cost must want to go lower (gradient >= 0),
+                    // on the upper one higher; otherwise the bound is released.
+                    -1 if gj < 0.0 => {
+                        *pj = PIN_FREE;
+                        changed = Some(k + 1);
+                    }
+                    1 if gj > 0.0 => {
+                        *pj = PIN_FREE;
+                        changed = Some(k + 1);
+                    }
+                    _ => {}
+                }
+            }
+            ds = Vector4::new(
+                ds.x + t * ds.z + h * du.x,
+                ds.y + t * ds.w + h * du.y,
+                ds.z + t * du.x,
+                ds.w + t * du.y,
+            );
+        }
+        changed
+    }
+
+    /// Backward pass with up to [`Ddp::pin_sweeps`] active-set sweeps. Falls back to the
+    /// pass without pins when a pinned one fails or the pins do not settle.
+    fn backward_pinned(&mut self, p: &Params, n: usize, mu: f64, curvature: bool) -> bool {
+        let mut ok = self.backward(p, n, mu, curvature);
+        if !ok || self.pin_sweeps == 0 || self.sweeps_off || self.nom.viol > 0.0 {
+            // No sweeps: the law decided stage by stage (any pins carried in are dropped).
+            if self.pins_kept {
+                self.forget_pins();
+                ok = self.backward(p, n, mu, curvature);
+            }
+            return ok;
+        }
+        let mut settled = false;
+        for _ in 0..self.pin_sweeps {
+            let Some(from) = self.pin_sweep(p, n) else {
+                settled = true;
+                break;
+            };
+            ok = self.backward_with(p, n, mu, curvature, false, from);
+            if !ok {
+                break;
+            }
+        }
+        if ok && settled {
+            // The next iteration (and with `pin_carry` the next solve) starts from these.
+            self.pins_kept = true;
+            return true;
+        }
+        // Sweeps that do not settle give no better law than the stage-wise one.
+        self.forget_pins();
+        self.backward(p, n, mu, curvature)
+    }
+
+    /// Clears the active-set sweeps' pins (the next solve starts its active set afresh).
+    pub fn forget_pins(&mut self) {
+        self.pin.iter_mut().for_each(|q| *q = [0; 2]);
+        self.pins_kept = false;
+    }
+
+    /// The next solve is a cold one: no active-set sweeps in it (they cost more than they
+    /// save far from the solution) and no pins carried into it.
+    pub fn next_solve_cold(&mut self) {
+        self.forget_pins();
+        self.sweeps_off = true;
     }
 
     /// Solves from `x0` with the corridor `corr`, starting from `init` (missing controls
@@ -627,6 +848,9 @@ impl Ddp {
     ) -> SolveInfo {
         let t0 = clock.now_ns();
         self.stats = SolveStats::default();
+        if !(self.pin_carry && self.pins_kept) {
+            self.forget_pins();
+        }
         let n = p.n.min(MAX_HORIZON).min(corr.stages());
         let shifted = match start {
             Start::Shifted(shift) => self.shift_policy(shift),
@@ -664,9 +888,9 @@ impl Ddp {
         let mut last_alpha = 1.0f64;
         while iterations < max_it {
             iterations += 1;
-            let mut ok = self.backward(p, n, mu, use_curv);
+            let mut ok = self.backward_pinned(p, n, mu, use_curv);
             if !ok && use_curv {
-                ok = self.backward(p, n, mu, false);
+                ok = self.backward_pinned(p, n, mu, false);
             }
             let mut alpha = if self.ls_start > 0.0 {
                 (self.ls_start * last_alpha).min(1.0)
@@ -752,7 +976,9 @@ impl Ddp {
             } else {
                 0
             };
-            if crossed_for >= INFEASIBLE_PATIENCE {
+            if crossed_for >= self.infeasible_patience
+                || (self.infeasible_on_fail && crossed_for > 0 && !accepted)
+            {
                 break;
             }
             if accepted || self.stats.last_step_norm < tol {
@@ -772,6 +998,7 @@ impl Ddp {
             }
         }
         self.stats.final_mu = mu;
+        self.sweeps_off = false;
         self.last_n = n;
         if let Some((stage, axis)) = self.nom.first_cross {
             status = SolveStatus::Infeasible { stage, axis };
@@ -806,7 +1033,7 @@ impl Ddp {
         }
         let keep = self.follow_bounds;
         self.follow_bounds = true;
-        let ok = self.backward_with(p, n, 0.0, false, true);
+        let ok = self.backward_with(p, n, 0.0, false, true, n);
         self.follow_bounds = keep;
         ok
     }
@@ -825,7 +1052,7 @@ impl Ddp {
         if !self.nom_complete {
             self.complete_nominal(corr, n);
         }
-        self.backward_with(p, n, mu, curvature, true)
+        self.backward_with(p, n, mu, curvature, true, n)
     }
 
     /// Diagnostics for stage `k`: (tie of the nominal, tie of the last trial, nominal

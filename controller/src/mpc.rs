@@ -278,6 +278,9 @@ impl Mpc {
             };
             return ([p.ux_min, 0.0], info);
         }
+        if !warm {
+            self.ddp.next_solve_cold();
+        }
         if !warm
             && self.cold_start
             && !corridor_start(&p, &self.corridor, ego, &mut self.init[..], n)

@@ -96,8 +96,14 @@ fn mpc_step_and_lambda_rules_do_not_allocate() {
     let mut total = 0u64;
     let mut iterations = 0u64;
     for step in 0..STEPS {
-        // Both warm starts: the shifted controls and the shifted policy (`Mpc::track`).
+        // Both warm starts: the shifted controls and the shifted policy (`Mpc::track`),
+        // each with and without the active-set sweeps.
         mpc.track = (step / 250) % 2 == 1;
+        mpc.solver_mut().0.pin_sweeps = if (step / 500) % 2 == 1 {
+            controller::ddp::PIN_SWEEPS
+        } else {
+            0
+        };
         let (u, n) = count(|| {
             rules_lambda(&p, &ego, &o, &mut lam);
             let _ = check_lambda(&p, &ego, &o, &lam);

@@ -22,9 +22,21 @@ fn solve(
     o: &[Obstacle],
     l: &[i8],
 ) -> (Corridor, Plan, controller::mpc::SolveInfo) {
+    solve_sweeps(p, x0, o, l, 0)
+}
+
+/// [`solve`] with `Ddp::pin_sweeps = sweeps`.
+fn solve_sweeps(
+    p: &Params,
+    x0: &State,
+    o: &[Obstacle],
+    l: &[i8],
+    sweeps: u32,
+) -> (Corridor, Plan, controller::mpc::SolveInfo) {
     let mut c = Corridor::new(p);
     c.build(p, o, l);
     let mut ddp = Ddp::new();
+    ddp.pin_sweeps = sweeps;
     let mut plan = Plan::default();
     let info = ddp.solve(p, &c, x0, &[], &mut plan, &NoClock);
     (c, plan, info)
@@ -298,6 +310,22 @@ fn constrained_optimum_matches_sqp_reference() {
             "{}: ddp {} vs sqp {j_ref} (rel {rel:e})",
             case.name,
             info.cost
+        );
+        // The same optimum with the active-set sweeps.
+        let (c2, plan2, info2) =
+            solve_sweeps(&p, &case.x0, &case.o, &case.l, controller::ddp::PIN_SWEEPS);
+        assert_eq!(info2.status, SolveStatus::Converged, "{}", case.name);
+        assert_eq!(check_plan(&p, &c2, &case.x0, &plan2), Ok(None));
+        let rel2 = (info2.cost - j_ref).abs() / j_ref.abs();
+        eprintln!(
+            "{}: with sweeps ddp cost {} in {} it, rel {rel2:e}",
+            case.name, info2.cost, info2.iterations
+        );
+        assert!(
+            rel2 <= 1e-6,
+            "{}: sweeps {} vs {j_ref}",
+            case.name,
+            info2.cost
         );
     }
 }
@@ -752,4 +780,127 @@ fn shifted_policy_warm_start_beats_open_loop_controls() {
     assert!(sum_t < sum_o, "iterations {sum_t} vs {sum_o}");
     // The feedback is what keeps the start near the last optimum.
     assert!(start_t < start_o, "start cost {start_t} vs {start_o}");
+}
+
+/// The active-set sweeps (`Ddp::pin_sweeps`) on the creeping case: no obstacle, the ego
+/// drifting towards the road edge. From zero controls the first rollout runs into the edge
+/// bound; stage by stage the solver then moves that contact one stage per iteration to the
+/// end of the horizon (the optimum touches no bound). With the sweeps the linearised
+/// problem's whole active set is found within an iteration: the same optimum (the dense
+/// LQ solution) in a few iterations.
+#[test]
+fn active_set_sweeps_solve_a_road_edge_contact_at_once() {
+    let mut p = params(3, 48);
+    let d = controller::config::Config::default();
+    p.max_iterations = d.solver.max_iterations;
+    // At the desired speed (no longitudinal bound comes into play), 0.48 m/s towards
+    // the edge 1 m away.
+    let x0 = [0.0, 2.0, p.vdx, -0.48];
+    let mut c = Corridor::new(&p);
+    c.build(&p, &[], &[]);
+    let mut res = Vec::new();
+    for sweeps in [controller::ddp::PIN_SWEEPS, 0] {
+        let mut ddp = Ddp::new();
+        ddp.pin_sweeps = sweeps;
+        let mut plan = Plan::default();
+        let info = ddp.solve(&p, &c, &x0, &[], &mut plan, &NoClock);
+        assert_eq!(info.status, SolveStatus::Converged, "sweeps {sweeps}");
+        assert_eq!(check_plan(&p, &c, &x0, &plan), Ok(None), "sweeps {sweeps}");
+        res.push((info, plan));
+    }
+    let (on, off) = (res[0].0, res[1].0);
+    // The optimum touches no bound: it is the unconstrained LQ solution (dense Cholesky
+    // solve), which is feasible.
+    let dense = Dense::new(&p, &x0);
+    let (h, q) = dense.cost_qp(&p);
+    let u_ref = h.cholesky().expect("H is positive definite").solve(&(-q));
+    let j_ref = dense_cost(&p, &dense, &u_ref);
+    let mut s = x0;
+    for k in 0..p.n {
+        let u = [u_ref[2 * k], u_ref[2 * k + 1]];
+        let b = c.bounds(k, &s);
+        assert!(u[1] > b.lo[1] + 1e-3 && u[1] < b.hi[1] - 1e-3, "stage {k}");
+        assert!(u[0] > b.lo[0] + 1e-3 && u[0] < b.hi[0] - 1e-3, "stage {k}");
+        s = controller::ddp::dynamics(p.dt, &s, &u);
+    }
+    eprintln!(
+        "road edge: sweeps {} it cost {}, without {} it cost {}, dense LQ {j_ref}",
+        on.iterations, on.cost, off.iterations, off.cost
+    );
+    assert!(on.iterations <= 3, "{on:?}");
+    assert!(off.iterations >= 4 * on.iterations, "{off:?}");
+    for j in [on.cost, off.cost] {
+        assert!((j - j_ref).abs() <= 1e-9 * j_ref, "{j} vs {j_ref}");
+    }
+    // The first rollout does touch the edge: the case is constrained on the way.
+    let mut s = x0;
+    let touched = (0..p.n).any(|k| {
+        let b = c.bounds(k, &s);
+        let (u, tie) = b.clamp([0.0, 0.0]);
+        s = controller::ddp::dynamics(p.dt, &s, &u);
+        tie[1] != 0
+    });
+    assert!(touched);
+}
+
+/// Warm MPC steps on bench-like scenes with and without the active-set sweeps, both on the
+/// states the sweeping controller drives: every plan is a feasible clamped rollout with an
+/// honest status, the sweeps need fewer iterations in all, and where both converge their
+/// optima agree (geometric mean of the cost ratios; the spread is printed).
+#[test]
+fn active_set_sweeps_cut_warm_iterations() {
+    let mut p = params(3, 48);
+    let d = controller::config::Config::default();
+    p.tolerance = d.solver.tolerance;
+    p.max_iterations = d.solver.max_iterations;
+    let dt = 0.01;
+    let (mut sum_on, mut sum_off, mut max_on, mut max_off) = (0u32, 0u32, 0u32, 0u32);
+    let mut ratios = Vec::new();
+    for seed in 0..12u64 {
+        let (mut ego, mut o, l) = bench_like_scene(&p, seed);
+        let mut on = Mpc::new(&p);
+        on.solver_mut().0.pin_sweeps = controller::ddp::PIN_SWEEPS;
+        let mut off = Mpc::new(&p);
+        off.solver_mut().0.pin_sweeps = 0;
+        for step in 0..50 {
+            let el = if step == 0 { 0.0 } else { dt };
+            let (u, i_on) = on.step(&ego, &o, &l, el, &NoClock);
+            let (_, i_off) = off.step(&ego, &o, &l, el, &NoClock);
+            for (m, info) in [(&on, i_on), (&off, i_off)] {
+                let first = check_plan(&p, m.corridor(), &ego, m.plan());
+                match info.status {
+                    SolveStatus::Infeasible { stage, axis } => {
+                        assert_eq!(first, Ok(Some((stage, axis))), "seed {seed} step {step}")
+                    }
+                    _ => assert_eq!(first, Ok(None), "seed {seed} step {step}"),
+                }
+            }
+            if step > 0 {
+                sum_on += i_on.iterations;
+                sum_off += i_off.iterations;
+                max_on = max_on.max(i_on.iterations);
+                max_off = max_off.max(i_off.iterations);
+                if i_on.status == SolveStatus::Converged && i_off.status == SolveStatus::Converged {
+                    ratios.push(i_on.cost / i_off.cost);
+                }
+            }
+            ego = controller::ddp::dynamics(dt, &ego, &u);
+            for oi in o.iter_mut() {
+                oi.x += oi.vx * dt;
+            }
+        }
+    }
+    ratios.sort_by(f64::total_cmp);
+    let geo = (ratios.iter().map(|r| r.ln()).sum::<f64>() / ratios.len() as f64).exp();
+    eprintln!(
+        "warm iterations with sweeps {sum_on} (max {max_on}), without {sum_off} (max {max_off}); \
+         cost ratio over {} steps both converged: min {:.6} p50 {:.6} max {:.6}, geometric mean {geo:.6}",
+        ratios.len(),
+        ratios[0],
+        ratios[ratios.len() / 2],
+        ratios[ratios.len() - 1],
+    );
+    assert!(sum_on < sum_off, "iterations {sum_on} vs {sum_off}");
+    assert!(ratios.len() > 300, "{} steps both converged", ratios.len());
+    assert!((geo - 1.0).abs() < 1e-3, "geometric mean cost ratio {geo}");
 }

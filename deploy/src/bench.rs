@@ -191,7 +191,8 @@ impl Samples {
             "iterations_max": self.iters.last().copied().unwrap_or(0),
             "us_per_iteration": if total_it == 0 { 0.0 } else { total_ns as f64 / total_it as f64 / 1000.0 },
             "allocations": self.allocs,
-            "rollouts_per_iteration": if self.backward == 0 { 0.0 } else { self.rollouts as f64 / self.backward as f64 },
+            "rollouts_per_iteration": if total_it == 0 { 0.0 } else { self.rollouts as f64 / total_it as f64 },
+            "backward_passes_per_iteration": if total_it == 0 { 0.0 } else { self.backward as f64 / total_it as f64 },
             "cap_percent": if self.iters.is_empty() { 0.0 } else { 100.0 * self.statuses[1] as f64 / self.iters.len() as f64 },
             "converged": self.statuses[0],
             "iteration_cap": self.statuses[1],
@@ -429,10 +430,12 @@ fn diag(p: &Params, ego: &State, obs: &[Obstacle], lam: &[i8]) {
     }
 }
 
-/// Development overrides of the solver's globalisation tunables from the environment
+/// Development overrides of the solver's tunables from the environment
 /// (`CORRA_DDP_MU_START`, `_MU_GROW`, `_MU_SHRINK`, `_MIN_STEP`, `_CURVATURE_STEP`,
-/// `_CURVATURE`, `_FOLLOW` with 0/1 for the switches); unset = defaults.
-fn tune(d: &mut controller::ddp::Ddp) {
+/// `_CURVATURE`, `_CURVATURE_ANY`, `_LS_START`, `_PIN_SWEEPS`, `_PIN_CARRY`, `_PATIENCE`,
+/// `_INF_FAIL`, `_FOLLOW`, with 0/1 for the switches); unset = defaults. Used by
+/// `corra bench` and `corra solve` (whose single solve is a cold one: no sweeps).
+pub(crate) fn tune(d: &mut controller::ddp::Ddp) {
     let get = |k: &str| -> Option<f64> {
         std::env::var(format!("CORRA_DDP_{k}"))
             .ok()
@@ -461,6 +464,18 @@ fn tune(d: &mut controller::ddp::Ddp) {
     }
     if let Some(v) = get("LS_START") {
         d.ls_start = v;
+    }
+    if let Some(v) = get("PIN_SWEEPS") {
+        d.pin_sweeps = v as u32;
+    }
+    if let Some(v) = get("PIN_CARRY") {
+        d.pin_carry = v != 0.0;
+    }
+    if let Some(v) = get("PATIENCE") {
+        d.infeasible_patience = v as u32;
+    }
+    if let Some(v) = get("INF_FAIL") {
+        d.infeasible_on_fail = v != 0.0;
     }
     if let Some(v) = get("FOLLOW") {
         d.follow_bounds = v != 0.0;
@@ -588,9 +603,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 f(&c["warm"], "feasible_max_us"),
             );
             println!(
-                "N = 48, 9 obstacles: rollouts per iteration cold {:.2} warm {:.2}; at the iteration cap: cold {:.1} %, warm {:.1} %",
+                "N = 48, 9 obstacles: rollouts per iteration cold {:.2} warm {:.2}, backward passes per iteration cold {:.2} warm {:.2}; at the iteration cap: cold {:.1} %, warm {:.1} %",
                 f(&c["cold"], "rollouts_per_iteration"),
                 f(&c["warm"], "rollouts_per_iteration"),
+                f(&c["cold"], "backward_passes_per_iteration"),
+                f(&c["warm"], "backward_passes_per_iteration"),
                 f(&c["cold"], "cap_percent"),
                 f(&c["warm"], "cap_percent"),
             );
