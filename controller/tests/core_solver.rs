@@ -726,6 +726,41 @@ fn shifted_policy_start_replays_the_last_plan_tail() {
     );
 }
 
+/// Drives bench-like scene `seed` for `steps` MPC steps of 10 ms with `lead` (whose first
+/// control the ego follows) and `other` side by side on the same states; checks that
+/// every plan is a feasible clamped rollout with an honest status and hands each step's
+/// two results to `per_step`.
+fn drive_two(
+    p: &Params,
+    seed: u64,
+    steps: usize,
+    lead: &mut Mpc,
+    other: &mut Mpc,
+    mut per_step: impl FnMut(usize, &Mpc, controller::mpc::SolveInfo, &Mpc, controller::mpc::SolveInfo),
+) {
+    let dt = 0.01;
+    let (mut ego, mut o, l) = bench_like_scene(p, seed);
+    for step in 0..steps {
+        let el = if step == 0 { 0.0 } else { dt };
+        let (u, ia) = lead.step(&ego, &o, &l, el, &NoClock);
+        let (_, ib) = other.step(&ego, &o, &l, el, &NoClock);
+        for (m, info) in [(&*lead, ia), (&*other, ib)] {
+            let first = check_plan(p, m.corridor(), &ego, m.plan());
+            match info.status {
+                SolveStatus::Infeasible { stage, axis } => {
+                    assert_eq!(first, Ok(Some((stage, axis))), "seed {seed} step {step}")
+                }
+                _ => assert_eq!(first, Ok(None), "seed {seed} step {step}"),
+            }
+        }
+        per_step(step, lead, ia, other, ib);
+        ego = controller::ddp::dynamics(dt, &ego, &u);
+        for oi in o.iter_mut() {
+            oi.x += oi.vx * dt;
+        }
+    }
+}
+
 /// Warm MPC steps on bench-like scenes (100 Hz, 0.5 s each): starting from the shifted
 /// policy (`Mpc::track`, off by default) needs fewer iterations in all than replaying the
 /// shifted controls open loop, on the same states (the open-loop MPC is a shadow fed the
@@ -737,38 +772,27 @@ fn shifted_policy_warm_start_beats_open_loop_controls() {
     let d = controller::config::Config::default();
     p.tolerance = d.solver.tolerance;
     p.max_iterations = d.solver.max_iterations;
-    let dt = 0.01;
     let (mut sum_t, mut sum_o) = (0u32, 0u32);
     let (mut start_t, mut start_o) = (0.0, 0.0);
     for seed in 0..12u64 {
-        let (mut ego, mut o, l) = bench_like_scene(&p, seed);
         let mut track = Mpc::new(&p);
         track.track = true;
         let mut open = Mpc::new(&p);
-        for step in 0..50 {
-            let el = if step == 0 { 0.0 } else { dt };
-            let (u, it) = track.step(&ego, &o, &l, el, &NoClock);
-            let (_, io) = open.step(&ego, &o, &l, el, &NoClock);
-            for (m, info) in [(&track, it), (&open, io)] {
-                let first = check_plan(&p, m.corridor(), &ego, m.plan());
-                match info.status {
-                    SolveStatus::Infeasible { stage, axis } => {
-                        assert_eq!(first, Ok(Some((stage, axis))), "seed {seed} step {step}")
-                    }
-                    _ => assert_eq!(first, Ok(None), "seed {seed} step {step}"),
+        drive_two(
+            &p,
+            seed,
+            50,
+            &mut track,
+            &mut open,
+            |step, track, it, open, io| {
+                if step > 0 {
+                    sum_t += it.iterations;
+                    sum_o += io.iterations;
+                    start_t += track.solver().stats().start_cost.ln() - it.cost.ln();
+                    start_o += open.solver().stats().start_cost.ln() - io.cost.ln();
                 }
-            }
-            if step > 0 {
-                sum_t += it.iterations;
-                sum_o += io.iterations;
-                start_t += track.solver().stats().start_cost.ln() - it.cost.ln();
-                start_o += open.solver().stats().start_cost.ln() - io.cost.ln();
-            }
-            ego = controller::ddp::dynamics(dt, &ego, &u);
-            for oi in o.iter_mut() {
-                oi.x += oi.vx * dt;
-            }
-        }
+            },
+        );
     }
     let steps = 12.0 * 49.0;
     eprintln!(
@@ -853,42 +877,33 @@ fn active_set_sweeps_cut_warm_iterations() {
     let d = controller::config::Config::default();
     p.tolerance = d.solver.tolerance;
     p.max_iterations = d.solver.max_iterations;
-    let dt = 0.01;
     let (mut sum_on, mut sum_off, mut max_on, mut max_off) = (0u32, 0u32, 0u32, 0u32);
     let mut ratios = Vec::new();
     for seed in 0..12u64 {
-        let (mut ego, mut o, l) = bench_like_scene(&p, seed);
         let mut on = Mpc::new(&p);
         on.solver_mut().0.pin_sweeps = controller::ddp::PIN_SWEEPS;
         let mut off = Mpc::new(&p);
         off.solver_mut().0.pin_sweeps = 0;
-        for step in 0..50 {
-            let el = if step == 0 { 0.0 } else { dt };
-            let (u, i_on) = on.step(&ego, &o, &l, el, &NoClock);
-            let (_, i_off) = off.step(&ego, &o, &l, el, &NoClock);
-            for (m, info) in [(&on, i_on), (&off, i_off)] {
-                let first = check_plan(&p, m.corridor(), &ego, m.plan());
-                match info.status {
-                    SolveStatus::Infeasible { stage, axis } => {
-                        assert_eq!(first, Ok(Some((stage, axis))), "seed {seed} step {step}")
+        drive_two(
+            &p,
+            seed,
+            50,
+            &mut on,
+            &mut off,
+            |step, _, i_on, _, i_off| {
+                if step > 0 {
+                    sum_on += i_on.iterations;
+                    sum_off += i_off.iterations;
+                    max_on = max_on.max(i_on.iterations);
+                    max_off = max_off.max(i_off.iterations);
+                    if i_on.status == SolveStatus::Converged
+                        && i_off.status == SolveStatus::Converged
+                    {
+                        ratios.push(i_on.cost / i_off.cost);
                     }
-                    _ => assert_eq!(first, Ok(None), "seed {seed} step {step}"),
                 }
-            }
-            if step > 0 {
-                sum_on += i_on.iterations;
-                sum_off += i_off.iterations;
-                max_on = max_on.max(i_on.iterations);
-                max_off = max_off.max(i_off.iterations);
-                if i_on.status == SolveStatus::Converged && i_off.status == SolveStatus::Converged {
-                    ratios.push(i_on.cost / i_off.cost);
-                }
-            }
-            ego = controller::ddp::dynamics(dt, &ego, &u);
-            for oi in o.iter_mut() {
-                oi.x += oi.vx * dt;
-            }
-        }
+            },
+        );
     }
     ratios.sort_by(f64::total_cmp);
     let geo = (ratios.iter().map(|r| r.ln()).sum::<f64>() / ratios.len() as f64).exp();
