@@ -269,6 +269,11 @@ impl Corridor {
     /// narrow the corridor (amplitude <= 0) and any beyond [`MAX_OBSTACLES`].
     pub fn build(&mut self, p: &Params, obstacles: &[Obstacle], lambdas: &[i8]) {
         self.build_obstacles(p, obstacles, lambdas);
+        self.set_all_lists();
+    }
+
+    /// Every stage's lists with every obstacle.
+    fn set_all_lists(&mut self) {
         for k in 0..=self.n {
             self.set_lists(k, |_| true);
         }
@@ -285,9 +290,7 @@ impl Corridor {
     ) {
         self.build_obstacles(p, obstacles, lambdas);
         if !self.set_reach_lists(ego) {
-            for k in 0..=self.n {
-                self.set_lists(k, |_| true);
-            }
+            self.set_all_lists();
         }
     }
 

@@ -719,13 +719,18 @@ impl Ddp {
     /// Backward pass with up to [`Ddp::pin_sweeps`] active-set sweeps. Falls back to the
     /// pass without pins when a pinned one fails or the pins do not settle.
     fn backward_pinned(&mut self, p: &Params, n: usize, mu: f64, curvature: bool) -> bool {
+        let sweeps = self.pin_sweeps > 0 && !self.sweeps_off && self.nom.viol == 0.0;
+        if !sweeps && self.pins_kept {
+            // No sweeps: the law decided stage by stage (pins carried in are dropped).
+            self.forget_pins();
+        }
         let mut ok = self.backward(p, n, mu, curvature);
-        if !ok || self.pin_sweeps == 0 || self.sweeps_off || self.nom.viol > 0.0 {
-            // No sweeps: the law decided stage by stage (any pins carried in are dropped).
-            if self.pins_kept {
-                self.forget_pins();
-                ok = self.backward(p, n, mu, curvature);
-            }
+        if !ok && self.pins_kept {
+            // The carried-in set gave no usable pass: the stage-wise one, no sweeps.
+            self.forget_pins();
+            return self.backward(p, n, mu, curvature);
+        }
+        if !ok || !sweeps {
             return ok;
         }
         let mut settled = false;
@@ -848,7 +853,8 @@ impl Ddp {
     ) -> SolveInfo {
         let t0 = clock.now_ns();
         self.stats = SolveStats::default();
-        if !(self.pin_carry && self.pins_kept) {
+        // Outside `backward_pinned` the pins are non-zero only when kept.
+        if self.pins_kept && !self.pin_carry {
             self.forget_pins();
         }
         let n = p.n.min(MAX_HORIZON).min(corr.stages());

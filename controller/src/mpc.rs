@@ -280,12 +280,9 @@ impl Mpc {
         }
         if !warm {
             self.ddp.next_solve_cold();
-        }
-        if !warm
-            && self.cold_start
-            && !corridor_start(&p, &self.corridor, ego, &mut self.init[..], n)
-        {
-            self.init.iter_mut().for_each(|u| *u = [0.0; 2]);
+            if self.cold_start && !corridor_start(&p, &self.corridor, ego, &mut self.init[..], n) {
+                self.init.iter_mut().for_each(|u| *u = [0.0; 2]);
+            }
         }
         let info = if let Some(shift) = tracked {
             self.ddp

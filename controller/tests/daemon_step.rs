@@ -494,7 +494,7 @@ fn minimum_risk_law_stops_behind_a_slow_lead() {
     let c = cfg(3);
     let p = Params::from_config(&c);
     let l = Limits::from_config(&c);
-    let len = (p.ego_length + p.obstacle_length) / 2.0;
+    let (len, _) = p.contact_half_extents();
     let run = |aware: bool| -> f64 {
         let mut s = [0.0, 2.0, 25.0, 0.0];
         let mut lead = Obstacle {
