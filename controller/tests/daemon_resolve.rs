@@ -467,11 +467,15 @@ fn when_the_rules_vector_is_infeasible_too_the_minimum_risk_manoeuvre_is_command
     assert_eq!(cmd.infeasible_stage as usize, stage);
     assert_eq!(cmd.iterations, llm_info.iterations + rules_info.iterations);
     // The manoeuvre: brake at the limit (the car 10 m ahead, closing at 15 m/s, is nearer
-    // than a stop at the configured deceleration: `lead_decel`), hold the lane (y = 6 is
-    // the middle lane's centre, no lateral speed: no lateral command).
+    // than a stop at the configured deceleration: `lead_decel`), and since braking cannot
+    // stop behind it, evade to a free adjacent lane (`mrm_target`; both are free and 4 m
+    // away, the lower one comes first) at the physical lateral limit (4 m/s^2 here, below
+    // the comfort cap of 5).
     assert!(c.controller.minimum_risk_decel < -p.ux_min);
     assert_eq!(cmd.ux, p.ux_min);
-    assert!(cmd.uy.abs() < 1e-12, "{}", cmd.uy);
+    assert_eq!(cmd.uy, p.uy_min, "towards y = 2 at the limit");
+    let last = cmd.plan_states[cmd.horizon as usize];
+    assert!((last[1] - 2.0).abs() < 1e-3, "{last:?}");
     let n = ctl.counters();
     assert_eq!(
         (

@@ -4,7 +4,8 @@
 use controller::config::Config;
 use controller::daemon::recorder::command_bytes;
 use controller::daemon::step::{
-    Controller, Limits, MRM_LEAD_GAP_M, lead_decel, mrm_control, nearest_lane,
+    Controller, Limits, MRM_LEAD_GAP_M, lead_decel, mrm_clearance, mrm_control, mrm_target,
+    nearest_lane,
 };
 use controller::daemon::traffic::TrafficGen;
 use controller::lambda::rules_lambda;
@@ -282,13 +283,15 @@ fn infeasible_corridor_leads_to_the_minimum_risk_manoeuvre() {
         // the limit (lead-vehicle braking, `lead_decel`).
         assert!(c.controller.minimum_risk_decel < -Params::from_config(&c).ux_min);
         assert_eq!(cmd.ux, Params::from_config(&c).ux_min);
-        // Lane 0 centre is y = 2 = the ego's y, at rest laterally: no lateral command.
-        assert!(cmd.uy.abs() < 1e-12, "{}", cmd.uy);
+        // Braking cannot stop before the wall, and both lane centres are blocked: the
+        // manoeuvre evades to the lane line (y = 4, 2 m from both cars' centres, more than
+        // the contact width 1.8 m), at the comfort cap of the lateral command.
+        assert_eq!(cmd.uy, -Params::from_config(&c).ux_min);
         assert!(used(&cmd).iter().all(|l| l.2 == LAMBDA_SRC_RULES));
-        // The manoeuvre's plan brakes to a stop in the lane.
+        // The manoeuvre's plan brakes to a stop on the lane line.
         let last = cmd.plan_states[cmd.horizon as usize];
         assert!(
-            last[2].abs() < 1e-9 && (last[1] - 2.0).abs() < 1e-9,
+            last[2].abs() < 1e-9 && (last[1] - 4.0).abs() < 1e-3,
             "{last:?}"
         );
     }
@@ -411,7 +414,7 @@ fn minimum_risk_law_stops_in_the_lane_centre_within_the_limits() {
         let mut s = [0.0, y0, 25.0, vy0];
         let dt = 0.01;
         for _ in 0..3000 {
-            let u = mrm_control(&p, &l, lane, &s, &[], 0.0);
+            let u = mrm_control(&p, &l, (p.lane_centre(lane), false), &s, &[], 0.0);
             assert!(u[0] >= p.ux_min && u[0] <= 0.0 && u[0] >= -s[2].max(0.0) / p.dt - 1e-12);
             let inside = s[1] >= p.y_lo() && s[1] <= p.y_hi() && s[3].abs() < 2.0;
             if inside {
@@ -483,7 +486,14 @@ fn lead_decel_brakes_for_the_closing_car_in_the_path_only() {
     // Margin gone: infinite (the law clamps it to the braking limit).
     let close = car(100.0 + len + 1.0, 2.0, 15.0);
     assert_eq!(lead_decel(&p, &ego, lane0, &[close], 0.0), f64::INFINITY);
-    let u = mrm_control(&p, &Limits::from_config(&c), 0, &ego, &[close], 0.0);
+    let u = mrm_control(
+        &p,
+        &Limits::from_config(&c),
+        (p.lane_centre(0), false),
+        &ego,
+        &[close],
+        0.0,
+    );
     assert_eq!(u[0], p.ux_min);
 }
 
@@ -509,7 +519,8 @@ fn minimum_risk_law_stops_behind_a_slow_lead() {
         let mut min_gap = f64::INFINITY;
         for _ in 0..2000 {
             let traffic = [lead];
-            let u = mrm_control(&p, &l, 0, &s, if aware { &traffic } else { &[] }, 0.0);
+            let target = (p.lane_centre(0), false);
+            let u = mrm_control(&p, &l, target, &s, if aware { &traffic } else { &[] }, 0.0);
             s = [
                 s[0] + s[2] * dt + u[0] * dt * dt / 2.0,
                 s[1] + s[3] * dt + u[1] * dt * dt / 2.0,
@@ -787,4 +798,112 @@ fn lag_compensation_shifts_by_the_closing_distance_over_one_stage() {
     for (a, b) in out.iter().zip(&obs) {
         assert_eq!((a.id, a.y, a.vx, a.vy, a.ax), (b.id, b.y, b.vx, b.vy, b.ax));
     }
+}
+
+fn car(id: u32, x: f64, y: f64, vx: f64, ax: f64) -> Obstacle {
+    Obstacle {
+        id,
+        x,
+        y,
+        vx,
+        vy: 0.0,
+        ax,
+    }
+}
+
+/// The minimum-risk target: the nearest lane centre on an open road, with a car far ahead,
+/// or with a follower in the ego's own lane (braking in lane is what it must expect); an
+/// adjacent free lane when braking cannot stop behind the car ahead; the lane line when a
+/// car is beside in that lane too.
+#[test]
+fn minimum_risk_target_evades_only_traffic_it_would_meet() {
+    let c = cfg(3);
+    let p = Params::from_config(&c);
+    let l = Limits::from_config(&c);
+    let (_, wid) = p.contact_half_extents();
+    let ego = [100.0, 6.3, 25.0, 0.0];
+    assert_eq!(mrm_target(&p, &l, &ego, &[], 0.0), (6.0, false));
+    // 120 m ahead at 15 m/s: braking at the limit stops well behind it.
+    let far = car(1, 220.0, 6.0, 15.0, 0.0);
+    assert_eq!(mrm_clearance(&p, &l, &ego, 6.0, &[far], 0.0), f64::INFINITY);
+    assert_eq!(mrm_target(&p, &l, &ego, &[far], 0.0), (6.0, false));
+    // A faster follower 10 m behind in the ego's lane: not counted there.
+    let follower = car(2, 90.0, 6.0, 30.0, 0.0);
+    assert_eq!(mrm_target(&p, &l, &ego, &[follower], 0.0), (6.0, false));
+    // 15 m ahead at 10 m/s: braking at 5 m/s^2 cannot stop behind it; both adjacent lanes
+    // are free (equal clearance: the nearer centre, y = 2 and y = 10 are 4.3 and 3.7 m away).
+    let near = car(3, 115.0, 6.0, 10.0, 0.0);
+    assert!(mrm_clearance(&p, &l, &ego, 6.0, &[near], 0.0) < wid);
+    assert_eq!(mrm_target(&p, &l, &ego, &[near], 0.0), (10.0, true));
+    // The same with a car beside in the upper lane (and the same follower, which now
+    // counts for the lanes the ego would move into): the lower lane.
+    let beside = car(4, 101.0, 10.0, 25.0, 0.0);
+    assert_eq!(
+        mrm_target(&p, &l, &ego, &[near, beside, follower], 0.0),
+        (2.0, true)
+    );
+    // And a car beside in the lower lane as well: the lane line nearer to the ego (2 m
+    // from both cars it meets there: more than the contact width).
+    let beside_low = car(5, 99.0, 2.0, 25.0, 0.0);
+    let t = mrm_target(&p, &l, &ego, &[near, beside, beside_low], 0.0);
+    assert_eq!(t, (8.0, true));
+    assert!(mrm_clearance(&p, &l, &ego, t.0, &[near, beside, beside_low], 0.0) > wid);
+}
+
+/// The closed-loop squeeze of the generated scene (experiment seed 2, scene 28): on two
+/// lanes, the ego on the lane line passes a slower car in the lower lane while the car
+/// ahead in the upper lane brakes at 9 m/s^2. Braking towards the nearest lane centre (the
+/// upper lane, the law before the evasive target) runs into the braking car; the evasive
+/// target is the lane line, and the ego touches neither car.
+#[test]
+fn minimum_risk_in_a_squeeze_holds_the_lane_line_and_touches_nothing() {
+    let c = cfg(2);
+    let p = Params::from_config(&c);
+    let l = Limits::from_config(&c);
+    let (len, wid) = p.contact_half_extents();
+    let run = |evade: bool| -> f64 {
+        let mut s = [392.95, 4.75, 23.28, -0.28];
+        let mut low = car(1, 394.6, 2.0, 11.77, 0.0);
+        let mut ahead = car(2, 411.17, 6.0, 9.04, -9.0);
+        let target = if evade {
+            let t = mrm_target(&p, &l, &s, &[low, ahead], 0.0);
+            assert_eq!(t, (4.0, true));
+            t
+        } else {
+            (p.lane_centre(nearest_lane(&p, s[1])), false)
+        };
+        let dt = 0.01;
+        let mut min_gap = f64::INFINITY;
+        for _ in 0..500 {
+            let u = mrm_control(&p, &l, target, &s, &[low, ahead], 0.0);
+            assert!(u[1].abs() <= -p.ux_min + 1e-12);
+            s = [
+                s[0] + s[2] * dt + u[0] * dt * dt / 2.0,
+                s[1] + s[3] * dt + u[1] * dt * dt / 2.0,
+                (s[2] + u[0] * dt).max(0.0),
+                s[3] + u[1] * dt,
+            ];
+            for o in [&mut low, &mut ahead] {
+                let v = (o.vx + o.ax * dt).max(if o.ax < 0.0 { 4.3 } else { 0.0 });
+                o.x += 0.5 * (o.vx + v) * dt;
+                o.vx = v;
+                o.ax = if o.vx <= 4.3 { 0.0 } else { o.ax };
+                // Footprint gap: the larger of the longitudinal and lateral ones.
+                let g = ((o.x - s[0]).abs() - len).max((o.y - s[1]).abs() - wid);
+                min_gap = min_gap.min(g);
+            }
+        }
+        min_gap
+    };
+    let hold = run(false);
+    let evade = run(true);
+    eprintln!("minimum footprint gap: lane-centre target {hold:.3} m, evasive {evade:.3} m");
+    assert!(
+        hold < 0.0,
+        "the lane-centre target should touch the braking car: {hold}"
+    );
+    assert!(
+        evade > 0.0,
+        "the lane line should touch neither car: {evade}"
+    );
 }

@@ -28,6 +28,18 @@ use shm_types::{
 /// Natural frequency of the minimum-risk lane-hold law, rad/s (critically damped).
 pub const MRM_LATERAL_WN: f64 = 1.0;
 
+/// Natural frequency of the minimum-risk law when it evades (its target is not the nearest
+/// lane centre because traffic it would meet is there, [`mrm_target`]), rad/s: a 0.7 m
+/// move within about 1 s (the lane-hold law takes about 3 s), within the same comfort cap.
+pub const MRM_EVASIVE_WN: f64 = 3.0;
+
+/// How far ahead [`mrm_target`] looks for traffic the braking ego would meet, s.
+pub const MRM_LOOKAHEAD_S: f64 = 3.0;
+
+/// Longitudinal margin of "meeting" in [`mrm_target`], m, beyond the footprints' contact
+/// distance.
+pub const MRM_MEET_MARGIN_M: f64 = 1.0;
+
 /// The rules' new vector replaces the previous cycle's choice only when it leaves this
 /// much more free space (relative, `lambda::free_space`), or when the previous choice no
 /// longer passes `check_lambda`.
@@ -96,8 +108,9 @@ pub struct Controller {
     seq: u64,
     /// `now_ns` of the previous MPC solve (None: next solve is cold).
     prev_solve_ns: Option<u64>,
-    /// Lane held by the minimum-risk manoeuvre, latched at its start.
-    mrm_lane: Option<u32>,
+    /// Lateral target of the minimum-risk manoeuvre and whether it is an evasive one
+    /// ([`mrm_target`]), latched at its start and kept while it stays clear.
+    mrm_aim: Option<(f64, bool)>,
     /// Dead-reckoning estimate: state, its time, and the control commanded since.
     est: Option<(State, u64, Control)>,
     obstacles: [Obstacle; MAX_OBSTACLES],
@@ -178,7 +191,7 @@ impl Controller {
             mpc: Mpc::new(params),
             seq: 0,
             prev_solve_ns: None,
-            mrm_lane: None,
+            mrm_aim: None,
             est: None,
             obstacles: [Obstacle::default(); MAX_OBSTACLES],
             n_obstacles: 0,
@@ -379,7 +392,7 @@ impl Controller {
         }
 
         self.counters.normal += 1;
-        self.mrm_lane = None;
+        self.mrm_aim = None;
         self.prev_solve_ns = Some(now_ns);
         out.mode = MODE_NORMAL;
         out.reason = CMD_REASON_OK;
@@ -439,9 +452,12 @@ impl Controller {
         n
     }
 
-    /// The minimum-risk manoeuvre: brake at `minimum_risk_decel` (not past standstill),
-    /// hold the lane the ego was in when the manoeuvre began. `ego`: the measured state
-    /// (None: dead-reckon from the last valid state and the commands since).
+    /// The minimum-risk manoeuvre: brake at `minimum_risk_decel` or more (not past
+    /// standstill, [`mrm_control`]) towards the lateral target chosen when the manoeuvre
+    /// began ([`mrm_target`]: the nearest lane centre unless traffic would be met there),
+    /// kept while it stays clear of the traffic and chosen again when it does not. `ego`:
+    /// the measured state (None: dead-reckon from the last valid state and the commands
+    /// since).
     fn minimum_risk(
         &mut self,
         now_ns: u64,
@@ -466,11 +482,18 @@ impl Controller {
             return;
         };
         let p = &self.params;
-        let lane = *self.mrm_lane.get_or_insert_with(|| nearest_lane(p, s[1]));
         // The last fresh frame's obstacles, and how far ahead of their time `now` is.
         let traffic = self.obstacles.get(..self.n_obstacles).unwrap_or(&[]);
         let age = ns_to_s(now_ns.saturating_sub(self.obstacles_ns));
-        let u = mrm_control(p, &self.limits, lane, &s, traffic, age);
+        let held = self.mrm_aim.filter(|&(y, _)| {
+            mrm_clearance(p, &self.limits, &s, y, traffic, age) >= p.contact_half_extents().1
+        });
+        let target = match held {
+            Some(t) => t,
+            None => mrm_target(p, &self.limits, &s, traffic, age),
+        };
+        self.mrm_aim = Some(target);
+        let u = mrm_control(p, &self.limits, target, &s, traffic, age);
         out.ux = u[0];
         out.uy = u[1];
         // The manoeuvre's plan: the same law rolled out over the horizon.
@@ -481,7 +504,7 @@ impl Controller {
             *first = x;
         }
         for k in 0..steps {
-            let uk = mrm_control(p, &self.limits, lane, &x, traffic, age + k as f64 * p.dt);
+            let uk = mrm_control(p, &self.limits, target, &x, traffic, age + k as f64 * p.dt);
             x = integrate(&x, &uk, p.dt);
             if let Some(c) = out.plan_controls.get_mut(k) {
                 *c = uk;
@@ -528,25 +551,106 @@ pub fn nearest_lane(p: &Params, y: f64) -> u32 {
     }
 }
 
-/// The minimum-risk control at state `s`: ux brakes at the configured deceleration but
-/// never past standstill within one step (`ux >= -vx/T`, the contract's bound) and within
-/// `[ux_min, ux_max]`; uy is a critically damped law to the lane centre, within the
-/// road-edge bounds of the contract (which may exceed a comfort cap of `-ux_min`) and
+/// The lateral clearance `min |y - y_i|` at lateral position `y` to the traffic the ego
+/// would meet while braking (infinite when it meets none): obstacle `i`, predicted `t` s
+/// ahead at constant velocity, is met when within [`MRM_LOOKAHEAD_S`] its centre comes
+/// within the footprints' contact distance plus [`MRM_MEET_MARGIN_M`] of the ego's
+/// (`|x_i(tau) - x_e(tau)| < (ego_length + obstacle_length) / 2 + margin`). The ego brakes
+/// at the braking limit `-ux_min` for vehicles ahead (what [`lead_decel`] may ask) and at
+/// `minimum_risk_decel` for the others (sampled every 0.05 s). Vehicles behind the ego in
+/// its own lateral band (`|y - y_ego|` below the contact width) are not counted: they are
+/// already behind it in that lane, and braking in lane is the manoeuvre they must expect.
+pub fn mrm_clearance(
+    p: &Params,
+    l: &Limits,
+    s: &State,
+    y: f64,
+    traffic: &[Obstacle],
+    t: f64,
+) -> f64 {
+    let [x, ye, vx, _] = *s;
+    let vx = vx.max(0.0);
+    let (len, wid) = p.contact_half_extents();
+    let reach = len + MRM_MEET_MARGIN_M;
+    let in_band = (y - ye).abs() < wid;
+    let mut clear = f64::INFINITY;
+    for o in traffic {
+        let (ox, ov) = (o.x + o.vx * t, o.vx);
+        let ahead = ox - x >= len;
+        if in_band && ox - x <= -len {
+            continue;
+        }
+        let decel = if ahead { -p.ux_min } else { l.mrm_decel }.max(1e-6);
+        let t_stop = vx / decel;
+        let met = (0..=(MRM_LOOKAHEAD_S / 0.05) as usize).any(|k| {
+            let tau = k as f64 * 0.05;
+            let tb = tau.min(t_stop);
+            let xe = x + vx * tb - 0.5 * decel * tb * tb;
+            (ox + ov * tau - xe).abs() < reach
+        });
+        if met {
+            clear = clear.min((y - o.y).abs());
+        }
+    }
+    clear
+}
+
+/// The lateral target of the minimum-risk manoeuvre: the nearest lane centre (`false`: no
+/// evasion) unless the ego would meet traffic there ([`mrm_clearance`] below the contact
+/// width); then the lane centre or lane line (within the road-edge margins) with the
+/// largest clearance up to the corridor's lateral clearance `c`, lane centres first and
+/// then the nearest to the ego on ties (`true`: evasive). Between two vehicles in adjacent lanes the lane line between them is the
+/// position that touches neither.
+pub fn mrm_target(p: &Params, l: &Limits, s: &State, traffic: &[Obstacle], t: f64) -> (f64, bool) {
+    let y = s[1];
+    let (_, wid) = p.contact_half_extents();
+    let near = p.lane_centre(nearest_lane(p, y));
+    if mrm_clearance(p, l, s, near, traffic, t) >= wid {
+        return (near, false);
+    }
+    let mut best = (near, f64::NEG_INFINITY, false, f64::INFINITY);
+    for j in 1..2 * p.n_lanes.max(1) {
+        let yc = (j as f64 * 0.5 * p.lane_width).clamp(p.y_lo(), p.y_hi().max(p.y_lo()));
+        // Clearance beyond the corridor's own is not better (then the nearer one wins).
+        let c = mrm_clearance(p, l, s, yc, traffic, t).min(p.clearance.max(wid));
+        let centre = j % 2 == 1;
+        let dist = (yc - y).abs();
+        let (_, bc, bcentre, bdist) = best;
+        let better = if (c - bc).abs() > 1e-9 {
+            c > bc
+        } else if centre != bcentre {
+            centre
+        } else {
+            dist < bdist
+        };
+        if better {
+            best = (yc, c, centre, dist);
+        }
+    }
+    (best.0, (best.0 - near).abs() > 1e-9)
+}
+
+/// The minimum-risk control at state `s` towards the lateral target `(yc, evasive)`
+/// ([`mrm_target`]): ux brakes at the configured deceleration (more for a closing vehicle
+/// in the path, [`lead_decel`]) but never past standstill within one step (`ux >= -vx/T`,
+/// the contract's bound) and within `[ux_min, ux_max]`; uy is a critically damped law to
+/// `yc` ([`MRM_LATERAL_WN`], [`MRM_EVASIVE_WN`] when evasive) within a comfort cap of
+/// `-ux_min`, within the road-edge bounds of the contract (which may exceed the cap) and
 /// always within the physical limits `[uy_min, uy_max]` when configured.
 pub fn mrm_control(
     p: &Params,
     l: &Limits,
-    lane: u32,
+    target: (f64, bool),
     s: &State,
     traffic: &[Obstacle],
     t: f64,
 ) -> Control {
     let [_, y, vx, vy] = *s;
     let stop = -(vx.max(0.0)) / p.dt;
-    let yc = p.lane_centre(lane);
+    let (yc, evasive) = target;
     let brake = l.mrm_decel.max(lead_decel(p, s, yc, traffic, t));
     let ux = (-brake).max(stop).clamp(p.ux_min, p.ux_max);
-    let wn = l.mrm_wn;
+    let wn = if evasive { MRM_EVASIVE_WN } else { l.mrm_wn };
     let mut uy = -wn * wn * (y - yc) - 2.0 * wn * vy;
     // A comfort cap at the braking limit's magnitude; the road-edge bounds of the contract
     // may exceed it (staying on the road wins), the physical limits never.
