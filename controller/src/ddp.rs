@@ -27,7 +27,7 @@
 //! they cross, the status is [`SolveStatus::Infeasible`] with the first such stage and axis,
 //! and the plan takes `ux = ux_max` (ux axis) or the midpoint of the crossed `uy` bounds.
 //!
-//! - Optional (off by default, [`Ddp::pin_sweeps`]): active-set sweeps on the linearised
+//! - On by default ([`Ddp::pin_sweeps`], 0 turns them off): active-set sweeps on the linearised
 //!   problem after each backward pass, which find the whole horizon's active set instead of
 //!   deciding it stage by stage at `ds = 0`; partial backward passes from the last changed
 //!   stage; the settled set starts the next iteration and, with [`Ddp::pin_carry`], the
@@ -69,9 +69,9 @@ const MU_CONVERGED: f64 = 1e-3;
 /// A solve whose iterate still has crossed bounds after this many consecutive iterations
 /// stops (status Infeasible): the crossing is a property of the corridor, not of the
 /// iterate, and creeping on it would only spend the cycle's time.
-pub const INFEASIBLE_PATIENCE: u32 = 8;
-/// A cap for [`Ddp::pin_sweeps`] when they are on: one sweep per stage at N = 48 (a
-/// sweep can move a contact by one stage).
+pub const INFEASIBLE_PATIENCE: u32 = 4;
+/// The default cap of [`Ddp::pin_sweeps`]: one sweep per stage at N = 48 (a sweep can
+/// move a contact by one stage).
 pub const PIN_SWEEPS: u32 = 48;
 /// The bounds' curvature enters the backward pass after a full step shorter than this.
 const CURV_STEP: f64 = 1.0;
@@ -149,8 +149,8 @@ pub struct Ddp {
     /// Line-search start: 0 starts every line search at the full step; `f > 0` starts it
     /// at `min(1, f * alpha)` with `alpha` the last accepted step (development tunable).
     pub ls_start: f64,
-    /// Active-set sweeps per iteration on the linearised problem (0 = off, the default;
-    /// [`PIN_SWEEPS`] when on): after a backward pass, the linear model's trajectory under
+    /// Active-set sweeps per iteration on the linearised problem (default [`PIN_SWEEPS`];
+    /// 0 = off): after a backward pass, the linear model's trajectory under
     /// the new law (`ds' = A ds + B du` from `ds = 0`) is checked against every stage's
     /// linearised bounds; components it drives past a bound are pinned to that bound,
     /// active ones whose multiplier has the wrong sign along that trajectory are released,
@@ -158,9 +158,10 @@ pub struct Ddp {
     /// (a full-horizon active set instead of one decided stage by stage at `ds = 0`) or
     /// this many sweeps. A set that does not settle is dropped (the stage-wise law is
     /// used); a settled one is the start of the next iteration's. Not in cold solves
-    /// ([`Ddp::next_solve_cold`]) nor while the nominal has crossed bounds. Off by
-    /// default: faster warm steps on the bench, but two collided closed-loop runs in six
-    /// experiment seeds (`docs/core.md`, session 6).
+    /// ([`Ddp::next_solve_cold`]) nor while the nominal has crossed bounds. On by default
+    /// since session 7 (`docs/core.md`): off in session 6, when they made two closed-loop
+    /// runs of six experiment seeds collide, which the minimum-risk manoeuvre's evasive
+    /// target fixed.
     pub pin_sweeps: u32,
     /// Settled pins carry over to the next solve (an MPC warm step), not only to the
     /// next iteration of the same solve.
@@ -173,9 +174,9 @@ pub struct Ddp {
     /// (default [`INFEASIBLE_PATIENCE`]).
     pub infeasible_patience: u32,
     /// A line search that fails while the nominal has crossed bounds ends the solve as
-    /// infeasible at once (off by default; with `infeasible_patience = 4` it makes the
-    /// bench's infeasible warm steps ~4x cheaper, but cost Table I successes in the closed
-    /// loop, `docs/core.md` session 6).
+    /// infeasible at once (on by default since session 7; with the patience of 4 instead
+    /// of session 6's 8 it makes the bench's infeasible warm steps ~4x cheaper;
+    /// `docs/core.md`).
     pub infeasible_on_fail: bool,
     /// Per-iteration trace of the last solve: (cost, step norm, alpha, crossing); alpha = 0
     /// when no step was accepted.
@@ -328,12 +329,12 @@ impl Ddp {
             mu_shrink: 0.25,
             min_step: MIN_STEP,
             ls_start: 0.0,
-            pin_sweeps: 0,
+            pin_sweeps: PIN_SWEEPS,
             pin_carry: true,
             pins_kept: false,
             sweeps_off: false,
             infeasible_patience: INFEASIBLE_PATIENCE,
-            infeasible_on_fail: false,
+            infeasible_on_fail: true,
             trace: [(0.0, 0.0, 0.0, 0.0); 64],
             trace_ties: [0; 64],
             nom: Box::default(),
