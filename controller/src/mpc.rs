@@ -209,14 +209,20 @@ pub struct Mpc {
 }
 
 impl Mpc {
+    /// Allocates the workspace; the solver takes `params`' `active_set_sweeps`,
+    /// `infeasible_patience` and `stop_crossed_on_failed_search` (config `[solver]`).
     pub fn new(params: &Params) -> Self {
+        let mut ddp = Ddp::new();
+        ddp.pin_sweeps = params.active_set_sweeps;
+        ddp.infeasible_patience = params.infeasible_patience;
+        ddp.infeasible_on_fail = params.stop_crossed_on_failed_search;
         Self {
             cold_start: false,
             track: false,
             params: *params,
             plan: Plan::default(),
             corridor: Box::new(Corridor::new(params)),
-            ddp: Ddp::new(),
+            ddp,
             init: Box::new([[0.0; 2]; MAX_HORIZON]),
             scratch: Box::default(),
         }

@@ -44,6 +44,11 @@ pub struct Params {
     pub max_iterations: u32,
     pub tolerance: f64,
     pub time_budget_ns: u64,
+    /// `solver.active_set_sweeps`, `solver.infeasible_patience` and
+    /// `solver.stop_crossed_on_failed_search`, applied by [`crate::mpc::Mpc::new`].
+    pub active_set_sweeps: u32,
+    pub infeasible_patience: u32,
+    pub stop_crossed_on_failed_search: bool,
 }
 
 impl Params {
@@ -79,6 +84,9 @@ impl Params {
             max_iterations: c.solver.max_iterations,
             tolerance: c.solver.tolerance,
             time_budget_ns: c.solver.time_budget_us.saturating_mul(1000),
+            active_set_sweeps: c.solver.active_set_sweeps,
+            infeasible_patience: c.solver.infeasible_patience,
+            stop_crossed_on_failed_search: c.solver.stop_crossed_on_failed_search,
         }
     }
 

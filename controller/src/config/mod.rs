@@ -264,6 +264,14 @@ pub struct SolverConfig {
     pub time_budget_us: u64,
     /// Convergence: ||u - u_bar||_2 < tolerance (the paper's eps_1).
     pub tolerance: f64,
+    /// Active-set sweeps per iteration in warm MPC steps (`Ddp::pin_sweeps`); 0 = off.
+    pub active_set_sweeps: u32,
+    /// Consecutive iterations with crossed bounds after which a solve stops as
+    /// infeasible (`Ddp::infeasible_patience`).
+    pub infeasible_patience: u32,
+    /// A failed line search of an iterate with crossed bounds stops the solve as
+    /// infeasible at once (`Ddp::infeasible_on_fail`).
+    pub stop_crossed_on_failed_search: bool,
 }
 
 impl Default for SolverConfig {
@@ -272,6 +280,9 @@ impl Default for SolverConfig {
             max_iterations: 50,
             time_budget_us: 4000,
             tolerance: 1e-4,
+            active_set_sweeps: crate::ddp::PIN_SWEEPS,
+            infeasible_patience: crate::ddp::INFEASIBLE_PATIENCE,
+            stop_crossed_on_failed_search: true,
         }
     }
 }
@@ -426,6 +437,18 @@ impl Config {
         int_range("solver.max_iterations", s.max_iterations as u64, 1, 1000)?;
         int_range("solver.time_budget_us", s.time_budget_us, 10, 10_000_000)?;
         in_range("solver.tolerance", s.tolerance, 1e-12, 1.0)?;
+        int_range(
+            "solver.active_set_sweeps",
+            s.active_set_sweeps as u64,
+            0,
+            1000,
+        )?;
+        int_range(
+            "solver.infeasible_patience",
+            s.infeasible_patience as u64,
+            1,
+            1000,
+        )?;
 
         let ct = &self.controller;
         int_range("controller.period_us", ct.period_us, 100, 1_000_000)?;

@@ -121,3 +121,37 @@ fn paper_preset_uses_the_literal_values() {
     assert_eq!(c.edge_margin(), 2.0);
     assert_eq!(c.lateral_clearance(), 4.0);
 }
+
+#[test]
+fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
+    let d = Config::default();
+    let mpc = crate::mpc::Mpc::new(&crate::Params::from_config(&d));
+    let ddp = mpc.solver();
+    assert_eq!(ddp.pin_sweeps, crate::ddp::PIN_SWEEPS);
+    assert_eq!(ddp.infeasible_patience, crate::ddp::INFEASIBLE_PATIENCE);
+    assert!(ddp.infeasible_on_fail);
+    let off = Config::from_toml_str(
+        "[solver]\nactive_set_sweeps = 0\ninfeasible_patience = 8\nstop_crossed_on_failed_search = false\n",
+        "off.toml",
+    )
+    .expect("the session-6 solver settings are valid");
+    let mpc = crate::mpc::Mpc::new(&crate::Params::from_config(&off));
+    let ddp = mpc.solver();
+    assert_eq!(
+        (
+            ddp.pin_sweeps,
+            ddp.infeasible_patience,
+            ddp.infeasible_on_fail
+        ),
+        (0, 8, false)
+    );
+    let msg = err_of("[solver]\ninfeasible_patience = 0\n").to_string();
+    assert!(
+        msg.contains("solver.infeasible_patience") && msg.contains("[1, 1000]"),
+        "{msg}"
+    );
+    let msg = err_of("[solver]\nactive_set_sweeps = 5000\n").to_string();
+    assert!(msg.contains("solver.active_set_sweeps"), "{msg}");
+    let msg = err_of("[solver]\nstop_crossed_on_failed_search = 1\n").to_string();
+    assert!(msg.contains("stop_crossed_on_failed_search"), "{msg}");
+}
