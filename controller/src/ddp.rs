@@ -159,8 +159,9 @@ pub struct Ddp {
     /// this many sweeps. A set that does not settle is dropped (the stage-wise law is
     /// used); a settled one is the start of the next iteration's. Not in cold solves
     /// ([`Ddp::next_solve_cold`]) nor while the nominal has crossed bounds. On by default
-    /// since session 7 (`docs/core.md`): off in session 6, when they made two closed-loop
-    /// runs of six experiment seeds collide, which the minimum-risk manoeuvre's evasive
+    /// since session 7 (`docs/core.md`): off in session 6, when closed-loop runs collided
+    /// with them on seeds 2 and 4 of six experiment seeds (2 runs with the sweeps alone, 3
+    /// with the earlier infeasible exit too), which the minimum-risk manoeuvre's evasive
     /// target fixed.
     pub pin_sweeps: u32,
     /// Settled pins carry over to the next solve (an MPC warm step), not only to the

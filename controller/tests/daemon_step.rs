@@ -420,12 +420,7 @@ fn minimum_risk_law_stops_in_the_lane_centre_within_the_limits() {
             if inside {
                 assert!(u[1].abs() <= -p.ux_min + 1e-12, "{s:?} {u:?}");
             }
-            s = [
-                s[0] + s[2] * dt + u[0] * dt * dt / 2.0,
-                s[1] + s[3] * dt + u[1] * dt * dt / 2.0,
-                (s[2] + u[0] * dt).max(0.0),
-                s[3] + u[1] * dt,
-            ];
+            s = advance(&s, &u, dt);
         }
         let yc = p.lane_centre(lane);
         assert!(
@@ -521,12 +516,7 @@ fn minimum_risk_law_stops_behind_a_slow_lead() {
             let traffic = [lead];
             let target = (p.lane_centre(0), false);
             let u = mrm_control(&p, &l, target, &s, if aware { &traffic } else { &[] }, 0.0);
-            s = [
-                s[0] + s[2] * dt + u[0] * dt * dt / 2.0,
-                s[1] + s[3] * dt + u[1] * dt * dt / 2.0,
-                (s[2] + u[0] * dt).max(0.0),
-                s[3] + u[1] * dt,
-            ];
+            s = advance(&s, &u, dt);
             lead.x += lead.vx * dt;
             min_gap = min_gap.min(lead.x - s[0] - len);
         }
@@ -800,6 +790,16 @@ fn lag_compensation_shifts_by_the_closing_distance_over_one_stage() {
     }
 }
 
+/// One step of the ego's double integrator under `u`, its speed held at 0 or above.
+fn advance(s: &[f64; 4], u: &[f64; 2], dt: f64) -> [f64; 4] {
+    [
+        s[0] + s[2] * dt + u[0] * dt * dt / 2.0,
+        s[1] + s[3] * dt + u[1] * dt * dt / 2.0,
+        (s[2] + u[0] * dt).max(0.0),
+        s[3] + u[1] * dt,
+    ]
+}
+
 fn car(id: u32, x: f64, y: f64, vx: f64, ax: f64) -> Obstacle {
     Obstacle {
         id,
@@ -835,8 +835,8 @@ fn minimum_risk_target_evades_only_traffic_it_would_meet() {
     let near = car(3, 115.0, 6.0, 10.0, 0.0);
     assert!(mrm_clearance(&p, &l, &ego, 6.0, &[near], 0.0) < wid);
     assert_eq!(mrm_target(&p, &l, &ego, &[near], 0.0), (10.0, true));
-    // The same with a car beside in the upper lane (and the same follower, which now
-    // counts for the lanes the ego would move into): the lower lane.
+    // The same with a car beside in the upper lane (and the same follower): the lower
+    // lane.
     let beside = car(4, 101.0, 10.0, 25.0, 0.0);
     assert_eq!(
         mrm_target(&p, &l, &ego, &[near, beside, follower], 0.0),
@@ -848,6 +848,36 @@ fn minimum_risk_target_evades_only_traffic_it_would_meet() {
     let t = mrm_target(&p, &l, &ego, &[near, beside, beside_low], 0.0);
     assert_eq!(t, (8.0, true));
     assert!(mrm_clearance(&p, &l, &ego, t.0, &[near, beside, beside_low], 0.0) > wid);
+}
+
+/// The way to the target counts, not only the target: a car beside in the middle lane
+/// blocks the far lane's centre (the ego would cross its lane), and a faster car coming
+/// from behind in the upper lane (not in the ego's band, so not a follower) blocks the
+/// upper lane line. Both times the lane line next to the ego is chosen.
+#[test]
+fn minimum_risk_target_does_not_cross_traffic_on_the_way() {
+    let c = cfg(3);
+    let p = Params::from_config(&c);
+    let l = Limits::from_config(&c);
+    let (_, wid) = p.contact_half_extents();
+    let ego = [100.0, 2.0, 25.0, 0.0];
+    let ahead = car(1, 125.0, 2.0, 10.0, 0.0);
+    let beside = car(2, 100.0, 6.0, 22.0, 0.0);
+    // At y = 10 the car beside is 4 m away, but the path there crosses its lane.
+    assert_eq!(
+        mrm_clearance(&p, &l, &ego, 10.0, &[ahead, beside], 0.0),
+        0.0
+    );
+    assert_eq!(mrm_target(&p, &l, &ego, &[ahead, beside], 0.0), (4.0, true));
+
+    let ego = [100.0, 6.3, 25.0, 0.0];
+    let ahead = car(1, 125.0, 6.0, 10.0, 0.0);
+    let beside_low = car(2, 99.0, 2.0, 25.0, 0.0);
+    let fast_behind = car(3, 90.0, 9.2, 30.0, 0.0);
+    let traffic = [ahead, beside_low, fast_behind];
+    let at8 = mrm_clearance(&p, &l, &ego, 8.0, &traffic, 0.0);
+    assert!((at8 - 1.2).abs() < 1e-9 && at8 < wid, "{at8}");
+    assert_eq!(mrm_target(&p, &l, &ego, &traffic, 0.0), (4.0, true));
 }
 
 /// The closed-loop squeeze of the generated scene (experiment seed 2, scene 28): on two
@@ -877,12 +907,7 @@ fn minimum_risk_in_a_squeeze_holds_the_lane_line_and_touches_nothing() {
         for _ in 0..500 {
             let u = mrm_control(&p, &l, target, &s, &[low, ahead], 0.0);
             assert!(u[1].abs() <= -p.ux_min + 1e-12);
-            s = [
-                s[0] + s[2] * dt + u[0] * dt * dt / 2.0,
-                s[1] + s[3] * dt + u[1] * dt * dt / 2.0,
-                (s[2] + u[0] * dt).max(0.0),
-                s[3] + u[1] * dt,
-            ];
+            s = advance(&s, &u, dt);
             for o in [&mut low, &mut ahead] {
                 let v = (o.vx + o.ax * dt).max(if o.ax < 0.0 { 4.3 } else { 0.0 });
                 o.x += 0.5 * (o.vx + v) * dt;

@@ -245,7 +245,8 @@ pub const SOLVE_NOT_RUN: u32 = 5;
 
 /// Controller mode codes.
 pub const MODE_NORMAL: u32 = 1;
-/// Braking within limits, holding the lane: stale frame, invalid ego, infeasible corridor.
+/// Braking within limits towards the nearest lane centre, or an evasive lateral target
+/// when braking there would meet traffic: stale frame, invalid ego, infeasible corridor.
 pub const MODE_MINIMUM_RISK: u32 = 2;
 /// No frame received yet: zero command.
 pub const MODE_WAITING: u32 = 3;

@@ -36,9 +36,9 @@ pub const MRM_EVASIVE_WN: f64 = 3.0;
 /// How far ahead [`mrm_target`] looks for traffic the braking ego would meet, s.
 pub const MRM_LOOKAHEAD_S: f64 = 3.0;
 
-/// Longitudinal margin of "meeting" in [`mrm_target`], m, beyond the footprints' contact
-/// distance.
-pub const MRM_MEET_MARGIN_M: f64 = 1.0;
+/// Longitudinal margin of "meeting" in [`mrm_target`] beyond the footprints' contact
+/// distance, as a fraction of it (1.125 m at full scale; it scales with the footprints).
+pub const MRM_MEET_MARGIN: f64 = 0.25;
 
 /// The rules' new vector replaces the previous cycle's choice only when it leaves this
 /// much more free space (relative, `lambda::free_space`), or when the previous choice no
@@ -485,11 +485,15 @@ impl Controller {
         // The last fresh frame's obstacles, and how far ahead of their time `now` is.
         let traffic = self.obstacles.get(..self.n_obstacles).unwrap_or(&[]);
         let age = ns_to_s(now_ns.saturating_sub(self.obstacles_ns));
-        let held = self.mrm_aim.filter(|&(y, _)| {
-            mrm_clearance(p, &self.limits, &s, y, traffic, age) >= p.contact_half_extents().1
-        });
-        let target = match held {
-            Some(t) => t,
+        // The held target stays while it is clear, and also while no other one is clearer
+        // (no chatter between equally blocked targets).
+        let clear = |y: f64| mrm_clearance(p, &self.limits, &s, y, traffic, age);
+        let target = match self.mrm_aim {
+            Some(h) if clear(h.0) >= p.contact_half_extents().1 => h,
+            Some(h) => {
+                let t = mrm_target(p, &self.limits, &s, traffic, age);
+                if clear(t.0) > clear(h.0) { t } else { h }
+            }
             None => mrm_target(p, &self.limits, &s, traffic, age),
         };
         self.mrm_aim = Some(target);
@@ -551,15 +555,24 @@ pub fn nearest_lane(p: &Params, y: f64) -> u32 {
     }
 }
 
-/// The lateral clearance `min |y - y_i|` at lateral position `y` to the traffic the ego
-/// would meet while braking (infinite when it meets none): obstacle `i`, predicted `t` s
-/// ahead at constant velocity, is met when within [`MRM_LOOKAHEAD_S`] its centre comes
-/// within the footprints' contact distance plus [`MRM_MEET_MARGIN_M`] of the ego's
-/// (`|x_i(tau) - x_e(tau)| < (ego_length + obstacle_length) / 2 + margin`). The ego brakes
-/// at the braking limit `-ux_min` for vehicles ahead (what [`lead_decel`] may ask) and at
-/// `minimum_risk_decel` for the others (sampled every 0.05 s). Vehicles behind the ego in
-/// its own lateral band (`|y - y_ego|` below the contact width) are not counted: they are
-/// already behind it in that lane, and braking in lane is the manoeuvre they must expect.
+/// The lateral clearance at lateral target `y` to the traffic the ego would meet while
+/// braking (infinite when it meets none).
+///
+/// Obstacle `i` is met when, within [`MRM_LOOKAHEAD_S`] (sampled every 0.05 s), its
+/// centre comes within the footprints' contact distance, plus [`MRM_MEET_MARGIN`] of it,
+/// of the ego's: `|x_i(tau) - x_e(tau)| < (1 + margin) (ego_length + obstacle_length) / 2`.
+/// Its motion is predicted at constant longitudinal velocity, `t` s ahead of its
+/// measurement, with its lateral position held, as in the contract. The ego brakes at the
+/// braking limit `-ux_min` for vehicles ahead (what [`lead_decel`] may ask) and at
+/// `minimum_risk_decel` for the others.
+///
+/// Its clearance from a met obstacle depends on whether that obstacle is in the ego's own
+/// lateral band (`|y_i - y_ego|` below the contact width):
+/// - in the band and ahead: `|y - y_i|` at the target, since the ego moves away from it;
+/// - in the band and behind: not counted, since braking in lane is what a follower must
+///   expect;
+/// - outside the band: the distance from `y_i` to the lateral path `[y_ego, y]`, since
+///   the ego must not cross its lane on the way.
 pub fn mrm_clearance(
     p: &Params,
     l: &Limits,
@@ -571,12 +584,13 @@ pub fn mrm_clearance(
     let [x, ye, vx, _] = *s;
     let vx = vx.max(0.0);
     let (len, wid) = p.contact_half_extents();
-    let reach = len + MRM_MEET_MARGIN_M;
-    let in_band = (y - ye).abs() < wid;
+    let reach = len * (1.0 + MRM_MEET_MARGIN);
+    let (path_lo, path_hi) = if ye <= y { (ye, y) } else { (y, ye) };
     let mut clear = f64::INFINITY;
     for o in traffic {
         let (ox, ov) = (o.x + o.vx * t, o.vx);
         let ahead = ox - x >= len;
+        let in_band = (o.y - ye).abs() < wid;
         if in_band && ox - x <= -len {
             continue;
         }
@@ -588,9 +602,15 @@ pub fn mrm_clearance(
             let xe = x + vx * tb - 0.5 * decel * tb * tb;
             (ox + ov * tau - xe).abs() < reach
         });
-        if met {
-            clear = clear.min((y - o.y).abs());
+        if !met {
+            continue;
         }
+        let c = if in_band {
+            (y - o.y).abs()
+        } else {
+            (path_lo - o.y).max(o.y - path_hi).max(0.0)
+        };
+        clear = clear.min(c);
     }
     clear
 }
@@ -604,13 +624,14 @@ pub fn mrm_clearance(
 pub fn mrm_target(p: &Params, l: &Limits, s: &State, traffic: &[Obstacle], t: f64) -> (f64, bool) {
     let y = s[1];
     let (_, wid) = p.contact_half_extents();
-    let near = p.lane_centre(nearest_lane(p, y));
+    let on_road = |v: f64| v.clamp(p.y_lo(), p.y_hi().max(p.y_lo()));
+    let near = on_road(p.lane_centre(nearest_lane(p, y)));
     if mrm_clearance(p, l, s, near, traffic, t) >= wid {
         return (near, false);
     }
     let mut best = (near, f64::NEG_INFINITY, false, f64::INFINITY);
     for j in 1..2 * p.n_lanes.max(1) {
-        let yc = (j as f64 * 0.5 * p.lane_width).clamp(p.y_lo(), p.y_hi().max(p.y_lo()));
+        let yc = on_road(j as f64 * 0.5 * p.lane_width);
         // Clearance beyond the corridor's own is not better (then the nearer one wins).
         let c = mrm_clearance(p, l, s, yc, traffic, t).min(p.clearance.max(wid));
         let centre = j % 2 == 1;
@@ -677,8 +698,8 @@ pub const MRM_LEAD_GAP_M: f64 = 2.0;
 
 /// The deceleration (m/s^2, >= 0) the minimum-risk manoeuvre needs for the nearest vehicle
 /// ahead in its path: among `traffic`, predicted `t` s ahead at constant velocity, those
-/// ahead of the ego whose footprint overlaps laterally the ego's or the held lane centre's
-/// (`|y_i - y| < (ego_width + obstacle_width) / 2`). Closing at `dv` with the bumper gap
+/// ahead of the ego whose footprint overlaps laterally the ego's or the manoeuvre's lateral
+/// target's (`|y_i - y| < (ego_width + obstacle_width) / 2`). Closing at `dv` with the bumper gap
 /// `g`, stopping the closing within `g - MRM_LEAD_GAP_M` takes `dv^2 / (2 (g -
 /// MRM_LEAD_GAP_M))` (the lead assumed to keep its speed); 0 when nothing is closing, and
 /// infinite once the margin is gone (the caller clamps to the braking limit).
