@@ -70,6 +70,8 @@ const MU_CONVERGED: f64 = 1e-3;
 /// stops (status Infeasible): the crossing is a property of the corridor, not of the
 /// iterate, and creeping on it would only spend the cycle's time.
 pub const INFEASIBLE_PATIENCE: u32 = 4;
+/// Default of [`Ddp::infeasible_on_fail`] (and of `solver.stop_crossed_on_failed_search`).
+pub const INFEASIBLE_ON_FAIL: bool = true;
 /// The default cap of [`Ddp::pin_sweeps`]: one sweep per stage at N = 48 (a sweep can
 /// move a contact by one stage).
 pub const PIN_SWEEPS: u32 = 48;
@@ -335,7 +337,7 @@ impl Ddp {
             pins_kept: false,
             sweeps_off: false,
             infeasible_patience: INFEASIBLE_PATIENCE,
-            infeasible_on_fail: true,
+            infeasible_on_fail: INFEASIBLE_ON_FAIL,
             trace: [(0.0, 0.0, 0.0, 0.0); 64],
             trace_ties: [0; 64],
             nom: Box::default(),

@@ -282,7 +282,7 @@ impl Default for SolverConfig {
             tolerance: 1e-4,
             active_set_sweeps: crate::ddp::PIN_SWEEPS,
             infeasible_patience: crate::ddp::INFEASIBLE_PATIENCE,
-            stop_crossed_on_failed_search: true,
+            stop_crossed_on_failed_search: crate::ddp::INFEASIBLE_ON_FAIL,
         }
     }
 }

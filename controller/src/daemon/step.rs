@@ -489,10 +489,14 @@ impl Controller {
         // (no chatter between equally blocked targets).
         let clear = |y: f64| mrm_clearance(p, &self.limits, &s, y, traffic, age);
         let target = match self.mrm_aim {
-            Some(h) if clear(h.0) >= p.contact_half_extents().1 => h,
             Some(h) => {
-                let t = mrm_target(p, &self.limits, &s, traffic, age);
-                if clear(t.0) > clear(h.0) { t } else { h }
+                let held = clear(h.0);
+                if held >= p.contact_half_extents().1 {
+                    h
+                } else {
+                    let t = mrm_target(p, &self.limits, &s, traffic, age);
+                    if clear(t.0) > held { t } else { h }
+                }
             }
             None => mrm_target(p, &self.limits, &s, traffic, age),
         };
