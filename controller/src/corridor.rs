@@ -161,7 +161,7 @@ pub fn predict_x(p: &Params, o: &Obstacle, t: f64) -> f64 {
 }
 
 /// The corridor over the horizon for one set of obstacles and lambdas.
-/// Fixed size (~62 KB), no heap: build it once and rebuild it in place every cycle.
+/// Fixed size (~76 KB), no heap: build it once and rebuild it in place every cycle.
 #[derive(Debug, Clone)]
 pub struct Corridor {
     n: usize,
@@ -205,29 +205,40 @@ pub struct Corridor {
 }
 
 /// One stage's candidate obstacles for one boundary, in obstacle order, with what
-/// [`Corridor::deepest`] reads of each stored side by side (no indirection in its loops).
+/// [`Corridor::deepest`] reads of each stored together (one record per candidate: the few
+/// a stage has share one or two cache lines, with the count).
 #[derive(Debug, Clone, Copy)]
+#[repr(C)]
 struct Cands {
-    /// Index into the corridor's obstacle arrays.
-    idx: [u8; MAX_OBSTACLES],
-    /// swp1 of this stage, ln(amp) and amp of each.
-    sw: [f64; MAX_OBSTACLES],
-    ln_amp: [f64; MAX_OBSTACLES],
-    amp: [f64; MAX_OBSTACLES],
     n: u8,
+    c: [Cand; MAX_OBSTACLES],
+}
+
+/// A candidate of [`Cands`]: swp1 of its stage, ln(amp), amp and its index into the
+/// corridor's obstacle arrays.
+#[derive(Debug, Clone, Copy)]
+#[repr(C)]
+struct Cand {
+    sw: f64,
+    ln_amp: f64,
+    amp: f64,
+    idx: u8,
 }
 
 impl Cands {
     const EMPTY: Self = Self {
-        idx: [0; MAX_OBSTACLES],
-        sw: [0.0; MAX_OBSTACLES],
-        ln_amp: [0.0; MAX_OBSTACLES],
-        amp: [0.0; MAX_OBSTACLES],
         n: 0,
+        c: [Cand {
+            sw: 0.0,
+            ln_amp: 0.0,
+            amp: 0.0,
+            idx: 0,
+        }; MAX_OBSTACLES],
     };
 
-    fn idx(&self) -> &[u8] {
-        self.idx.get(..self.n as usize).unwrap_or(&[])
+    /// The candidates in use.
+    fn list(&self) -> &[Cand] {
+        self.c.get(..self.n as usize).unwrap_or(&[])
     }
 }
 
@@ -394,17 +405,13 @@ impl Corridor {
                 continue;
             }
             let c = if side > 0 { &mut *up } else { &mut *dn };
-            let i = c.n as usize;
-            if let (Some(v), Some(s), Some(l), Some(a)) = (
-                c.idx.get_mut(i),
-                c.sw.get_mut(i),
-                c.ln_amp.get_mut(i),
-                c.amp.get_mut(i),
-            ) {
-                *v = j as u8;
-                *s = sw;
-                *l = ln_amp;
-                *a = amp;
+            if let Some(slot) = c.c.get_mut(c.n as usize) {
+                *slot = Cand {
+                    sw,
+                    ln_amp,
+                    amp,
+                    idx: j as u8,
+                };
                 c.n += 1;
             }
         }
@@ -537,35 +544,31 @@ impl Corridor {
     /// [`StageBounds`]' `t1`; 0 for none).
     #[inline(always)]
     fn deepest(&self, c: &Cands, x: f64) -> (f64, u8, f64) {
-        let n = c.n as usize;
-        let (Some(sws), Some(lns), Some(amps), Some(idx)) = (
-            c.sw.get(..n),
-            c.ln_amp.get(..n),
-            c.amp.get(..n),
-            c.idx.get(..n),
-        ) else {
-            return (0.0, BY_EDGE, 0.0);
-        };
+        let list = c.list();
         // Pass 1: the bounds (no exp) of the pulses not saturated at x, and the largest.
         let mut keys = [f64::NEG_INFINITY; MAX_OBSTACLES];
         let mut first = usize::MAX;
         let mut first_key = f64::NEG_INFINITY;
-        for (pos, ((&sw, &ln_amp), key)) in sws.iter().zip(lns).zip(keys.iter_mut()).enumerate() {
-            let z1 = self.slope * (x - sw);
+        // The largest bound after the first one's (pass 2 has nothing to do when it is
+        // below the floor).
+        let mut second_key = f64::NEG_INFINITY;
+        for (pos, (cand, key)) in list.iter().zip(keys.iter_mut()).enumerate() {
+            let z1 = self.slope * (x - cand.sw);
             let z2 = z1 - self.width_z;
             if z1 > -SATURATED_Z && z2 < SATURATED_Z {
                 // At most one of -z1, z2 is positive (z2 < z1).
-                *key = ln_amp - (-z1).max(z2).max(0.0);
+                *key = cand.ln_amp - (-z1).max(z2).max(0.0);
                 if *key > first_key {
+                    second_key = first_key;
                     first_key = *key;
                     first = pos;
+                } else if *key > second_key {
+                    second_key = *key;
                 }
             }
         }
         let (mut best, mut by, mut best_pos, mut best_t1) = (0.0, BY_EDGE, first, 0.0);
-        let (Some(&j0), Some(&sw0), Some(&amp0)) =
-            (idx.get(first), sws.get(first), amps.get(first))
-        else {
+        let Some(c0) = list.get(first) else {
             return (best, by, best_t1);
         };
         // The first candidate's value is at least e^(first_key - prune_c) (see
@@ -573,26 +576,28 @@ impl Corridor {
         // margin covers the rounding of the keys (|key| < 60, relative error ~1e-16) and
         // of the evaluated pulses (a few ulp): a skipped pulse is below best (1 - 1e-9).
         let floor = first_key - self.prune_c - 1e-9;
-        if let Some((pv, t1)) = self.pulse_value(sw0, x) {
-            let v = amp0 * pv;
+        if let Some((pv, t1)) = self.pulse_value(c0.sw, x) {
+            let v = c0.amp * pv;
             if v > 0.0 {
                 best = v;
-                by = j0;
+                by = c0.idx;
                 best_t1 = t1;
             }
         }
+        if second_key <= floor {
+            return (best, by, best_t1);
+        }
         // Pass 2: the others whose bound leaves room to beat `best`; an earlier entry
         // wins a tie (as a single pass in list order would decide).
-        let rest = sws.iter().zip(amps).zip(idx).zip(keys.iter()).enumerate();
-        for (pos, (((&sw, &amp), &j), &key)) in rest {
+        for (pos, (cand, &key)) in list.iter().zip(keys.iter()).enumerate() {
             if pos == first || key <= floor {
                 continue;
             }
-            if let Some((pv, t1)) = self.pulse_value(sw, x) {
-                let v = amp * pv;
+            if let Some((pv, t1)) = self.pulse_value(cand.sw, x) {
+                let v = cand.amp * pv;
                 if v > best || (v == best && v > 0.0 && pos < best_pos) {
                     best = v;
-                    by = j;
+                    by = cand.idx;
                     best_pos = pos;
                     best_t1 = t1;
                 }
@@ -602,12 +607,12 @@ impl Corridor {
     }
 
     /// [`Corridor::deepest`] without pruning: every pulse evaluated in list order.
-    fn deepest_exhaustive(&self, k: usize, list: &[u8], x: f64) -> (f64, u8) {
+    fn deepest_exhaustive(&self, k: usize, list: &[Cand], x: f64) -> (f64, u8) {
         let (mut best, mut by) = (0.0, BY_EDGE);
         let Some(row) = self.swp1.get(k) else {
             return (best, by);
         };
-        for &j in list {
+        for j in list.iter().map(|c| c.idx) {
             let ju = j as usize;
             if let (Some(&sw), Some(&amp)) = (row.get(ju), self.amp.get(ju))
                 && let Some((pv, _)) = self.pulse_value(sw, x)
@@ -635,7 +640,7 @@ impl Corridor {
                 let (d, b, _) = self.deepest(c, x);
                 (d, b)
             } else {
-                self.deepest_exhaustive(k, c.idx(), x)
+                self.deepest_exhaustive(k, c.list(), x)
             };
             (d, if b < BY_EDGE { src(b) } else { usize::MAX })
         };
@@ -713,7 +718,7 @@ impl Corridor {
     }
 
     /// [`Corridor::bounds_value`] written into `b` (every field), for the solver's rollouts.
-    #[inline]
+    #[inline(always)]
     pub fn bounds_value_into(&self, k: usize, s: &State, b: &mut StageBounds) {
         let [x, y, vx, vy] = *s;
         let t = self.dt;
