@@ -14,9 +14,11 @@
 //!   bounds do not cross), backtracking `eps = 1, 1/2, ... , 2^-16` (`MIN_STEP`); a trial is accepted on
 //!   a decrease of (total bound crossing, cost) in that order.
 //! - Globalisation: Levenberg-Marquardt regularisation `Quu + mu I`, raised tenfold when
-//!   the line search fails and lowered after a success.
+//!   the line search fails and lowered after a success, or after a failed search whose
+//!   last trial moved the controls by less than the tolerance.
 //! - Convergence (the paper's test): `||u - u_bar||_2 < tolerance` for the full step.
-//! - An iterate that keeps crossed bounds for 8 consecutive iterations ends the solve
+//! - An iterate that keeps crossed bounds for [`INFEASIBLE_PATIENCE`] consecutive
+//!   iterations, or whose line search fails while it has crossed bounds, ends the solve
 //!   (status Infeasible).
 //! - Limits: `Params::max_iterations` backward passes and `Params::time_budget_ns` read
 //!   through the caller's [`Clock`]: the solve stops before an iteration that would
@@ -159,7 +161,9 @@ pub struct Ddp {
     /// and the backward pass is redone from the last changed stage, until nothing changes
     /// (a full-horizon active set instead of one decided stage by stage at `ds = 0`) or
     /// this many sweeps. A set that does not settle is dropped (the stage-wise law is
-    /// used); a settled one is the start of the next iteration's. Not in cold solves
+    /// used, and the sweeps are off for the rest of that solve: in closed-loop steps at
+    /// the iteration cap they ran to the cap nearly every iteration, ~1100 backward passes
+    /// per solve); a settled one is the start of the next iteration's. Not in cold solves
     /// ([`Ddp::next_solve_cold`]) nor while the nominal has crossed bounds. On by default
     /// since session 7 (`docs/core.md`): off in session 6, when closed-loop runs collided
     /// with them on seeds 2 and 4 of six experiment seeds (2 runs with the sweeps alone, 3
@@ -171,7 +175,8 @@ pub struct Ddp {
     pub pin_carry: bool,
     /// Whether `pin` holds a settled set (from the last iteration or solve).
     pins_kept: bool,
-    /// Set by [`Ddp::next_solve_cold`] until the end of the next solve.
+    /// Set by [`Ddp::next_solve_cold`] until the end of the next solve, and for the rest
+    /// of a solve once its sweeps ran to the cap without settling.
     sweeps_off: bool,
     /// Consecutive iterations with crossed bounds after which a solve stops as infeasible
     /// (default [`INFEASIBLE_PATIENCE`]).
@@ -753,7 +758,11 @@ impl Ddp {
             self.pins_kept = true;
             return true;
         }
-        // Sweeps that do not settle give no better law than the stage-wise one.
+        // Sweeps that do not settle give no better law than the stage-wise one; they are
+        // off for the rest of this solve (they would mostly fail again, every iteration).
+        if !settled {
+            self.sweeps_off = true;
+        }
         self.forget_pins();
         self.backward(p, n, mu, curvature)
     }
@@ -991,6 +1000,10 @@ impl Ddp {
             {
                 break;
             }
+            // Lowered also after a failed line search whose last (shortest) trial moved
+            // less than the tolerance. Raising it after every failed search instead (as
+            // a plain Levenberg-Marquardt rule would) was measured in session 8 and not
+            // kept: Table I 202 of 240 closed-loop scenes against 206 without it (docs/core.md).
             if accepted || self.stats.last_step_norm < tol {
                 mu = if mu > 1e-9 { mu * self.mu_shrink } else { 0.0 };
             } else {

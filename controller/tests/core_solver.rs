@@ -919,3 +919,50 @@ fn active_set_sweeps_cut_warm_iterations() {
     assert!(ratios.len() > 300, "{} steps both converged", ratios.len());
     assert!((geo - 1.0).abs() < 1e-3, "geometric mean cost ratio {geo}");
 }
+
+/// Active-set sweeps that run to their cap without settling are off for the rest of that
+/// solve (`Ddp::pin_sweeps`): with a cap of 1 sweep, an unsettled sequence costs its one
+/// partial backward pass and the stage-wise redo, once per solve at most, so no warm step
+/// takes more than `iterations + 2` backward passes (without the bounds' curvature, whose
+/// failed passes would be retried). The closed loop's capped warm steps ran the cap in
+/// nearly every iteration before (~1100 backward passes per 50-iteration solve).
+#[test]
+fn unsettled_sweeps_stop_for_the_rest_of_the_solve() {
+    let mut p = params(3, 48);
+    let d = controller::config::Config::default();
+    p.tolerance = d.solver.tolerance;
+    p.max_iterations = d.solver.max_iterations;
+    let (mut unsettled, mut worst) = (0u32, 0i64);
+    for seed in 0..12u64 {
+        let mut a = Mpc::new(&p);
+        let mut b = Mpc::new(&p);
+        for m in [&mut a, &mut b] {
+            let ddp = m.solver_mut().0;
+            ddp.pin_sweeps = 1;
+            ddp.curvature = false;
+        }
+        drive_two(&p, seed, 50, &mut a, &mut b, |step, m, info, _, _| {
+            if step == 0 {
+                return;
+            }
+            let passes = i64::from(m.solver().stats().backward_passes);
+            let extra = passes - i64::from(info.iterations);
+            worst = worst.max(extra);
+            if extra == 2 {
+                unsettled += 1;
+            }
+            assert!(
+                extra <= 2,
+                "seed {seed} step {step}: {passes} backward passes in {} iterations",
+                info.iterations
+            );
+        });
+    }
+    eprintln!(
+        "warm steps with an unsettled sweep sequence: {unsettled}; most extra passes {worst}"
+    );
+    assert!(
+        unsettled > 0,
+        "no step ran its sweeps to the cap: the case is not exercised"
+    );
+}
