@@ -176,7 +176,7 @@ pub struct Ddp {
     /// Whether `pin` holds a settled set (from the last iteration or solve).
     pins_kept: bool,
     /// Set by [`Ddp::next_solve_cold`] until the end of the next solve, and for the rest
-    /// of a solve once its sweeps ran to the cap without settling.
+    /// of a solve once its sweeps did not settle (the cap reached, or a failed pass).
     sweeps_off: bool,
     /// Consecutive iterations with crossed bounds after which a solve stops as infeasible
     /// (default [`INFEASIBLE_PATIENCE`]).
