@@ -577,6 +577,15 @@ proptest! {
     }
 }
 
+/// `params(3, 48)` with the shipped convergence tolerance and iteration cap.
+fn shipped_params() -> Params {
+    let mut p = params(3, 48);
+    let d = controller::config::Config::default();
+    p.tolerance = d.solver.tolerance;
+    p.max_iterations = d.solver.max_iterations;
+    p
+}
+
 /// Scenes like `corra bench`'s (3 lanes at full scale, the ego in lane 0 at 20 m/s, 9
 /// obstacles in random lanes 15-230 m ahead at 8-16 m/s, lambda by the rules), from a
 /// small deterministic generator.
@@ -610,10 +619,7 @@ fn bench_like_scene(p: &Params, seed: u64) -> (State, Vec<Obstacle>, Vec<i8>) {
 /// solves at the cap are printed).
 #[test]
 fn corridor_cold_start_beats_zero_controls() {
-    let mut p = params(3, 48);
-    let d = controller::config::Config::default();
-    p.tolerance = d.solver.tolerance;
-    p.max_iterations = d.solver.max_iterations;
+    let p = shipped_params();
     let (mut it_c, mut it_z) = (Vec::new(), Vec::new());
     let (mut cap_c, mut cap_z) = (0, 0);
     let mut ratios = Vec::new();
@@ -768,10 +774,7 @@ fn drive_two(
 /// (geometric mean), and every plan of both is a consistent clamped rollout.
 #[test]
 fn shifted_policy_warm_start_beats_open_loop_controls() {
-    let mut p = params(3, 48);
-    let d = controller::config::Config::default();
-    p.tolerance = d.solver.tolerance;
-    p.max_iterations = d.solver.max_iterations;
+    let p = shipped_params();
     let (mut sum_t, mut sum_o) = (0u32, 0u32);
     let (mut start_t, mut start_o) = (0.0, 0.0);
     for seed in 0..12u64 {
@@ -873,10 +876,7 @@ fn active_set_sweeps_solve_a_road_edge_contact_at_once() {
 /// optima agree (geometric mean of the cost ratios; the spread is printed).
 #[test]
 fn active_set_sweeps_cut_warm_iterations() {
-    let mut p = params(3, 48);
-    let d = controller::config::Config::default();
-    p.tolerance = d.solver.tolerance;
-    p.max_iterations = d.solver.max_iterations;
+    let p = shipped_params();
     let (mut sum_on, mut sum_off, mut max_on, mut max_off) = (0u32, 0u32, 0u32, 0u32);
     let mut ratios = Vec::new();
     for seed in 0..12u64 {
@@ -928,10 +928,7 @@ fn active_set_sweeps_cut_warm_iterations() {
 /// nearly every iteration before (~1100 backward passes per 50-iteration solve).
 #[test]
 fn unsettled_sweeps_stop_for_the_rest_of_the_solve() {
-    let mut p = params(3, 48);
-    let d = controller::config::Config::default();
-    p.tolerance = d.solver.tolerance;
-    p.max_iterations = d.solver.max_iterations;
+    let p = shipped_params();
     let (mut unsettled, mut worst) = (0u32, 0i64);
     for seed in 0..12u64 {
         let mut a = Mpc::new(&p);

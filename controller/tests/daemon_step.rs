@@ -405,9 +405,7 @@ fn occluded_obstacles_are_kept_predicted_then_dropped() {
 
 #[test]
 fn minimum_risk_law_stops_in_the_lane_centre_within_the_limits() {
-    let c = cfg(3);
-    let p = Params::from_config(&c);
-    let l = Limits::from_config(&c);
+    let (p, l) = mrm_setup(3);
     // The last start is beyond the edge margin (y_hi = 11): the edge bound pulls it in.
     for (y0, vy0) in [(3.5, 0.8), (0.9, -0.3), (7.9, 1.5), (11.2, 0.0)] {
         let lane = nearest_lane(&p, y0);
@@ -496,9 +494,7 @@ fn lead_decel_brakes_for_the_closing_car_in_the_path_only() {
 /// it, the lead-aware law stops behind it.
 #[test]
 fn minimum_risk_law_stops_behind_a_slow_lead() {
-    let c = cfg(3);
-    let p = Params::from_config(&c);
-    let l = Limits::from_config(&c);
+    let (p, l) = mrm_setup(3);
     let (len, _) = p.contact_half_extents();
     let run = |aware: bool| -> f64 {
         let mut s = [0.0, 2.0, 25.0, 0.0];
@@ -790,14 +786,19 @@ fn lag_compensation_shifts_by_the_closing_distance_over_one_stage() {
     }
 }
 
-/// One step of the ego's double integrator under `u`, its speed held at 0 or above.
+/// One step of the ego's double integrator under `u` (`ddp::dynamics`), its speed held
+/// at 0 or above.
 fn advance(s: &[f64; 4], u: &[f64; 2], dt: f64) -> [f64; 4] {
-    [
-        s[0] + s[2] * dt + u[0] * dt * dt / 2.0,
-        s[1] + s[3] * dt + u[1] * dt * dt / 2.0,
-        (s[2] + u[0] * dt).max(0.0),
-        s[3] + u[1] * dt,
-    ]
+    let mut n = controller::ddp::dynamics(dt, s, u);
+    n[2] = n[2].max(0.0);
+    n
+}
+
+/// The built-in configuration's solver parameters and limits for `lanes` lanes (the
+/// minimum-risk manoeuvre's tests).
+fn mrm_setup(lanes: u32) -> (Params, Limits) {
+    let c = cfg(lanes);
+    (Params::from_config(&c), Limits::from_config(&c))
 }
 
 fn car(id: u32, x: f64, y: f64, vx: f64, ax: f64) -> Obstacle {
@@ -817,9 +818,7 @@ fn car(id: u32, x: f64, y: f64, vx: f64, ax: f64) -> Obstacle {
 /// car is beside in that lane too.
 #[test]
 fn minimum_risk_target_evades_only_traffic_it_would_meet() {
-    let c = cfg(3);
-    let p = Params::from_config(&c);
-    let l = Limits::from_config(&c);
+    let (p, l) = mrm_setup(3);
     let (_, wid) = p.contact_half_extents();
     let ego = [100.0, 6.3, 25.0, 0.0];
     assert_eq!(mrm_target(&p, &l, &ego, &[], 0.0), (6.0, false));
@@ -856,9 +855,7 @@ fn minimum_risk_target_evades_only_traffic_it_would_meet() {
 /// upper lane line. Both times the lane line next to the ego is chosen.
 #[test]
 fn minimum_risk_target_does_not_cross_traffic_on_the_way() {
-    let c = cfg(3);
-    let p = Params::from_config(&c);
-    let l = Limits::from_config(&c);
+    let (p, l) = mrm_setup(3);
     let (_, wid) = p.contact_half_extents();
     let ego = [100.0, 2.0, 25.0, 0.0];
     let ahead = car(1, 125.0, 2.0, 10.0, 0.0);
@@ -887,9 +884,7 @@ fn minimum_risk_target_does_not_cross_traffic_on_the_way() {
 /// target is the lane line, and the ego touches neither car.
 #[test]
 fn minimum_risk_in_a_squeeze_holds_the_lane_line_and_touches_nothing() {
-    let c = cfg(2);
-    let p = Params::from_config(&c);
-    let l = Limits::from_config(&c);
+    let (p, l) = mrm_setup(2);
     let (len, wid) = p.contact_half_extents();
     let run = |evade: bool| -> f64 {
         let mut s = [392.95, 4.75, 23.28, -0.28];
