@@ -717,44 +717,74 @@ impl Corridor {
         b
     }
 
-    /// [`Corridor::bounds_value`] written into `b` (every field), for the solver's rollouts.
-    #[inline(always)]
+    /// [`Corridor::bounds_value`] written into `b` (every field).
+    #[inline]
     pub fn bounds_value_into(&self, k: usize, s: &State, b: &mut StageBounds) {
+        self.values_into(k, s, b);
+        self.affine_slopes(s, b);
+        b.dd_lo_x = [0.0; 2];
+        b.dd_hi_x = [0.0; 2];
+    }
+
+    /// What a trial rollout needs of [`Corridor::bounds_value`], written into `b`: the
+    /// values `lo`, `hi` and what defines each uy bound (`by`, `t1`). The derivatives in `b`
+    /// are left as they were (stale): [`Corridor::complete_slopes`] writes all of them,
+    /// for the nominal only (a rollout stores a quarter of the bytes this way).
+    #[inline(always)]
+    pub(crate) fn values_into(&self, k: usize, s: &State, b: &mut StageBounds) {
         let [x, y, vx, vy] = *s;
         let t = self.dt;
         let lo_v = -vx / t;
-        let (ux_lo, d_ux_lo) = if lo_v > self.ux_min {
-            (lo_v, [0.0, 0.0, self.neg_1_dt, 0.0])
+        let ux_lo = if lo_v > self.ux_min {
+            lo_v
         } else {
-            (self.ux_min, [0.0; 4])
+            self.ux_min
         };
         let (up, dn) = self.lists(k);
         let (du, bu, tu) = self.deepest(up, x);
         let (dl, bl, tl) = self.deepest(dn, x);
         let g = self.g;
-        let d_uy = [0.0, -g, 0.0, self.neg_2_dt];
         let hi = g * (((self.y_hi - du) - y) - vy * t);
-        let (uy_hi, d_uy_hi, by_hi) = if hi > self.uy_max {
-            (self.uy_max, [0.0; 4], BY_CLIP)
+        let (uy_hi, by_hi) = if hi > self.uy_max {
+            (self.uy_max, BY_CLIP)
         } else {
-            (hi, d_uy, bu)
+            (hi, bu)
         };
         let lo = g * (((self.y_lo + dl) - y) - vy * t);
-        let (uy_lo, d_uy_lo, by_lo) = if lo < self.uy_min {
-            (self.uy_min, [0.0; 4], BY_CLIP)
+        let (uy_lo, by_lo) = if lo < self.uy_min {
+            (self.uy_min, BY_CLIP)
         } else {
-            (lo, d_uy, bl)
+            (lo, bl)
         };
-        *b = StageBounds {
-            lo: [ux_lo, uy_lo],
-            hi: [self.ux_max, uy_hi],
-            d_lo: [d_ux_lo, d_uy_lo],
-            d_hi: [[0.0; 4], d_uy_hi],
-            dd_lo_x: [0.0; 2],
-            dd_hi_x: [0.0; 2],
-            by: [by_hi, by_lo],
-            t1: [tu, tl],
+        b.lo = [ux_lo, uy_lo];
+        b.hi = [self.ux_max, uy_hi];
+        b.by = [by_hi, by_lo];
+        b.t1 = [tu, tl];
+    }
+
+    /// The bounds' derivatives in y, vx, vy (constants: the bounds are affine in them)
+    /// and 0 for their x-derivatives, for `b` as [`Corridor::values_into`] left it at `s`.
+    #[inline]
+    fn affine_slopes(&self, s: &State, b: &mut StageBounds) {
+        let lo_v = -s[2] / self.dt;
+        b.d_lo[0] = if lo_v > self.ux_min {
+            [0.0, 0.0, self.neg_1_dt, 0.0]
+        } else {
+            [0.0; 4]
         };
+        b.d_hi[0] = [0.0; 4];
+        let d_uy = [0.0, -self.g, 0.0, self.neg_2_dt];
+        b.d_hi[1] = if b.by[0] == BY_CLIP { [0.0; 4] } else { d_uy };
+        b.d_lo[1] = if b.by[1] == BY_CLIP { [0.0; 4] } else { d_uy };
+    }
+
+    /// Every derivative of `b` as [`Corridor::values_into`]`(k, s, b)` left it: then `b`
+    /// equals [`Corridor::bounds`]`(k, s)`.
+    pub(crate) fn complete_slopes(&self, k: usize, s: &State, b: &mut StageBounds) {
+        self.affine_slopes(s, b);
+        b.dd_lo_x = [0.0; 2];
+        b.dd_hi_x = [0.0; 2];
+        self.bounds_slope(k, s[0], b);
     }
 
     /// Completes [`Corridor::bounds_value`]`(k, s)` (with `x = s[0]`) into
@@ -785,5 +815,72 @@ impl Corridor {
             b.d_lo[1][0] = g * sl;
             b.dd_lo_x[1] = g * ssl;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+
+    /// A rollout's bounds (values only, over whatever the buffer held) completed by
+    /// `complete_slopes` are exactly `bounds`: every field, bit for bit, including where a
+    /// uy bound is clipped to the physical limit, the ux lower bound switches between
+    /// `-vx/T` and `ux_min`, and no obstacle is within reach.
+    #[test]
+    fn completed_rollout_bounds_equal_the_full_evaluation() {
+        let mut cfg = Config::default();
+        cfg.ego.uy_max = Some(3.0);
+        let p = Params::from_config(&cfg);
+        let mk = |id: u32, x: f64, lane: u32, vx: f64| Obstacle {
+            id,
+            x,
+            y: p.lane_centre(lane),
+            vx,
+            vy: 0.0,
+            ax: 0.0,
+        };
+        let obstacles = [
+            mk(1, 30.0, 0, 10.0),
+            mk(2, 45.0, 1, 12.0),
+            mk(3, 80.0, 2, 8.0),
+        ];
+        let mut c = Corridor::new(&p);
+        c.build(&p, &obstacles, &[1, -1, 1]);
+        let stale = StageBounds {
+            lo: [f64::NAN; 2],
+            hi: [f64::NAN; 2],
+            d_lo: [[f64::NAN; 4]; 2],
+            d_hi: [[7.0; 4]; 2],
+            dd_lo_x: [f64::NAN; 2],
+            dd_hi_x: [-7.0; 2],
+            by: [9; 2],
+            t1: [f64::NAN; 2],
+        };
+        let (mut clipped, mut ux_floor, mut checked) = (0, 0, 0);
+        for k in 0..c.stages() {
+            for i in 0..60 {
+                let x = -20.0 + 3.0 * i as f64;
+                for (y, vx, vy) in [(0.0, 20.0, 0.0), (2.5, 0.3, 3.0), (-3.0, 12.0, -4.0)] {
+                    let s = [x, y, vx, vy];
+                    let mut b = stale;
+                    c.values_into(k, &s, &mut b);
+                    c.complete_slopes(k, &s, &mut b);
+                    let full = c.bounds(k, &s);
+                    assert_eq!(
+                        format!("{b:?}"),
+                        format!("{full:?}"),
+                        "stage {k} state {s:?}"
+                    );
+                    clipped += usize::from(full.by.contains(&BY_CLIP));
+                    ux_floor += usize::from(full.d_lo[0] == [0.0; 4]);
+                    checked += 1;
+                }
+            }
+        }
+        assert!(
+            clipped > 0 && ux_floor > 0 && ux_floor < checked,
+            "{clipped} {ux_floor}"
+        );
     }
 }

@@ -410,7 +410,7 @@ impl Ddp {
         for (k, ((((xb, ub), (kf, kb)), (xo, uo)), (bo, to))) in stages {
             let ds = Vector4::new(s[0] - xb[0], s[1] - xb[1], s[2] - xb[2], s[3] - xb[3]);
             let du = kf * alpha + kb * ds;
-            corr.bounds_value_into(k, &s, bo);
+            corr.values_into(k, &s, bo);
             let b = &*bo;
             let (u, tie) = b.clamp([ub[0] + du.x, ub[1] + du.y]);
             if let Some(axis) = b.crossed_axis() {
@@ -448,12 +448,12 @@ impl Ddp {
         true
     }
 
-    /// Adds the bounds' x-derivatives to the nominal (trial rollouts compute values only).
+    /// Adds the bounds' derivatives to the nominal (trial rollouts write values only).
     fn complete_nominal(&mut self, corr: &Corridor, n: usize) {
         self.nom_complete = true;
         let nom = &mut *self.nom;
         for (k, (b, s)) in nom.bnd.iter_mut().zip(nom.xs.iter()).take(n).enumerate() {
-            corr.bounds_slope(k, s[0], b);
+            corr.complete_slopes(k, s, b);
         }
     }
 
