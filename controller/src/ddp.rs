@@ -11,7 +11,8 @@
 //!   free one minimises Q given it. The value function is propagated through that law.
 //! - Forward pass: `u = u_bar + eps k + K (s - s_bar)` clamped into the bounds at the state
 //!   actually reached (every trial is a clamped rollout, hence feasible whenever the
-//!   bounds do not cross), backtracking `eps = 1, 1/2, ... , 2^-16` (`MIN_STEP`); a trial is accepted on
+//!   bounds do not cross), backtracking `eps = 1, 1/2, ... , 2^-16` (`MIN_STEP`), or down to
+//!   [`Ddp::retry_min_step`] in the iteration after a failed search; a trial is accepted on
 //!   a decrease of (total bound crossing, cost) in that order.
 //! - Globalisation: Levenberg-Marquardt regularisation `Quu + mu I`, raised tenfold when
 //!   the line search fails and lowered after a success, or after a failed search whose
@@ -61,6 +62,8 @@ use shm_types::MAX_HORIZON;
 /// the step (the bound moves with the state); stopping the search at 2^-10 turned those
 /// iterations into failures and raised the regularisation.
 const MIN_STEP: f64 = 1.0 / 65536.0;
+/// Default of [`Ddp::retry_min_step`].
+pub const RETRY_MIN_STEP: f64 = 1.0 / 64.0;
 /// [`Ddp::pin_sweeps`]: a component released from its bounds by an active-set sweep.
 const PIN_FREE: i8 = 3;
 /// Regularisation after the first failure, and its cap.
@@ -153,6 +156,17 @@ pub struct Ddp {
     /// Line-search start: 0 starts every line search at the full step; `f > 0` starts it
     /// at `min(1, f * alpha)` with `alpha` the last accepted step (development tunable).
     pub ls_start: f64,
+    /// Smallest step of a line search in the iteration after a failed one (default
+    /// [`RETRY_MIN_STEP`]; at most `min_step`, it searches as deep as the first): the
+    /// failed search tried every step down to `min_step` from the same nominal, and the
+    /// next one differs only in its regularisation (and the sweeps' pins). Measured in
+    /// session 9 (`docs/core.md`) against full-depth retries: the bench's 200 cold solves
+    /// at N = 48 with 9 obstacles took 23 % fewer stage evaluations for costs equal in
+    /// geometric mean (1 - 2e-5; 9 solves worse by more than 1e-6, the worst by 5.5 %, 13
+    /// better); its warm steps are unchanged; the closed loop's Table II warm p99 at N = 48
+    /// fell from 1.6-1.7 to 1.0-1.2 ms, Table I 207 -> 208 of 240. A floor of 2^-10 kept
+    /// more cost (geometric mean 0.991) but gave Table I 201.
+    pub retry_min_step: f64,
     /// Active-set sweeps per iteration on the linearised problem (default [`PIN_SWEEPS`];
     /// 0 = off): after a backward pass, the linear model's trajectory under
     /// the new law (`ds' = A ds + B du` from `ds = 0`) is checked against every stage's
@@ -337,6 +351,7 @@ impl Ddp {
             mu_shrink: 0.25,
             min_step: MIN_STEP,
             ls_start: 0.0,
+            retry_min_step: RETRY_MIN_STEP,
             pin_sweeps: PIN_SWEEPS,
             pin_carry: true,
             pins_kept: false,
@@ -905,6 +920,7 @@ impl Ddp {
         let mut use_curv = false;
         let mut crossed_for = 0u32;
         let mut last_alpha = 1.0f64;
+        let mut last_failed = false;
         while iterations < max_it {
             iterations += 1;
             let mut ok = self.backward_pinned(p, n, mu, use_curv);
@@ -918,6 +934,11 @@ impl Ddp {
             };
             let mut accepted = false;
             let mut converged = false;
+            let floor = if last_failed {
+                self.retry_min_step.max(self.min_step)
+            } else {
+                self.min_step
+            };
             loop {
                 if !ok {
                     break;
@@ -945,10 +966,11 @@ impl Ddp {
                     break;
                 }
                 alpha *= 0.5;
-                if alpha < self.min_step {
+                if alpha < floor {
                     break;
                 }
             }
+            last_failed = !accepted;
             let mut tie_changes = 0u32;
             if accepted {
                 last_alpha = alpha;

@@ -963,3 +963,93 @@ fn unsettled_sweeps_stop_for_the_rest_of_the_solve() {
         "no step ran its sweeps to the cap: the case is not exercised"
     );
 }
+
+/// After a failed line search the next one stops at `Ddp::retry_min_step` (the failed one
+/// went down to `min_step` from the same nominal). On bench-like cold solves at the shipped
+/// limits: every plan is a feasible clamped rollout with an honest status; each solve's
+/// rollouts are at most what its trace accounts for with the shorter retries (so the test
+/// fails when a retry searches as deep as a first search), fewer in all than with
+/// full-depth retries; and the costs are not worse at the median, and by at most 0.5 % in
+/// geometric mean. A few scenes end elsewhere, either way (printed): one (seed 9) is
+/// 33 % above the deep retries' cost, both solves at the iteration cap and still
+/// descending; without it the geometric mean is below 1. On the bench's 200 cold solves
+/// it is 1 - 2e-5 (`docs/core.md`, session 9).
+#[test]
+fn retried_line_searches_stop_at_the_retry_step() {
+    let p = shipped_params();
+    // Trials of a search from the full step down to `step` (halving).
+    let depth = |step: f64| (1.0 / step).log2().floor() as u32 + 1;
+    let (mut ro_short, mut ro_deep, mut retries) = (0u64, 0u64, 0u32);
+    let mut ratios = Vec::new();
+    for seed in 0..60u64 {
+        let (x0, o, l) = bench_like_scene(&p, seed);
+        let mut res = Vec::new();
+        for short in [true, false] {
+            let mut mpc = Mpc::new(&p);
+            let ddp = mpc.solver_mut().0;
+            if !short {
+                ddp.retry_min_step = ddp.min_step;
+            }
+            let (_, info) = mpc.step(&x0, &o, &l, 0.0, &NoClock);
+            let first = check_plan(&p, mpc.corridor(), &x0, mpc.plan());
+            assert!(first.is_ok(), "seed {seed} short {short}: {first:?}");
+            match info.status {
+                SolveStatus::Infeasible { stage, axis } => {
+                    assert_eq!(first, Ok(Some((stage, axis))), "seed {seed}")
+                }
+                _ => assert_eq!(first, Ok(None), "seed {seed}"),
+            }
+            let d = mpc.solver();
+            let rollouts = u64::from(d.stats().rollouts);
+            if short {
+                // The first rollout, then per iteration the trials down to the accepted
+                // step, or to the smallest step of a failed search (0 recorded).
+                let (mut bound, mut after_fail) = (1u64, false);
+                for t in d.trace.iter().take(info.iterations as usize) {
+                    let trials = if t.2 > 0.0 {
+                        depth(t.2)
+                    } else if after_fail {
+                        retries += 1;
+                        depth(d.retry_min_step.max(d.min_step))
+                    } else {
+                        depth(d.min_step)
+                    };
+                    bound += u64::from(trials);
+                    after_fail = t.2 == 0.0;
+                }
+                assert!(
+                    rollouts <= bound,
+                    "seed {seed}: {rollouts} rollouts, the trace accounts for {bound}"
+                );
+                ro_short += rollouts;
+            } else {
+                ro_deep += rollouts;
+            }
+            res.push(info);
+        }
+        let feasible = |s: SolveStatus| !matches!(s, SolveStatus::Infeasible { .. });
+        if feasible(res[0].status) && feasible(res[1].status) {
+            ratios.push(res[0].cost / res[1].cost);
+        }
+    }
+    ratios.sort_by(f64::total_cmp);
+    let geo = (ratios.iter().map(|r| r.ln()).sum::<f64>() / ratios.len() as f64).exp();
+    let median = ratios[ratios.len() / 2];
+    eprintln!(
+        "rollouts {ro_short} with short retries against {ro_deep} ({retries} retries failed); \
+         cost ratio short/deep over {} feasible pairs: min {:.4} p50 {median:.6} max {:.4}, \
+         geometric mean {geo:.5}, worse by > 1e-6 in {}, better in {}",
+        ratios.len(),
+        ratios[0],
+        ratios[ratios.len() - 1],
+        ratios.iter().filter(|&&r| r > 1.0 + 1e-6).count(),
+        ratios.iter().filter(|&&r| r < 1.0 - 1e-6).count()
+    );
+    assert!(retries > 0, "no failed retry: the case is not exercised");
+    assert!(ro_short < ro_deep, "rollouts {ro_short} vs {ro_deep}");
+    assert!(median <= 1.0 + 1e-9, "median cost ratio {median}");
+    assert!(
+        geo <= 1.005,
+        "short retries' costs are worse on the whole: {geo}"
+    );
+}

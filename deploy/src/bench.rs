@@ -431,9 +431,9 @@ fn diag(p: &Params, ego: &State, obs: &[Obstacle], lam: &[i8]) {
 }
 
 /// Development overrides of the solver's tunables from the environment
-/// (`CORRA_DDP_MU_START`, `_MU_GROW`, `_MU_SHRINK`, `_MIN_STEP`, `_CURVATURE_STEP`,
-/// `_CURVATURE`, `_CURVATURE_ANY`, `_LS_START`, `_PIN_SWEEPS`, `_PIN_CARRY`, `_PATIENCE`,
-/// `_INF_FAIL`, `_FOLLOW`, with 0/1 for the switches); unset = defaults. Used by
+/// (`CORRA_DDP_MU_START`, `_MU_GROW`, `_MU_SHRINK`, `_MIN_STEP`, `_RETRY_MIN_STEP`,
+/// `_CURVATURE_STEP`, `_CURVATURE`, `_CURVATURE_ANY`, `_LS_START`, `_PIN_SWEEPS`,
+/// `_PIN_CARRY`, `_PATIENCE`, `_INF_FAIL`, `_FOLLOW`, with 0/1 for the switches); unset = defaults. Used by
 /// `corra bench` and `corra solve` (whose single solve is a cold one: no sweeps).
 pub(crate) fn tune(d: &mut controller::ddp::Ddp) {
     let get = |k: &str| -> Option<f64> {
@@ -452,6 +452,9 @@ pub(crate) fn tune(d: &mut controller::ddp::Ddp) {
     }
     if let Some(v) = get("MIN_STEP") {
         d.min_step = v;
+    }
+    if let Some(v) = get("RETRY_MIN_STEP") {
+        d.retry_min_step = v;
     }
     if let Some(v) = get("CURVATURE_STEP") {
         d.curvature_step = v;
