@@ -159,14 +159,14 @@ pub struct Ddp {
     /// Smallest step of a line search in the iteration after a failed one (default
     /// [`RETRY_MIN_STEP`]; at most `min_step`, it searches as deep as the first): the
     /// failed search tried every step down to `min_step` from the same nominal, and the
-    /// next one differs only in its regularisation (and the curvature flag and the sweeps'
-    /// pins). Measured in
-    /// session 9 (`docs/core.md`) against full-depth retries: the bench's 200 cold solves
-    /// at N = 48 with 9 obstacles took 24 % fewer stage evaluations for costs equal in
-    /// geometric mean (1 - 2e-5; 9 solves worse by more than 1e-6, the worst by 5.5 %, 13
-    /// better); its warm steps are unchanged; the closed loop's Table II warm p99 at N = 48
-    /// fell from 1.6-1.7 to 1.0-1.2 ms, Table I 207 -> 208 of 240. A floor of 2^-10 found
-    /// lower costs (geometric mean 0.991) but gave Table I 201.
+    /// next one differs only in its regularisation (and the curvature flag and the
+    /// sweeps' pins). Measured in session 9 (`docs/core.md`) against full-depth retries:
+    /// the bench's 200 cold solves at N = 48 with 9 obstacles took 24 % fewer stage
+    /// evaluations for costs equal in geometric mean (1 - 2e-5; 9 solves worse by more
+    /// than 1e-6, the worst by 5.5 %, 13 better); its warm steps are unchanged; the closed
+    /// loop's Table II warm p99 at N = 48 fell from 1.6-1.7 to 1.0-1.2 ms, Table I 207 ->
+    /// 208 of 240. A floor of 2^-10 found lower costs (geometric mean 0.991) but gave
+    /// Table I 201.
     pub retry_min_step: f64,
     /// Active-set sweeps per iteration on the linearised problem (default [`PIN_SWEEPS`];
     /// 0 = off): after a backward pass, the linear model's trajectory under
