@@ -824,13 +824,16 @@ mod tests {
     use crate::config::Config;
 
     /// A rollout's bounds (values only, over whatever the buffer held) completed by
-    /// `complete_slopes` are exactly `bounds`: every field, bit for bit, including where a
-    /// uy bound is clipped to the physical limit, the ux lower bound switches between
-    /// `-vx/T` and `ux_min`, and no obstacle is within reach.
+    /// `complete_slopes` are exactly `bounds`: every field, bit for bit (NaN and -0.0
+    /// included, by their `Debug` text), where either uy bound is clipped to the physical
+    /// limit, defined by the road edge or by an obstacle, and the ux lower bound is `-vx/T`
+    /// or `ux_min`. (The derivatives' values are checked by finite differences in
+    /// `tests/core_corridor.rs`.)
     #[test]
     fn completed_rollout_bounds_equal_the_full_evaluation() {
         let mut cfg = Config::default();
         cfg.ego.uy_max = Some(3.0);
+        cfg.ego.uy_min = Some(-3.0);
         let p = Params::from_config(&cfg);
         let mk = |id: u32, x: f64, lane: u32, vx: f64| Obstacle {
             id,
@@ -857,7 +860,9 @@ mod tests {
             by: [9; 2],
             t1: [f64::NAN; 2],
         };
-        let (mut clipped, mut ux_floor, mut checked) = (0, 0, 0);
+        // Cases seen: uy upper / lower bound clipped, defined by the road edge, by an
+        // obstacle; ux lower bound at ux_min; evaluations.
+        let mut seen = [0usize; 6];
         for k in 0..c.stages() {
             for i in 0..60 {
                 let x = -20.0 + 3.0 * i as f64;
@@ -872,15 +877,18 @@ mod tests {
                         format!("{full:?}"),
                         "stage {k} state {s:?}"
                     );
-                    clipped += usize::from(full.by.contains(&BY_CLIP));
-                    ux_floor += usize::from(full.d_lo[0] == [0.0; 4]);
-                    checked += 1;
+                    seen[0] += usize::from(full.by[0] == BY_CLIP);
+                    seen[1] += usize::from(full.by[1] == BY_CLIP);
+                    seen[2] += usize::from(full.by.contains(&BY_EDGE));
+                    seen[3] += usize::from(full.by.iter().any(|&b| b < BY_EDGE));
+                    seen[4] += usize::from(full.d_lo[0] == [0.0; 4]);
+                    seen[5] += 1;
                 }
             }
         }
         assert!(
-            clipped > 0 && ux_floor > 0 && ux_floor < checked,
-            "{clipped} {ux_floor}"
+            seen[..5].iter().all(|&n| n > 0) && seen[4] < seen[5],
+            "cases not all exercised: {seen:?}"
         );
     }
 }

@@ -11,9 +11,9 @@
 //!   free one minimises Q given it. The value function is propagated through that law.
 //! - Forward pass: `u = u_bar + eps k + K (s - s_bar)` clamped into the bounds at the state
 //!   actually reached (every trial is a clamped rollout, hence feasible whenever the
-//!   bounds do not cross), backtracking `eps = 1, 1/2, ... , 2^-16` (`MIN_STEP`), or down to
-//!   [`Ddp::retry_min_step`] in the iteration after a failed search; a trial is accepted on
-//!   a decrease of (total bound crossing, cost) in that order.
+//!   bounds do not cross), backtracking `eps = 1, 1/2, ... , 2^-16` (`MIN_STEP`), or down
+//!   to [`Ddp::retry_min_step`] in an iteration after one without an accepted step; a trial
+//!   is accepted on a decrease of (total bound crossing, cost) in that order.
 //! - Globalisation: Levenberg-Marquardt regularisation `Quu + mu I`, raised tenfold when
 //!   the line search fails and lowered after a success, or after a failed search whose
 //!   last trial moved the controls by less than the tolerance.
@@ -156,17 +156,20 @@ pub struct Ddp {
     /// Line-search start: 0 starts every line search at the full step; `f > 0` starts it
     /// at `min(1, f * alpha)` with `alpha` the last accepted step (development tunable).
     pub ls_start: f64,
-    /// Smallest step of a line search in the iteration after a failed one (default
-    /// [`RETRY_MIN_STEP`]; at most `min_step`, it searches as deep as the first): the
-    /// failed search tried every step down to `min_step` from the same nominal, and the
-    /// next one differs only in its regularisation (and the curvature flag and the
-    /// sweeps' pins). Measured in session 9 (`docs/core.md`) against full-depth retries:
-    /// the bench's 200 cold solves at N = 48 with 9 obstacles took 24 % fewer stage
-    /// evaluations for costs equal in geometric mean (1 - 2e-5; 9 solves worse by more
-    /// than 1e-6, the worst by 5.5 %, 13 better); its warm steps are unchanged; the closed
-    /// loop's Table II warm p99 at N = 48 fell from 1.6-1.7 to 1.0-1.2 ms, Table I 207 ->
-    /// 208 of 240. A floor of 2^-10 found lower costs (geometric mean 0.991) but gave
-    /// Table I 201.
+    /// Smallest step of a line search in the iteration after one without an accepted step
+    /// (default [`RETRY_MIN_STEP`]; at most `min_step`, it searches as deep as the
+    /// first). Such a retry starts from the same nominal as the failed search, which went
+    /// down to `min_step` (or, for a failed retry, to this floor); only the regularisation
+    /// (raised, or lowered when that search's last complete trial moved less than the
+    /// tolerance), the curvature flag (off after a failure) and the sweeps' pins differ.
+    /// A shorter retry also has fewer chances to end on a trial below the tolerance, so
+    /// `mu` is raised more often. Measured in session 9 (`docs/core.md`) against
+    /// full-depth retries: the bench's 200 cold solves at N = 48 with 9 obstacles took
+    /// 24 % fewer stage evaluations for costs equal in geometric mean (1 - 2e-5; 9 solves
+    /// worse by more than 1e-6, the worst by 5.5 %, 13 better); its warm steps are
+    /// unchanged; the closed loop's Table II warm p99 at N = 48 fell from 1.6-1.7 to
+    /// 1.0-1.2 ms, Table I 207 -> 208 of 240. A floor of 2^-10 found lower costs
+    /// (geometric mean 0.991) but gave Table I 201.
     pub retry_min_step: f64,
     /// Active-set sweeps per iteration on the linearised problem (default [`PIN_SWEEPS`];
     /// 0 = off): after a backward pass, the linear model's trajectory under
@@ -220,8 +223,9 @@ pub struct Ddp {
     vstore: Box<[(Vector4<f64>, Matrix4<f64>); MAX_HORIZON]>,
     /// Horizon of the last solve (0 before the first): what [`Ddp::solve_shifted`] shifts.
     last_n: usize,
-    /// Whether the nominal's bounds carry their x-derivatives (a converged solve skips
-    /// them; the diagnostics' backward passes add them first).
+    /// Whether the nominal's bounds carry their derivatives (rollouts write only the
+    /// values, so until `complete_nominal` every derivative in `nom.bnd` is stale, left by
+    /// an earlier rollout; a converged solve skips it, the diagnostics' passes add them).
     nom_complete: bool,
     stats: SolveStats,
 }
@@ -984,8 +988,9 @@ impl Ddp {
                     .map(|(a, b)| u32::from(a[0] != b[0]) + u32::from(a[1] != b[1]))
                     .sum();
                 std::mem::swap(&mut self.nom, &mut self.trial);
-                // The x-derivatives are for the next backward pass: a converged solve has
-                // none (the plan reads only the bounds' values; the diagnostics complete it).
+                // The derivatives are for the next backward pass: a converged solve leaves
+                // them stale (the plan reads only the bounds' values; the diagnostics
+                // complete it).
                 if converged {
                     self.nom_complete = false;
                 } else {

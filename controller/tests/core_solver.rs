@@ -10,7 +10,7 @@ use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus};
 use controller::corridor::Corridor;
 use controller::ddp::Ddp;
-use controller::mpc::{Mpc, NoClock, Plan, SolveStatus};
+use controller::mpc::{Mpc, NoClock, Plan, SolveInfo, SolveStatus};
 use controller::{Obstacle, Params, State};
 use core_common::{Dense, check_plan, dense_cost, obs, params};
 use nalgebra::DVector;
@@ -611,6 +611,19 @@ fn bench_like_scene(p: &Params, seed: u64) -> (State, Vec<Obstacle>, Vec<i8>) {
     (x0, o, l)
 }
 
+/// The MPC's last plan from `x0` is a feasible clamped rollout, and its status is honest:
+/// `Infeasible` exactly at the plan's first crossed stage and axis, otherwise none crossed.
+fn assert_honest_plan(p: &Params, mpc: &Mpc, x0: &State, info: SolveInfo, what: &str) {
+    let first = check_plan(p, mpc.corridor(), x0, mpc.plan());
+    assert!(first.is_ok(), "{what}: {first:?}");
+    match info.status {
+        SolveStatus::Infeasible { stage, axis } => {
+            assert_eq!(first, Ok(Some((stage, axis))), "{what}")
+        }
+        _ => assert_eq!(first, Ok(None), "{what}"),
+    }
+}
+
 /// The MPC's cold start inside the corridor (`mpc::corridor_start`) against zero controls
 /// on bench-like scenes at the shipped limits (50 iterations): every plan is a feasible
 /// clamped rollout with an honest status; it needs fewer iterations in all and at the
@@ -630,14 +643,13 @@ fn corridor_cold_start_beats_zero_controls() {
             let mut mpc = Mpc::new(&p);
             mpc.cold_start = corridor;
             let (_, info) = mpc.step(&x0, &o, &l, 0.0, &NoClock);
-            let first = check_plan(&p, mpc.corridor(), &x0, mpc.plan());
-            assert!(first.is_ok(), "seed {seed} corridor {corridor}: {first:?}");
-            match info.status {
-                SolveStatus::Infeasible { stage, axis } => {
-                    assert_eq!(first, Ok(Some((stage, axis))), "seed {seed}")
-                }
-                _ => assert_eq!(first, Ok(None), "seed {seed}"),
-            }
+            assert_honest_plan(
+                &p,
+                &mpc,
+                &x0,
+                info,
+                &format!("seed {seed} corridor {corridor}"),
+            );
             res.push(info);
         }
         let (c, z) = (res[0], res[1]);
@@ -991,14 +1003,7 @@ fn retried_line_searches_stop_at_the_retry_step() {
                 ddp.retry_min_step = ddp.min_step;
             }
             let (_, info) = mpc.step(&x0, &o, &l, 0.0, &NoClock);
-            let first = check_plan(&p, mpc.corridor(), &x0, mpc.plan());
-            assert!(first.is_ok(), "seed {seed} short {short}: {first:?}");
-            match info.status {
-                SolveStatus::Infeasible { stage, axis } => {
-                    assert_eq!(first, Ok(Some((stage, axis))), "seed {seed}")
-                }
-                _ => assert_eq!(first, Ok(None), "seed {seed}"),
-            }
+            assert_honest_plan(&p, &mpc, &x0, info, &format!("seed {seed} short {short}"));
             let d = mpc.solver();
             let rollouts = u64::from(d.stats().rollouts);
             if short {
