@@ -62,6 +62,8 @@ use shm_types::MAX_HORIZON;
 /// the step (the bound moves with the state); stopping the search at 2^-10 turned those
 /// iterations into failures and raised the regularisation.
 const MIN_STEP: f64 = 1.0 / 65536.0;
+/// Default of [`Ddp::ls_resume`].
+pub const LS_RESUME: f64 = 8.0;
 /// Default of [`Ddp::retry_min_step`].
 pub const RETRY_MIN_STEP: f64 = 1.0 / 64.0;
 /// [`Ddp::pin_sweeps`]: a component released from its bounds by an active-set sweep.
@@ -156,6 +158,18 @@ pub struct Ddp {
     /// Line-search start: 0 starts every line search at the full step; `f > 0` starts it
     /// at `min(1, f * alpha)` with `alpha` the last accepted step (development tunable).
     pub ls_start: f64,
+    /// Where a line search goes after its full step fails: `min(1/2, f * alpha)` with
+    /// `f` this (default [`LS_RESUME`]) and `alpha` the solve's last accepted step, then
+    /// halving as before; 0 halves from 1/2. The full step is always tried first (near
+    /// the solution it converges), and the steps between 1/2 and `8 alpha` that plain
+    /// halving would try first rarely pass after a short step. Measured in session 9
+    /// (`docs/core.md`): the bench's 200 cold solves at N = 48 with 9 obstacles took 28 %
+    /// fewer stage evaluations and 3 % more iterations (39 at the cap instead of 34),
+    /// costs 0.6 % lower in geometric mean (18 solves worse by more than 1e-6, the worst
+    /// 2.2x, 19 better); the closed loop's Table II warm p99 at N = 48 0.60-0.70 ms
+    /// instead of 1.0-1.2, Table I 205 instead of 208 of 240, 0 collided runs. With 16 one
+    /// run of 240 collided (rear-ended during a long minimum-risk manoeuvre).
+    pub ls_resume: f64,
     /// Smallest step of a line search in the iteration after one without an accepted step
     /// (default [`RETRY_MIN_STEP`]; at most `min_step`, it searches as deep as the
     /// first). Such a retry starts from the same nominal as the failed search, which went
@@ -356,6 +370,7 @@ impl Ddp {
             mu_shrink: 0.25,
             min_step: MIN_STEP,
             ls_start: 0.0,
+            ls_resume: LS_RESUME,
             retry_min_step: RETRY_MIN_STEP,
             pin_sweeps: PIN_SWEEPS,
             pin_carry: true,
@@ -970,7 +985,11 @@ impl Ddp {
                     accepted = true;
                     break;
                 }
-                alpha *= 0.5;
+                alpha = if alpha == 1.0 && self.ls_resume > 0.0 {
+                    (self.ls_resume * last_alpha).min(0.5)
+                } else {
+                    alpha * 0.5
+                };
                 if alpha < floor {
                     break;
                 }

@@ -1058,3 +1058,114 @@ fn retried_line_searches_stop_at_the_retry_step() {
         "short retries' costs are worse on the whole: {geo}"
     );
 }
+
+/// After a failed full step the line search resumes at `min(1/2, ls_resume * alpha)`,
+/// `alpha` the last accepted step, instead of halving from 1/2 (`Ddp::ls_resume`). On
+/// bench-like cold solves at the shipped limits: every plan is a feasible clamped rollout
+/// with an honest status; each solve's rollouts are at most what its trace accounts for
+/// with that resume (so the test fails when the search halves from 1/2 after a small
+/// step), fewer in all than with plain halving; and the costs are not worse at the
+/// median, and by at most 0.5 % in geometric mean (as for the retries above; measured
+/// here 1.0003, 2 scenes worse by up to 3.8 %, 4 better; on the bench's 200 cold solves
+/// 0.994, `docs/core.md` session 9).
+#[test]
+fn line_search_resumes_near_the_last_accepted_step() {
+    let p = shipped_params();
+    let (mut ro_resume, mut ro_halve, mut jumps) = (0u64, 0u64, 0u32);
+    let mut ratios = Vec::new();
+    for seed in 0..60u64 {
+        let (x0, o, l) = bench_like_scene(&p, seed);
+        let mut res = Vec::new();
+        for resume in [true, false] {
+            let mut mpc = Mpc::new(&p);
+            if !resume {
+                mpc.solver_mut().0.ls_resume = 0.0;
+            }
+            let (_, info) = mpc.step(&x0, &o, &l, 0.0, &NoClock);
+            assert_honest_plan(&p, &mpc, &x0, info, &format!("seed {seed} resume {resume}"));
+            let d = mpc.solver();
+            let rollouts = u64::from(d.stats().rollouts);
+            if resume {
+                let bound = trials_accounted(d, info.iterations, &mut jumps);
+                assert!(
+                    rollouts <= bound,
+                    "seed {seed}: {rollouts} rollouts, the trace accounts for {bound}"
+                );
+                ro_resume += rollouts;
+            } else {
+                ro_halve += rollouts;
+            }
+            res.push(info);
+        }
+        let feasible = |s: SolveStatus| !matches!(s, SolveStatus::Infeasible { .. });
+        if feasible(res[0].status) && feasible(res[1].status) {
+            ratios.push(res[0].cost / res[1].cost);
+        }
+    }
+    ratios.sort_by(f64::total_cmp);
+    let geo = (ratios.iter().map(|r| r.ln()).sum::<f64>() / ratios.len() as f64).exp();
+    let median = ratios[ratios.len() / 2];
+    eprintln!(
+        "rollouts {ro_resume} resuming against {ro_halve} halving ({jumps} iterations would \
+         resume below 1/2); cost ratio over {} feasible pairs: min {:.4} p50 {median:.6} \
+         max {:.4}, geometric mean {geo:.5}, worse by > 1e-6 in {}, better in {}",
+        ratios.len(),
+        ratios[0],
+        ratios[ratios.len() - 1],
+        ratios.iter().filter(|&&r| r > 1.0 + 1e-6).count(),
+        ratios.iter().filter(|&&r| r < 1.0 - 1e-6).count()
+    );
+    assert!(
+        jumps > 0,
+        "no search resumed below 1/2: the case is not exercised"
+    );
+    assert!(ro_resume < ro_halve, "rollouts {ro_resume} vs {ro_halve}");
+    assert!(median <= 1.0 + 1e-9, "median cost ratio {median}");
+    assert!(
+        geo <= 1.005,
+        "resumed searches' costs are worse on the whole: {geo}"
+    );
+}
+
+/// The most rollouts a solve's trace accounts for: the first rollout, then per iteration
+/// the full step and, when it is not accepted, the halvings from
+/// `min(1/2, ls_resume * last accepted step)` (1/2 with `ls_resume = 0`) down to the
+/// accepted step, or to the floor of a failed search (`min_step`, `retry_min_step` after an
+/// iteration without an accepted step; alpha 0 in the trace). Counts in `jumps` the
+/// iterations whose resume point is below 1/2.
+fn trials_accounted(d: &Ddp, iterations: u32, jumps: &mut u32) -> u64 {
+    // Halvings from `from` down to `to` inclusive (none when `to` is above `from`).
+    let levels = |from: f64, to: f64| {
+        if to > from {
+            0
+        } else {
+            (from / to).log2().floor() as u64 + 1
+        }
+    };
+    let (mut bound, mut last, mut after_fail) = (1u64, 1.0f64, false);
+    for t in d.trace.iter().take(iterations as usize) {
+        let start = if d.ls_resume > 0.0 {
+            (d.ls_resume * last).min(0.5)
+        } else {
+            0.5
+        };
+        if start < 0.5 {
+            *jumps += 1;
+        }
+        let floor = if after_fail {
+            d.retry_min_step.max(d.min_step)
+        } else {
+            d.min_step
+        };
+        bound += 1 + match t.2 {
+            a if a == 1.0 => 0,
+            a if a > 0.0 => levels(start, a),
+            _ => levels(start, floor),
+        };
+        if t.2 > 0.0 {
+            last = t.2;
+        }
+        after_fail = t.2 == 0.0;
+    }
+    bound
+}

@@ -432,7 +432,7 @@ fn diag(p: &Params, ego: &State, obs: &[Obstacle], lam: &[i8]) {
 
 /// Development overrides of the solver's tunables from the environment
 /// (`CORRA_DDP_MU_START`, `_MU_GROW`, `_MU_SHRINK`, `_MIN_STEP`, `_RETRY_MIN_STEP`,
-/// `_CURVATURE_STEP`, `_CURVATURE`, `_CURVATURE_ANY`, `_LS_START`, `_PIN_SWEEPS`,
+/// `_CURVATURE_STEP`, `_CURVATURE`, `_CURVATURE_ANY`, `_LS_START`, `_LS_RESUME`, `_PIN_SWEEPS`,
 /// `_PIN_CARRY`, `_PATIENCE`, `_INF_FAIL`, `_FOLLOW`, with 0/1 for the switches); unset = defaults. Used by
 /// `corra bench` and `corra solve` (whose single solve is a cold one: no sweeps).
 pub(crate) fn tune(d: &mut controller::ddp::Ddp) {
@@ -467,6 +467,9 @@ pub(crate) fn tune(d: &mut controller::ddp::Ddp) {
     }
     if let Some(v) = get("LS_START") {
         d.ls_start = v;
+    }
+    if let Some(v) = get("LS_RESUME") {
+        d.ls_resume = v;
     }
     if let Some(v) = get("PIN_SWEEPS") {
         d.pin_sweeps = v as u32;
