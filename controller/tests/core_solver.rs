@@ -1157,10 +1157,12 @@ fn trials_accounted(d: &Ddp, iterations: u32, jumps: &mut u32) -> u64 {
         } else {
             d.min_step
         };
-        bound += 1 + match t.2 {
-            a if a == 1.0 => 0,
-            a if a > 0.0 => levels(start, a),
-            _ => levels(start, floor),
+        bound += 1 + if t.2 == 1.0 {
+            0
+        } else if t.2 > 0.0 {
+            levels(start, t.2)
+        } else {
+            levels(start, floor)
         };
         if t.2 > 0.0 {
             last = t.2;
