@@ -160,15 +160,17 @@ pub struct Ddp {
     pub ls_start: f64,
     /// Where a line search goes after its full step fails: `min(1/2, f * alpha)` with
     /// `f` this (default [`LS_RESUME`]) and `alpha` the solve's last accepted step, then
-    /// halving as before; 0 halves from 1/2. The full step is always tried first (near
-    /// the solution it converges), and the steps between 1/2 and `8 alpha` that plain
-    /// halving would try first rarely pass after a short step. Measured in session 9
-    /// (`docs/core.md`): the bench's 200 cold solves at N = 48 with 9 obstacles took 28 %
-    /// fewer stage evaluations and 3 % more iterations (39 at the cap instead of 34),
-    /// costs 0.6 % lower in geometric mean (18 solves worse by more than 1e-6, the worst
-    /// 2.2x, 19 better); the closed loop's Table II warm p99 at N = 48 0.60-0.70 ms
-    /// instead of 1.0-1.2, Table I 205 instead of 208 of 240, 0 collided runs. With 16 one
-    /// run of 240 collided (rear-ended during a long minimum-risk manoeuvre).
+    /// halving as before; 0 halves from 1/2. When that point is below the search's floor
+    /// (`min_step`, or `retry_min_step` in a retry) only the full step is tried. With
+    /// `ls_start = 0` (the default) the full step is always tried first (near the solution
+    /// it converges); the steps between 1/2 and `f alpha` that plain halving would try
+    /// first rarely pass after a short step. Measured in session 9 (`docs/core.md`) with
+    /// `f = 8`: the bench's 200 cold solves at N = 48 with 9 obstacles took 28 % fewer
+    /// stage evaluations and 3 % more iterations (39 at the cap instead of 34), costs
+    /// 0.6 % lower in geometric mean (18 solves worse by more than 1e-6, the worst 2.2x,
+    /// 19 better); the closed loop's Table II warm p99 at N = 48 0.60-0.70 ms instead of
+    /// 1.0-1.2, Table I 205 instead of 208 of 240, 0 collided runs. With `f = 16` one run
+    /// of 240 collided (rear-ended during a long minimum-risk manoeuvre).
     pub ls_resume: f64,
     /// Smallest step of a line search in the iteration after one without an accepted step
     /// (default [`RETRY_MIN_STEP`]; at most `min_step`, it searches as deep as the

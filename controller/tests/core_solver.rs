@@ -978,14 +978,15 @@ fn unsettled_sweeps_stop_for_the_rest_of_the_solve() {
 
 /// After a failed line search the next one stops at `Ddp::retry_min_step` (the failed one
 /// went down to `min_step` from the same nominal). On bench-like cold solves at the shipped
-/// limits: every plan is a feasible clamped rollout with an honest status; each solve's
-/// rollouts are at most what its trace accounts for with the shorter retries (so the test
-/// fails when a retry searches as deep as a first search), fewer in all than with
-/// full-depth retries; and the costs are not worse at the median, and by at most 0.5 % in
-/// geometric mean. A few scenes end elsewhere, either way (printed): one (seed 9) is
-/// 33 % above the deep retries' cost, both solves at the iteration cap and still
-/// descending; without it the geometric mean is below 1. On the bench's 200 cold solves
-/// it is 1 - 2e-5 (`docs/core.md`, session 9).
+/// limits, with plain halving (`Ddp::ls_resume = 0`, as when this was measured): every
+/// plan is a feasible clamped rollout with an honest status; each solve's rollouts are at
+/// most what its trace accounts for with the shorter retries (so the test fails when a
+/// retry searches as deep as a first search), fewer in all than with full-depth retries;
+/// and the costs are not worse at the median, and by at most 0.5 % in geometric mean. A
+/// few scenes end elsewhere, either way (printed): one (seed 9) is 33 % above the deep
+/// retries' cost, both solves at the iteration cap and still descending; without it the
+/// geometric mean is below 1. On the bench's 200 cold solves it is 1 - 2e-5
+/// (`docs/core.md`, session 9).
 #[test]
 fn retried_line_searches_stop_at_the_retry_step() {
     let p = shipped_params();
@@ -999,6 +1000,8 @@ fn retried_line_searches_stop_at_the_retry_step() {
         for short in [true, false] {
             let mut mpc = Mpc::new(&p);
             let ddp = mpc.solver_mut().0;
+            // Plain halving, so that the trace's steps account for every trial.
+            ddp.ls_resume = 0.0;
             if !short {
                 ddp.retry_min_step = ddp.min_step;
             }
@@ -1142,6 +1145,14 @@ fn trials_accounted(d: &Ddp, iterations: u32, jumps: &mut u32) -> u64 {
             (from / to).log2().floor() as u64 + 1
         }
     };
+    assert_eq!(
+        d.ls_start, 0.0,
+        "the accounting assumes searches start at the full step"
+    );
+    assert!(
+        iterations as usize <= d.trace.len(),
+        "{iterations} iterations, trace too short"
+    );
     let (mut bound, mut last, mut after_fail) = (1u64, 1.0f64, false);
     for t in d.trace.iter().take(iterations as usize) {
         let start = if d.ls_resume > 0.0 {
