@@ -989,77 +989,15 @@ fn unsettled_sweeps_stop_for_the_rest_of_the_solve() {
 /// (`docs/core.md`, session 9).
 #[test]
 fn retried_line_searches_stop_at_the_retry_step() {
-    let p = shipped_params();
-    // Trials of a search from the full step down to `step` (halving).
-    let depth = |step: f64| (1.0 / step).log2().floor() as u32 + 1;
-    let (mut ro_short, mut ro_deep, mut retries) = (0u64, 0u64, 0u32);
-    let mut ratios = Vec::new();
-    for seed in 0..60u64 {
-        let (x0, o, l) = bench_like_scene(&p, seed);
-        let mut res = Vec::new();
-        for short in [true, false] {
-            let mut mpc = Mpc::new(&p);
-            let ddp = mpc.solver_mut().0;
-            // Plain halving, so that the trace's steps account for every trial.
-            ddp.ls_resume = 0.0;
-            if !short {
-                ddp.retry_min_step = ddp.min_step;
-            }
-            let (_, info) = mpc.step(&x0, &o, &l, 0.0, &NoClock);
-            assert_honest_plan(&p, &mpc, &x0, info, &format!("seed {seed} short {short}"));
-            let d = mpc.solver();
-            let rollouts = u64::from(d.stats().rollouts);
-            if short {
-                // The first rollout, then per iteration the trials down to the accepted
-                // step, or to the smallest step of a failed search (0 recorded).
-                let (mut bound, mut after_fail) = (1u64, false);
-                for t in d.trace.iter().take(info.iterations as usize) {
-                    let trials = if t.2 > 0.0 {
-                        depth(t.2)
-                    } else if after_fail {
-                        retries += 1;
-                        depth(d.retry_min_step.max(d.min_step))
-                    } else {
-                        depth(d.min_step)
-                    };
-                    bound += u64::from(trials);
-                    after_fail = t.2 == 0.0;
-                }
-                assert!(
-                    rollouts <= bound,
-                    "seed {seed}: {rollouts} rollouts, the trace accounts for {bound}"
-                );
-                ro_short += rollouts;
-            } else {
-                ro_deep += rollouts;
-            }
-            res.push(info);
+    let ab = cold_solves_against(|ddp, short| {
+        ddp.ls_resume = 0.0;
+        if !short {
+            ddp.retry_min_step = ddp.min_step;
         }
-        let feasible = |s: SolveStatus| !matches!(s, SolveStatus::Infeasible { .. });
-        if feasible(res[0].status) && feasible(res[1].status) {
-            ratios.push(res[0].cost / res[1].cost);
-        }
-    }
-    ratios.sort_by(f64::total_cmp);
-    let geo = (ratios.iter().map(|r| r.ln()).sum::<f64>() / ratios.len() as f64).exp();
-    let median = ratios[ratios.len() / 2];
-    eprintln!(
-        "rollouts {ro_short} with short retries against {ro_deep} ({retries} retries failed); \
-         cost ratio short/deep over {} feasible pairs: min {:.4} p50 {median:.6} max {:.4}, \
-         geometric mean {geo:.5}, worse by > 1e-6 in {}, better in {}",
-        ratios.len(),
-        ratios[0],
-        ratios[ratios.len() - 1],
-        ratios.iter().filter(|&&r| r > 1.0 + 1e-6).count(),
-        ratios.iter().filter(|&&r| r < 1.0 - 1e-6).count()
-    );
-    assert!(retries > 0, "no failed retry: the case is not exercised");
-    assert!(ro_short < ro_deep, "rollouts {ro_short} vs {ro_deep}");
-    assert!(median <= 1.0 + 1e-9, "median cost ratio {median}");
-    assert!(
-        geo <= 1.005,
-        "short retries' costs are worse on the whole: {geo}"
-    );
+    });
+    ab.print("short retries", "deep retries");
+    assert!(ab.retries > 0, "no failed retry: the case is not exercised");
+    ab.assert_fewer_rollouts_and_no_worse_cost();
 }
 
 /// After a failed full step the line search resumes at `min(1/2, ls_resume * alpha)`,
@@ -1073,78 +1011,124 @@ fn retried_line_searches_stop_at_the_retry_step() {
 /// 0.994, `docs/core.md` session 9).
 #[test]
 fn line_search_resumes_near_the_last_accepted_step() {
+    let ab = cold_solves_against(|ddp, resume| {
+        if !resume {
+            ddp.ls_resume = 0.0;
+        }
+    });
+    ab.print("resuming", "halving");
+    assert!(
+        ab.resumed > 0,
+        "no search resumed below 1/2: the case is not exercised"
+    );
+    ab.assert_fewer_rollouts_and_no_worse_cost();
+}
+
+/// Two solver settings on the same 60 bench-like cold solves (`set(ddp, true)` for the
+/// first, `set(ddp, false)` for the second), at the shipped limits.
+struct ColdAb {
+    rollouts: [u64; 2],
+    /// First setting: failed searches after an iteration without an accepted step, and
+    /// iterations whose resume point is below 1/2 (see [`trials_accounted`]).
+    retries: u32,
+    resumed: u32,
+    /// Cost ratios first / second over the scenes where neither is infeasible, sorted.
+    ratios: Vec<f64>,
+}
+
+/// Runs [`ColdAb`]: every plan is checked ([`assert_honest_plan`]) and each of the first
+/// setting's solves against what its trace accounts for ([`trials_accounted`]).
+fn cold_solves_against(set: impl Fn(&mut Ddp, bool)) -> ColdAb {
     let p = shipped_params();
-    let (mut ro_resume, mut ro_halve, mut jumps) = (0u64, 0u64, 0u32);
-    let mut ratios = Vec::new();
+    let mut ab = ColdAb {
+        rollouts: [0; 2],
+        retries: 0,
+        resumed: 0,
+        ratios: Vec::new(),
+    };
     for seed in 0..60u64 {
         let (x0, o, l) = bench_like_scene(&p, seed);
         let mut res = Vec::new();
-        for resume in [true, false] {
+        for (i, first) in [true, false].into_iter().enumerate() {
             let mut mpc = Mpc::new(&p);
-            if !resume {
-                mpc.solver_mut().0.ls_resume = 0.0;
-            }
+            set(mpc.solver_mut().0, first);
             let (_, info) = mpc.step(&x0, &o, &l, 0.0, &NoClock);
-            assert_honest_plan(&p, &mpc, &x0, info, &format!("seed {seed} resume {resume}"));
+            assert_honest_plan(&p, &mpc, &x0, info, &format!("seed {seed} first {first}"));
             let d = mpc.solver();
             let rollouts = u64::from(d.stats().rollouts);
-            if resume {
-                let bound = trials_accounted(d, info.iterations, &mut jumps);
+            if first {
+                let (bound, retries, resumed) = trials_accounted(d, info.iterations);
                 assert!(
                     rollouts <= bound,
                     "seed {seed}: {rollouts} rollouts, the trace accounts for {bound}"
                 );
-                ro_resume += rollouts;
-            } else {
-                ro_halve += rollouts;
+                ab.retries += retries;
+                ab.resumed += resumed;
             }
+            ab.rollouts[i] += rollouts;
             res.push(info);
         }
         let feasible = |s: SolveStatus| !matches!(s, SolveStatus::Infeasible { .. });
         if feasible(res[0].status) && feasible(res[1].status) {
-            ratios.push(res[0].cost / res[1].cost);
+            ab.ratios.push(res[0].cost / res[1].cost);
         }
     }
-    ratios.sort_by(f64::total_cmp);
-    let geo = (ratios.iter().map(|r| r.ln()).sum::<f64>() / ratios.len() as f64).exp();
-    let median = ratios[ratios.len() / 2];
-    eprintln!(
-        "rollouts {ro_resume} resuming against {ro_halve} halving ({jumps} iterations would \
-         resume below 1/2); cost ratio over {} feasible pairs: min {:.4} p50 {median:.6} \
-         max {:.4}, geometric mean {geo:.5}, worse by > 1e-6 in {}, better in {}",
-        ratios.len(),
-        ratios[0],
-        ratios[ratios.len() - 1],
-        ratios.iter().filter(|&&r| r > 1.0 + 1e-6).count(),
-        ratios.iter().filter(|&&r| r < 1.0 - 1e-6).count()
-    );
-    assert!(
-        jumps > 0,
-        "no search resumed below 1/2: the case is not exercised"
-    );
-    assert!(ro_resume < ro_halve, "rollouts {ro_resume} vs {ro_halve}");
-    assert!(median <= 1.0 + 1e-9, "median cost ratio {median}");
-    assert!(
-        geo <= 1.005,
-        "resumed searches' costs are worse on the whole: {geo}"
-    );
+    ab.ratios.sort_by(f64::total_cmp);
+    ab
+}
+
+impl ColdAb {
+    fn geo(&self) -> f64 {
+        (self.ratios.iter().map(|r| r.ln()).sum::<f64>() / self.ratios.len() as f64).exp()
+    }
+
+    fn median(&self) -> f64 {
+        self.ratios[self.ratios.len() / 2]
+    }
+
+    fn print(&self, first: &str, second: &str) {
+        let r = &self.ratios;
+        eprintln!(
+            "rollouts {} {first} against {} {second} ({} failed retries, {} iterations \
+             would resume below 1/2); cost ratio over {} feasible pairs: min {:.4} p50 \
+             {:.6} max {:.4}, geometric mean {:.5}, worse by > 1e-6 in {}, better in {}",
+            self.rollouts[0],
+            self.rollouts[1],
+            self.retries,
+            self.resumed,
+            r.len(),
+            r[0],
+            self.median(),
+            r[r.len() - 1],
+            self.geo(),
+            r.iter().filter(|&&x| x > 1.0 + 1e-6).count(),
+            r.iter().filter(|&&x| x < 1.0 - 1e-6).count()
+        );
+    }
+
+    /// Fewer rollouts in all, the cost ratio's median at most 1 and its geometric mean at
+    /// most 1.005.
+    fn assert_fewer_rollouts_and_no_worse_cost(&self) {
+        let [a, b] = self.rollouts;
+        assert!(a < b, "rollouts {a} vs {b}");
+        let median = self.median();
+        assert!(median <= 1.0 + 1e-9, "median cost ratio {median}");
+        let geo = self.geo();
+        assert!(
+            geo <= 1.005,
+            "the costs are worse on the whole: geometric mean {geo}"
+        );
+    }
 }
 
 /// The most rollouts a solve's trace accounts for: the first rollout, then per iteration
 /// the full step and, when it is not accepted, the halvings from
 /// `min(1/2, ls_resume * last accepted step)` (1/2 with `ls_resume = 0`) down to the
 /// accepted step, or to the floor of a failed search (`min_step`, `retry_min_step` after an
-/// iteration without an accepted step; alpha 0 in the trace). Counts in `jumps` the
-/// iterations whose resume point is below 1/2.
-fn trials_accounted(d: &Ddp, iterations: u32, jumps: &mut u32) -> u64 {
-    // Halvings from `from` down to `to` inclusive (none when `to` is above `from`).
-    let levels = |from: f64, to: f64| {
-        if to > from {
-            0
-        } else {
-            (from / to).log2().floor() as u64 + 1
-        }
-    };
+/// iteration without an accepted step; alpha 0 in the trace). Also returns how many failed
+/// searches followed an iteration without an accepted step, and how many iterations had
+/// their resume point below 1/2.
+fn trials_accounted(d: &Ddp, iterations: u32) -> (u64, u32, u32) {
     assert_eq!(
         d.ls_start, 0.0,
         "the accounting assumes searches start at the full step"
@@ -1153,16 +1137,23 @@ fn trials_accounted(d: &Ddp, iterations: u32, jumps: &mut u32) -> u64 {
         iterations as usize <= d.trace.len(),
         "{iterations} iterations, trace too short"
     );
-    let (mut bound, mut last, mut after_fail) = (1u64, 1.0f64, false);
+    // Halvings from `from` down to `to` inclusive (none when `to` is above `from`).
+    let levels = |from: f64, to: f64| {
+        if to > from {
+            0
+        } else {
+            (from / to).log2().floor() as u64 + 1
+        }
+    };
+    let (mut bound, mut retries, mut resumed) = (1u64, 0u32, 0u32);
+    let (mut last, mut after_fail) = (1.0f64, false);
     for t in d.trace.iter().take(iterations as usize) {
         let start = if d.ls_resume > 0.0 {
             (d.ls_resume * last).min(0.5)
         } else {
             0.5
         };
-        if start < 0.5 {
-            *jumps += 1;
-        }
+        resumed += u32::from(start < 0.5);
         let floor = if after_fail {
             d.retry_min_step.max(d.min_step)
         } else {
@@ -1173,6 +1164,7 @@ fn trials_accounted(d: &Ddp, iterations: u32, jumps: &mut u32) -> u64 {
         } else if t.2 > 0.0 {
             levels(start, t.2)
         } else {
+            retries += u32::from(after_fail);
             levels(start, floor)
         };
         if t.2 > 0.0 {
@@ -1180,5 +1172,5 @@ fn trials_accounted(d: &Ddp, iterations: u32, jumps: &mut u32) -> u64 {
         }
         after_fail = t.2 == 0.0;
     }
-    bound
+    (bound, retries, resumed)
 }
