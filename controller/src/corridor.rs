@@ -722,8 +722,6 @@ impl Corridor {
     pub fn bounds_value_into(&self, k: usize, s: &State, b: &mut StageBounds) {
         self.values_into(k, s, b);
         self.affine_slopes(s, b);
-        b.dd_lo_x = [0.0; 2];
-        b.dd_hi_x = [0.0; 2];
     }
 
     /// What a trial rollout needs of [`Corridor::bounds_value`], written into `b`: the
@@ -763,7 +761,8 @@ impl Corridor {
     }
 
     /// The bounds' derivatives in y, vx, vy (constants: the bounds are affine in them)
-    /// and 0 for their x-derivatives, for `b` as [`Corridor::values_into`] left it at `s`.
+    /// and 0 for their first and second x-derivatives, for `b` as [`Corridor::values_into`]
+    /// left it at `s`.
     #[inline]
     fn affine_slopes(&self, s: &State, b: &mut StageBounds) {
         let lo_v = -s[2] / self.dt;
@@ -776,14 +775,14 @@ impl Corridor {
         let d_uy = [0.0, -self.g, 0.0, self.neg_2_dt];
         b.d_hi[1] = if b.by[0] == BY_CLIP { [0.0; 4] } else { d_uy };
         b.d_lo[1] = if b.by[1] == BY_CLIP { [0.0; 4] } else { d_uy };
+        b.dd_lo_x = [0.0; 2];
+        b.dd_hi_x = [0.0; 2];
     }
 
     /// Every derivative of `b` as [`Corridor::values_into`]`(k, s, b)` left it: then `b`
     /// equals [`Corridor::bounds`]`(k, s)`.
     pub(crate) fn complete_slopes(&self, k: usize, s: &State, b: &mut StageBounds) {
         self.affine_slopes(s, b);
-        b.dd_lo_x = [0.0; 2];
-        b.dd_hi_x = [0.0; 2];
         self.bounds_slope(k, s[0], b);
     }
 
