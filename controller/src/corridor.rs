@@ -545,26 +545,32 @@ impl Corridor {
     #[inline(always)]
     fn deepest(&self, c: &Cands, x: f64) -> (f64, u8, f64) {
         let list = c.list();
-        // Pass 1: the bounds (no exp) of the pulses not saturated at x, and the largest.
-        let mut keys = [f64::NEG_INFINITY; MAX_OBSTACLES];
+        // The bound (no exp) of a candidate's `ln(amp p)`; -inf when saturated at x.
+        let key_of = |cand: &Cand| {
+            let z1 = self.slope * (x - cand.sw);
+            let z2 = z1 - self.width_z;
+            if z1 > -SATURATED_Z && z2 < SATURATED_Z {
+                // At most one of -z1, z2 is positive (z2 < z1).
+                cand.ln_amp - (-z1).max(z2).max(0.0)
+            } else {
+                f64::NEG_INFINITY
+            }
+        };
+        // Pass 1: the bounds of the pulses not saturated at x, and the largest. They are
+        // not stored: pass 2 is rare and recomputes them (the same values).
         let mut first = usize::MAX;
         let mut first_key = f64::NEG_INFINITY;
         // The largest bound after the first one's (pass 2 has nothing to do when it is
         // below the floor).
         let mut second_key = f64::NEG_INFINITY;
-        for (pos, (cand, key)) in list.iter().zip(keys.iter_mut()).enumerate() {
-            let z1 = self.slope * (x - cand.sw);
-            let z2 = z1 - self.width_z;
-            if z1 > -SATURATED_Z && z2 < SATURATED_Z {
-                // At most one of -z1, z2 is positive (z2 < z1).
-                *key = cand.ln_amp - (-z1).max(z2).max(0.0);
-                if *key > first_key {
-                    second_key = first_key;
-                    first_key = *key;
-                    first = pos;
-                } else if *key > second_key {
-                    second_key = *key;
-                }
+        for (pos, cand) in list.iter().enumerate() {
+            let key = key_of(cand);
+            if key > first_key {
+                second_key = first_key;
+                first_key = key;
+                first = pos;
+            } else if key > second_key {
+                second_key = key;
             }
         }
         let (mut best, mut by, mut best_pos, mut best_t1) = (0.0, BY_EDGE, first, 0.0);
@@ -589,8 +595,8 @@ impl Corridor {
         }
         // Pass 2: the others whose bound leaves room to beat `best`; an earlier entry
         // wins a tie (as a single pass in list order would decide).
-        for (pos, (cand, &key)) in list.iter().zip(keys.iter()).enumerate() {
-            if pos == first || key <= floor {
+        for (pos, cand) in list.iter().enumerate() {
+            if pos == first || key_of(cand) <= floor {
                 continue;
             }
             if let Some((pv, t1)) = self.pulse_value(cand.sw, x) {

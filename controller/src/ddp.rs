@@ -531,7 +531,8 @@ impl Ddp {
         let mut slope = 0.0;
         let mut vx0;
         let follow = self.follow_bounds;
-        let store = self.pin_sweeps > 0;
+        // What the active-set sweeps read (only in a `backward_pinned` that runs them).
+        let store = self.pin_sweeps > 0 && !self.sweeps_off && self.nom.viol == 0.0;
         let nom = &*self.nom;
         let stored = if from < n {
             self.vstore.get(from).copied()
