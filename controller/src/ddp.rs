@@ -623,7 +623,7 @@ impl Ddp {
             if !(hreg.m11 > 0.0 && hreg.m11 * hreg.m22 - hreg.m12 * hreg.m21 > 0.0) {
                 return false;
             }
-            let (k, mut kk) = gains(&hreg, &qu, &qux, bd, active, d);
+            let (k, mut kk, mut minimised) = gains(&hreg, &qu, &qux, bd, active, d);
             // A component the QP frees from the bound its nominal sits on moves inward by
             // eps k; its feedback follows that bound, so that to first order in eps the
             // forward pass's clamp never acts and the model stays exact.
@@ -653,6 +653,9 @@ impl Ddp {
                         } else {
                             kk.set_row(1, &row);
                         }
+                        if let Some(m) = minimised.get_mut(j) {
+                            *m = false;
+                        }
                     }
                 }
             }
@@ -677,7 +680,7 @@ impl Ddp {
                 slope += k.dot(&qu0);
                 vx0 = qx0 + kk.transpose() * qu0;
             }
-            (vx, vxx) = value_update(&qx, &qu, &qxx, &qux, &quu, &k, &kk);
+            (vx, vxx) = value_update(&qx, &qu, &qxx, &qux, &quu, &k, &kk, minimised, mu);
             if store {
                 *vs = (vx, vxx);
             }
@@ -1227,10 +1230,16 @@ fn q_expansion(
 }
 
 /// The value function's expansion through the law `du = k + K ds`:
-/// `V_x = Q_x + K' Q_uu k + K' Q_u + Q_ux' k`,
-/// `V_xx = Q_xx + K' Q_uu K + K' Q_ux + Q_ux' K`, symmetrised.
+/// `V_x = Q_x + K' g + Q_ux' k`, `V_xx = Q_xx + K' M + Q_ux' K` (symmetrised), with
+/// `g = Q_uu k + Q_u` and `M = Q_uu K + Q_ux`.
+///
+/// A component whose law minimises `Q` given the other one's (`minimised`: free in the box
+/// QP, law from [`gains`]) has `(Q_uu + mu I) (k, K) + (Q_u, Q_ux) = 0` in its row, so its
+/// rows of `g` and `M` are exactly `-mu k_j` and `-mu K_j`: they are taken so, not
+/// computed as a sum that cancels to rounding noise, and with `mu = 0` and both components
+/// free the `K' M` terms vanish.
 // Loop ranges 0..4 / 0..2 over fixed-size matrices and arrays (see q_expansion).
-#[allow(clippy::indexing_slicing)]
+#[allow(clippy::indexing_slicing, clippy::too_many_arguments)]
 #[inline]
 fn value_update(
     qx: &Vector4<f64>,
@@ -1240,20 +1249,46 @@ fn value_update(
     quu: &Matrix2<f64>,
     k: &Vector2<f64>,
     kk: &Matrix2x4<f64>,
+    minimised: [bool; 2],
+    mu: f64,
 ) -> (Vector4<f64>, Matrix4<f64>) {
-    // g = Q_uu k + Q_u; M = Q_uu K + Q_ux.
-    let g0 = quu[(0, 0)] * k[0] + quu[(0, 1)] * k[1] + qu[0];
-    let g1 = quu[(1, 0)] * k[0] + quu[(1, 1)] * k[1] + qu[1];
-    let mut m = [[0.0; 4]; 2];
-    for c in 0..4 {
-        m[0][c] = quu[(0, 0)] * kk[(0, c)] + quu[(0, 1)] * kk[(1, c)] + qux[(0, c)];
-        m[1][c] = quu[(1, 0)] * kk[(0, c)] + quu[(1, 1)] * kk[(1, c)] + qux[(1, c)];
-    }
     let mut vx = Vector4::zeros();
-    for i in 0..4 {
-        vx[i] = qx[i] + kk[(0, i)] * g0 + kk[(1, i)] * g1 + qux[(0, i)] * k[0] + qux[(1, i)] * k[1];
-    }
     let mut vxx = Matrix4::zeros();
+    if mu == 0.0 && minimised == [true, true] {
+        // g = 0, M = 0.
+        for i in 0..4 {
+            vx[i] = qx[i] + qux[(0, i)] * k[0] + qux[(1, i)] * k[1];
+        }
+        for i in 0..4 {
+            for j in i..4 {
+                let x_ij = qux[(0, i)] * kk[(0, j)] + qux[(1, i)] * kk[(1, j)];
+                let x_ji = qux[(0, j)] * kk[(0, i)] + qux[(1, j)] * kk[(1, i)];
+                let v = 0.5 * (qxx[(i, j)] + qxx[(j, i)] + x_ij + x_ji);
+                vxx[(i, j)] = v;
+                vxx[(j, i)] = v;
+            }
+        }
+        return (vx, vxx);
+    }
+    let mut g = [0.0; 2];
+    let mut m = [[0.0; 4]; 2];
+    for r in 0..2 {
+        if minimised[r] {
+            g[r] = -mu * k[r];
+            for c in 0..4 {
+                m[r][c] = -mu * kk[(r, c)];
+            }
+        } else {
+            g[r] = quu[(r, 0)] * k[0] + quu[(r, 1)] * k[1] + qu[r];
+            for c in 0..4 {
+                m[r][c] = quu[(r, 0)] * kk[(0, c)] + quu[(r, 1)] * kk[(1, c)] + qux[(r, c)];
+            }
+        }
+    }
+    for i in 0..4 {
+        vx[i] =
+            qx[i] + kk[(0, i)] * g[0] + kk[(1, i)] * g[1] + qux[(0, i)] * k[0] + qux[(1, i)] * k[1];
+    }
     for i in 0..4 {
         for j in i..4 {
             // K' M + Qux' K, symmetrised: 0.5 (X + X').
@@ -1281,30 +1316,30 @@ fn gains(
     bd: &StageBounds,
     active: [i8; 2],
     d: [f64; 2],
-) -> (Vector2<f64>, Matrix2x4<f64>) {
+) -> (Vector2<f64>, Matrix2x4<f64>, [bool; 2]) {
     let r0 = [qux.m11, qux.m12, qux.m13, qux.m14];
     let r1 = [qux.m21, qux.m22, qux.m23, qux.m24];
-    let (k, rows) = match active {
+    let (k, rows, minimised) = match active {
         [0, 0] => {
             return match h.try_inverse() {
-                Some(inv) => (-(inv * qu), -(inv * qux)),
-                None => (Vector2::zeros(), Matrix2x4::zeros()),
+                Some(inv) => (-(inv * qu), -(inv * qux), [true, true]),
+                None => (Vector2::zeros(), Matrix2x4::zeros(), [false, false]),
             };
         }
         [a0, 0] => {
             let (_, g0) = bd.tied(0, a0);
             let (k1, g1) = one_free(h.m22, h.m21, qu.y, r1, d[0], g0);
-            ([d[0], k1], [g0, g1])
+            ([d[0], k1], [g0, g1], [false, true])
         }
         [0, a1] => {
             let (_, g1) = bd.tied(1, a1);
             let (k0, g0) = one_free(h.m11, h.m12, qu.x, r0, d[1], g1);
-            ([k0, d[1]], [g0, g1])
+            ([k0, d[1]], [g0, g1], [true, false])
         }
         [a0, a1] => {
             let (_, g0) = bd.tied(0, a0);
             let (_, g1) = bd.tied(1, a1);
-            (d, [g0, g1])
+            (d, [g0, g1], [false, false])
         }
     };
     let [g0, g1] = rows;
@@ -1313,7 +1348,7 @@ fn gains(
         g0[0], g0[1], g0[2], g0[3],
         g1[0], g1[1], g1[2], g1[3],
     );
-    (Vector2::new(k[0], k[1]), kk)
+    (Vector2::new(k[0], k[1]), kk, minimised)
 }
 
 /// The free component's law given the other one's: `k_f = -(q_f + h_fo k_o) / h_ff`,
@@ -1351,4 +1386,69 @@ fn is_better(t: &Traj, n: &Traj) -> bool {
         return false;
     }
     t.cost < n.cost
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The value update that takes the minimised rows of `g` and `M` as `-mu k_j`,
+    /// `-mu K_j` agrees with the one that computes every row as `Q_uu k + Q_u`,
+    /// `Q_uu K + Q_ux` (to rounding: those rows cancel), for every active set, with and
+    /// without regularisation, on random stages. A wrong identity (a sign of `mu`, a row
+    /// wrongly called minimised) differs by `O(mu |K|^2)` or `O(|Q_ux|^2)`.
+    #[test]
+    #[allow(clippy::indexing_slicing)]
+    fn value_update_with_minimised_rows_equals_the_explicit_formula() {
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut rnd = move || {
+            seed = seed
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((seed >> 11) as f64) / ((1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let mut cases = 0;
+        for _ in 0..200 {
+            // A symmetric positive semi-definite V_xx = L L' and a gradient.
+            let mut l = Matrix4::zeros();
+            for i in 0..4 {
+                for j in 0..=i {
+                    l[(i, j)] = 3.0 * rnd();
+                }
+            }
+            let vxx = l * l.transpose();
+            let vx = Vector4::new(rnd(), rnd(), rnd(), rnd()) * 5.0;
+            let lx = Vector4::new(0.0, 0.0, rnd(), rnd());
+            let lu = Vector2::new(rnd(), rnd());
+            let luu = Matrix2::new(1.0 + rnd().abs(), 0.0, 0.0, 1.0 + rnd().abs());
+            let (qx, qu, qxx, qux, quu) = q_expansion(0.25, &lx, &lu, &luu, &vx, &vxx);
+            let mut bd = StageBounds::default();
+            for j in 0..2 {
+                bd.d_lo[j] = [rnd(), rnd(), rnd(), rnd()];
+                bd.d_hi[j] = [rnd(), rnd(), rnd(), rnd()];
+            }
+            for mu in [0.0, 0.7] {
+                let hreg = quu + Matrix2::identity() * mu;
+                for active in [[0, 0], [1, 0], [0, -1], [-1, 1]] {
+                    let d = [rnd(), rnd()];
+                    let (k, kk, minimised) = gains(&hreg, &qu, &qux, &bd, active, d);
+                    let expect = active.map(|a| a == 0);
+                    assert_eq!(minimised, expect, "active {active:?}");
+                    let (vx_a, vxx_a) =
+                        value_update(&qx, &qu, &qxx, &qux, &quu, &k, &kk, minimised, mu);
+                    let (vx_b, vxx_b) =
+                        value_update(&qx, &qu, &qxx, &qux, &quu, &k, &kk, [false; 2], mu);
+                    let scale = 1.0 + vxx_b.abs().max() + vx_b.abs().max();
+                    let err = (vxx_a - vxx_b).abs().max().max((vx_a - vx_b).abs().max());
+                    assert!(
+                        err <= 1e-12 * scale,
+                        "active {active:?} mu {mu}: differs by {err:e} (scale {scale:e})"
+                    );
+                    assert_eq!(vxx_a, vxx_a.transpose());
+                    cases += 1;
+                }
+            }
+        }
+        assert_eq!(cases, 1600);
+    }
 }
