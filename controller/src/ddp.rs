@@ -231,11 +231,13 @@ pub struct Ddp {
     kff: Box<[Vector2<f64>; MAX_HORIZON]>,
     kfb: Box<[Matrix2x4<f64>; MAX_HORIZON]>,
     /// Pinned components per stage (0 none, -1 lower bound, +1 upper bound) and the last
-    /// backward pass's `(Q_u, H, Q_ux)` per stage, for [`Ddp::pin_sweeps`].
+    /// backward pass's `(Q_u, H, Q_ux)` per stage, for [`Ddp::pin_sweeps`] (written only
+    /// by passes after which sweeps can run: stale otherwise).
     pin: Box<[[i8; 2]; MAX_HORIZON]>,
     qstore: Box<[StageQ; MAX_HORIZON]>,
     /// The value function's expansion `(V_x, V_xx)` at each stage of the last backward
-    /// pass (for passes that redo only the stages before the last changed pin).
+    /// pass (for passes that redo only the stages before the last changed pin; written
+    /// like `qstore`).
     vstore: Box<[(Vector4<f64>, Matrix4<f64>); MAX_HORIZON]>,
     /// Horizon of the last solve (0 before the first): what [`Ddp::solve_shifted`] shifts.
     last_n: usize,
