@@ -662,6 +662,20 @@ impl Corridor {
         }
     }
 
+    /// [`Corridor::pulse_slope`] of the obstacle `j` defining a bound, from its cached
+    /// `t1 = e^-z1` when it has one (one-exp pulses; bit-identical: the `t1` that
+    /// [`Corridor::pulse`] computes at this `x`).
+    #[inline(always)]
+    fn defining_slope(&self, k: usize, x: f64, j: u8, t1: f64) -> (f64, f64) {
+        match self.amp.get(j as usize).copied() {
+            Some(amp) if j < BY_EDGE && t1 > 0.0 && self.width_z <= ONE_EXP_MAX_A => {
+                let (_, dp, ddp) = self.pulse_parts(t1, t1 * self.exp_a);
+                (amp * dp, amp * ddp)
+            }
+            _ => self.pulse_slope(k, j, x),
+        }
+    }
+
     /// (amp dp/dx, amp d^2p/dx^2) of obstacle `j` at stage `k` and `x`; zeros for
     /// [`BY_EDGE`] / [`BY_CLIP`] or a saturated pulse.
     #[inline]
@@ -727,7 +741,7 @@ impl Corridor {
     #[inline]
     pub fn bounds_value_into(&self, k: usize, s: &State, b: &mut StageBounds) {
         self.values_into(k, s, b);
-        self.affine_slopes(s, b);
+        self.affine_slopes(b);
     }
 
     /// What a trial rollout needs of [`Corridor::bounds_value`], written into `b`: the
@@ -768,11 +782,12 @@ impl Corridor {
 
     /// The bounds' derivatives in y, vx, vy (constants: the bounds are affine in them)
     /// and 0 for their first and second x-derivatives, for `b` as [`Corridor::values_into`]
-    /// left it at `s`.
+    /// left it (the state is not needed: `b` tells which bounds are defined how).
     #[inline]
-    fn affine_slopes(&self, s: &State, b: &mut StageBounds) {
-        let lo_v = -s[2] / self.dt;
-        b.d_lo[0] = if lo_v > self.ux_min {
+    fn affine_slopes(&self, b: &mut StageBounds) {
+        // `values_into` took `-vx / T` for the ux lower bound exactly when it is above
+        // `ux_min` (else `ux_min` itself).
+        b.d_lo[0] = if b.lo[0] > self.ux_min {
             [0.0, 0.0, self.neg_1_dt, 0.0]
         } else {
             [0.0; 4]
@@ -788,7 +803,7 @@ impl Corridor {
     /// Every derivative of `b` as [`Corridor::values_into`]`(k, s, b)` left it: then `b`
     /// equals [`Corridor::bounds`]`(k, s)`.
     pub(crate) fn complete_slopes(&self, k: usize, s: &State, b: &mut StageBounds) {
-        self.affine_slopes(s, b);
+        self.affine_slopes(b);
         self.bounds_slope(k, s[0], b);
     }
 
@@ -798,20 +813,11 @@ impl Corridor {
     ///
     /// The defining pulse's `e^-z1` kept by `bounds_value` saves its `exp` (bit-identical:
     /// the same `t1` that [`Corridor::pulse`] computes at this `x`).
+    #[inline]
     pub fn bounds_slope(&self, k: usize, x: f64, b: &mut StageBounds) {
         let g = self.g;
-        let slope = |j: u8, t1: f64| {
-            let amp = self.amp.get(j as usize).copied();
-            match amp {
-                Some(amp) if j < BY_EDGE && t1 > 0.0 && self.width_z <= ONE_EXP_MAX_A => {
-                    let (_, dp, ddp) = self.pulse_parts(t1, t1 * self.exp_a);
-                    (amp * dp, amp * ddp)
-                }
-                _ => self.pulse_slope(k, j, x),
-            }
-        };
-        let (su, ssu) = slope(b.by[0], b.t1[0]);
-        let (sl, ssl) = slope(b.by[1], b.t1[1]);
+        let (su, ssu) = self.defining_slope(k, x, b.by[0], b.t1[0]);
+        let (sl, ssl) = self.defining_slope(k, x, b.by[1], b.t1[1]);
         if b.by[0] != BY_CLIP {
             b.d_hi[1][0] = -g * su;
             b.dd_hi_x[1] = -g * ssu;
