@@ -437,16 +437,18 @@ impl Ddp {
         let mut viol = 0.0;
         let mut first = None;
         let mut moved = 0.0;
-        let stages = nom
-            .xs
-            .iter()
-            .zip(nom.us.iter())
-            .zip(self.kff.iter().zip(self.kfb.iter()))
-            .zip(tr.xs.iter_mut().zip(tr.us.iter_mut()))
-            .zip(tr.bnd.iter_mut().zip(tr.tie.iter_mut()))
-            .take(n)
-            .enumerate();
-        for (k, ((((xb, ub), (kf, kb)), (xo, uo)), (bo, to))) in stages {
+        // One index for the eight per-stage arrays (a zip of eight iterators kept eight
+        // pointers live, more than the registers hold).
+        for k in 0..n.min(MAX_HORIZON) {
+            let (Some(xb), Some(ub), Some(kf), Some(kb), Some(bo)) = (
+                nom.xs.get(k),
+                nom.us.get(k),
+                self.kff.get(k),
+                self.kfb.get(k),
+                tr.bnd.get_mut(k),
+            ) else {
+                break;
+            };
             let ds = Vector4::new(s[0] - xb[0], s[1] - xb[1], s[2] - xb[2], s[3] - xb[3]);
             let du = kf * alpha + kb * ds;
             corr.values_into(k, &s, bo);
@@ -472,9 +474,13 @@ impl Ddp {
                 self.stats.rollouts += 1;
                 return false;
             }
-            *xo = s;
-            *uo = u;
-            *to = tie;
+            if let (Some(xo), Some(uo), Some(to)) =
+                (tr.xs.get_mut(k), tr.us.get_mut(k), tr.tie.get_mut(k))
+            {
+                *xo = s;
+                *uo = u;
+                *to = tie;
+            }
             s = dynamics(p.dt, &s, &u);
         }
         if let Some(xn) = tr.xs.get_mut(n) {
@@ -556,17 +562,17 @@ impl Ddp {
             )
         };
         vx0 = vx;
-        let stages = nom
-            .xs
-            .iter()
-            .zip(nom.us.iter())
-            .zip(nom.bnd.iter().zip(nom.tie.iter()))
-            .zip(self.kff.iter_mut().zip(self.kfb.iter_mut()))
-            .zip(self.pin.iter().zip(self.qstore.iter_mut()))
-            .zip(self.vstore.iter_mut())
-            .take(from.min(n))
-            .rev();
-        for (((((s, u), (bd, tie)), (kf, kb)), (pin, qs)), vs) in stages {
+        // One index for the per-stage arrays (as in `forward_until`).
+        for st in (0..from.min(n).min(MAX_HORIZON)).rev() {
+            let (Some(s), Some(u), Some(bd), Some(tie), Some(pin)) = (
+                nom.xs.get(st),
+                nom.us.get(st),
+                nom.bnd.get(st),
+                nom.tie.get(st),
+                self.pin.get(st),
+            ) else {
+                break;
+            };
             let lx = Vector4::new(0.0, 0.0, p.w_vx * (s[2] - p.vdx), p.w_vy * (s[3] - p.vdy));
             let lu = Vector2::new(p.w_ux * u[0], p.w_uy * u[1]);
             let (qx, qu, mut qxx, qux, quu) = q_expansion(t, &lx, &lu, &luu, &vx, &vxx);
@@ -669,9 +675,11 @@ impl Ddp {
                 -1 => qxx.m11 += grad_uy.max(0.0) * bd.dd_lo_x[1],
                 _ => {}
             }
-            *kf = k;
-            *kb = kk;
-            if store {
+            if let (Some(kf), Some(kb)) = (self.kff.get_mut(st), self.kfb.get_mut(st)) {
+                *kf = k;
+                *kb = kk;
+            }
+            if store && let Some(qs) = self.qstore.get_mut(st) {
                 *qs = (qu, hreg, qux, active);
             }
             if want_slope {
@@ -683,7 +691,7 @@ impl Ddp {
                 vx0 = qx0 + kk.transpose() * qu0;
             }
             (vx, vxx) = value_update(&qx, &qu, &qxx, &qux, &quu, &k, &kk, minimised, mu);
-            if store {
+            if store && let Some(vs) = self.vstore.get_mut(st) {
                 *vs = (vx, vxx);
             }
         }
