@@ -713,14 +713,19 @@ impl Ddp {
         let mut ds = Vector4::zeros();
         let mut changed = None;
         let nom = &*self.nom;
-        let stages = nom
-            .us
-            .iter()
-            .zip(nom.bnd.iter().zip(nom.tie.iter()))
-            .zip(self.kff.iter().zip(self.kfb.iter()))
-            .zip(self.pin.iter_mut().zip(self.qstore.iter()))
-            .take(n);
-        for (k, (((u, (bd, tie)), (kf, kb)), (pin, (qu, hreg, qux, act)))) in stages.enumerate() {
+        for k in 0..n.min(MAX_HORIZON) {
+            let (Some(u), Some(bd), Some(tie), Some(kf), Some(kb), Some(pin), Some(qs)) = (
+                nom.us.get(k),
+                nom.bnd.get(k),
+                nom.tie.get(k),
+                self.kff.get(k),
+                self.kfb.get(k),
+                self.pin.get_mut(k),
+                self.qstore.get(k),
+            ) else {
+                break;
+            };
+            let (qu, hreg, qux, act) = qs;
             let du = kf + kb * ds;
             let grad = qu + hreg * du + qux * ds;
             for j in 0..2 {
