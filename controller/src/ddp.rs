@@ -540,7 +540,7 @@ impl Ddp {
         let mut vx0;
         let follow = self.follow_bounds;
         // What the active-set sweeps read (only in a `backward_pinned` that runs them).
-        let store = self.pin_sweeps > 0 && !self.sweeps_off && self.nom.viol == 0.0;
+        let store = self.sweeps_can_run();
         let nom = &*self.nom;
         let stored = if from < n {
             self.vstore.get(from).copied()
@@ -784,7 +784,7 @@ impl Ddp {
     /// Backward pass with up to [`Ddp::pin_sweeps`] active-set sweeps. Falls back to the
     /// pass without pins when a pinned one fails or the pins do not settle.
     fn backward_pinned(&mut self, p: &Params, n: usize, mu: f64, curvature: bool) -> bool {
-        let sweeps = self.pin_sweeps > 0 && !self.sweeps_off && self.nom.viol == 0.0;
+        let sweeps = self.sweeps_can_run();
         if !sweeps && self.pins_kept {
             // No sweeps: the law decided stage by stage (pins carried in are dropped).
             self.forget_pins();
@@ -821,6 +821,12 @@ impl Ddp {
         }
         self.forget_pins();
         self.backward(p, n, mu, curvature)
+    }
+
+    /// Whether a backward pass about the current nominal is followed by active-set sweeps
+    /// (on, not turned off for this solve, and the nominal crosses no bound).
+    fn sweeps_can_run(&self) -> bool {
+        self.pin_sweeps > 0 && !self.sweeps_off && self.nom.viol == 0.0
     }
 
     /// Clears the active-set sweeps' pins (the next solve starts its active set afresh).
@@ -1268,22 +1274,13 @@ fn value_update(
     mu: f64,
 ) -> (Vector4<f64>, Matrix4<f64>) {
     let mut vx = Vector4::zeros();
-    let mut vxx = Matrix4::zeros();
     if mu == 0.0 && minimised == [true, true] {
         // g = 0, M = 0.
         for i in 0..4 {
             vx[i] = qx[i] + qux[(0, i)] * k[0] + qux[(1, i)] * k[1];
         }
-        for i in 0..4 {
-            for j in i..4 {
-                let x_ij = qux[(0, i)] * kk[(0, j)] + qux[(1, i)] * kk[(1, j)];
-                let x_ji = qux[(0, j)] * kk[(0, i)] + qux[(1, j)] * kk[(1, i)];
-                let v = 0.5 * (qxx[(i, j)] + qxx[(j, i)] + x_ij + x_ji);
-                vxx[(i, j)] = v;
-                vxx[(j, i)] = v;
-            }
-        }
-        return (vx, vxx);
+        let x = |i: usize, j: usize| qux[(0, i)] * kk[(0, j)] + qux[(1, i)] * kk[(1, j)];
+        return (vx, symmetrised(qxx, x));
     }
     let mut g = [0.0; 2];
     let mut m = [[0.0; 4]; 2];
@@ -1304,23 +1301,31 @@ fn value_update(
         vx[i] =
             qx[i] + kk[(0, i)] * g[0] + kk[(1, i)] * g[1] + qux[(0, i)] * k[0] + qux[(1, i)] * k[1];
     }
+    // X = K' M + Qux' K.
+    let x = |i: usize, j: usize| {
+        kk[(0, i)] * m[0][j]
+            + kk[(1, i)] * m[1][j]
+            + qux[(0, i)] * kk[(0, j)]
+            + qux[(1, i)] * kk[(1, j)]
+    };
+    (vx, symmetrised(qxx, x))
+}
+
+/// `0.5 (Q_xx + Q_xx' + X + X')` from the entries `x(i, j)` of `X`: each entry of the
+/// upper triangle computed once and mirrored (exactly symmetric).
+// Loop ranges 0..4 over a fixed 4x4 matrix (see q_expansion).
+#[allow(clippy::indexing_slicing)]
+#[inline(always)]
+fn symmetrised(qxx: &Matrix4<f64>, x: impl Fn(usize, usize) -> f64) -> Matrix4<f64> {
+    let mut vxx = Matrix4::zeros();
     for i in 0..4 {
         for j in i..4 {
-            // K' M + Qux' K, symmetrised: 0.5 (X + X').
-            let x_ij = kk[(0, i)] * m[0][j]
-                + kk[(1, i)] * m[1][j]
-                + qux[(0, i)] * kk[(0, j)]
-                + qux[(1, i)] * kk[(1, j)];
-            let x_ji = kk[(0, j)] * m[0][i]
-                + kk[(1, j)] * m[1][i]
-                + qux[(0, j)] * kk[(0, i)]
-                + qux[(1, j)] * kk[(1, i)];
-            let v = 0.5 * (qxx[(i, j)] + qxx[(j, i)] + x_ij + x_ji);
+            let v = 0.5 * (qxx[(i, j)] + qxx[(j, i)] + x(i, j) + x(j, i));
             vxx[(i, j)] = v;
             vxx[(j, i)] = v;
         }
     }
-    (vx, vxx)
+    vxx
 }
 
 /// The affine law `du = k + K ds` for the active set of the box QP (see module docs).
