@@ -460,6 +460,129 @@ impl Corridor {
         true
     }
 
+    /// The corridor's width `y~l_k(x) - y~r_k(x)` at stage `k` and `x` (negative where the
+    /// boundaries cross): the same boundary values as [`Corridor::lateral`] and
+    /// [`Corridor::bounds`], without any derivative.
+    #[inline]
+    pub fn width(&self, k: usize, x: f64) -> f64 {
+        let (up, dn) = self.lists(k);
+        let (du, _, _) = self.deepest(up, x);
+        let (dl, _, _) = self.deepest(dn, x);
+        (self.y_hi - du) - (self.y_lo + dl)
+    }
+
+    /// The lower and upper boundary `(y~r_k(x), y~l_k(x))` at stage `k` and `x`, the values
+    /// of [`Corridor::lateral`] without derivatives.
+    #[inline]
+    pub fn boundaries(&self, k: usize, x: f64) -> (f64, f64) {
+        let (up, dn) = self.lists(k);
+        let (du, _, _) = self.deepest(up, x);
+        let (dl, _, _) = self.deepest(dn, x);
+        (self.y_lo + dl, self.y_hi - du)
+    }
+
+    /// Where the corridor of stage `k` can be closed (width < 0), for
+    /// [`crate::feasibility`]: up to `out.len()` x intervals, sorted and disjoint, whose
+    /// union contains every such x; returns how many, and a Lipschitz constant of the width
+    /// in x at this stage.
+    ///
+    /// A pulse is at most `min(1, e^z1, e^-z2)`, so `amp p > q amp` only within
+    /// `[swp1 + ln(q)/slp, swp2 - ln(q)/slp]`. The width is `W - du - dl` (`W = y_hi - y_lo`,
+    /// `du`, `dl` the deepest pulses of either side, 0 for none), so it is negative only
+    /// where some pair (upper obstacle or none, lower obstacle or none) has
+    /// `amp_u p_u + amp_l p_l > W`, i.e. `p_u > (W - amp_l) / amp_u` and
+    /// `p_l > (W - amp_u) / amp_l`: the intersection of the two windows widened by those
+    /// logarithms. Each `|dp/dx| <= slp / 4`, so the width is Lipschitz with
+    /// `slp / 4 (max amp_u + max amp_l)`. When more intervals would be needed than `out`
+    /// holds, the closest ones are merged (a larger region: still containing every closed x).
+    pub fn closing_regions(&self, k: usize, out: &mut [(f64, f64)]) -> (usize, f64) {
+        let (up, dn) = self.lists(k);
+        let w = self.y_hi - self.y_lo;
+        let span = self.width_z / self.slope;
+        let max_amp = |c: &Cands| c.list().iter().fold(0.0f64, |m, c| m.max(c.amp));
+        let lip = self.slope / 4.0 * (max_amp(up) + max_amp(dn)) * (1.0 + 1e-9);
+        if w.is_nan() || w <= 0.0 {
+            // No room even without obstacles: closed everywhere.
+            if let Some(o) = out.first_mut() {
+                *o = (f64::NEG_INFINITY, f64::INFINITY);
+                return (1, lip);
+            }
+            return (0, lip);
+        }
+        // The x range where `amp p > need` (None: nowhere), for one candidate.
+        let window = |c: Option<&Cand>, need: f64| -> Option<(f64, f64)> {
+            match c {
+                None => (need < 0.0).then_some((f64::NEG_INFINITY, f64::INFINITY)),
+                Some(c) => {
+                    let q = need / c.amp;
+                    if q >= 1.0 {
+                        None
+                    } else if q <= 0.0 {
+                        Some((f64::NEG_INFINITY, f64::INFINITY))
+                    } else {
+                        // A margin for the rounding of the logarithm and the pulse.
+                        let l = -q.ln() / self.slope * (1.0 + 1e-9) + 1e-9;
+                        Some((c.sw - l, c.sw + span + l))
+                    }
+                }
+            }
+        };
+        let mut m = 0usize;
+        let mut push = |a: f64, b: f64, out: &mut [(f64, f64)]| {
+            if a.is_nan() || b.is_nan() || a > b {
+                return;
+            }
+            if m < out.len() {
+                if let Some(o) = out.get_mut(m) {
+                    *o = (a, b);
+                }
+                m += 1;
+            } else if let Some(last) = out.last_mut() {
+                // Full: widen the last one (merged below after sorting).
+                last.0 = last.0.min(a);
+                last.1 = last.1.max(b);
+            }
+        };
+        let ups = up.list();
+        let dns = dn.list();
+        for iu in 0..=ups.len() {
+            let cu = ups.get(iu);
+            let au = cu.map_or(0.0, |c| c.amp);
+            for il in 0..=dns.len() {
+                let cl = dns.get(il);
+                if cu.is_none() && cl.is_none() {
+                    continue;
+                }
+                let al = cl.map_or(0.0, |c| c.amp);
+                let (Some(ru), Some(rl)) = (window(cu, w - al), window(cl, w - au)) else {
+                    continue;
+                };
+                push(ru.0.max(rl.0), ru.1.min(rl.1), out);
+            }
+        }
+        let used = out.get_mut(..m).unwrap_or(&mut []);
+        used.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        // Merge overlapping intervals in place.
+        let mut j = 0usize;
+        for i in 0..used.len() {
+            let cur = used.get(i).copied().unwrap_or((0.0, 0.0));
+            if i > 0
+                && let Some(prev) = used.get_mut(j)
+                && cur.0 <= prev.1
+            {
+                prev.1 = prev.1.max(cur.1);
+                continue;
+            }
+            if i > 0 {
+                j += 1;
+            }
+            if let Some(d) = used.get_mut(j) {
+                *d = cur;
+            }
+        }
+        (if m == 0 { 0 } else { j + 1 }, lip)
+    }
+
     /// Stages N.
     pub fn stages(&self) -> usize {
         self.n

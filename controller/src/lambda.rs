@@ -1,13 +1,16 @@
 //! Lambda (+1 pass below / -1 pass above, per obstacle): the paper's static rules, the
 //! efficiency check for more than two lanes, and the feasibility check of a vector.
 //!
-//! Everything here is judged along the *reference rollout*: the ego keeps its current speed
-//! `vx0` (x_k = x0 + vx0 k T), the obstacles move as [`crate::corridor::predict_x`] says,
-//! and the corridor width at stage k is `w_k = y~l_k(x_k) - y~r_k(x_k)`. A vector is
-//! feasible when `w_k >= 0` at every stage `k = 0..N-1`. The free-space measure of a
-//! feasible vector is `F = sum_k T * w_k` (m s, the area of the corridor swept along the
-//! reference rollout); among infeasible vectors the one with the smallest total crossing
-//! `sum_k T * max(0, -w_k)` is preferred. See `docs/core.md`.
+//! [`check_lambda`] judges a vector's feasibility over every speed profile reachable under
+//! the ux bounds ([`crate::feasibility`]): it is refused as infeasible only with a
+//! certificate. The efficiency check and [`free_space`] still work along the *reference
+//! rollout*: the ego keeps its current speed `vx0` (x_k = x0 + vx0 k T), the obstacles move
+//! as [`crate::corridor::predict_x`] says, and the corridor width at stage k is
+//! `w_k = y~l_k(x_k) - y~r_k(x_k)`. The free-space measure of a vector is
+//! `F = sum_k T * w_k` (m s, the area of the corridor swept along the reference rollout);
+//! a vector with `w_k >= 0` at every stage beats one without, and among those without the
+//! one with the smallest total crossing `sum_k T * max(0, -w_k)` is preferred. See
+//! `docs/core.md` and `docs/feasibility.md`.
 //!
 //! All functions are allocation-free and panic-free (fixed-size stack buffers).
 
@@ -18,6 +21,8 @@
     clippy::indexing_slicing
 )]
 
+use crate::corridor::Corridor;
+use crate::feasibility::Feasibility;
 use crate::problem::{Obstacle, Params, State};
 use shm_types::{MAX_HORIZON, MAX_OBSTACLES};
 
@@ -293,8 +298,10 @@ pub fn rules_lambda(p: &Params, ego: &State, obstacles: &[Obstacle], out: &mut [
 /// (`|x - x_i| < (ego_length + obstacle_length) / 2`) and is on the side lambda forbids
 /// (lambda = +1 needs `y < y_i`, lambda = -1 needs `y > y_i`), or lambda is not the side
 /// the ego is committed to ([`committed_side`]): reaching the allowed side would cross the
-/// obstacle's footprint. Feasibility: the corridor width along the reference rollout
-/// (module docs) must not be negative at any stage.
+/// obstacle's footprint. Feasibility: some longitudinal profile reachable under the ux
+/// bounds keeps the corridor open at every stage ([`Feasibility::certify`]); the issue
+/// names the certificate's stage (the first stage no reachable x keeps open) and the
+/// obstacle [`blame`] picks there. A vector the test cannot decide passes.
 pub fn check_lambda(
     p: &Params,
     ego: &State,
@@ -321,11 +328,36 @@ pub fn check_lambda(
     }
     let m = obstacles.len().min(MAX_OBSTACLES);
     let obstacles = obstacles.get(..m).unwrap_or(&[]);
-    let sweep = Sweep::new(p, ego, obstacles);
-    let sc = score(p, &sweep, obstacles, lambdas);
-    match sc.first_bad {
-        Some((stage, obstacle_id)) => Err(LambdaIssue::Infeasible { stage, obstacle_id }),
+    let lambdas = lambdas.get(..m).unwrap_or(&[]);
+    let mut corr = Corridor::new(p);
+    corr.build(p, obstacles, lambdas);
+    match Feasibility::certify(p, &corr, ego) {
+        Some((stage, _)) => Err(LambdaIssue::Infeasible {
+            stage,
+            obstacle_id: blame(p, &corr, ego, obstacles, stage),
+        }),
         None => Ok(()),
+    }
+}
+
+/// The obstacle blamed for a certificate at `stage`: of the two obstacles defining the
+/// boundaries at the constant-speed reference `x0 + vx0 k T` there, the one that moved its
+/// boundary furthest from the road edge (`u32::MAX` for none).
+fn blame(p: &Params, corr: &Corridor, ego: &State, obstacles: &[Obstacle], stage: usize) -> u32 {
+    let x = ego[0] + ego[2] * stage as f64 * p.dt;
+    let lat = corr.lateral(stage, x);
+    let id = |i: usize| obstacles.get(i).map(|o| o.id);
+    match (id(lat.upper_by), id(lat.lower_by)) {
+        (Some(a), Some(b)) => {
+            if p.y_hi() - lat.upper >= lat.lower - p.y_lo() {
+                a
+            } else {
+                b
+            }
+        }
+        (Some(a), None) => a,
+        (None, Some(b)) => b,
+        (None, None) => u32::MAX,
     }
 }
 

@@ -7,6 +7,7 @@ pub mod config;
 pub mod corridor;
 pub mod daemon;
 pub mod ddp;
+pub mod feasibility;
 pub mod lambda;
 pub mod mpc;
 pub mod problem;

@@ -6,6 +6,12 @@
 //! end hold its last control); the solver then re-rolls them out from the new state,
 //! clamped into the new corridor. A cold step (no previous plan, `elapsed_s <= 0`, not
 //! finite, or at least a whole horizon) starts from zero controls.
+//!
+//! A solve that ends with crossed bounds is followed by the feasibility test over every
+//! reachable speed profile ([`crate::feasibility`]): with a profile, the step solves once
+//! more from the phase-1 trajectory ([`phase1_start`], with what is left of the time
+//! budget); an infeasible status then carries the test's certificate (its stage and axis)
+//! when it gave one.
 
 #![deny(
     clippy::unwrap_used,
@@ -16,6 +22,7 @@
 
 use crate::corridor::Corridor;
 use crate::ddp::Ddp;
+use crate::feasibility::{Feasibility, Verdict};
 use crate::problem::{Control, Obstacle, Params, State};
 use shm_types::MAX_HORIZON;
 
@@ -140,6 +147,58 @@ pub fn corridor_start(
     true
 }
 
+/// The phase-1 start, into `out[..n]`: the longitudinal profile `ux` of a
+/// [`Verdict::Feasible`] (its states `xs`, x and vx per stage) with a lateral law that
+/// steers towards the corridor of the next [`START_LOOKAHEAD`] stages along that profile
+/// (as [`corridor_start`] does along the current speed), every control clamped into its
+/// bounds at the state reached. With no uy box the clamp keeps `y_{k+1}` between the
+/// boundaries, so the rollout crosses no bound wherever the profile keeps the corridor
+/// open. False when a stage's bounds cross all the same (a uy box, or rounding at a
+/// boundary): the caller keeps its own start. No allocation.
+pub fn phase1_start(
+    p: &Params,
+    corr: &Corridor,
+    ego: &State,
+    ux: &[f64],
+    xs: &[[f64; 2]],
+    out: &mut [Control],
+    n: usize,
+) -> bool {
+    if ux.len() < n {
+        return false;
+    }
+    let mut s = *ego;
+    for k in 0..n {
+        let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+        for j in k..(k + START_LOOKAHEAD).min(n) {
+            let x = xs.get(j).map_or(s[0], |q| q[0]);
+            let (l, h) = corr.boundaries(j, x);
+            lo = lo.max(l);
+            hi = hi.min(h);
+        }
+        let target = if lo <= hi {
+            s[1].clamp(lo, hi)
+        } else {
+            0.5 * (lo + hi)
+        };
+        let b = corr.bounds_value(k, &s);
+        if b.crossed_axis().is_some() {
+            return false;
+        }
+        let want = [
+            ux.get(k).copied().unwrap_or(0.0),
+            START_KP * (target - s[1]) - START_KD * s[3],
+        ];
+        let (u, _) = b.clamp(want);
+        let Some(o) = out.get_mut(k) else {
+            return false;
+        };
+        *o = u;
+        s = crate::ddp::dynamics(p.dt, &s, &u);
+    }
+    true
+}
+
 /// A plan over the horizon, with the bounds used at each stage.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Plan {
@@ -206,6 +265,9 @@ pub struct Mpc {
     ddp: Ddp,
     init: Box<[Control; MAX_HORIZON]>,
     scratch: Box<Plan>,
+    feas: Feasibility,
+    verdict: Option<Verdict>,
+    phase1: bool,
 }
 
 impl Mpc {
@@ -225,12 +287,31 @@ impl Mpc {
             ddp,
             init: Box::new([[0.0; 2]; MAX_HORIZON]),
             scratch: Box::default(),
+            feas: Feasibility::new(),
+            verdict: None,
+            phase1: false,
         }
     }
 
     /// The corridor of the last step.
     pub fn corridor(&self) -> &Corridor {
         &self.corridor
+    }
+
+    /// The feasibility test's verdict in the last step, when it ran (it runs when the
+    /// solve ends with crossed bounds; see [`Mpc::step`]).
+    pub fn verdict(&self) -> Option<Verdict> {
+        self.verdict
+    }
+
+    /// Whether the last step's solve started from the phase-1 trajectory.
+    pub fn used_phase1(&self) -> bool {
+        self.phase1
+    }
+
+    /// The feasibility test and the corridor of the last step (its profile, counters).
+    pub fn feasibility(&self) -> &Feasibility {
+        &self.feas
     }
 
     /// The solver (for its counters).
@@ -259,6 +340,7 @@ impl Mpc {
         clock: &dyn Clock,
     ) -> (Control, SolveInfo) {
         let p = self.params;
+        let t_step = clock.now_ns();
         let n = p.n.min(MAX_HORIZON);
         self.corridor
             .build_within_reach(&p, obstacles, lambdas, ego);
@@ -290,7 +372,9 @@ impl Mpc {
                 self.init.iter_mut().for_each(|u| *u = [0.0; 2]);
             }
         }
-        let info = if let Some(shift) = tracked {
+        self.verdict = None;
+        self.phase1 = false;
+        let mut info = if let Some(shift) = tracked {
             self.ddp
                 .solve_shifted(&p, &self.corridor, ego, shift, &mut self.scratch, clock)
         } else {
@@ -303,9 +387,67 @@ impl Mpc {
                 clock,
             )
         };
+        // A solve that ends with crossed bounds (its start crossed the corridor and it found
+        // no way out: it stops within a few iterations) is not the problem's answer: decide
+        // over every reachable speed profile, and solve again from the phase-1 trajectory
+        // when one keeps the corridor open.
+        if matches!(info.status, SolveStatus::Infeasible { .. }) {
+            if self.try_phase1(&p, ego, n) {
+                // The second solve gets what is left of the time budget.
+                let mut p2 = p;
+                p2.time_budget_ns = p
+                    .time_budget_ns
+                    .saturating_sub(clock.now_ns().saturating_sub(t_step));
+                let again = self.ddp.solve(
+                    &p2,
+                    &self.corridor,
+                    ego,
+                    self.init.as_slice(),
+                    &mut self.scratch,
+                    clock,
+                );
+                info = SolveInfo {
+                    iterations: info.iterations.saturating_add(again.iterations),
+                    solve_ns: info.solve_ns.saturating_add(again.solve_ns),
+                    ..again
+                };
+            }
+            // Infeasible is reported with the certificate's stage when there is one.
+            if let (SolveStatus::Infeasible { .. }, Some(Verdict::Infeasible { stage, axis })) =
+                (info.status, self.verdict)
+            {
+                info.status = SolveStatus::Infeasible { stage, axis };
+            }
+        }
         std::mem::swap(&mut self.plan, &mut *self.scratch);
         let u0 = self.plan.controls.first().copied().unwrap_or([0.0; 2]);
         (u0, info)
+    }
+
+    /// Runs the feasibility test (into `verdict`) and, when it finds a profile, writes the
+    /// phase-1 start into `init` (cold solve: no sweeps, no pins). True when it did.
+    fn try_phase1(&mut self, p: &Params, ego: &State, n: usize) -> bool {
+        let v = self.feas.decide(p, &self.corridor, ego);
+        self.verdict = Some(v);
+        // Written into the scratch plan's controls first (the solve overwrites them): a
+        // failed phase 1 leaves the caller's start as it was.
+        if v == Verdict::Feasible
+            && phase1_start(
+                p,
+                &self.corridor,
+                ego,
+                self.feas.profile(),
+                self.feas.profile_states(),
+                &mut self.scratch.controls[..],
+                n,
+            )
+        {
+            self.init.copy_from_slice(&self.scratch.controls);
+            self.phase1 = true;
+            self.ddp.next_solve_cold();
+            return true;
+        }
+        false
     }
 
     /// The plan of the last step.

@@ -161,3 +161,66 @@ fn cold_solves_do_not_allocate() {
     }
     assert_eq!(total, 0);
 }
+
+/// The feasibility test, its phase 1 and the MPC steps that take the phase-1 path (a solve
+/// ending crossed, then the test and a second solve), on scenes with random lambdas where
+/// all verdicts occur.
+#[test]
+fn feasibility_and_phase1_steps_do_not_allocate() {
+    use controller::feasibility::{Feasibility, Verdict};
+    let mut p = params(3, 48);
+    p.tolerance = 1e-4;
+    p.max_iterations = 30;
+    let o = traffic();
+    let mut c = Corridor::new(&p);
+    let mut f = Feasibility::new();
+    let mut mpc = Mpc::new(&p);
+    let mut out = [[0.0; 2]; shm_types::MAX_HORIZON];
+    let mut seen = [0usize; 4];
+    let mut total = 0;
+    let mut st = 0x2545_f491_4f6c_dd1du64;
+    for i in 0..200 {
+        st ^= st << 13;
+        st ^= st >> 7;
+        st ^= st << 17;
+        let lam: Vec<i8> = (0..o.len())
+            .map(|j| if (st >> j) & 1 == 1 { 1 } else { -1 })
+            .collect();
+        let mut x0 = [0.0, 2.0 + (i % 9) as f64, 10.0 + (i % 17) as f64, 0.0];
+        // Every fourth scene: two cars stopped side by side ahead (certified infeasible).
+        let blocked = [obs(1, 25.0, 2.0, 0.0), obs(2, 35.0, 6.0, 0.0)];
+        let (o, lam) = if i % 4 == 0 {
+            x0 = [0.0, 10.0, 20.0, 0.0];
+            (&blocked[..], &[-1i8, 1][..])
+        } else {
+            (&o[..], &lam[..])
+        };
+        let (v, n) = count(|| {
+            c.build_within_reach(&p, o, lam, &x0);
+            let v = f.decide(&p, &c, &x0);
+            if v == Verdict::Feasible {
+                let _ = controller::mpc::phase1_start(
+                    &p,
+                    &c,
+                    &x0,
+                    f.profile(),
+                    f.profile_states(),
+                    &mut out,
+                    p.n,
+                );
+            }
+            mpc.reset();
+            let _ = mpc.step(&x0, o, lam, 0.0, &NoClock);
+            v
+        });
+        total += n;
+        seen[match v {
+            Verdict::Feasible => 0,
+            Verdict::Infeasible { .. } => 1,
+            Verdict::Undecided => 2,
+        }] += 1;
+        seen[3] += usize::from(mpc.used_phase1());
+    }
+    assert!(seen[0] > 0 && seen[1] > 0 && seen[3] > 0, "{seen:?}");
+    assert_eq!(total, 0);
+}

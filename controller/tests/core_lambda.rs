@@ -28,11 +28,37 @@ fn case_a_keeps_static_rule() {
     rules_lambda(&p, &ego, &o, &mut l);
     assert_eq!(l, [1, 1, -1]);
     assert_eq!(check_lambda(&p, &ego, &o, &l), Ok(()));
-    // Passing above obstacle 2 squeezes the ego between 1 and 2.
+    // Passing above obstacle 2 squeezes the ego between 1 and 2: the corridor closes
+    // along the constant-speed reference, so only braking behind them keeps it open.
+    let squeeze = [1, -1, -1];
+    assert!(free_space(&p, &ego, &o, &squeeze).1 > 0.0);
+    assert_eq!(check_lambda(&p, &ego, &o, &squeeze), Ok(()));
+    assert!(brakes_to_keep_open(&p, &ego, &o, &squeeze));
+    // With the two cars stopped 30 m closer no speed profile keeps it open.
+    let stopped = [stop(o[0], -30.0), stop(o[1], -30.0), o[2]];
     assert!(matches!(
-        check_lambda(&p, &ego, &o, &[1, -1, -1]),
+        check_lambda(&p, &ego, &stopped, &squeeze),
         Err(LambdaIssue::Infeasible { .. })
     ));
+}
+
+/// The obstacle stopped and moved by `dx`.
+fn stop(o: Obstacle, dx: f64) -> Obstacle {
+    Obstacle {
+        x: o.x + dx,
+        vx: 0.0,
+        ..o
+    }
+}
+
+/// Whether the feasibility test finds a profile for the vector and it slows the ego down
+/// (below 15 m/s from 20) on the way.
+fn brakes_to_keep_open(p: &Params, ego: &controller::State, o: &[Obstacle], l: &[i8]) -> bool {
+    let mut c = controller::corridor::Corridor::new(p);
+    c.build(p, o, l);
+    let mut f = controller::feasibility::Feasibility::new();
+    f.decide(p, &c, ego) == controller::feasibility::Verdict::Feasible
+        && f.profile_states().iter().any(|s| s[1] < 15.0)
 }
 
 #[test]
@@ -43,14 +69,23 @@ fn case_b_efficiency_check_flips_obstacle_2() {
     let mut st = [0i8; 2];
     static_rule(&p, &o, &mut st);
     assert_eq!(st, [-1, 1]);
-    match check_lambda(&p, &ego, &o, &st) {
+    // The static rule leaves no room where the windows overlap: the constant-speed
+    // reference crosses the corridor there, braking behind the two cars keeps it open.
+    assert!(free_space(&p, &ego, &o, &st).1 > 0.0);
+    assert_eq!(check_lambda(&p, &ego, &o, &st), Ok(()));
+    assert!(brakes_to_keep_open(&p, &ego, &o, &st));
+    // Stopped 25 m ahead of where they are (the overlap at x 25-35): the ego needs 40 m
+    // to stop from 20 m/s and cannot jump the closed stretch, so no profile keeps the
+    // corridor open; the certificate names the stage where the ego must be in it.
+    let stopped = [stop(o[0], -20.0), stop(o[1], -20.0)];
+    match check_lambda(&p, &ego, &stopped, &st) {
         Err(LambdaIssue::Infeasible { stage, obstacle_id }) => {
-            // The windows overlap first when the ego (20 m/s) reaches x_1 - d_rear + 10:
-            // t ~ 4.5 s, stage ~ 18 at T = 0.25.
-            assert!((14..=22).contains(&stage), "stage {stage}");
+            // Braking at 5 m/s^2 reaches x = 25 after ~1.6 s; accelerating at 3 m/s^2
+            // after ~1.15 s: stages 4-7 at T = 0.25.
+            assert!((3..=8).contains(&stage), "stage {stage}");
             assert!(obstacle_id == 1 || obstacle_id == 2);
         }
-        other => panic!("static rule should be infeasible in case B, got {other:?}"),
+        other => panic!("the stopped pair should be infeasible in case B, got {other:?}"),
     }
     let mut l = [0i8; 2];
     rules_lambda(&p, &ego, &o, &mut l);

@@ -3,23 +3,20 @@
 //! docs/controller.md).
 //!
 //! How a vector that passes the check can be infeasible for the solver: `check_lambda`
-//! judges it along the constant-speed reference rollout at stages 0..N-1, with the
-//! obstacles as measured. Without lateral limits (the shipped configs) the solver's `uy`
-//! bounds at stage k cross only where the corridor has no width at the stage position
-//! `x_k` (`uy` may be as large as needed), and the daemon's first solve starts from zero
-//! controls, i.e. along the reference rollout. What differs is
-//! - the one-step lag compensation: the solver sees the obstacles one stage further on, so
-//!   the reference's stage N, which the check does not look at, enters the horizon
-//!   (`shipped_config_...` below);
-//! - the warm start: a previous plan that accelerates reaches obstacle windows the
-//!   constant-speed reference does not reach within the horizon (`shipped_config_a_warm_...`;
-//!   in 4000 random 2-3 lane scenes with 1-4 cars, 20 % of the LLM vectors that differ
-//!   from the rules and pass the check took this path after 20 cycles of the rules, 1 %
-//!   on the first, cold, cycle);
+//! judges it over every speed profile within the `ux` bounds, with the obstacles as
+//! measured, and with no lateral limits (the shipped configs) the `uy` bounds only ask for
+//! the corridor to have width. What differs is
+//! - the one-step lag compensation: the solver sees the obstacles one stage further on;
 //! - the physical lateral limits `ego.uy_min` / `ego.uy_max`: a lateral move the ego
 //!   cannot make in time from its lateral velocity is infeasible for every control
 //!   sequence, which the tests show independently of the solver (reachable sets) before
-//!   asserting what the daemon does.
+//!   asserting what the daemon does; the check does not decide it (`docs/feasibility.md`).
+//!
+//! Two scenes with the shipped config that used to reach the path through a false
+//! `infeasible` (the lag-compensated corridor met at the horizon's end, a warm start that
+//! accelerates into a car the constant-speed reference never meets) are now solved with
+//! the LLM's vector: the solve that ends crossed is followed by the feasibility test and a
+//! solve from its phase-1 start.
 
 use controller::config::Config;
 use controller::corridor::Corridor;
@@ -272,17 +269,18 @@ fn llm_vector_that_passes_the_check_but_is_infeasible_is_resolved_with_the_rules
     assert_ne!([cmd.ux, cmd.uy], u_llm);
 }
 
-/// With the shipped configuration (no lateral limits) the path is reached through the
-/// one-step lag compensation. The LLM says "pass above" a slow car in the top lane, a side
-/// the road does not have (`y_i + c > y_hi`: no room wherever the car's pulse is high). At
-/// constant speed the ego meets the car's window only at stage N, which `check_lambda`
-/// (stages 0..N-1) does not look at, so the vector passes. The solver sees the obstacles
-/// one stage further on (`lag_compensate`): along its zero-control start the corridor is
-/// crossed at stage N-1, and it ends `Infeasible` there. (A feasible plan does exist,
-/// gentle braking keeps the ego out of the window, shown below: the solver does not find
-/// it from that start within its 8 crossed iterations.) The rules pass the car below.
+/// With the shipped configuration (no lateral limits) the one-step lag compensation used
+/// to reach this path with a false `infeasible`: the LLM says "pass above" a slow car in
+/// the top lane, a side the road does not have (`y_i + c > y_hi`: no room wherever the
+/// car's pulse is high). At constant speed the ego meets the car's window only at stage N,
+/// and the solver, which sees the obstacles one stage further on (`lag_compensate`),
+/// meets it at stage N-1 along its zero-control start. A feasible plan exists (gentle
+/// braking keeps the ego out of the window, shown below), and the feasibility test over
+/// every speed profile finds it: the solve ends on a plan within every bound, and the
+/// daemon uses the LLM's vector. (Replaces the test that asserted the resolve by the
+/// rules after that false `infeasible`; the uy-limited tests above still reach the path.)
 #[test]
-fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_resolved_with_the_rules() {
+fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_not_called_infeasible() {
     let c = Config::default();
     let p = Params::from_config(&c);
     assert!(p.uy_min == f64::NEG_INFINITY && p.uy_max == f64::INFINITY && p.n_lanes == 3);
@@ -294,7 +292,7 @@ fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_resolved_with_th
     rules_lambda(&p, &ego, &obs, &mut rules);
     let llm = [-1i8];
 
-    // Preconditions: the scene exercises the path, for the reason stated above.
+    // Preconditions: the scene is the one described above.
     assert_eq!(rules, [1], "the rules should pass the car below");
     assert!(
         obs[0].y + p.clearance > p.y_hi(),
@@ -318,17 +316,6 @@ fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_resolved_with_th
     shifted.build(&p, &shifted_obs, &llm);
     assert!(width(&plain, n - 1) > 0.0 && width(&plain, n) < 0.0);
     assert!(width(&shifted, n - 1) < 0.0);
-    let (u_llm, llm_info, _) = cold_solve(&p, &ego, &obs, &llm);
-    assert_eq!(
-        llm_info.status,
-        SolveStatus::Infeasible {
-            stage: n - 1,
-            axis: 1
-        },
-        "precondition: the solver must report the LLM's corridor infeasible at the last stage \
-         (a feasible braking plan exists: if the solver now finds it, this scene no longer \
-         reaches the path with the shipped config; the uy-limited tests still do)"
-    );
     // A feasible plan: constant braking at 0.1 m/s^2, no lateral control, every stage
     // within the solver's (lag-compensated) bounds.
     let mut s = ego;
@@ -342,8 +329,36 @@ fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_resolved_with_th
         s = controller::ddp::dynamics(p.dt, &s, &u);
     }
 
-    let cmd = assert_resolved_by_rules(&c, &ego, &scene, &rules, &llm, &llm_info);
-    assert_ne!([cmd.ux, cmd.uy], u_llm);
+    let (_, llm_info, mpc) = cold_solve(&p, &ego, &obs, &llm);
+    assert!(
+        !matches!(llm_info.status, SolveStatus::Infeasible { .. }),
+        "{llm_info:?}"
+    );
+    let plan = mpc.plan();
+    for k in 0..plan.n {
+        let b = shifted.bounds(k, &plan.states[k]);
+        let u = plan.controls[k];
+        let tol = 1e-9 * (1.0 + b.hi[1].abs().max(b.lo[1].abs()));
+        assert!(
+            b.lo[0] - 1e-12 <= u[0]
+                && u[0] <= b.hi[0] + 1e-12
+                && b.lo[1] - tol <= u[1]
+                && u[1] <= b.hi[1] + tol,
+            "stage {k}: {u:?} outside {b:?}"
+        );
+        assert_eq!(
+            plan.states[k + 1],
+            controller::ddp::dynamics(p.dt, &plan.states[k], &u)
+        );
+    }
+
+    let mut ctl = Controller::from_config(&c);
+    let a = llm_advice(NOW - 20 * MS, &[(1, -1)]);
+    let cmd = step(&mut ctl, &frame(NOW, ego, &scene), Some(&a), NOW);
+    let cn = ctl.counters();
+    assert_eq!((cn.lambda_llm, cn.llm_resolved_by_rules), (1, 0));
+    assert_eq!(used(&cmd), vec![(1, -1, LAMBDA_SRC_LLM, LREASON_USED)]);
+    assert_eq!((cmd.mode, cmd.reason), (MODE_NORMAL, CMD_REASON_OK));
 }
 
 /// With the shipped configuration the path is also reached through the warm start, and
@@ -354,10 +369,12 @@ fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_resolved_with_th
 /// LLM advises passing above the car (-1), which the road does not allow (`y_i + c >
 /// y_hi`). At the ego's current speed the car stays ahead, so the check passes; warm
 /// started from the accelerating plan the solver ends `Infeasible`, though a cold solve of
-/// the same vector from the same state is not (it stays behind the car): the rules'
-/// vector gets its cold solve.
+/// the same vector from the same state is not (it stays behind the car). The solve from
+/// the warm start ends crossed; the feasibility test then gives the phase-1 start that
+/// stays behind, and the LLM's vector is kept. (Replaces the test that asserted the
+/// resolve by the rules after that false `infeasible`.)
 #[test]
-fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_resolved() {
+fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_kept() {
     let mut c = Config::default();
     c.road.n_lanes = 2;
     c.validate().unwrap();
@@ -404,23 +421,17 @@ fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_resol
     let (u_rules, rules_info, rules_mpc) = cold_solve(&p, &e, &obs, &rules);
     assert!(!matches!(rules_info.status, SolveStatus::Infeasible { .. }));
 
+    let _ = (u_rules, rules_mpc);
     let a = llm_advice(now - 20 * MS, &[(1, -1)]);
     let cmd = step(&mut ctl, &frame(now, e, &scene), Some(&a), now);
     let n = ctl.counters();
-    assert_eq!(
-        (n.lambda_llm, n.llm_resolved_by_rules),
-        (1, 1),
-        "precondition: the warm solve of the LLM's vector must be infeasible"
-    );
-    assert_eq!(
-        used(&cmd),
-        vec![(1, 1, LAMBDA_SRC_RULES, LREASON_INFEASIBLE)]
-    );
+    // The warm start (the accelerating plan) crosses the LLM's corridor; the solve from it
+    // ends crossed, the feasibility test finds the profile that stays behind the car and
+    // the solve from that phase-1 start keeps the LLM's vector.
+    assert_eq!((n.lambda_llm, n.llm_resolved_by_rules), (1, 0));
+    assert_eq!(used(&cmd), vec![(1, -1, LAMBDA_SRC_LLM, LREASON_USED)]);
     assert_eq!((cmd.mode, cmd.reason), (MODE_NORMAL, CMD_REASON_OK));
-    assert_eq!(cmd.solve_status, rules_info.status.code());
-    assert_eq!([cmd.ux, cmd.uy], u_rules);
-    let plan = rules_mpc.plan();
-    assert_eq!(&cmd.plan_controls[..plan.n], &plan.controls[..plan.n]);
+    assert!(cmd.solve_status != SOLVE_INFEASIBLE);
     assert_eq!((n.infeasible, n.minimum_risk), (0, 0));
 }
 

@@ -217,14 +217,17 @@ fn advice_with_values_other_than_plus_minus_one_is_refused() {
 
 #[test]
 fn infeasible_advice_is_replaced_by_the_rules_efficiency_choice() {
-    // ocp.md scene B: ego in the top lane, obstacles at (45, 2) and (55, 6). The static
-    // rule (-1, +1) leaves no room where the two windows overlap; the rules' efficiency
-    // check gives (-1, -1).
+    // ocp.md scene B with the two cars stopped 20 m closer: ego in the top lane at
+    // 20 m/s, obstacles at (25, 2) and (35, 6). The static rule (-1, +1) leaves no room
+    // where the two windows overlap, and no speed profile stays out of that stretch (40 m
+    // to stop, more than 8 m to jump in one stage): a certified infeasible vector. The
+    // rules' efficiency check gives (-1, -1). (At 10 m/s, as in ocp.md, braking behind the
+    // two cars keeps the corridor open: the vector is feasible and no longer refused.)
     let c = cfg(3);
     let f = frame(
         NOW,
         obj(0, 0.0, 10.0, 20.0),
-        &[obj(1, 45.0, 2.0, 10.0), obj(2, 55.0, 6.0, 10.0)],
+        &[obj(1, 25.0, 2.0, 0.0), obj(2, 35.0, 6.0, 0.0)],
     );
     let mut ctl = Controller::from_config(&c);
     let a = advice(NOW, &[(1, -1), (2, 1)]);

@@ -167,3 +167,93 @@ pub fn check_plan(
     }
     Ok(first)
 }
+
+/// The corridor of `docs/ocp.md` recomputed directly from its formulas (constant-velocity
+/// prediction, exact min/max, a numerically safe sigmoid), independent of
+/// `controller::corridor`: `(y~r_k(x), y~l_k(x))` at stage `k`.
+pub fn direct_boundaries(
+    p: &Params,
+    obstacles: &[Obstacle],
+    lambdas: &[i8],
+    k: usize,
+    x: f64,
+) -> (f64, f64) {
+    let sig = |z: f64| {
+        if z >= 0.0 {
+            1.0 / (1.0 + (-z).exp())
+        } else {
+            let e = z.exp();
+            e / (1.0 + e)
+        }
+    };
+    let (y_lo, y_hi) = (
+        p.edge_margin,
+        p.n_lanes as f64 * p.lane_width - p.edge_margin,
+    );
+    let t = k as f64 * p.dt;
+    let (mut lower, mut upper) = (y_lo, y_hi);
+    for (o, &l) in obstacles.iter().zip(lambdas) {
+        let xi = o.x + o.vx * t;
+        let pulse = sig(p.slope * (x - (xi - p.d_rear))) - sig(p.slope * (x - (xi + p.d_front)));
+        if l > 0 {
+            upper = upper.min(y_hi - (y_hi - (o.y - p.clearance)) * pulse);
+        } else {
+            lower = lower.max(y_lo + ((o.y + p.clearance) - y_lo) * pulse);
+        }
+    }
+    (lower, upper)
+}
+
+/// Checks a trajectory against `docs/ocp.md` with code independent of the solver's: the
+/// states are the rollout of the controls from `x0` (the contract's dynamics written out),
+/// every ux is within `[max(-vx/T, ux_min), ux_max]` and every `y_{k+1}` within the
+/// corridor at `x_k` ([`direct_boundaries`]), to `tol`.
+pub fn check_independent(
+    p: &Params,
+    obstacles: &[Obstacle],
+    lambdas: &[i8],
+    x0: &State,
+    states: &[State],
+    controls: &[[f64; 2]],
+    tol: f64,
+) -> Result<(), String> {
+    let n = controls.len();
+    if states.len() != n + 1 {
+        return Err(format!("{} states for {n} controls", states.len()));
+    }
+    let t = p.dt;
+    let mut s = *x0;
+    for k in 0..n {
+        for i in 0..4 {
+            if (s[i] - states[k][i]).abs() > 1e-6 * (1.0 + s[i].abs()) {
+                return Err(format!(
+                    "stage {k}: state {:?} is not the rollout {s:?}",
+                    states[k]
+                ));
+            }
+        }
+        let u = controls[k];
+        let lo = (-s[2] / t).max(p.ux_min);
+        if u[0] < lo - tol || u[0] > p.ux_max + tol {
+            return Err(format!(
+                "stage {k}: ux = {} outside [{lo}, {}]",
+                u[0], p.ux_max
+            ));
+        }
+        let (yr, yl) = direct_boundaries(p, obstacles, lambdas, k, s[0]);
+        let next = [
+            s[0] + s[2] * t + 0.5 * u[0] * t * t,
+            s[1] + s[3] * t + 0.5 * u[1] * t * t,
+            s[2] + u[0] * t,
+            s[3] + u[1] * t,
+        ];
+        if next[1] < yr - tol || next[1] > yl + tol {
+            return Err(format!(
+                "stage {k}: y_(k+1) = {} outside the corridor [{yr}, {yl}] at x = {}",
+                next[1], s[0]
+            ));
+        }
+        s = next;
+    }
+    Ok(())
+}

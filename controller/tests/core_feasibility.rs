@@ -1,0 +1,315 @@
+//! The feasibility test over every reachable speed profile (`controller::feasibility`):
+//! its certificates and its phase-1 trajectories, checked by code independent of the
+//! solver's bounds code (`core_common::check_independent`, `direct_boundaries`).
+#![allow(clippy::needless_range_loop)]
+
+mod core_common;
+
+use controller::corridor::Corridor;
+use controller::feasibility::{Feasibility, Verdict};
+use controller::lambda::{LambdaIssue, check_lambda};
+use controller::mpc::phase1_start;
+use controller::{Obstacle, Params, State};
+use core_common::{check_independent, direct_boundaries, params};
+use proptest::prelude::*;
+
+/// A random scene: lanes, horizon, ego speed and lane, obstacles near the ego at lane
+/// centres (jittered) with random lambdas (so that closed corridors are common).
+#[derive(Debug, Clone)]
+struct Scene {
+    p: Params,
+    ego: State,
+    obs: Vec<Obstacle>,
+    lam: Vec<i8>,
+}
+
+fn scene(
+    lanes: u32,
+    n: usize,
+    v0: f64,
+    ego_lane: u32,
+    raw: &[(f64, u32, f64, f64, bool)],
+) -> Scene {
+    let p = params(lanes, n);
+    let ego = [0.0, p.lane_centre(ego_lane.min(lanes - 1)), v0, 0.0];
+    let obs: Vec<Obstacle> = raw
+        .iter()
+        .enumerate()
+        .map(|(i, &(x, lane, jitter, vx, _))| Obstacle {
+            id: 100 + i as u32,
+            x,
+            y: p.lane_centre(lane.min(lanes - 1)) + jitter,
+            vx,
+            vy: 0.0,
+            ax: 0.0,
+        })
+        .collect();
+    let lam = raw.iter().map(|r| if r.4 { 1 } else { -1 }).collect();
+    Scene { p, ego, obs, lam }
+}
+
+fn scene_strategy() -> impl Strategy<Value = Scene> {
+    (
+        2u32..=3,
+        8usize..=48,
+        2.0f64..30.0,
+        0u32..3,
+        proptest::collection::vec(
+            (
+                8.0f64..140.0,
+                0u32..3,
+                -0.6f64..0.6,
+                0.0f64..25.0,
+                any::<bool>(),
+            ),
+            1..7,
+        ),
+    )
+        .prop_map(|(lanes, n, v0, el, raw)| scene(lanes, n, v0, el, &raw))
+}
+
+/// Whether the longitudinal profile of `us` (clamped into the ux bounds as it goes) keeps
+/// the directly computed corridor open (to 1e-9 m) at every stage `0..=last`.
+fn keeps_open(sc: &Scene, us: impl Fn(usize) -> f64, last: usize) -> bool {
+    let p = &sc.p;
+    let (mut x, mut v) = (sc.ego[0], sc.ego[2]);
+    for k in 0..=last {
+        let (lo, hi) = direct_boundaries(p, &sc.obs, &sc.lam, k, x);
+        if lo > hi + 1e-9 {
+            return false;
+        }
+        let u = us(k).clamp((-v / p.dt).max(p.ux_min), p.ux_max);
+        x += v * p.dt + 0.5 * u * p.dt * p.dt;
+        v += u * p.dt;
+    }
+    true
+}
+
+/// Dense sampling of the reachable profiles: constant controls, one switch between two
+/// controls at any stage, and random three-piece profiles. The first that keeps the
+/// corridor open through `last`, if any.
+fn sampled_open_profile(sc: &Scene, last: usize, seed: u64) -> Option<String> {
+    let (lo, hi) = (sc.p.ux_min, sc.p.ux_max);
+    let grid = |i: usize, m: usize| lo + (hi - lo) * i as f64 / (m - 1) as f64;
+    for i in 0..65 {
+        let u = grid(i, 65);
+        if keeps_open(sc, |_| u, last) {
+            return Some(format!("constant ux {u}"));
+        }
+    }
+    for i in 0..13 {
+        for j in 0..13 {
+            for s in 0..=last {
+                let (a, b) = (grid(i, 13), grid(j, 13));
+                if keeps_open(sc, |k| if k < s { a } else { b }, last) {
+                    return Some(format!("ux {a} before stage {s}, {b} after"));
+                }
+            }
+        }
+    }
+    let mut st = seed | 1;
+    let mut rnd = move || {
+        st ^= st << 13;
+        st ^= st >> 7;
+        st ^= st << 17;
+        (st >> 11) as f64 / (1u64 << 53) as f64
+    };
+    for _ in 0..400 {
+        let s1 = (rnd() * (last + 1) as f64) as usize;
+        let s2 = s1 + (rnd() * (last + 1 - s1.min(last)) as f64) as usize;
+        let (a, b, c) = (
+            lo + (hi - lo) * rnd(),
+            lo + (hi - lo) * rnd(),
+            lo + (hi - lo) * rnd(),
+        );
+        if keeps_open(
+            sc,
+            |k| {
+                if k < s1 {
+                    a
+                } else if k < s2 {
+                    b
+                } else {
+                    c
+                }
+            },
+            last,
+        ) {
+            return Some(format!("ux {a} / {b} / {c} switching at {s1}, {s2}"));
+        }
+    }
+    None
+}
+
+fn decide(sc: &Scene, f: &mut Feasibility, corr: &mut Corridor) -> Verdict {
+    corr.build_within_reach(&sc.p, &sc.obs, &sc.lam, &sc.ego);
+    f.decide(&sc.p, corr, &sc.ego)
+}
+
+/// The phase-1 trajectory of a feasible verdict, checked independently.
+fn check_phase1(sc: &Scene, f: &Feasibility, corr: &Corridor) -> Result<(), String> {
+    let p = &sc.p;
+    let n = p.n;
+    let mut us = vec![[0.0; 2]; shm_types::MAX_HORIZON];
+    if !phase1_start(
+        p,
+        corr,
+        &sc.ego,
+        f.profile(),
+        f.profile_states(),
+        &mut us,
+        n,
+    ) {
+        return Err("phase1_start failed on a feasible verdict".into());
+    }
+    let mut xs = vec![sc.ego];
+    for k in 0..n {
+        xs.push(controller::ddp::dynamics(p.dt, &xs[k], &us[k]));
+    }
+    check_independent(p, &sc.obs, &sc.lam, &sc.ego, &xs, &us[..n], 1e-9)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
+
+    /// Infeasible: no densely sampled reachable profile keeps the corridor open up to the
+    /// certificate's stage; check_lambda refuses the vector at that stage (or earlier,
+    /// as through an obstacle). Feasible: the phase-1 trajectory is feasible (dynamics,
+    /// ux bounds, corridor recomputed from docs/ocp.md) and check_lambda does not call the
+    /// vector infeasible.
+    #[test]
+    fn certificates_and_phase1_hold(sc in scene_strategy(), seed in any::<u64>()) {
+        let mut f = Feasibility::new();
+        let mut corr = Corridor::new(&sc.p);
+        let v = decide(&sc, &mut f, &mut corr);
+        let lam_check = check_lambda(&sc.p, &sc.ego, &sc.obs, &sc.lam);
+        match v {
+            Verdict::Infeasible { stage, .. } => {
+                let found = sampled_open_profile(&sc, stage, seed);
+                prop_assert!(found.is_none(), "certificate at stage {stage}, but {:?} keeps it open: {sc:?}", found);
+                prop_assert!(
+                    matches!(lam_check, Err(LambdaIssue::Infeasible { stage: s, .. }) if s == stage)
+                        || matches!(lam_check, Err(LambdaIssue::ThroughObstacle { .. })),
+                    "check_lambda {lam_check:?} against the certificate at stage {stage}"
+                );
+            }
+            Verdict::Feasible => {
+                let r = check_phase1(&sc, &f, &corr);
+                prop_assert!(r.is_ok(), "{:?}: {sc:?}", r);
+                prop_assert!(!matches!(lam_check, Err(LambdaIssue::Infeasible { .. })), "{lam_check:?}");
+            }
+            Verdict::Undecided => {}
+        }
+    }
+}
+
+/// The scenes of the property test exercise both verdicts, and feasible ones where the
+/// constant-speed rollout crosses the corridor (the case the test exists for); prints the
+/// counts. A module that calls everything infeasible, or everything feasible, fails here
+/// or in the property test.
+#[test]
+fn random_scenes_give_both_verdicts() {
+    let mut st = 0x9e37_79b9_7f4a_7c15u64;
+    let mut rnd = move || {
+        st ^= st << 13;
+        st ^= st >> 7;
+        st ^= st << 17;
+        (st >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let mut f = Feasibility::new();
+    let (mut inf, mut feas, mut feas_crossing, mut und) = (0, 0, 0, 0);
+    for _ in 0..300 {
+        let lanes = 2 + (rnd() * 2.0) as u32;
+        let n = 8 + (rnd() * 41.0) as usize;
+        let m = 1 + (rnd() * 6.0) as usize;
+        let raw: Vec<_> = (0..m)
+            .map(|_| {
+                (
+                    8.0 + 132.0 * rnd(),
+                    (rnd() * 3.0) as u32,
+                    -0.6 + 1.2 * rnd(),
+                    25.0 * rnd(),
+                    rnd() < 0.5,
+                )
+            })
+            .collect();
+        let sc = scene(lanes, n, 2.0 + 28.0 * rnd(), (rnd() * 3.0) as u32, &raw);
+        let mut corr = Corridor::new(&sc.p);
+        match decide(&sc, &mut f, &mut corr) {
+            Verdict::Infeasible { .. } => inf += 1,
+            Verdict::Feasible => {
+                feas += 1;
+                let v0 = sc.ego[2];
+                if !keeps_open(&sc, |_| 0.0, n - 1) && v0 > 0.0 {
+                    feas_crossing += 1;
+                }
+                check_phase1(&sc, &f, &corr).unwrap();
+            }
+            Verdict::Undecided => und += 1,
+        }
+    }
+    println!(
+        "300 scenes: infeasible {inf}, feasible {feas} ({feas_crossing} where constant speed crosses), undecided {und}"
+    );
+    assert!(
+        inf > 0 && feas > 0 && feas_crossing > 0,
+        "{inf} {feas} {feas_crossing}"
+    );
+}
+
+/// A closed corridor that constant speed meets but braking avoids: two cars side by
+/// side ahead (one per lane of a two-lane road, lambdas that leave no room beside both),
+/// slower than the ego. Braking keeps behind them for the horizon: feasible, with a
+/// profile that brakes; at a horizon long enough that braking to a stop cannot stay
+/// behind a stopped pair, infeasible.
+#[test]
+fn braking_behind_a_blocking_pair_is_found_and_a_stopped_pair_close_ahead_is_not_passable() {
+    let mut p = params(2, 48);
+    p.n = 48;
+    let ego = [0.0, 2.0, 20.0, 0.0];
+    let pair = |x: f64, vx: f64| {
+        vec![
+            Obstacle {
+                id: 1,
+                x,
+                y: 2.0,
+                vx,
+                vy: 0.0,
+                ax: 0.0,
+            },
+            Obstacle {
+                id: 2,
+                x,
+                y: 6.0,
+                vx,
+                vy: 0.0,
+                ax: 0.0,
+            },
+        ]
+    };
+    let lam = [-1i8, 1];
+    let mut f = Feasibility::new();
+    let mut corr = Corridor::new(&p);
+    let obs = pair(60.0, 10.0);
+    corr.build_within_reach(&p, &obs, &lam, &ego);
+    assert_eq!(f.decide(&p, &corr, &ego), Verdict::Feasible);
+    assert!(f.profile().iter().any(|&u| u < -1.0), "{:?}", f.profile());
+    let sc = Scene {
+        p,
+        ego,
+        obs,
+        lam: lam.to_vec(),
+    };
+    check_phase1(&sc, &f, &corr).unwrap();
+    // A stopped pair 30 m ahead at 20 m/s: braking at 5 m/s^2 needs 40 m.
+    let obs = pair(30.0 + p.d_rear, 0.0);
+    corr.build_within_reach(&p, &obs, &lam, &ego);
+    assert!(
+        matches!(
+            f.decide(&p, &corr, &ego),
+            Verdict::Infeasible { axis: 1, .. }
+        ),
+        "{:?}",
+        f.decide(&p, &corr, &ego)
+    );
+}
