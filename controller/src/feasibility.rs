@@ -886,6 +886,22 @@ impl Feasibility {
     /// `N = min(p.n, corr.stages())`) and, when feasible, extracts and verifies a profile.
     /// Allocation-free.
     pub fn decide(&mut self, p: &Params, corr: &Corridor, ego: &State) -> Verdict {
+        self.decide_near(p, corr, ego, &[])
+    }
+
+    /// [`Feasibility::decide`] with the extracted profile kept near `reference`, the
+    /// `(x, vx)` of a trajectory per stage `0..N-1` (a warm step's shifted plan, which may
+    /// cross the corridor somewhere): the last stage's target is the point nearest the
+    /// reference's last state (2 % of the way to the piece's centroid), and each
+    /// predecessor takes the reference's speed, kept within the middle 96 % of its segment.
+    /// An empty or short `reference` gives [`Feasibility::decide`]'s choices.
+    pub fn decide_near(
+        &mut self,
+        p: &Params,
+        corr: &Corridor,
+        ego: &State,
+        reference: &[[f64; 2]],
+    ) -> Verdict {
         self.n = 0;
         self.evaluations = 0;
         self.approximated = false;
@@ -906,7 +922,7 @@ impl Feasibility {
                 }
                 return v;
             }
-            if self.extract(p, corr, ego, n) {
+            if self.extract(p, corr, ego, n, reference) {
                 return Verdict::Feasible;
             }
         }
@@ -957,10 +973,20 @@ impl Feasibility {
 
     /// Backward extraction and forward verification (see the module docs), from each
     /// piece of the last stage in turn (nearest the constant-speed reference first).
-    fn extract(&mut self, p: &Params, corr: &Corridor, ego: &State, n: usize) -> bool {
+    fn extract(
+        &mut self,
+        p: &Params,
+        corr: &Corridor,
+        ego: &State,
+        n: usize,
+        reference: &[[f64; 2]],
+    ) -> bool {
+        let guide = reference.get(..n).filter(|r| r.len() == n);
         let last = n - 1;
         let np = self.counts.get(last).copied().unwrap_or(0);
-        let x_ref = ego[0] + ego[2] * last as f64 * p.dt;
+        let x_ref = guide
+            .and_then(|g| g.last())
+            .map_or(ego[0] + ego[2] * last as f64 * p.dt, |q| q[0]);
         let mut order = [(0.0f64, 0usize); MAX_PIECES];
         for (i, o) in order.iter_mut().enumerate().take(np) {
             let c = self
@@ -973,7 +999,7 @@ impl Feasibility {
         let order = order.get_mut(..np).unwrap_or(&mut []);
         order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
         for &(_, i) in order.iter() {
-            if self.extract_from(p, corr, ego, n, i) {
+            if self.extract_from(p, corr, ego, n, i, guide) {
                 return true;
             }
         }
@@ -988,6 +1014,7 @@ impl Feasibility {
         ego: &State,
         n: usize,
         first: usize,
+        guide: Option<&[[f64; 2]]>,
     ) -> bool {
         let t = p.dt;
         let last = n - 1;
@@ -995,11 +1022,14 @@ impl Feasibility {
         // The point of the piece nearest the constant-speed state (x0 + vx0 t, vx0), moved a
         // tenth of the way to the centroid (inside): the profile changes speed only where
         // it must (the piece's centroid would brake by half the ux range throughout).
-        let reference = [ego[0] + ego[2] * last as f64 * t, ego[2]];
+        let (reference, blend) = match guide.and_then(|g| g.last()) {
+            Some(&q) => (q, 0.02),
+            None => ([ego[0] + ego[2] * last as f64 * t, ego[2]], 0.5),
+        };
         let Some(mut target) = self.pieces.get(last).and_then(|r| r.get(idx)).map(|pc| {
             let q = nearest_point(pc, reference);
             let c = centroid(pc);
-            [q[0] + 0.5 * (c[0] - q[0]), q[1] + 0.5 * (c[1] - q[1])]
+            [q[0] + blend * (c[0] - q[0]), q[1] + blend * (c[1] - q[1])]
         }) else {
             return false;
         };
@@ -1026,7 +1056,10 @@ impl Feasibility {
                 }
                 if let Some((lo, hi)) = preimage(pc, c, t, va, vb, 0.0) {
                     let w = hi - lo;
-                    let v = target[1].clamp(lo + 0.25 * w, hi - 0.25 * w);
+                    let v = match guide.and_then(|g| g.get(k)) {
+                        Some(r) => r[1].clamp(lo + 0.02 * w, hi - 0.02 * w),
+                        None => target[1].clamp(lo + 0.25 * w, hi - 0.25 * w),
+                    };
                     found = Some((j, [c - 0.5 * t * v, v]));
                     break;
                 }

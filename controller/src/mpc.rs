@@ -164,6 +164,23 @@ pub fn phase1_start(
     out: &mut [Control],
     n: usize,
 ) -> bool {
+    phase1_start_with(p, corr, ego, ux, xs, &[], out, n)
+}
+
+/// [`phase1_start`] whose lateral controls are `lateral[k][1]` (clamped into the uy bounds)
+/// where given, the lateral law elsewhere: a warm step keeps its shifted plan's lateral
+/// motion.
+#[allow(clippy::too_many_arguments)]
+pub fn phase1_start_with(
+    p: &Params,
+    corr: &Corridor,
+    ego: &State,
+    ux: &[f64],
+    xs: &[[f64; 2]],
+    lateral: &[Control],
+    out: &mut [Control],
+    n: usize,
+) -> bool {
     if ux.len() < n {
         return false;
     }
@@ -185,10 +202,11 @@ pub fn phase1_start(
         if b.crossed_axis().is_some() {
             return false;
         }
-        let want = [
-            ux.get(k).copied().unwrap_or(0.0),
-            START_KP * (target - s[1]) - START_KD * s[3],
-        ];
+        let uy = match lateral.get(k) {
+            Some(u) if u[1].is_finite() => u[1],
+            _ => START_KP * (target - s[1]) - START_KD * s[3],
+        };
+        let want = [ux.get(k).copied().unwrap_or(0.0), uy];
         let (u, _) = b.clamp(want);
         let Some(o) = out.get_mut(k) else {
             return false;
@@ -266,6 +284,8 @@ pub struct Mpc {
     init: Box<[Control; MAX_HORIZON]>,
     scratch: Box<Plan>,
     feas: Feasibility,
+    /// The last plan's (x, vx), shifted, for [`Feasibility::decide_near`].
+    guide: Box<[[f64; 2]; MAX_HORIZON]>,
     verdict: Option<Verdict>,
     phase1: bool,
 }
@@ -288,6 +308,7 @@ impl Mpc {
             init: Box::new([[0.0; 2]; MAX_HORIZON]),
             scratch: Box::default(),
             feas: Feasibility::new(),
+            guide: Box::new([[0.0; 2]; MAX_HORIZON]),
             verdict: None,
             phase1: false,
         }
@@ -392,7 +413,8 @@ impl Mpc {
         // over every reachable speed profile, and solve again from the phase-1 trajectory
         // when one keeps the corridor open.
         if matches!(info.status, SolveStatus::Infeasible { .. }) {
-            if self.try_phase1(&p, ego, n) {
+            let shift = warm_shift(self.plan.n, elapsed_s, p.dt).filter(|_| warm);
+            if self.try_phase1(&p, ego, n, shift) {
                 // The second solve gets what is left of the time budget.
                 let mut p2 = p;
                 p2.time_budget_ns = p
@@ -426,18 +448,45 @@ impl Mpc {
 
     /// Runs the feasibility test (into `verdict`) and, when it finds a profile, writes the
     /// phase-1 start into `init` (cold solve: no sweeps, no pins). True when it did.
-    fn try_phase1(&mut self, p: &Params, ego: &State, n: usize) -> bool {
-        let v = self.feas.decide(p, &self.corridor, ego);
+    fn try_phase1(&mut self, p: &Params, ego: &State, n: usize, shift: Option<f64>) -> bool {
+        // A warm step keeps the profile near the last plan's, shifted (its states
+        // interpolated at k + shift, the last one held), written into `guide`.
+        let mut m = 0;
+        if let Some(shift) = shift {
+            let last = self.plan.n;
+            for (k, g) in self.guide.iter_mut().enumerate().take(n) {
+                let tk = k as f64 + shift;
+                let j = (tk.floor() as usize).min(last);
+                let f = (tk - tk.floor()).min(1.0);
+                let (Some(a), Some(b)) = (
+                    self.plan.states.get(j),
+                    self.plan.states.get((j + 1).min(last)),
+                ) else {
+                    break;
+                };
+                let f = if j >= last { 0.0 } else { f };
+                *g = [a[0] + f * (b[0] - a[0]), a[2] + f * (b[2] - a[2])];
+                m = k + 1;
+            }
+        }
+        let guide = self.guide.get(..m).unwrap_or(&[]);
+        let v = self.feas.decide_near(p, &self.corridor, ego, guide);
         self.verdict = Some(v);
         // Written into the scratch plan's controls first (the solve overwrites them): a
         // failed phase 1 leaves the caller's start as it was.
+        let lateral = if m > 0 {
+            self.init.get(..n).unwrap_or(&[])
+        } else {
+            &[]
+        };
         if v == Verdict::Feasible
-            && phase1_start(
+            && phase1_start_with(
                 p,
                 &self.corridor,
                 ego,
                 self.feas.profile(),
                 self.feas.profile_states(),
+                lateral,
                 &mut self.scratch.controls[..],
                 n,
             )

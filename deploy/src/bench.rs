@@ -14,6 +14,7 @@
 use anyhow::Result;
 use controller::config::Config;
 use controller::ddp::SolveStats;
+use controller::feasibility::{Feasibility, Verdict};
 use controller::lambda::rules_lambda;
 use controller::mpc::{Clock, Mpc, SolveInfo};
 use controller::{Obstacle, Params, State};
@@ -203,6 +204,53 @@ impl Samples {
     }
 }
 
+/// The feasibility test run on every solve's corridor, timed apart from the solve.
+#[derive(Default)]
+struct FeasSamples {
+    ns: Vec<u64>,
+    /// Verdicts: feasible, infeasible (certified), undecided.
+    verdicts: [u64; 3],
+    /// Solves that started from the phase-1 trajectory.
+    phase1: u64,
+}
+
+impl FeasSamples {
+    fn push(&mut self, f: &mut Feasibility, mpc: &Mpc, ego: &State, clock: &WallClock) {
+        let p = *mpc.params();
+        let t0 = clock.now_ns();
+        let v = f.decide(&p, mpc.corridor(), ego);
+        self.ns.push(clock.now_ns() - t0);
+        let i = match v {
+            Verdict::Feasible => 0,
+            Verdict::Infeasible { .. } => 1,
+            Verdict::Undecided => 2,
+        };
+        if let Some(c) = self.verdicts.get_mut(i) {
+            *c += 1;
+        }
+        self.phase1 += u64::from(mpc.used_phase1());
+    }
+    fn summary(&mut self) -> serde_json::Value {
+        self.ns.sort_unstable();
+        let q = |f: f64| -> f64 {
+            if self.ns.is_empty() {
+                return 0.0;
+            }
+            let i = ((self.ns.len() as f64 - 1.0) * f).round() as usize;
+            self.ns.get(i).copied().unwrap_or(0) as f64 / 1000.0
+        };
+        json!({
+            "p50_us": q(0.5),
+            "p99_us": q(0.99),
+            "max_us": q(1.0),
+            "feasible": self.verdicts[0],
+            "infeasible": self.verdicts[1],
+            "undecided": self.verdicts[2],
+            "phase1_starts": self.phase1,
+        })
+    }
+}
+
 /// Solves per iteration count: 1, 2, 3, 4, 5, 6-10, 11-20, more than 20 (`ITER_BUCKETS`).
 fn iteration_histogram(iters: &[u32]) -> [u64; 8] {
     let mut h = [0u64; 8];
@@ -249,6 +297,9 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
     let mut lam = vec![0i8; m];
     let clock = WallClock(Instant::now());
 
+    let mut feas = Feasibility::new();
+    let mut cf = FeasSamples::default();
+    let mut wf = FeasSamples::default();
     let mut cs = Samples::default();
     for _ in 0..cold {
         let (ego, obs) = scenario(&p, &mut rng, m);
@@ -260,6 +311,7 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
         let dt = clock.now_ns() - t0;
         cs.allocs += alloc_calls() - a0;
         cs.push(&info, dt, mpc.solver().stats());
+        cf.push(&mut feas, &mpc, &ego, &clock);
         if traces < args.trace && info.iterations >= p.max_iterations {
             traces += 1;
             let tr = &mpc.solver().trace;
@@ -310,6 +362,7 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
             ws.allocs += alloc_calls() - a0;
             let st = mpc.solver().stats();
             ws.push(&info, dt, st);
+            wf.push(&mut feas, &mpc, &ego, &clock);
             if !changed {
                 steady.push(&info, dt, st);
             }
@@ -403,6 +456,8 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
         "cold": cs.summary(),
         "warm": ws.summary(),
         "warm_steady": steady.summary(),
+        "feasibility_cold": cf.summary(),
+        "feasibility_warm": wf.summary(),
     })
 }
 
@@ -630,6 +685,24 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 "N = 48, 9 obstacles, solves per iteration count: cold {}; warm {}",
                 hist("cold"),
                 hist("warm")
+            );
+            let fc = |k: &str| -> String {
+                let v = &c[k];
+                format!(
+                    "p50 {:.1} p99 {:.1} max {:.1} us, feasible {} infeasible {} undecided {}, solves from the phase-1 start {}",
+                    f(v, "p50_us"),
+                    f(v, "p99_us"),
+                    f(v, "max_us"),
+                    v["feasible"],
+                    v["infeasible"],
+                    v["undecided"],
+                    v["phase1_starts"]
+                )
+            };
+            println!(
+                "N = 48, 9 obstacles, feasibility test over every reachable speed profile (run on each solve's corridor, timed apart from it): cold {}; warm {}",
+                fc("feasibility_cold"),
+                fc("feasibility_warm")
             );
             let st = &c["warm_steady"];
             println!(
