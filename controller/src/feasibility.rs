@@ -1137,6 +1137,23 @@ impl Feasibility {
             Err(Verdict::Infeasible { stage, axis }) => return Some((stage, axis)),
             Err(_) => return None,
         };
+        // A constant control (0, ux_min or ux_max, clamped) that keeps the corridor open is
+        // a profile: no propagation needed (the common case, a few width evaluations).
+        let open_at = |u: f64| {
+            let (mut x, mut v) = (ego[0], ego[2]);
+            for k in 0..n {
+                if corr.width(k, x) < 0.0 || v < -p.ux_max * p.dt {
+                    return false;
+                }
+                let u = ux_clamp(p, v, u);
+                x += v * p.dt + 0.5 * u * p.dt * p.dt;
+                v += u * p.dt;
+            }
+            true
+        };
+        if open_at(0.0) || open_at(p.ux_min) || open_at(p.ux_max) {
+            return None;
+        }
         let mut a = [Poly::EMPTY; MAX_PIECES];
         let mut b = [Poly::EMPTY; MAX_PIECES];
         a[0] = p0;

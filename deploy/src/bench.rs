@@ -208,6 +208,8 @@ impl Samples {
 #[derive(Default)]
 struct FeasSamples {
     ns: Vec<u64>,
+    /// `Feasibility::certify` (what `check_lambda` runs) on the same corridor.
+    certify_ns: Vec<u64>,
     /// Verdicts: feasible, infeasible (certified), undecided.
     verdicts: [u64; 3],
     /// Solves that started from the phase-1 trajectory.
@@ -220,6 +222,9 @@ impl FeasSamples {
         let t0 = clock.now_ns();
         let v = f.decide(&p, mpc.corridor(), ego);
         self.ns.push(clock.now_ns() - t0);
+        let t1 = clock.now_ns();
+        let _ = Feasibility::certify(&p, mpc.corridor(), ego);
+        self.certify_ns.push(clock.now_ns() - t1);
         let i = match v {
             Verdict::Feasible => 0,
             Verdict::Infeasible { .. } => 1,
@@ -232,17 +237,21 @@ impl FeasSamples {
     }
     fn summary(&mut self) -> serde_json::Value {
         self.ns.sort_unstable();
-        let q = |f: f64| -> f64 {
-            if self.ns.is_empty() {
+        self.certify_ns.sort_unstable();
+        let q = |v: &[u64], f: f64| -> f64 {
+            if v.is_empty() {
                 return 0.0;
             }
-            let i = ((self.ns.len() as f64 - 1.0) * f).round() as usize;
-            self.ns.get(i).copied().unwrap_or(0) as f64 / 1000.0
+            let i = ((v.len() as f64 - 1.0) * f).round() as usize;
+            v.get(i).copied().unwrap_or(0) as f64 / 1000.0
         };
         json!({
-            "p50_us": q(0.5),
-            "p99_us": q(0.99),
-            "max_us": q(1.0),
+            "p50_us": q(&self.ns, 0.5),
+            "p99_us": q(&self.ns, 0.99),
+            "max_us": q(&self.ns, 1.0),
+            "certify_p50_us": q(&self.certify_ns, 0.5),
+            "certify_p99_us": q(&self.certify_ns, 0.99),
+            "certify_max_us": q(&self.certify_ns, 1.0),
             "feasible": self.verdicts[0],
             "infeasible": self.verdicts[1],
             "undecided": self.verdicts[2],
@@ -689,10 +698,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             let fc = |k: &str| -> String {
                 let v = &c[k];
                 format!(
-                    "p50 {:.1} p99 {:.1} max {:.1} us, feasible {} infeasible {} undecided {}, solves from the phase-1 start {}",
+                    "decide p50 {:.1} p99 {:.1} max {:.1} us, certify (check_lambda's test) p50 {:.1} p99 {:.1} max {:.1} us, feasible {} infeasible {} undecided {}, solves from the phase-1 start {}",
                     f(v, "p50_us"),
                     f(v, "p99_us"),
                     f(v, "max_us"),
+                    f(v, "certify_p50_us"),
+                    f(v, "certify_p99_us"),
+                    f(v, "certify_max_us"),
                     v["feasible"],
                     v["infeasible"],
                     v["undecided"],
