@@ -7,11 +7,13 @@
 //! clamped into the new corridor. A cold step (no previous plan, `elapsed_s <= 0`, not
 //! finite, or at least a whole horizon) starts from zero controls.
 //!
-//! A solve that ends with crossed bounds is followed by the feasibility test over every
-//! reachable speed profile ([`crate::feasibility`]): with a profile, the step solves once
-//! more from the phase-1 trajectory ([`phase1_start`], with what is left of the time
+//! A cold solve that ends with crossed bounds is followed by the feasibility test over
+//! every reachable speed profile ([`crate::feasibility`]): with a profile, the step solves
+//! once more from the phase-1 trajectory ([`phase1_start`], with what is left of the time
 //! budget); an infeasible status then carries the test's certificate (its stage and axis)
-//! when it gave one.
+//! when it gave one. Warm steps do so only with [`Mpc::phase1_warm`] (off by default, for
+//! the measured reason given there); a warm step that ends crossed is reported infeasible
+//! with the solver's own stage.
 
 #![deny(
     clippy::unwrap_used,
@@ -288,6 +290,15 @@ pub struct Mpc {
     guide: Box<[[f64; 2]; MAX_HORIZON]>,
     verdict: Option<Verdict>,
     phase1: bool,
+    /// Whether a warm step that ends crossed is solved again from the phase-1 trajectory
+    /// too (default false: only cold steps are). Measured (`docs/feasibility.md`, `corra
+    /// experiment --runs 40 --seed 7`): with it on, the closed loop's minimum-risk steps
+    /// fell from 2.96 % to 0.004 %, but 20.2 % of the steps stopped at the iteration cap
+    /// (3.9 % before), the Fig. 4 speed deficit rose from 0.81 to 2.72 m/s and Table II's
+    /// warm p99 at N = 48 from 0.67 to 4.09 ms: from a phase-1 start on the thin feasible
+    /// region the solver creeps to the cap. Off, the same run gives 2.65 % minimum-risk
+    /// steps, 4.2 % at the cap, 0.81 m/s and 0.64 ms.
+    pub phase1_warm: bool,
 }
 
 impl Mpc {
@@ -311,6 +322,7 @@ impl Mpc {
             guide: Box::new([[0.0; 2]; MAX_HORIZON]),
             verdict: None,
             phase1: false,
+            phase1_warm: false,
         }
     }
 
@@ -412,7 +424,7 @@ impl Mpc {
         // no way out: it stops within a few iterations) is not the problem's answer: decide
         // over every reachable speed profile, and solve again from the phase-1 trajectory
         // when one keeps the corridor open.
-        if matches!(info.status, SolveStatus::Infeasible { .. }) {
+        if matches!(info.status, SolveStatus::Infeasible { .. }) && (!warm || self.phase1_warm) {
             let shift = warm_shift(self.plan.n, elapsed_s, p.dt).filter(|_| warm);
             if self.try_phase1(&p, ego, n, shift) {
                 // The second solve gets what is left of the time budget.
