@@ -16,8 +16,10 @@
     clippy::indexing_slicing
 )]
 
-use crate::secret::Secret;
-use crate::validate::{Decision, Meta, RejectKind, Rejection, truncate_utf8, validate_completion};
+use crate::secret::{Redactor, Secret};
+use crate::validate::{
+    Decision, Meta, RejectKind, Rejection, truncate_utf8, validate_completion_redacted,
+};
 use controller::config::{LlmConfig, OutputMode, ProviderConfig};
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
@@ -30,6 +32,9 @@ pub struct Provider {
     pub key: Option<Secret>,
     /// Why the provider cannot be asked (no key): every query is rejected with it.
     pub unusable: Option<Rejection>,
+    /// Takes the key (and every 8-byte piece of it) out of whatever the server sends,
+    /// before anything is cut, logged or stored.
+    pub redactor: Redactor,
 }
 
 impl Provider {
@@ -45,6 +50,7 @@ impl Provider {
         Self {
             name: name.to_string(),
             cfg,
+            redactor: Redactor::new(key.as_ref()),
             key,
             unusable,
         }
@@ -155,10 +161,8 @@ pub fn ask(provider: &Provider, limits: &CallLimits, prompt: &str, ids: &[u32]) 
         .build()
         .into();
     let url = provider.url();
-    let redact = |s: String| match &provider.key {
-        Some(k) if !k.expose().is_empty() => s.replace(k.expose(), "<redacted>"),
-        _ => s,
-    };
+    let redactor = &provider.redactor;
+    let redact = |s: String| redactor.apply(&s);
     loop {
         let remaining = deadline.saturating_duration_since(Instant::now());
         if remaining.is_zero() {
@@ -213,14 +217,19 @@ pub fn ask(provider: &Provider, limits: &CallLimits, prompt: &str, ids: &[u32]) 
                         )
                     }
                     Ok(bytes) if (200..300).contains(&status) => {
-                        let (r, meta) = validate_completion(&bytes, ids, provider.cfg.output);
+                        let (r, meta) = validate_completion_redacted(
+                            &bytes,
+                            ids,
+                            provider.cfg.output,
+                            redactor,
+                        );
                         out.result = r;
                         out.meta = meta;
                         break;
                     }
                     Ok(bytes) => {
-                        let (kind, retry, text) = classify_status(status, &bytes);
-                        (Rejection::new(kind, redact(text)), retry, hint)
+                        let (kind, retry, text) = classify_status(status, &bytes, redactor);
+                        (Rejection::new(kind, text), retry, hint)
                     }
                 }
             }
@@ -261,9 +270,13 @@ fn classify_error(e: &ureq::Error) -> (RejectKind, bool) {
     }
 }
 
-/// (kind, retryable, detail) of a non-2xx response.
-fn classify_status(status: u16, body: &[u8]) -> (RejectKind, bool, String) {
-    let v: Option<Value> = serde_json::from_slice(body).ok();
+/// (kind, retryable, detail) of a non-2xx response. The server's text is redacted before
+/// it is cut to 200 bytes (cut first, a key straddling the cut would keep its head).
+fn classify_status(status: u16, body: &[u8], redactor: &Redactor) -> (RejectKind, bool, String) {
+    let mut v: Option<Value> = serde_json::from_slice(body).ok();
+    if let Some(v) = v.as_mut() {
+        redactor.apply_json(v);
+    }
     let err = v.as_ref().and_then(|v| v.get("error"));
     let field = |k: &str| {
         err.and_then(|e| e.get(k))
@@ -275,7 +288,8 @@ fn classify_status(status: u16, body: &[u8]) -> (RejectKind, bool, String) {
     let etype = field("type");
     let mut message = field("message");
     if message.is_empty() {
-        message = String::from_utf8_lossy(body.get(..body.len().min(200)).unwrap_or(&[]))
+        message = redactor
+            .apply(&String::from_utf8_lossy(body))
             .trim()
             .to_string();
     }
@@ -381,6 +395,180 @@ mod tests {
         assert!(!text.contains("sk-abcdef"), "{text}");
         assert!(p.unusable.is_none());
         assert_eq!(p.url(), "http://127.0.0.1:1/v1/chat/completions");
+    }
+
+    const FAKE_KEY: &str = "sk-FAKE-corra-redaction-test-0123456789";
+
+    /// The 8-byte pieces of `FAKE_KEY` that `text` holds (none may reach a log).
+    fn key_pieces(text: &str) -> Vec<&'static str> {
+        (0..=FAKE_KEY.len() - 8)
+            .map(|i| &FAKE_KEY[i..i + 8])
+            .filter(|p| text.contains(p))
+            .collect()
+    }
+
+    /// Serves one request on loopback: `reply(authorization header value)` gives the status
+    /// and body, so the server can echo the key it was sent.
+    fn echo_server(
+        reply: impl FnOnce(&str) -> (u16, String) + Send + 'static,
+    ) -> (String, std::thread::JoinHandle<()>) {
+        use std::io::{BufRead, BufReader, Read, Write};
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+        let port = listener.local_addr().expect("addr").port();
+        let h = std::thread::spawn(move || {
+            let Ok((s, _)) = listener.accept() else {
+                return;
+            };
+            let mut r = BufReader::new(s);
+            let (mut auth, mut len) = (String::new(), 0usize);
+            loop {
+                let mut line = String::new();
+                if r.read_line(&mut line).unwrap_or(0) == 0 || line.trim().is_empty() {
+                    break;
+                }
+                let lower = line.to_ascii_lowercase();
+                if let Some(v) = lower.strip_prefix("content-length:") {
+                    len = v.trim().parse().unwrap_or(0);
+                }
+                if lower.starts_with("authorization:") {
+                    auth = line["authorization:".len()..].trim().to_string();
+                }
+            }
+            let mut body = vec![0u8; len];
+            let _ = r.read_exact(&mut body);
+            let (status, text) = reply(&auth);
+            let mut s = r.into_inner();
+            let _ = write!(
+                s,
+                "HTTP/1.1 {status} X\r\ncontent-type: application/json\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{text}",
+                text.len()
+            );
+        });
+        (format!("http://127.0.0.1:{port}/v1"), h)
+    }
+
+    fn keyed_provider(base_url: &str) -> Provider {
+        let cfg = ProviderConfig {
+            base_url: base_url.to_string(),
+            model: "m".into(),
+            temperature: None,
+            output: OutputMode::JsonSchema,
+            reasoning_effort: None,
+            max_completion_tokens: None,
+            reasoning_max_length: None,
+            credential: None,
+            api_key_file: None,
+            api_key_env: Some("K".into()),
+        };
+        Provider::new("fake", cfg, Ok(Some(Secret::new(FAKE_KEY))))
+    }
+
+    fn quick() -> CallLimits {
+        CallLimits {
+            connect_timeout: Duration::from_secs(2),
+            deadline: Duration::from_secs(5),
+            max_retries: 0,
+            max_body_bytes: 64 * 1024,
+        }
+    }
+
+    #[test]
+    fn a_401_message_is_redacted_before_it_is_cut() {
+        // The key's last byte falls just past the 200-byte cut of the message: cut first,
+        // all but one byte of the key would stay in the detail.
+        let (url, h) = echo_server(|auth| {
+            let key = auth.strip_prefix("Bearer ").unwrap_or(auth).to_string();
+            let pad = "x".repeat(200 - key.len() + 1);
+            let msg = format!("{pad}{key} is not a valid key");
+            (
+                401,
+                json!({"error": {"message": msg, "type": "invalid_request_error"}}).to_string(),
+            )
+        });
+        let out = ask(&keyed_provider(&url), &quick(), "p", &[1]);
+        h.join().expect("server");
+        let r = out.result.expect_err("401");
+        assert_eq!(r.kind, RejectKind::Auth, "{r:?}");
+        assert!(key_pieces(&r.detail).is_empty(), "{}", r.detail);
+        assert!(r.detail.starts_with("HTTP 401: xxx"), "{}", r.detail);
+
+        // Only the key's first 7 bytes before the cut: cut first, those 7 bytes (too short
+        // to be a redacted piece on their own) would stay.
+        let (url, h) = echo_server(|auth| {
+            let key = auth.strip_prefix("Bearer ").unwrap_or(auth).to_string();
+            let msg = format!("{}{key} is not a valid key", "x".repeat(200 - 7));
+            (401, json!({"error": {"message": msg}}).to_string())
+        });
+        let out = ask(&keyed_provider(&url), &quick(), "p", &[1]);
+        h.join().expect("server");
+        let r = out.result.expect_err("401");
+        assert!(!r.detail.contains(&FAKE_KEY[..7]), "{}", r.detail);
+        assert!(r.detail.ends_with("xxx<redact"), "{}", r.detail);
+
+        // The same for a body that is not JSON (cut from the raw text).
+        let (url, h) = echo_server(|auth| (403, format!("{}{auth}", "y".repeat(180))));
+        let out = ask(&keyed_provider(&url), &quick(), "p", &[1]);
+        h.join().expect("server");
+        let r = out.result.expect_err("403");
+        assert!(key_pieces(&r.detail).is_empty(), "{}", r.detail);
+        assert!(r.detail.contains("<redacted>"), "{}", r.detail);
+    }
+
+    #[test]
+    fn a_2xx_answer_echoing_the_authorization_header_is_stored_redacted() {
+        let (url, h) = echo_server(|auth| {
+            let content = json!({
+                "lambdas": [{"id": 1, "lambda": 1}],
+                "reasoning": format!("you sent Authorization: {auth}; half of it: {}", &auth[7..27]),
+            })
+            .to_string();
+            let body = json!({
+                "model": format!("m {auth}"),
+                "choices": [{"finish_reason": "stop", "message": {
+                    "content": content,
+                    "reasoning_content": format!("thinking about {auth}"),
+                }}],
+            });
+            (200, body.to_string())
+        });
+        let out = ask(&keyed_provider(&url), &quick(), "p", &[1]);
+        h.join().expect("server");
+        let d = out.result.expect("a valid answer");
+        assert_eq!(d.lambdas, vec![(1, 1)]);
+        for (what, text) in [
+            ("reasoning", d.reasoning.as_str()),
+            ("content", out.meta.content.as_deref().unwrap_or("")),
+            (
+                "reasoning_content",
+                out.meta.reasoning_content.as_deref().unwrap_or(""),
+            ),
+            ("model", out.meta.model.as_deref().unwrap_or("")),
+        ] {
+            assert!(key_pieces(text).is_empty(), "{what}: {text}");
+            assert!(text.contains("<redacted>"), "{what}: {text}");
+        }
+
+        // Escaped in the content's JSON (visible only once the content is parsed), and in
+        // a rejected answer's quoted value.
+        let (url, h) = echo_server(|auth| {
+            let key = auth.strip_prefix("Bearer ").unwrap_or(auth);
+            let escaped: String = key
+                .chars()
+                .map(|c| format!("\\u{:04x}", c as u32))
+                .collect();
+            let content = format!(
+                "{{\"lambdas\": [{{\"id\": 1, \"lambda\": \"{escaped}\"}}], \"reasoning\": \"{escaped}\"}}"
+            );
+            let body = json!({"choices": [{"finish_reason": "stop",
+                                           "message": {"content": content}}]});
+            (200, body.to_string())
+        });
+        let out = ask(&keyed_provider(&url), &quick(), "p", &[1]);
+        h.join().expect("server");
+        let r = out.result.expect_err("a string lambda is a bad value");
+        assert_eq!(r.kind, RejectKind::BadValue, "{r:?}");
+        assert!(key_pieces(&r.detail).is_empty(), "{}", r.detail);
+        assert!(r.detail.contains("<redacted>"), "{}", r.detail);
     }
 
     #[test]
@@ -505,18 +693,19 @@ mod tests {
 
     #[test]
     fn status_classes() {
+        let none = Redactor::none();
         let q = br#"{"error": {"message": "You exceeded your current quota", "type": "insufficient_quota", "code": "insufficient_quota"}}"#;
-        assert_eq!(classify_status(429, q).0, RejectKind::Quota);
-        assert!(!classify_status(429, q).1);
-        assert!(classify_status(429, b"{}").1);
+        assert_eq!(classify_status(429, q, &none).0, RejectKind::Quota);
+        assert!(!classify_status(429, q, &none).1);
+        assert!(classify_status(429, b"{}", &none).1);
         for s in [408, 409, 500, 502, 503] {
-            assert!(classify_status(s, b"").1, "{s}");
+            assert!(classify_status(s, b"", &none).1, "{s}");
         }
         for s in [400, 401, 402, 403, 404, 422] {
-            assert!(!classify_status(s, b"").1, "{s}");
+            assert!(!classify_status(s, b"", &none).1, "{s}");
         }
-        assert_eq!(classify_status(401, b"").0, RejectKind::Auth);
-        assert_eq!(classify_status(402, b"").0, RejectKind::Quota);
+        assert_eq!(classify_status(401, b"", &none).0, RejectKind::Auth);
+        assert_eq!(classify_status(402, b"", &none).0, RejectKind::Quota);
     }
 
     #[test]

@@ -172,11 +172,13 @@ fn pairs(v: &[(u32, i8)]) -> Value {
     )
 }
 
-/// The decision log record.
+/// The decision log record. Its strings went through the provider's redactor when the
+/// answer was read; they go through it once more here, so that no field added later can
+/// carry the key into the file.
 pub fn log_record(d: &Decision, decider: &Decider) -> Value {
     let call = d.call.as_ref();
     let meta = call.map(|c| &c.meta);
-    json!({
+    let mut record = json!({
         "decided_ns": d.decided_ns,
         "frame_seq": d.scene.frame_seq,
         "vicon_frame": d.scene.vicon_frame,
@@ -206,5 +208,9 @@ pub fn log_record(d: &Decision, decider: &Decider) -> Value {
         "rules": pairs(&d.rules),
         "published": pairs(&d.lambdas),
         "source": match d.source { ADVICE_LLM => "llm", ADVICE_RULES => "rules", _ => "fallback" },
-    })
+    });
+    if let Some(p) = &decider.provider {
+        p.redactor.apply_json(&mut record);
+    }
+    record
 }

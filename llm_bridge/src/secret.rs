@@ -43,6 +43,113 @@ impl fmt::Display for Secret {
     }
 }
 
+/// The shortest piece of a key that is redacted wherever it appears (bytes): a server
+/// that echoes the key cut, wrapped or split still cannot put 8 of its characters in a
+/// row into a log.
+pub const MIN_REDACTED_PIECE: usize = 8;
+
+/// What replaces a redacted piece of the key.
+pub const REDACTED: &str = "<redacted>";
+
+/// Removes a key, and every piece of it of [`MIN_REDACTED_PIECE`] or more bytes, from text
+/// that came from a server. Apply it before any truncation (a key cut at a length limit
+/// no longer matches the whole key, and its head would survive).
+#[derive(Clone, Default)]
+pub struct Redactor {
+    /// Every window of `width` bytes of the key.
+    windows: std::collections::HashSet<Vec<u8>>,
+    /// min(key length, MIN_REDACTED_PIECE); 0: nothing to redact.
+    width: usize,
+}
+
+impl fmt::Debug for Redactor {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "Redactor({} windows of {} bytes)",
+            self.windows.len(),
+            self.width
+        )
+    }
+}
+
+impl Redactor {
+    /// Redacts nothing (no key).
+    pub fn none() -> Self {
+        Self::default()
+    }
+
+    pub fn new(key: Option<&Secret>) -> Self {
+        let Some(k) = key.map(|k| k.expose().as_bytes()).filter(|k| !k.is_empty()) else {
+            return Self::none();
+        };
+        let width = k.len().min(MIN_REDACTED_PIECE);
+        Self {
+            windows: k.windows(width).map(<[u8]>::to_vec).collect(),
+            width,
+        }
+    }
+
+    /// `text` with every byte that lies in a key window replaced: each run of such bytes
+    /// (widened to character boundaries) becomes one [`REDACTED`].
+    pub fn apply(&self, text: &str) -> String {
+        let b = text.as_bytes();
+        if self.width == 0 || b.len() < self.width {
+            return text.to_string();
+        }
+        // Runs of bytes covered by key windows, widened to character boundaries and merged.
+        let mut runs: Vec<(usize, usize)> = Vec::new();
+        for (i, w) in b.windows(self.width).enumerate() {
+            if !self.windows.contains(w) {
+                continue;
+            }
+            let (mut a, mut z) = (i, i + self.width);
+            while a > 0 && !text.is_char_boundary(a) {
+                a -= 1;
+            }
+            while z < b.len() && !text.is_char_boundary(z) {
+                z += 1;
+            }
+            match runs.last_mut() {
+                Some(r) if a <= r.1 => r.1 = r.1.max(z),
+                _ => runs.push((a, z)),
+            }
+        }
+        if runs.is_empty() {
+            return text.to_string();
+        }
+        let mut out = String::with_capacity(text.len());
+        let mut at = 0usize;
+        for (a, z) in runs {
+            out.push_str(text.get(at..a).unwrap_or(""));
+            out.push_str(REDACTED);
+            at = z;
+        }
+        out.push_str(text.get(at..).unwrap_or(""));
+        out
+    }
+
+    /// [`Redactor::apply`] to every string (and object key) of a JSON value.
+    pub fn apply_json(&self, v: &mut serde_json::Value) {
+        use serde_json::Value;
+        if self.width == 0 {
+            return;
+        }
+        match v {
+            Value::String(s) => *s = self.apply(s),
+            Value::Array(a) => a.iter_mut().for_each(|x| self.apply_json(x)),
+            Value::Object(m) => {
+                let old = std::mem::take(m);
+                for (k, mut x) in old {
+                    self.apply_json(&mut x);
+                    m.insert(self.apply(&k), x);
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
 /// Where a key was found (for the start-up log; never the key itself).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum KeySource {
@@ -179,6 +286,65 @@ mod tests {
         assert!(!format!("{s:?}").contains("sk-very"));
         assert!(!format!("{s}").contains("sk-very"));
         assert_eq!(s.expose(), "sk-very-secret");
+    }
+
+    const KEY: &str = "sk-FAKE-0123456789abcdefXYZ";
+
+    /// Every piece of `KEY` of 8 bytes that `text` contains.
+    fn pieces_in(text: &str) -> Vec<&'static str> {
+        (0..=KEY.len() - 8)
+            .map(|i| &KEY[i..i + 8])
+            .filter(|p| text.contains(p))
+            .collect()
+    }
+
+    #[test]
+    fn redactor_removes_the_key_and_every_piece_of_eight_or_more() {
+        let r = Redactor::new(Some(&Secret::new(KEY)));
+        let t = format!("Authorization: Bearer {KEY} end");
+        assert_eq!(r.apply(&t), "Authorization: Bearer <redacted> end");
+        // Pieces: a head, a tail, a middle, two overlapping halves, glued to other text.
+        let head = &KEY[..KEY.len() - 1];
+        let t = format!(
+            "a{head}|{}|x{}y|{}{}",
+            &KEY[5..],
+            &KEY[3..11],
+            &KEY[..14],
+            &KEY[9..]
+        );
+        let out = r.apply(&t);
+        assert!(pieces_in(&out).is_empty(), "{out}");
+        assert_eq!(out, "a<redacted>|<redacted>|x<redacted>y|<redacted>");
+        // Seven bytes of the key are not a piece; the text around pieces is kept.
+        assert_eq!(r.apply(&KEY[2..9]), &KEY[2..9]);
+        assert_eq!(r.apply("nothing secret"), "nothing secret");
+        // Multi-byte text next to a piece stays valid UTF-8.
+        let out = r.apply(&format!("é{}ü", &KEY[..10]));
+        assert_eq!(out, "é<redacted>ü");
+        // No key: nothing changes.
+        assert_eq!(Redactor::none().apply(&t), t);
+        assert_eq!(Redactor::new(None).apply(&t), t);
+        // A key shorter than a piece is redacted whole.
+        let short = Redactor::new(Some(&Secret::new("abc")));
+        assert_eq!(short.apply("xabcx ab"), "x<redacted>x ab");
+    }
+
+    #[test]
+    fn redactor_reaches_every_string_of_a_json_value() {
+        let r = Redactor::new(Some(&Secret::new(KEY)));
+        let mut v = serde_json::json!({
+            "content": format!("echo {KEY}"),
+            "nested": [1, {"reasoning": &KEY[4..20]}],
+            KEY: "as a key",
+            "n": 12,
+        });
+        r.apply_json(&mut v);
+        let text = v.to_string();
+        assert!(pieces_in(&text).is_empty(), "{text}");
+        assert_eq!(v["content"], "echo <redacted>");
+        assert_eq!(v["nested"][1]["reasoning"], "<redacted>");
+        assert_eq!(v["<redacted>"], "as a key");
+        assert_eq!(v["n"], 12);
     }
 
     #[test]

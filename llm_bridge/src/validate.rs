@@ -13,6 +13,7 @@
     clippy::indexing_slicing
 )]
 
+use crate::secret::Redactor;
 use controller::config::OutputMode;
 use serde_json::Value;
 
@@ -191,8 +192,19 @@ pub fn validate_completion(
     ids: &[u32],
     mode: OutputMode,
 ) -> (Result<Decision, Rejection>, Meta) {
+    validate_completion_redacted(body, ids, mode, &Redactor::none())
+}
+
+/// [`validate_completion`], with every string of the body (and of the answer inside its
+/// content) redacted before anything is kept, cut or quoted in a rejection.
+pub fn validate_completion_redacted(
+    body: &[u8],
+    ids: &[u32],
+    mode: OutputMode,
+    redactor: &Redactor,
+) -> (Result<Decision, Rejection>, Meta) {
     let mut meta = Meta::default();
-    let v: Value = match serde_json::from_slice(body) {
+    let mut v: Value = match serde_json::from_slice(body) {
         Ok(v) => v,
         Err(e) => {
             return (
@@ -204,6 +216,7 @@ pub fn validate_completion(
             );
         }
     };
+    redactor.apply_json(&mut v);
     meta.model = logged(v.get("model"));
     if let Some(u) = v.get("usage") {
         meta.prompt_tokens = u.get("prompt_tokens").and_then(Value::as_u64);
@@ -276,7 +289,10 @@ pub fn validate_completion(
             );
         }
     };
-    (validate_content(content, ids, mode), meta)
+    (
+        validate_content_redacted(content, ids, mode, redactor),
+        meta,
+    )
 }
 
 /// Strips one surrounding Markdown code fence (```json ... ```), if any.
@@ -300,6 +316,17 @@ pub fn validate_content(
     content: &str,
     ids: &[u32],
     mode: OutputMode,
+) -> Result<Decision, Rejection> {
+    validate_content_redacted(content, ids, mode, &Redactor::none())
+}
+
+/// [`validate_content`], with the parsed answer's strings redacted (an escaped key such as
+/// `\u0073k-...` in the content only appears once the content is parsed).
+pub fn validate_content_redacted(
+    content: &str,
+    ids: &[u32],
+    mode: OutputMode,
+    redactor: &Redactor,
 ) -> Result<Decision, Rejection> {
     let text = strip_fence(content);
     let parsed: Result<Value, _> = serde_json::from_str(text);
@@ -334,6 +361,8 @@ pub fn validate_content(
             ));
         }
     };
+    let mut v = v;
+    redactor.apply_json(&mut v);
     validate_answer(&v, ids)
 }
 
