@@ -20,6 +20,27 @@ pub const MAX_SUBSCRIBERS: usize = 16;
 /// Most nodes on one service.
 pub const MAX_NODES: usize = 32;
 
+/// Longest path iceoryx2 0.10 accepts (`iceoryx2_pal_configuration::PATH_LENGTH`).
+pub const MAX_PATH_LEN: usize = 255;
+/// Most decimal digits of an iceoryx2 port id (a `u128`).
+pub const MAX_ID_DIGITS: usize = 39;
+/// The longest path iceoryx2 0.10 builds under the root path is a publisher-subscriber
+/// connection: `<root_path><prefix><40-hex service hash>_<publisher id>_<subscriber id>.connection`.
+/// Its fixed part (hash, two `_`, suffix), bytes.
+pub const CONNECTION_NAME_FIXED_LEN: usize = 40 + 2 + ".connection".len();
+/// Longest `ipc.root_path` (with its trailing `/`) and `ipc.prefix` together with which
+/// every connection path fits, whatever the port ids: 255 - 53 - 2 * 39 = 124. A fresh
+/// process's port ids have about 26-33 digits (measured: 140 bytes together worked with
+/// two 31-digit ids, 141 failed, `the_root_and_prefix_limit_is_the_one_iceoryx2_applies`);
+/// iceoryx2 panics on a longer path when the connection is made, not when the node starts.
+pub const MAX_ROOT_AND_PREFIX_LEN: usize =
+    MAX_PATH_LEN - CONNECTION_NAME_FIXED_LEN - 2 * MAX_ID_DIGITS;
+
+/// The root path's length as iceoryx2 uses it (a missing trailing `/` is added).
+pub fn root_path_len(root_path: &str) -> usize {
+    root_path.len() + usize::from(!root_path.ends_with('/'))
+}
+
 /// An error opening shared memory, with what was being opened.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct IpcError(pub String);
@@ -131,4 +152,146 @@ pub fn monotonic_ns() -> u64 {
     // SAFETY: clock_gettime only writes into the valid, exclusive timespec passed to it.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+#[cfg(test)]
+#[allow(clippy::expect_used, clippy::unwrap_used, clippy::panic)]
+mod limit_tests {
+    use super::*;
+
+    /// A root path of exactly `len` bytes (ending in '/') under /tmp, unique to `tag`.
+    fn root_of_len(tag: &str, len: usize) -> String {
+        let base = format!("/tmp/cxl{}{tag}-", std::process::id());
+        assert!(
+            base.len() + 1 < len,
+            "root length {len} too short for {base}"
+        );
+        let mut r = base;
+        while r.len() + 1 < len {
+            r.push('r');
+        }
+        r.push('/');
+        assert_eq!(r.len(), len);
+        r
+    }
+
+    fn cleanup(root: &str, prefix: &str) {
+        let _ = std::fs::remove_dir_all(root);
+        if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+            for e in dir.flatten() {
+                if e.file_name().to_string_lossy().starts_with(prefix) {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+    }
+
+    /// Whether a node, a publisher and a subscriber on every corra service, and one sample
+    /// through one of them, work with this prefix length and root path.
+    fn works(prefix_len: usize, root: &str) -> Result<(), String> {
+        let prefix: String = format!("p{}_", std::process::id())
+            .chars()
+            .chain(std::iter::repeat('x'))
+            .take(prefix_len)
+            .collect();
+        // Some of iceoryx2's length checks panic instead of returning an error.
+        let r = std::panic::catch_unwind(|| -> Result<(), IpcError> {
+            let cfg = config(&prefix, root)?;
+            let node = node("limit-probe", &cfg)?;
+            let mut keep = Vec::new();
+            for s in [
+                crate::service::TRAFFIC_FRAME,
+                crate::service::LAMBDA_ADVICE,
+                crate::service::CONTROL_COMMAND,
+                crate::service::HEALTH,
+            ] {
+                let p = publisher::<u64>(&node, s)?;
+                let sub = subscriber::<u64>(&node, s)?;
+                p.send_copy(7).map_err(|e| err("send", e))?;
+                if take_latest(&sub) != Some(7) {
+                    return Err(IpcError(format!("no sample on {s}")));
+                }
+                keep.push((p, sub));
+            }
+            drop(keep);
+            drop(node);
+            Ok(())
+        });
+        cleanup(root, &prefix);
+        match r {
+            Ok(r) => r.map_err(|e| e.0),
+            Err(p) => Err(format!(
+                "panic: {}",
+                p.downcast_ref::<String>().map_or("?", String::as_str)
+            )),
+        }
+    }
+
+    /// The digits of the two port ids in iceoryx2's "path ... exceed the maximum" panic
+    /// for a connection file.
+    fn connection_id_digits(why: &str) -> Option<(usize, usize)> {
+        let at = why.find("in combination with the suffix \".connection\"")?;
+        let head = why.get(..at)?.trim_end().strip_suffix('"')?;
+        let path = head.get(head.rfind('"')? + 1..)?;
+        let mut parts = path.rsplit('_');
+        let b = parts.next()?;
+        let a = parts.next()?;
+        let digits = |s: &str| s.bytes().all(|c| c.is_ascii_digit()).then_some(s.len());
+        Some((digits(a)?, digits(b)?))
+    }
+
+    #[test]
+    fn the_root_and_prefix_limit_is_the_one_iceoryx2_applies() {
+        // Everything the config accepts works: root and prefix at the limit together.
+        let root = root_of_len("a", 40);
+        works(MAX_ROOT_AND_PREFIX_LEN - 40, &root).expect("at the limit");
+        // The longest prefix that works with this root: iceoryx2's real limit, which
+        // depends on the port ids' digits; the connection path is the one that fails,
+        // exactly at PATH_LENGTH as the constants say.
+        let (mut lo, mut hi) = (1usize, 215usize);
+        while lo < hi {
+            let mid = (lo + hi).div_ceil(2);
+            if works(mid, &root).is_ok() {
+                lo = mid;
+            } else {
+                hi = mid - 1;
+            }
+        }
+        let why = works(lo + 1, &root).expect_err("one byte more fails");
+        let (a, b) =
+            connection_id_digits(&why).unwrap_or_else(|| panic!("not the connection path: {why}"));
+        assert!(a <= MAX_ID_DIGITS && b <= MAX_ID_DIGITS, "{why}");
+        assert_eq!(
+            40 + lo,
+            MAX_PATH_LEN - CONNECTION_NAME_FIXED_LEN - a - b,
+            "ids of {a} and {b} digits: {why}"
+        );
+        assert!(40 + lo >= MAX_ROOT_AND_PREFIX_LEN);
+        assert_eq!(root_path_len("/tmp/x/"), 7);
+        assert_eq!(root_path_len("/tmp/x"), 7);
+    }
+
+    /// Prints the longest prefix that works for a few root lengths (how the limits were
+    /// found): `cargo test -p shm_types probe_limits -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn probe_limits() {
+        for root_len in [30, 60, 100, 150, 200] {
+            let root = root_of_len(&format!("q{root_len}"), root_len);
+            let (mut lo, mut hi) = (1usize, 300usize);
+            while lo < hi {
+                let mid = (lo + hi).div_ceil(2);
+                if works(mid, &root).is_ok() {
+                    lo = mid;
+                } else {
+                    hi = mid - 1;
+                }
+            }
+            let why = works(lo + 1, &root).err().unwrap_or_default();
+            println!(
+                "root {root_len} bytes: longest prefix {lo} (sum {}); one more: {why}",
+                root_len + lo
+            );
+        }
+    }
 }

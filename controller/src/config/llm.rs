@@ -135,11 +135,38 @@ impl LlmConfig {
                     "a provider name other than the built-in \"rules\"",
                 ));
             }
-            if !(p.base_url.starts_with("http://") || p.base_url.starts_with("https://")) {
+            if let Err(why) = check_base_url(&p.base_url) {
                 return Err(invalid(
                     &key("base_url"),
                     format!("{:?}", p.base_url),
-                    "an http:// or https:// URL",
+                    &format!("an http:// or https:// URL with a host ({why})"),
+                ));
+            }
+            if let Some(v) = &p.api_key_env
+                && !is_env_name(v)
+            {
+                return Err(invalid(
+                    &key("api_key_env"),
+                    format!("{v:?}"),
+                    "the name of an environment variable (ASCII letters, digits and '_', not starting with a digit), or no api_key_env at all",
+                ));
+            }
+            if let Some(v) = &p.credential
+                && (v.is_empty() || v.contains('/') || v == "." || v == "..")
+            {
+                return Err(invalid(
+                    &key("credential"),
+                    format!("{v:?}"),
+                    "the name of a systemd credential (a file name in $CREDENTIALS_DIRECTORY, no '/'), or no credential at all",
+                ));
+            }
+            if let Some(v) = &p.api_key_file
+                && v.is_empty()
+            {
+                return Err(invalid(
+                    &key("api_key_file"),
+                    "\"\"",
+                    "the path of a file holding the key, or no api_key_file at all",
                 ));
             }
             if p.model.is_empty() {
@@ -166,4 +193,46 @@ impl LlmConfig {
         }
         Ok(())
     }
+}
+
+/// Why `url` is not a usable `http://` / `https://` base URL (`Ok`: it is one): a scheme, a
+/// non-empty host, an optional port in 1..=65535, and no whitespace or control characters
+/// (ureq would refuse them at the first query, long after start-up).
+fn check_base_url(url: &str) -> Result<(), String> {
+    let rest = url
+        .strip_prefix("http://")
+        .or_else(|| url.strip_prefix("https://"))
+        .ok_or("no http:// or https:// scheme")?;
+    if let Some(c) = url.chars().find(|c| c.is_whitespace() || c.is_control()) {
+        return Err(format!("contains {c:?}"));
+    }
+    let authority = rest.split(['/', '?', '#']).next().unwrap_or("");
+    let host_port = authority.rsplit('@').next().unwrap_or("");
+    let (host, port) = if let Some(v6) = host_port.strip_prefix('[') {
+        match v6.split_once(']') {
+            Some((h, tail)) => (h, tail.strip_prefix(':')),
+            None => return Err("an IPv6 host without its closing ']'".into()),
+        }
+    } else {
+        match host_port.rsplit_once(':') {
+            Some((h, p)) => (h, Some(p)),
+            None => (host_port, None),
+        }
+    };
+    if host.is_empty() {
+        return Err("no host".into());
+    }
+    if let Some(p) = port
+        && !matches!(p.parse::<u32>(), Ok(1..=65535))
+    {
+        return Err(format!("port {p:?} is not in 1..=65535"));
+    }
+    Ok(())
+}
+
+/// A POSIX-portable environment variable name.
+fn is_env_name(v: &str) -> bool {
+    let mut bytes = v.bytes();
+    matches!(bytes.next(), Some(b) if b.is_ascii_alphabetic() || b == b'_')
+        && bytes.all(|b| b.is_ascii_alphanumeric() || b == b'_')
 }

@@ -29,6 +29,54 @@ pub enum ConfigError {
         value: String,
         expected: String,
     },
+    /// A file the configuration names (or the flag that overrides the key) is missing or
+    /// cannot be used.
+    #[error("config key `{key}`{flag} = {path:?}: {message}")]
+    File {
+        key: String,
+        /// e.g. " (or --scenario)"; empty when no flag overrides the key.
+        flag: String,
+        path: String,
+        message: String,
+    },
+}
+
+impl ConfigError {
+    /// A [`ConfigError::File`]: `flag` is the command-line flag that can override `key`
+    /// (empty: none).
+    pub fn file(key: &str, flag: &str, path: &str, message: impl std::fmt::Display) -> Self {
+        Self::File {
+            key: key.to_string(),
+            flag: if flag.is_empty() {
+                String::new()
+            } else {
+                format!(" (or {flag})")
+            },
+            path: path.to_string(),
+            message: message.to_string(),
+        }
+    }
+}
+
+/// sysexits(3) `EX_CONFIG`: the exit code of every corra daemon for a configuration it
+/// cannot use (the systemd units do not restart on it: `RestartPreventExitStatus=78`).
+pub const EX_CONFIG: i32 = 78;
+
+/// The exit code for `e`: [`EX_CONFIG`] when a [`ConfigError`] is anywhere in its chain,
+/// else `other`.
+pub fn exit_code(e: &anyhow::Error, other: i32) -> i32 {
+    if e.chain().any(|c| c.downcast_ref::<ConfigError>().is_some()) {
+        EX_CONFIG
+    } else {
+        other
+    }
+}
+
+/// Prints `program: error: ` and the error's chain on one line (never a backtrace, even
+/// with `RUST_BACKTRACE=1`) and exits with [`exit_code`].
+pub fn exit_on_error(program: &str, e: &anyhow::Error, other: i32) -> ! {
+    eprintln!("{program}: error: {e:#}");
+    std::process::exit(exit_code(e, other))
 }
 
 /// Builds a [`ConfigError::Invalid`].
@@ -340,6 +388,51 @@ pub struct IpcConfig {
     pub root_path: String,
 }
 
+impl IpcConfig {
+    /// Whether this host can use `root_path`: an existing directory this process can write,
+    /// or a path that can be created (its deepest existing ancestor is a writable
+    /// directory). A check of the host, not of the file: daemons call it at start-up, after
+    /// [`Config::load`] (iceoryx2 itself reports an unusable root path only as an
+    /// `InternalError` that names neither the path nor the key).
+    pub fn check_root_path(&self) -> Result<(), ConfigError> {
+        let root = Path::new(&self.root_path);
+        let mut existing = root;
+        while !existing.exists() {
+            match existing.parent() {
+                Some(p) => existing = p,
+                None => break,
+            }
+        }
+        let refuse = |why: String| {
+            invalid(
+                "ipc.root_path",
+                format!("{:?}", self.root_path),
+                &format!("a directory this user can create or write ({why})"),
+            )
+        };
+        if !existing.is_dir() {
+            return Err(refuse(format!("{} is not a directory", existing.display())));
+        }
+        let c = std::ffi::CString::new(existing.as_os_str().as_encoded_bytes())
+            .map_err(|_| refuse("the path holds a NUL byte".into()))?;
+        // SAFETY: access(2) reads the NUL-terminated path and nothing else.
+        if unsafe { libc::access(c.as_ptr(), libc::W_OK | libc::X_OK) } != 0 {
+            let e = std::io::Error::last_os_error();
+            let what = if existing == root {
+                format!("{} is not writable: {e}", existing.display())
+            } else {
+                format!(
+                    "{} does not exist and {} is not writable: {e}",
+                    root.display(),
+                    existing.display()
+                )
+            };
+            return Err(refuse(what));
+        }
+        Ok(())
+    }
+}
+
 impl Default for IpcConfig {
     fn default() -> Self {
         Self {
@@ -494,6 +587,33 @@ impl Config {
                 "ipc.root_path",
                 format!("{:?}", self.ipc.root_path),
                 "an absolute path",
+            ));
+        }
+        // iceoryx2 0.10 builds paths of the root path, the prefix and up to 131 bytes of
+        // its own, at most 255 bytes: it panics when a connection's path is longer.
+        let limit = shm_types::ipc::MAX_ROOT_AND_PREFIX_LEN;
+        let root_len = shm_types::ipc::root_path_len(&self.ipc.root_path);
+        let why = format!(
+            "iceoryx2 0.10's paths are at most {} bytes and a connection's path adds {} bytes to the root path and the prefix, so both together are at most {limit} bytes",
+            shm_types::ipc::MAX_PATH_LEN,
+            shm_types::ipc::MAX_PATH_LEN - limit
+        );
+        if root_len >= limit {
+            return Err(invalid(
+                "ipc.root_path",
+                format!("{:?} ({root_len} bytes)", self.ipc.root_path),
+                &format!("a root path of fewer than {limit} bytes ({why})"),
+            ));
+        }
+        if root_len + self.ipc.prefix.len() > limit {
+            return Err(invalid(
+                "ipc.prefix",
+                format!("{:?} ({} bytes)", self.ipc.prefix, self.ipc.prefix.len()),
+                &format!(
+                    "at most {} bytes with ipc.root_path {:?} ({root_len} bytes; {why})",
+                    limit - root_len,
+                    self.ipc.root_path
+                ),
             ));
         }
 

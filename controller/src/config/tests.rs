@@ -155,3 +155,148 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
     let msg = err_of("[solver]\nstop_crossed_on_failed_search = 1\n").to_string();
     assert!(msg.contains("stop_crossed_on_failed_search"), "{msg}");
 }
+
+#[test]
+fn provider_urls_and_key_sources_are_checked_naming_key_value_and_expectation() {
+    let with = |extra: &str| format!("[llm.providers.p]\nmodel = \"m\"\n{extra}\n");
+    for (url, why) in [
+        ("http://", "no host"),
+        ("https://", "no host"),
+        ("http:///v1", "no host"),
+        ("http://:8080/v1", "no host"),
+        ("http://api.example.com /v1", "contains ' '"),
+        ("http://api.example.com/v1\t", "contains '\\t'"),
+        ("http://host:0/v1", "port \"0\""),
+        ("http://host:99999/v1", "port \"99999\""),
+        ("http://host:/v1", "port \"\""),
+        ("http://[::1/v1", "IPv6"),
+        ("api.example.com/v1", "no http:// or https:// scheme"),
+    ] {
+        let msg = err_of(&with(&format!("base_url = {url:?}"))).to_string();
+        assert!(msg.contains("llm.providers.p.base_url"), "{url}: {msg}");
+        assert!(msg.contains(&format!("{url:?}")), "{url}: {msg}");
+        assert!(
+            msg.contains("an http:// or https:// URL with a host"),
+            "{url}: {msg}"
+        );
+        assert!(msg.contains(why), "{url}: {why} not in {msg}");
+    }
+    for url in [
+        "http://127.0.0.1:8080/v1",
+        "https://api.openai.com/v1",
+        "http://[::1]:8080/v1",
+        "http://user@localhost/v1",
+        "http://localhost",
+    ] {
+        Config::from_toml_str(&with(&format!("base_url = {url:?}")), "t")
+            .unwrap_or_else(|e| panic!("{url}: {e}"));
+    }
+    let ok = "base_url = \"http://127.0.0.1:1/v1\"\n";
+    for (extra, key) in [
+        ("api_key_env = \"\"", "llm.providers.p.api_key_env"),
+        ("api_key_env = \"1KEY\"", "llm.providers.p.api_key_env"),
+        ("api_key_env = \"MY KEY\"", "llm.providers.p.api_key_env"),
+        ("credential = \"\"", "llm.providers.p.credential"),
+        ("credential = \"a/b\"", "llm.providers.p.credential"),
+        ("api_key_file = \"\"", "llm.providers.p.api_key_file"),
+    ] {
+        let msg = err_of(&with(&format!("{ok}{extra}"))).to_string();
+        assert!(msg.contains(key), "{extra}: {msg}");
+        assert!(msg.contains("expected"), "{extra}: {msg}");
+    }
+    let msg = err_of(&with(&format!("{ok}api_key_env = \"\""))).to_string();
+    assert!(
+        msg.contains("= \"\": expected the name of an environment variable"),
+        "{msg}"
+    );
+    Config::from_toml_str(&with(&format!("{ok}api_key_env = \"OPENAI_API_KEY\"")), "t")
+        .expect("a variable name");
+}
+
+#[test]
+fn ipc_prefix_and_root_path_lengths_are_iceoryx2s_limits() {
+    let ipc = |prefix: &str, root: &str| {
+        format!("[ipc]\nprefix = \"{prefix}\"\nroot_path = \"{root}\"\n")
+    };
+    let limit = shm_types::ipc::MAX_ROOT_AND_PREFIX_LEN;
+    assert_eq!(limit, 124);
+    let root = "/tmp/x/"; // 7 bytes
+    Config::from_toml_str(&ipc(&"p".repeat(limit - 7), root), "t").expect("at the limit");
+    for n in [limit - 6, 300] {
+        let msg = err_of(&ipc(&"p".repeat(n), root)).to_string();
+        assert!(msg.contains("config key `ipc.prefix`"), "{msg}");
+        assert!(msg.contains(&format!("({n} bytes)")), "{msg}");
+        assert!(
+            msg.contains(&format!(
+                "expected at most {} bytes with ipc.root_path \"/tmp/x/\"",
+                limit - 7
+            )),
+            "{msg}"
+        );
+        assert!(msg.contains(&format!("at most {limit} bytes")), "{msg}");
+    }
+    // A root path without its trailing '/' counts one byte more (iceoryx2 adds it).
+    let msg = err_of(&ipc(&"p".repeat(limit - 7), "/tmp/xy")).to_string();
+    assert!(msg.contains("ipc.prefix"), "{msg}");
+    // A root path that leaves no room for any prefix.
+    let long_root = format!("/{}/", "r".repeat(limit - 2));
+    let msg = err_of(&ipc("corra_", &long_root)).to_string();
+    assert!(msg.contains("config key `ipc.root_path`"), "{msg}");
+    assert!(msg.contains(&format!("({limit} bytes)")), "{msg}");
+    assert!(msg.contains(&format!("fewer than {limit} bytes")), "{msg}");
+}
+
+#[test]
+fn an_unusable_root_path_is_refused_naming_the_key() {
+    let dir = std::env::temp_dir().join(format!("corra-cfg-root-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let ipc = |root: String| IpcConfig {
+        prefix: "corra_".into(),
+        root_path: root,
+    };
+    // Exists and writable; does not exist but can be created.
+    ipc(format!("{}/", dir.display()))
+        .check_root_path()
+        .expect("writable");
+    ipc(format!("{}/a/b/iceoryx2/", dir.display()))
+        .check_root_path()
+        .expect("creatable");
+    // Under a regular file: cannot be created.
+    let file = dir.join("file");
+    std::fs::write(&file, "x").expect("file");
+    for root in [
+        format!("{}/iceoryx2/", file.display()),
+        format!("{}", file.display()),
+    ] {
+        let msg = ipc(root.clone())
+            .check_root_path()
+            .expect_err("under a file")
+            .to_string();
+        assert!(msg.contains("ipc.root_path"), "{msg}");
+        assert!(msg.contains(&format!("{root:?}")), "{msg}");
+        assert!(msg.contains("not a directory"), "{msg}");
+        assert!(
+            msg.contains("expected a directory this user can create or write"),
+            "{msg}"
+        );
+    }
+    // A directory without write permission (root may write anywhere: not checked as root).
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        use std::os::unix::fs::PermissionsExt;
+        let ro = dir.join("ro");
+        std::fs::create_dir_all(&ro).expect("ro");
+        std::fs::set_permissions(&ro, std::fs::Permissions::from_mode(0o555)).expect("chmod");
+        let msg = ipc(format!("{}/iceoryx2/", ro.display()))
+            .check_root_path()
+            .expect_err("not writable")
+            .to_string();
+        assert!(
+            msg.contains("ipc.root_path") && msg.contains("not writable"),
+            "{msg}"
+        );
+        std::fs::set_permissions(&ro, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
