@@ -4,10 +4,11 @@
 //! Threads: the main thread never waits for the LLM. It takes the newest frame, hands it
 //! to the query thread, picks up finished decisions, publishes the advice at
 //! `llm.heartbeat_hz` (new `seq` and `heartbeat_ns` each time, `decision_seq` only on a new
-//! decision) and the health record at ~10 Hz. The query thread asks the provider about the
-//! newest frame as soon as the previous query ended and `llm.min_period_ms` has passed since
-//! its start; every call is bounded by `llm.deadline_ms`. On shutdown the main thread does
-//! not wait for a query in flight: the thread is detached and ends with the process.
+//! decision; nothing before the first decision) and the health record at ~10 Hz. The
+//! query thread asks the provider about the newest frame as soon as the previous query
+//! ended and `llm.min_period_ms` has passed since its start; every call is bounded by
+//! `llm.deadline_ms`. On shutdown the main thread does not wait for a query in flight: the
+//! thread is detached and ends with the process.
 //! With provider `rules` there is no query thread: the main thread decides on each new
 //! frame at most every `llm.min_period_ms` (the rules take microseconds).
 
@@ -30,9 +31,8 @@ use controller::Params;
 use controller::config::Config;
 use shm_types::ipc::{self, monotonic_ns};
 use shm_types::{
-    ADVICE_FALLBACK, ADVICE_LLM, DETAIL_LEN, Health, LambdaAdvice, PROC_LLM_BRIDGE,
-    REASON_NO_FRAME, STATE_DEGRADED, STATE_RUNNING, STATE_STOPPING, TrafficFrame, fixed_ascii,
-    service,
+    ADVICE_FALLBACK, ADVICE_LLM, Health, LambdaAdvice, PROC_LLM_BRIDGE, STATE_DEGRADED,
+    STATE_RUNNING, STATE_STOPPING, TrafficFrame, service,
 };
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
@@ -42,7 +42,14 @@ use std::time::{Duration, Instant};
 /// Builds the decider from the configuration; `provider` overrides `llm.provider`.
 pub fn build_decider(cfg: &Config, provider: Option<&str>) -> anyhow::Result<Decider> {
     let name = provider.unwrap_or(&cfg.llm.provider);
-    let template = Template::load(&cfg.llm.prompt_template)?;
+    let template = Template::load(&cfg.llm.prompt_template).map_err(|e| {
+        controller::config::ConfigError::file(
+            "llm.prompt_template",
+            "",
+            &cfg.llm.prompt_template,
+            e,
+        )
+    })?;
     let provider = if name == "rules" {
         None
     } else {
@@ -137,7 +144,7 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
     let advice_pub = ipc::publisher::<LambdaAdvice>(&node, service::LAMBDA_ADVICE)?;
     let health_pub = ipc::publisher::<Health>(&node, service::HEALTH)?;
     let mut log = DecisionLog::open(&cfg.llm.decision_log, cfg.llm.decision_log_max_bytes)
-        .with_context(|| format!("opening llm.decision_log {:?}", cfg.llm.decision_log))?;
+        .with_context(|| format!("opening llm.decision_log = {:?}", cfg.llm.decision_log))?;
 
     let min_period = Duration::from_millis(cfg.llm.min_period_ms);
     // The controller's own rule for which obstacles count (see `Scene::from_frame_kept`).
@@ -179,12 +186,11 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
         )
     };
 
-    let mut current = LambdaAdvice {
-        source: ADVICE_FALLBACK,
-        reason: REASON_NO_FRAME,
-        detail: fixed_ascii::<DETAIL_LEN>("no traffic frame yet"),
-        ..LambdaAdvice::default()
-    };
+    // No advice at all until the first decision: a placeholder would replace the advice
+    // of a bridge that ran before this one (still fresh in the controller for
+    // `controller.advice_stale_ms`) with "use your rules" for the length of the first
+    // query. The health record says the bridge is up in the meantime.
+    let mut current: Option<LambdaAdvice> = None;
     let mut stats = Stats::default();
     let mut health = Health {
         process: PROC_LLM_BRIDGE,
@@ -247,11 +253,11 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
         {
             rules_last = Some((f.seq, Instant::now()));
             let d = decider.decide(&Scene::from_frame_kept(&f, keep_ns));
-            current = take(d, &mut stats, &mut log, &mut decision_seq);
+            current = Some(take(d, &mut stats, &mut log, &mut decision_seq));
         }
         loop {
             match rx.try_recv() {
-                Ok(d) => current = take(d, &mut stats, &mut log, &mut decision_seq),
+                Ok(d) => current = Some(take(d, &mut stats, &mut log, &mut decision_seq)),
                 Err(mpsc::TryRecvError::Empty) => break,
                 Err(mpsc::TryRecvError::Disconnected) => {
                     if !rules_only && !worker_dead {
@@ -263,16 +269,20 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
             }
         }
 
-        current.seq += 1;
-        current.heartbeat_ns = monotonic_ns();
-        if let Err(e) = advice_pub.send_copy(current) {
-            tracing::warn!("publishing advice: {e:?}");
+        if let Some(c) = current.as_mut() {
+            c.seq += 1;
+            c.heartbeat_ns = monotonic_ns();
+            if let Err(e) = advice_pub.send_copy(*c) {
+                tracing::warn!("publishing advice: {e:?}");
+            }
         }
 
         let now = Instant::now();
         if now >= next_health {
             next_health = now + health_period;
-            let degraded = provider_unusable || worker_dead || current.source == ADVICE_FALLBACK;
+            let degraded = provider_unusable
+                || worker_dead
+                || current.is_none_or(|c| c.source == ADVICE_FALLBACK);
             health.state = if degraded {
                 STATE_DEGRADED
             } else {
@@ -283,14 +293,18 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
             health.uptime_ns = health.stamp_ns.saturating_sub(start_ns);
             stats.fill(&mut health);
             health.set("decision_seq", decision_seq as f64);
-            health.set("advice_seq", current.seq as f64);
-            health.set("advice_source", f64::from(current.source));
+            health.set("advice_seq", current.map_or(0.0, |c| c.seq as f64));
+            health.set(
+                "advice_source",
+                current.map_or(0.0, |c| f64::from(c.source)),
+            );
             health.set("heartbeat_hz", cfg.llm.heartbeat_hz);
-            health.set_detail(&format!(
-                "{}: {}",
-                decider.provider_name(),
-                shm_types::ascii_str(&current.detail)
-            ));
+            let detail = match &current {
+                Some(c) => shm_types::ascii_str(&c.detail).to_string(),
+                None if stats.frames_seen == 0 => "no traffic frame yet".to_string(),
+                None => "first decision pending".to_string(),
+            };
+            health.set_detail(&format!("{}: {detail}", decider.provider_name()));
             if let Err(e) = health_pub.send_copy(health) {
                 tracing::warn!("publishing health: {e:?}");
             }

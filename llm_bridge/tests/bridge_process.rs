@@ -40,13 +40,17 @@ fn rules_provider_publishes_rules_advice_with_heartbeats_and_stops_on_sigterm() 
     sb.spawn_bridge(&[], &[]);
     let t = Instant::now();
     let mut seq = 0;
-    let (got, _) = world.advice_until(Duration::from_secs(10), |a| {
-        if t.elapsed() > Duration::from_millis(200 * seq) {
-            seq += 1;
-            world.frames.send_copy(scene_a(seq)).unwrap();
-        }
-        a.decision_seq >= 1
-    });
+    // Frames go out whether advice comes or not: there is none before the first decision.
+    let (got, _) = world.advice_until_ticking(
+        Duration::from_secs(10),
+        || {
+            if t.elapsed() > Duration::from_millis(200 * seq) {
+                seq += 1;
+                world.frames.send_copy(scene_a(seq)).unwrap();
+            }
+        },
+        |a| a.decision_seq >= 1,
+    );
     let a = got.unwrap_or_else(|| panic!("no rules advice; log:\n{}", sb.log()));
     assert_eq!(a.source, ADVICE_RULES);
     assert_eq!(a.reason, REASON_NO_LLM_CONFIGURED);
@@ -130,10 +134,11 @@ fn llm_advice_fallbacks_and_the_decision_log() {
             next_seq += 1;
         }
     };
-    let (a, _) = world.advice_until(Duration::from_secs(10), |a| {
-        resend(&world);
-        a.source == ADVICE_LLM
-    });
+    let (a, _) = world.advice_until_ticking(
+        Duration::from_secs(10),
+        || resend(&world),
+        |a| a.source == ADVICE_LLM,
+    );
     let a = a.unwrap_or_else(|| panic!("no LLM advice; log:\n{}", sb.log()));
     assert_eq!(a.reason, REASON_OK);
     assert_eq!(
@@ -143,10 +148,11 @@ fn llm_advice_fallbacks_and_the_decision_log() {
     );
     assert_eq!(ascii_str(&a.detail), "recorded-model");
 
-    let (f, _) = world.advice_until(Duration::from_secs(10), |a| {
-        resend(&world);
-        a.source == ADVICE_FALLBACK
-    });
+    let (f, _) = world.advice_until_ticking(
+        Duration::from_secs(10),
+        || resend(&world),
+        |a| a.source == ADVICE_FALLBACK,
+    );
     let f = f.unwrap_or_else(|| panic!("no fallback; log:\n{}", sb.log()));
     assert_eq!(f.reason, REASON_LLM_INVALID_ANSWER);
     assert!(
@@ -201,9 +207,24 @@ fn llm_advice_fallbacks_and_the_decision_log() {
     }
 }
 
+fn good_answer() -> Act {
+    json_reply(
+        200,
+        &completion(
+            Value::String(
+                json!({"lambdas": [{"id": 1, "lambda": 1}, {"id": 2, "lambda": -1}, {"id": 3, "lambda": -1}],
+                       "reasoning": "recorded"})
+                .to_string(),
+            ),
+            "stop",
+        ),
+    )
+}
+
 #[test]
 fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
-    let server = serve(vec![Act::Hang]);
+    // One answer, then every query hangs.
+    let server = serve(vec![good_answer(), Act::Hang]);
     let mut sb = Sandbox::new("hang", "");
     std::fs::write(
         &sb.config_path,
@@ -216,12 +237,21 @@ fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
     .unwrap();
     let world = World::new(&sb);
     sb.spawn_bridge(&[], &[("CORRA_TEST_KEY", "k")]);
-    world.frames.send_copy(scene_a(1)).unwrap();
+    // The frame is republished (same seq) until the bridge's subscriber has connected.
+    let (first, _) = world.advice_until_ticking(
+        Duration::from_secs(10),
+        || {
+            world.frames.send_copy(scene_a(1)).unwrap();
+        },
+        |a| a.decision_seq >= 1,
+    );
+    let first = first.unwrap_or_else(|| panic!("no first decision; log:\n{}", sb.log()));
+    assert_eq!(first.source, ADVICE_LLM);
 
-    // During the hanging query (deadline 2 s) the heartbeat goes on at ~20 Hz. The frame
-    // is republished (same seq) until the bridge's subscriber has connected.
+    // A new frame: the second query hangs (deadline 2 s); the heartbeat of the first
+    // decision goes on at ~20 Hz.
     let (_, seen) = world.advice_until(Duration::from_millis(1500), |_| {
-        world.frames.send_copy(scene_a(1)).unwrap();
+        world.frames.send_copy(scene_a(2)).unwrap();
         false
     });
     let n = seen.len();
@@ -230,7 +260,11 @@ fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
         "only {n} heartbeats in 1.5 s while the LLM hangs; log:\n{}",
         sb.log()
     );
-    assert!(seen.iter().all(|(_, a)| a.decision_seq == 0));
+    assert!(
+        seen.iter()
+            .all(|(_, a)| a.decision_seq == first.decision_seq)
+    );
+    assert!(seen.iter().all(|(_, a)| a.source == ADVICE_LLM));
     let gaps: Vec<Duration> = seen.windows(2).map(|w| w[1].0 - w[0].0).collect();
     let worst = gaps.iter().max().copied().unwrap_or_default();
     assert!(
@@ -240,15 +274,15 @@ fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
 
     // Then the deadline: a timeout fallback with the rules.
     let (f, _) = world.advice_until(Duration::from_secs(5), |a| {
-        world.frames.send_copy(scene_a(1)).unwrap();
-        a.decision_seq >= 1
+        world.frames.send_copy(scene_a(2)).unwrap();
+        a.decision_seq > first.decision_seq
     });
     let f = f.unwrap_or_else(|| panic!("no timeout fallback; log:\n{}", sb.log()));
     assert_eq!((f.source, f.reason), (ADVICE_FALLBACK, REASON_LLM_TIMEOUT));
     assert_eq!(pairs(&f), rules_a());
 
-    // A second query is in flight (new frame); SIGTERM ends the process at once.
-    world.frames.send_copy(scene_a(2)).unwrap();
+    // A third query is in flight (new frame); SIGTERM ends the process at once.
+    world.frames.send_copy(scene_a(3)).unwrap();
     std::thread::sleep(Duration::from_millis(300));
     let (code, took) = sb.terminate(Duration::from_secs(3));
     assert_eq!(code, Some(0), "log:\n{}", sb.log());
@@ -256,6 +290,163 @@ fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
         took < Duration::from_millis(800),
         "took {took:?} with a query in flight"
     );
+}
+
+#[test]
+fn no_advice_is_published_before_the_first_decision() {
+    // A restarted bridge must not replace the advice of the bridge before it (still fresh
+    // in the controller) with a placeholder while its first query runs.
+    let server = serve(vec![Act::Hang]);
+    let mut sb = Sandbox::new("first", "");
+    std::fs::write(
+        &sb.config_path,
+        format!(
+            "{}\n{}",
+            std::fs::read_to_string(&sb.config_path).unwrap(),
+            llm_config(&server.base_url, 1500, "")
+        ),
+    )
+    .unwrap();
+    let world = World::new(&sb);
+    sb.spawn_bridge(&[], &[("CORRA_TEST_KEY", "k")]);
+    // The bridge is up, sees frames and has asked the LLM...
+    let h = world
+        .health_until(Duration::from_secs(5), |h| {
+            world.frames.send_copy(scene_a(1)).unwrap();
+            h.get("frames_seen") >= Some(1.0) && !server.seen.lock().unwrap().is_empty()
+        })
+        .unwrap_or_else(|| panic!("bridge not up or not asking; log:\n{}", sb.log()));
+    assert_eq!(
+        h.get("decision_seq"),
+        Some(0.0),
+        "the first query is still running"
+    );
+    assert!(
+        h.detail().contains("first decision pending"),
+        "{}",
+        h.detail()
+    );
+    // ...and publishes no advice while the first query hangs.
+    let (_, seen) = world.advice_until_ticking(
+        Duration::from_millis(600),
+        || {
+            world.frames.send_copy(scene_a(1)).unwrap();
+        },
+        |_| false,
+    );
+    assert!(
+        seen.is_empty(),
+        "advice before the first decision: {:?}",
+        seen.first()
+            .map(|(_, a)| (a.source, a.reason, ascii_str(&a.detail).to_string()))
+    );
+    // The first decision (the deadline's fallback) is the first advice.
+    let (f, _) = world.advice_until_ticking(
+        Duration::from_secs(5),
+        || {
+            world.frames.send_copy(scene_a(1)).unwrap();
+        },
+        |_| true,
+    );
+    let f = f.unwrap_or_else(|| panic!("no advice after the deadline; log:\n{}", sb.log()));
+    assert_eq!(f.decision_seq, 1);
+    assert_eq!((f.source, f.reason), (ADVICE_FALLBACK, REASON_LLM_TIMEOUT));
+    let (code, _) = sb.terminate(Duration::from_secs(3));
+    assert_eq!(code, Some(0));
+}
+
+/// A recognisable fake key for the secrets tests.
+const FAKE_KEY: &str = "sk-FAKE-bridge-process-0123456789abcdef";
+
+fn key_pieces(text: &str) -> Vec<&'static str> {
+    (0..=FAKE_KEY.len() - 8)
+        .map(|i| &FAKE_KEY[i..i + 8])
+        .filter(|p| text.contains(p))
+        .collect()
+}
+
+#[test]
+fn the_key_reaches_neither_the_decision_log_nor_the_bridge_log() {
+    // A 401 whose message has the key's last byte just past the 200-byte cut, then 2xx
+    // answers whose content and reasoning echo the Authorization header.
+    let pad = "x".repeat(200 - FAKE_KEY.len() + 1);
+    let unauthorized = json_reply(
+        401,
+        &json!({"error": {"message": format!("{pad}{FAKE_KEY} is not a valid key"),
+                          "type": "invalid_request_error"}}),
+    );
+    let echo = completion(
+        Value::String(
+            json!({"lambdas": [{"id": 1, "lambda": 1}, {"id": 2, "lambda": -1}, {"id": 3, "lambda": -1}],
+                   "reasoning": format!("you sent Authorization: Bearer {FAKE_KEY}")})
+            .to_string()
+                + &format!(" trailing text with {}", &FAKE_KEY[3..20]),
+        ),
+        "stop",
+    );
+    let server = serve(vec![unauthorized, json_reply(200, &echo)]);
+    let mut sb = Sandbox::new("secret", "");
+    let log_path = sb.dir.join("decisions.jsonl");
+    std::fs::write(
+        &sb.config_path,
+        format!(
+            "{}\n{}",
+            std::fs::read_to_string(&sb.config_path).unwrap(),
+            llm_config(&server.base_url, 3000, &log_path.display().to_string())
+                .replace("output = \"json_schema\"", "output = \"text\"")
+        ),
+    )
+    .unwrap();
+    let world = World::new(&sb);
+    sb.spawn_bridge(&[], &[("CORRA_TEST_KEY", FAKE_KEY), ("RUST_LOG", "debug")]);
+    let t = Instant::now();
+    let mut next_seq = 1;
+    let (a, _) = world.advice_until_ticking(
+        Duration::from_secs(10),
+        || {
+            if t.elapsed() > Duration::from_millis(150 * next_seq) {
+                world.frames.send_copy(scene_a(next_seq)).unwrap();
+                next_seq += 1;
+            }
+        },
+        |a| a.source == ADVICE_LLM,
+    );
+    a.unwrap_or_else(|| panic!("no LLM advice; log:\n{}", sb.log()));
+    let (code, _) = sb.terminate(Duration::from_secs(3));
+    assert_eq!(code, Some(0));
+    assert!(
+        server.seen.lock().unwrap()[0]
+            .head
+            .contains(&format!("Bearer {FAKE_KEY}")),
+        "the key went in the Authorization header"
+    );
+    let text = std::fs::read_to_string(&log_path).unwrap();
+    let recs: Vec<Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let auth = recs
+        .iter()
+        .find(|r| r["verdict"] == "auth")
+        .unwrap_or_else(|| panic!("no auth record: {text}"));
+    let rejection = auth["rejection"].as_str().unwrap();
+    assert!(rejection.starts_with("HTTP 401: xxx"), "{rejection}");
+    assert!(rejection.contains("<redacted>"), "{rejection}");
+    let ok = recs
+        .iter()
+        .find(|r| r["verdict"] == "ok")
+        .unwrap_or_else(|| panic!("no ok record: {text}"));
+    for field in ["answer", "reasoning"] {
+        let v = ok[field].as_str().unwrap();
+        assert!(v.contains("<redacted>"), "{field}: {v}");
+    }
+    assert!(key_pieces(&text).is_empty(), "decision log: {text}");
+    let log = sb.log();
+    assert!(
+        log.contains("<redacted>"),
+        "the bridge logged the 401: {log}"
+    );
+    assert!(key_pieces(&log).is_empty(), "bridge log: {log}");
 }
 
 #[test]

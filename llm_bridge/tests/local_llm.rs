@@ -119,10 +119,13 @@ fn real_small_model_end_to_end() {
     );
     let world = World::new(&sb);
     sb.spawn_bridge(&[], &[]);
-    let (a, _) = world.advice_until(Duration::from_secs(120), |a| {
-        world.frames.send_copy(scene_a(1)).unwrap();
-        a.decision_seq >= 1
-    });
+    let (a, _) = world.advice_until_ticking(
+        Duration::from_secs(120),
+        || {
+            world.frames.send_copy(scene_a(1)).unwrap();
+        },
+        |a| a.decision_seq >= 1,
+    );
     let a = a.unwrap_or_else(|| panic!("no advice within 120 s; log:\n{}", sb.log()));
     eprintln!(
         "llm-bridge advice: source {} reason {} detail {:?} lambdas {:?}",

@@ -131,11 +131,23 @@ impl World {
     pub fn advice_until(
         &self,
         timeout: Duration,
+        pred: impl FnMut(&LambdaAdvice) -> bool,
+    ) -> (Option<LambdaAdvice>, Vec<(Instant, LambdaAdvice)>) {
+        self.advice_until_ticking(timeout, || {}, pred)
+    }
+
+    /// [`World::advice_until`], calling `tick` every 5 ms whether advice came or not (to
+    /// publish frames: the bridge publishes no advice before its first decision).
+    pub fn advice_until_ticking(
+        &self,
+        timeout: Duration,
+        mut tick: impl FnMut(),
         mut pred: impl FnMut(&LambdaAdvice) -> bool,
     ) -> (Option<LambdaAdvice>, Vec<(Instant, LambdaAdvice)>) {
         let t = Instant::now();
         let mut seen = Vec::new();
         while t.elapsed() < timeout {
+            tick();
             if let Some(a) = ipc::take_latest(&self.advice) {
                 seen.push((Instant::now(), a));
                 if pred(&a) {
