@@ -244,6 +244,12 @@ fn units_follow_the_realtime_notes() {
             get(&u, "Service", "Restart").is_some(),
             "{s}: no restart policy"
         );
+        // A configuration the daemon cannot use exits 78 (EX_CONFIG): no restart loop.
+        assert_eq!(
+            get(&u, "Service", "RestartPreventExitStatus"),
+            Some("78"),
+            "{s}"
+        );
         for k in ["PrivateTmp", "DynamicUser"] {
             assert!(get(&u, "Service", k).is_none(), "{s} must not set {k}=");
         }

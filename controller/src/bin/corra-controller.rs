@@ -69,7 +69,8 @@ fn load(path: &Option<PathBuf>) -> Result<Config> {
     let p = path
         .as_ref()
         .ok_or_else(|| anyhow!("--config FILE is required (a corra TOML config)"))?;
-    Config::load(p).map_err(|e| anyhow!("{e}"))
+    // The ConfigError stays in the chain: it makes the exit code EX_CONFIG.
+    Ok(Config::load(p)?)
 }
 
 fn main() {
@@ -99,15 +100,14 @@ fn main() {
     };
     match code {
         Ok(c) => std::process::exit(c),
-        Err(e) => {
-            eprintln!("corra-controller: error: {e:#}");
-            std::process::exit(2);
-        }
+        // A configuration it cannot use: 78 (EX_CONFIG); any other failure: 2.
+        Err(e) => controller::config::exit_on_error("corra-controller", &e, 2),
     }
 }
 
 fn daemon(cli: &Cli) -> Result<()> {
     let cfg = load(&cli.config)?;
+    cfg.ipc.check_root_path()?;
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
         signal_hook::flag::register(sig, stop.clone())

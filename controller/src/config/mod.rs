@@ -389,13 +389,22 @@ pub struct IpcConfig {
 }
 
 impl IpcConfig {
-    /// Whether this host can use `root_path`: an existing directory this process can write,
-    /// or a path that can be created (its deepest existing ancestor is a writable
-    /// directory). A check of the host, not of the file: daemons call it at start-up, after
-    /// [`Config::load`] (iceoryx2 itself reports an unusable root path only as an
-    /// `InternalError` that names neither the path nor the key).
+    /// Whether this host can use `root_path`: it is created if missing (as iceoryx2 would)
+    /// and a file is created in it and removed again. A check of the host, not of the
+    /// file: daemons call it at start-up, after [`Config::load`] (iceoryx2 itself reports
+    /// an unusable root path only as an `InternalError` that names neither the path nor
+    /// the key). Trying is the only reliable test: `access(2)` says yes to root for a
+    /// read-only file system or `/proc`.
     pub fn check_root_path(&self) -> Result<(), ConfigError> {
         let root = Path::new(&self.root_path);
+        let refuse = |why: String| {
+            invalid(
+                "ipc.root_path",
+                format!("{:?}", self.root_path),
+                &format!("a directory this user can create and write ({why})"),
+            )
+        };
+        // The deepest existing ancestor names the culprit when creation fails.
         let mut existing = root;
         while !existing.exists() {
             match existing.parent() {
@@ -403,32 +412,23 @@ impl IpcConfig {
                 None => break,
             }
         }
-        let refuse = |why: String| {
-            invalid(
-                "ipc.root_path",
-                format!("{:?}", self.root_path),
-                &format!("a directory this user can create or write ({why})"),
-            )
-        };
         if !existing.is_dir() {
             return Err(refuse(format!("{} is not a directory", existing.display())));
         }
-        let c = std::ffi::CString::new(existing.as_os_str().as_encoded_bytes())
-            .map_err(|_| refuse("the path holds a NUL byte".into()))?;
-        // SAFETY: access(2) reads the NUL-terminated path and nothing else.
-        if unsafe { libc::access(c.as_ptr(), libc::W_OK | libc::X_OK) } != 0 {
-            let e = std::io::Error::last_os_error();
-            let what = if existing == root {
-                format!("{} is not writable: {e}", existing.display())
-            } else {
-                format!(
-                    "{} does not exist and {} is not writable: {e}",
-                    root.display(),
-                    existing.display()
-                )
-            };
-            return Err(refuse(what));
-        }
+        std::fs::create_dir_all(root).map_err(|e| {
+            refuse(format!(
+                "cannot create {} in {}: {e}",
+                root.display(),
+                existing.display()
+            ))
+        })?;
+        let probe = root.join(format!(".corra-write-check-{}", std::process::id()));
+        std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&probe)
+            .map_err(|e| refuse(format!("{} is not writable: {e}", root.display())))?;
+        let _ = std::fs::remove_file(&probe);
         Ok(())
     }
 }

@@ -277,18 +277,28 @@ fn an_unusable_root_path_is_refused_naming_the_key() {
         assert!(msg.contains(&format!("{root:?}")), "{msg}");
         assert!(msg.contains("not a directory"), "{msg}");
         assert!(
-            msg.contains("expected a directory this user can create or write"),
+            msg.contains("expected a directory this user can create and write"),
             "{msg}"
         );
     }
-    // A directory without write permission (root may write anywhere: not checked as root).
+    // Where nothing can be created, even by root.
+    let msg = ipc("/proc/corra-no-such-dir/iceoryx2/".into())
+        .check_root_path()
+        .expect_err("under /proc")
+        .to_string();
+    assert!(
+        msg.contains("ipc.root_path") && msg.contains("cannot create"),
+        "{msg}"
+    );
+    // An existing directory without write permission (root may write there: not checked
+    // as root).
     // SAFETY: geteuid has no preconditions.
     if unsafe { libc::geteuid() } != 0 {
         use std::os::unix::fs::PermissionsExt;
         let ro = dir.join("ro");
         std::fs::create_dir_all(&ro).expect("ro");
         std::fs::set_permissions(&ro, std::fs::Permissions::from_mode(0o555)).expect("chmod");
-        let msg = ipc(format!("{}/iceoryx2/", ro.display()))
+        let msg = ipc(format!("{}/", ro.display()))
             .check_root_path()
             .expect_err("not writable")
             .to_string();

@@ -237,7 +237,12 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
     let recorder = match &record_path {
         Some(p) => {
             let f = std::fs::File::create(p)
-                .map_err(|e| format!("cannot create recording {}: {e}", p.display()))?;
+                .map_err(|e| {
+                    format!(
+                        "controller.recorder_path (or --record) = {:?}: cannot create the flight recording: {e}",
+                        p.display().to_string()
+                    )
+                })?;
             let w = std::io::BufWriter::with_capacity(1 << 20, f);
             Some(
                 RecordWriter::new(w, &Header::new(fingerprint, period_ns, rt::now_ns()))

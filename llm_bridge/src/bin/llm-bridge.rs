@@ -23,19 +23,29 @@ struct Args {
     provider: Option<String>,
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_target(false)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let args = Args::parse();
+    // A configuration it cannot use: 78 (EX_CONFIG); any other failure: 1. The error's
+    // chain is printed on one line, never a backtrace.
+    if let Err(e) = run(&args) {
+        controller::config::exit_on_error("llm-bridge", &e, 1);
+    }
+}
+
+fn run(args: &Args) -> anyhow::Result<()> {
     let cfg = Config::load(&args.config)?;
+    cfg.ipc.check_root_path()?;
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
         signal_hook::flag::register(sig, stop.clone())
             .with_context(|| format!("installing the handler for signal {sig}"))?;
     }
     let decider = llm_bridge::daemon::build_decider(&cfg, args.provider.as_deref())?;
-    llm_bridge::daemon::run(&cfg, decider, stop)
+    llm_bridge::daemon::run(&cfg, decider, stop)?;
+    Ok(())
 }

@@ -11,7 +11,7 @@
 
 use anyhow::{Context, Result, anyhow};
 use clap::{Parser, ValueEnum};
-use controller::config::{Config, ObstacleName, SourceKind};
+use controller::config::{Config, ConfigError, ObstacleName, SourceKind};
 use shm_types::ipc::{self, Pub, monotonic_ns};
 use shm_types::{
     ControlCommand, Health, SOURCE_REPLAY, SOURCE_SIM, SOURCE_UDP, STATE_DEGRADED, STATE_RUNNING,
@@ -119,14 +119,14 @@ struct Args {
 fn main() {
     let args = Args::parse();
     let result = if args.bench { bench(&args) } else { run(&args) };
+    // A configuration it cannot use: 78 (EX_CONFIG); any other failure: 1.
     if let Err(e) = result {
-        eprintln!("vicon-ingest: error: {e:#}");
-        std::process::exit(1);
+        controller::config::exit_on_error("vicon-ingest", &e, 1);
     }
 }
 
 fn load_config(args: &Args) -> Result<Config> {
-    let mut cfg = Config::load(&args.config).map_err(|e| anyhow!("{e}"))?;
+    let mut cfg = Config::load(&args.config)?;
     if let Some(s) = args.source {
         cfg.vicon.source = match s {
             SourceArg::Sim => SourceKind::Sim,
@@ -141,7 +141,8 @@ fn load_config(args: &Args) -> Result<Config> {
     if let Some(p) = &args.scenario {
         cfg.vicon.scenario = p.display().to_string();
     }
-    cfg.validate().map_err(|e| anyhow!("{e}"))?;
+    cfg.validate()?;
+    cfg.ipc.check_root_path()?;
     if let Some(d) = args.duration
         && !(d.is_finite() && d > 0.0)
     {
@@ -271,7 +272,9 @@ fn run(args: &Args) -> Result<()> {
 
     let scenario = match cfg.vicon.source {
         SourceKind::Sim => {
-            let s = Scenario::for_config(&cfg).map_err(|e| anyhow!("{e}"))?;
+            let s = Scenario::for_config(&cfg).map_err(|e| {
+                ConfigError::file("vicon.scenario", "--scenario", &cfg.vicon.scenario, e)
+            })?;
             sim_roles(&mut cfg, &s);
             Some(s)
         }
@@ -296,7 +299,9 @@ fn run(args: &Args) -> Result<()> {
         }
         SourceKind::Replay => {
             let s = ReplaySource::open(Path::new(&cfg.vicon.replay_file), args.replay_speed)
-                .map_err(|e| anyhow!("{e}"))?;
+                .map_err(|e| {
+                    ConfigError::file("vicon.replay_file", "--replay", &cfg.vicon.replay_file, e)
+                })?;
             eprintln!(
                 "vicon-ingest: replaying {} datagrams from {}",
                 s.len(),
