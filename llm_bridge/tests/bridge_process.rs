@@ -486,3 +486,61 @@ fn bad_start_up_input_is_refused_with_what_was_expected() {
     assert_ne!(code, Some(0));
     assert!(log.contains("unknown placeholder {lanes}"), "{log}");
 }
+
+/// The files of this sandbox's prefix in /dev/shm.
+fn shm_files(sb: &Sandbox) -> Vec<String> {
+    std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.file_name().to_string_lossy().to_string())
+                .filter(|n| n.starts_with(&sb.prefix))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn nodes(sb: &Sandbox) -> usize {
+    let mut n = 0;
+    let _ = iceoryx2::prelude::Node::<shm_types::ipc::Svc>::list(&sb.ipc_config(), |_| {
+        n += 1;
+        iceoryx2::prelude::CallbackProgression::Continue
+    });
+    n
+}
+
+#[test]
+fn the_last_process_to_exit_cleanly_removes_the_global_management_segment() {
+    let mut sb = Sandbox::new("gmgmt", "[llm]\nprovider = \"rules\"\n");
+    let world = World::new(&sb);
+    sb.spawn_bridge(&[], &[]);
+    world
+        .health_until(Duration::from_secs(5), |h| h.process == PROC_LLM_BRIDGE)
+        .unwrap_or_else(|| panic!("bridge not up; log:\n{}", sb.log()));
+    let global = |files: &[String]| files.iter().any(|f| f.ends_with(".global_mgmt"));
+    assert!(global(&shm_files(&sb)), "{:?}", shm_files(&sb));
+    // Not the last: the test's node still uses the domain, the segment stays.
+    let (code, _) = sb.terminate(Duration::from_secs(3));
+    assert_eq!(code, Some(0));
+    assert!(global(&shm_files(&sb)), "{:?}", shm_files(&sb));
+    drop(world);
+    // The last: nothing of the prefix is left in /dev/shm.
+    sb.spawn_bridge(&[], &[]);
+    let t = Instant::now();
+    while nodes(&sb) == 0 {
+        assert!(
+            t.elapsed() < Duration::from_secs(5),
+            "no bridge node; log:\n{}",
+            sb.log()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let (code, _) = sb.terminate(Duration::from_secs(3));
+    assert_eq!(code, Some(0), "log:\n{}", sb.log());
+    assert_eq!(nodes(&sb), 0);
+    assert!(
+        shm_files(&sb).is_empty(),
+        "left in /dev/shm: {:?}",
+        shm_files(&sb)
+    );
+}

@@ -132,6 +132,42 @@ pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
         .map_err(|e| err(&format!("creating subscriber on {service:?}"), e))
 }
 
+/// Removes iceoryx2's global management segment of this prefix and root path when no node
+/// of them is left; returns whether it was removed. Call it after a clean exit, once the
+/// process's own nodes are dropped.
+///
+/// The segment (`/dev/shm/<prefix><hash>_node.<version>.global_mgmt`, 16 bytes) holds
+/// only the counter iceoryx2 mixes into new node ids; it is persistent by design (nothing
+/// owns it), so every clean exit left it behind. Removing it is safe here: a node id is
+/// the counter together with the creating process's pid and the creation time in
+/// nanoseconds, so a counter that starts again from 0 in a new segment cannot repeat an
+/// id. A process starting at the same moment that already holds the old segment keeps its
+/// mapping (POSIX unlink); the next process makes a new segment. iceoryx2 offers the
+/// removal only in its (hidden) `testing` module, with the condition "no other process
+/// uses the domain", which the node list checks just before.
+pub fn remove_global_mgmt_if_unused(cfg: &Config) -> Result<bool, IpcError> {
+    let mut nodes = 0usize;
+    Node::<Svc>::list(cfg, |_| {
+        nodes += 1;
+        CallbackProgression::Continue
+    })
+    .map_err(|e| err("listing the iceoryx2 nodes", e))?;
+    if nodes > 0 {
+        return Ok(false);
+    }
+    // SAFETY: no node of this domain exists (listed just above); see the doc comment for
+    // a process that starts in between.
+    unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Svc>(cfg) }
+        .map_err(|e| err("removing the iceoryx2 global management segment", e))
+}
+
+/// [`remove_global_mgmt_if_unused`] for a daemon's clean exit: best effort, never an
+/// error (a failure is returned as text for the log).
+pub fn release_on_clean_exit(prefix: &str, root_path: &str) -> Result<bool, String> {
+    let cfg = config(prefix, root_path).map_err(|e| e.0)?;
+    remove_global_mgmt_if_unused(&cfg).map_err(|e| e.0)
+}
+
 /// Takes the newest sample, if any, by copy. A receive error (e.g. while connecting to a
 /// newly started publisher) counts as "nothing new", never as fatal.
 pub fn take_latest<T: Debug + ZeroCopySend + Copy + 'static>(sub: &Sub<T>) -> Option<T> {
@@ -238,6 +274,52 @@ mod limit_tests {
         let a = parts.next()?;
         let digits = |s: &str| s.bytes().all(|c| c.is_ascii_digit()).then_some(s.len());
         Some((digits(a)?, digits(b)?))
+    }
+
+    /// The global management files of `prefix` in /dev/shm.
+    fn global_mgmt_files(prefix: &str) -> Vec<String> {
+        std::fs::read_dir("/dev/shm")
+            .map(|d| {
+                d.flatten()
+                    .map(|e| e.file_name().to_string_lossy().to_string())
+                    .filter(|n| n.starts_with(prefix) && n.ends_with(".global_mgmt"))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    #[test]
+    fn the_global_management_segment_goes_with_the_last_node() {
+        let root = root_of_len("g", 40);
+        let prefix = format!("gm{}_", std::process::id());
+        let cfg = config(&prefix, &root).expect("config");
+        let a = node("gm-a", &cfg).expect("node a");
+        let b = node("gm-b", &cfg).expect("node b");
+        assert_eq!(
+            global_mgmt_files(&prefix).len(),
+            1,
+            "nodes make one segment"
+        );
+        drop(a);
+        assert!(
+            !remove_global_mgmt_if_unused(&cfg).expect("list"),
+            "b is alive"
+        );
+        assert_eq!(global_mgmt_files(&prefix).len(), 1, "kept while b lives");
+        drop(b);
+        assert_eq!(
+            global_mgmt_files(&prefix).len(),
+            1,
+            "iceoryx2 leaves it behind by itself"
+        );
+        assert!(remove_global_mgmt_if_unused(&cfg).expect("remove"));
+        assert!(global_mgmt_files(&prefix).is_empty());
+        // A new node after that works and gets a new segment.
+        let c = node("gm-c", &cfg).expect("node c after removal");
+        assert_eq!(global_mgmt_files(&prefix).len(), 1);
+        drop(c);
+        assert!(remove_global_mgmt_if_unused(&cfg).expect("remove again"));
+        cleanup(&root, &prefix);
     }
 
     #[test]

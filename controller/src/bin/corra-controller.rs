@@ -127,6 +127,11 @@ fn daemon(cli: &Cli) -> Result<()> {
     );
     let s = run(&cfg, &opts).map_err(|e| anyhow!("{e}"))?;
     tracing::info!("stopped: {}", summary_line(&s));
+    // The last process of the domain removes iceoryx2's global management segment.
+    match shm_types::ipc::release_on_clean_exit(&cfg.ipc.prefix, &cfg.ipc.root_path) {
+        Ok(removed) => tracing::debug!("iceoryx2 global management segment removed: {removed}"),
+        Err(e) => tracing::warn!("iceoryx2 global management segment: {e}"),
+    }
     Ok(())
 }
 

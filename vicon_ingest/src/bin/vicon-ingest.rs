@@ -118,10 +118,24 @@ struct Args {
 
 fn main() {
     let args = Args::parse();
-    let result = if args.bench { bench(&args) } else { run(&args) };
+    let result = if args.bench {
+        bench(&args)
+    } else {
+        run(&args).map(|()| release_ipc(&args))
+    };
     // A configuration it cannot use: 78 (EX_CONFIG); any other failure: 1.
     if let Err(e) = result {
         controller::config::exit_on_error("vicon-ingest", &e, 1);
+    }
+}
+
+/// After a clean exit: the last process of the domain removes iceoryx2's global
+/// management segment (best effort, reported on stderr).
+fn release_ipc(args: &Args) {
+    if let Ok(cfg) = load_config(args)
+        && let Err(e) = ipc::release_on_clean_exit(&cfg.ipc.prefix, &cfg.ipc.root_path)
+    {
+        eprintln!("vicon-ingest: iceoryx2 global management segment: {e}");
     }
 }
 
