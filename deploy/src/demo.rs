@@ -31,7 +31,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 40.0, value_name = "S")]
     pub seconds: f64,
     /// Seconds to keep running after the ego has passed every obstacle (negative: never
-    /// stop early).
+    /// stop early; the demo then ends at `--seconds` or when the scenario ends).
     #[arg(
         long,
         default_value_t = 2.0,
@@ -52,13 +52,16 @@ pub struct DemoArgs {
     /// and `corra-controller replay`).
     #[arg(long)]
     pub record: bool,
+    /// Times the demo restarts llm-bridge when it exits (300 ms after each exit); after
+    /// that it leaves the bridge down and the controller uses its rule-based lambda. A
+    /// bridge that cannot start would otherwise be restarted three times a second for the
+    /// whole run.
+    #[arg(long, default_value_t = 20, value_name = "N")]
+    pub max_bridge_restarts: u32,
 }
 
 /// How long the processes get to deliver the first frame.
 const STARTUP_TIMEOUT: Duration = Duration::from_secs(20);
-/// The bridge is restarted at most this often (a bridge that cannot start would otherwise
-/// be restarted three times a second for the whole run).
-const MAX_BRIDGE_RESTARTS: u32 = 20;
 /// How long a process gets to exit after SIGTERM before SIGKILL.
 const STOP_TIMEOUT: Duration = Duration::from_secs(3);
 
@@ -100,16 +103,16 @@ impl Proc {
         Ok(())
     }
 
-    /// Some(exit description) when the process has exited.
-    fn exited(&mut self) -> Option<String> {
+    /// Some((exit description, exited with status 0)) when the process has exited.
+    fn exited(&mut self) -> Option<(String, bool)> {
         let c = self.child.as_mut()?;
         match c.try_wait() {
             Ok(Some(status)) => {
                 self.child = None;
-                Some(status.to_string())
+                Some((status.to_string(), status.success()))
             }
             Ok(None) => None,
-            Err(e) => Some(format!("cannot be waited for: {e}")),
+            Err(e) => Some((format!("cannot be waited for: {e}"), false)),
         }
     }
 
@@ -264,6 +267,12 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             args.seconds
         );
     }
+    if !args.after_pass.is_finite() {
+        bail!(
+            "--after-pass {}: expected a number of seconds (negative: never stop early)",
+            args.after_pass
+        );
+    }
     let snapshots = report::plots::parse_snapshots(&args.snapshots)
         .map_err(|e| anyhow!("--snapshots {:?}: {e}", args.snapshots))?;
     let bin_dir = match &args.bin_dir {
@@ -286,10 +295,10 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     }
     let scenario = match &args.scenario {
         Some(s) => {
-            let path = std::fs::canonicalize(s)
-                .with_context(|| format!("scenario file {}", s.display()))?;
+            let path =
+                std::fs::canonicalize(s).with_context(|| format!("--scenario {}", s.display()))?;
             let text = std::fs::read_to_string(&path)
-                .with_context(|| format!("reading scenario file {}", path.display()))?;
+                .with_context(|| format!("--scenario {}: reading it", path.display()))?;
             Some((path, text))
         }
         None => None,
@@ -297,7 +306,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let (base, origin) = match &args.config {
         Some(p) => (
             std::fs::read_to_string(p)
-                .with_context(|| format!("reading config {}", p.display()))?,
+                .with_context(|| format!("--config {}: reading it", p.display()))?,
             p.display().to_string(),
         ),
         None => (String::new(), "the built-in defaults".to_string()),
@@ -446,9 +455,16 @@ fn run_inner(
         if stop.load(Ordering::Relaxed) {
             continue;
         }
+        let mut scenario_over = false;
         for p in procs.iter_mut() {
-            if let Some(status) = p.exited() {
-                if p.name == "llm-bridge" {
+            if let Some((status, success)) = p.exited() {
+                if p.name == "vicon-ingest" && success {
+                    // The simulator's scenario is over: vicon-ingest ends with status 0.
+                    // The run is complete (e.g. `--after-pass -1` or `--seconds` beyond the
+                    // scenario's duration), not a failure.
+                    eprintln!("\ncorra demo: the scenario ended (vicon-ingest {status}), stopping");
+                    scenario_over = true;
+                } else if p.name == "llm-bridge" {
                     eprintln!("\ncorra demo: llm-bridge exited ({status}), restarting it");
                     bridge_down_since = Some(Instant::now());
                 } else {
@@ -461,16 +477,17 @@ fn run_inner(
                 }
             }
         }
-        if failure.is_some() {
+        if failure.is_some() || scenario_over {
             break;
         }
         if let Some(since) = bridge_down_since
             && since.elapsed() > Duration::from_millis(300)
         {
             bridge_down_since = None;
-            if restarts >= MAX_BRIDGE_RESTARTS {
+            if restarts >= args.max_bridge_restarts {
                 eprintln!(
-                    "\ncorra demo: llm-bridge died {restarts} times, no more restarts (see {}); the controller uses its rule-based lambda",
+                    "\ncorra demo: llm-bridge exited after {restarts} restarts (--max-bridge-restarts {}), no more restarts (see {}); the controller uses its rule-based lambda",
+                    args.max_bridge_restarts,
                     out.join("llm-bridge.log").display()
                 );
             } else {

@@ -202,3 +202,86 @@ fn demo_restarts_the_bridge_and_reports_after_ctrl_c() {
     assert!(out.join("plot/fig3_trajectories.png").is_file());
     let _ = std::fs::remove_dir_all(&out);
 }
+
+#[test]
+fn demo_reports_at_the_end_of_the_scenario_and_keeps_to_its_restart_limit() {
+    let Some(bins) = binary_dir() else {
+        let reason = "the daemon binaries are not built (cargo build --release --workspace --bins)";
+        if std::env::var_os("CI").is_some() {
+            panic!("demo test: {reason}");
+        }
+        skipped!("SKIPPED demo test: {reason}");
+        return;
+    };
+    let out = std::env::temp_dir().join(format!("corra-demo-end-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out).expect("out dir");
+    // A 10 s scenario, shorter than --seconds: with --after-pass -1 the scenario's end
+    // (vicon-ingest exits 0) is what ends the demo.
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let text =
+        std::fs::read_to_string(repo.join("scenarios/sim/paper_2lane_5.toml")).expect("scenario");
+    assert!(text.contains("duration_s = 40.0"));
+    let scenario = out.join("short.toml");
+    std::fs::write(
+        &scenario,
+        text.replace("duration_s = 40.0", "duration_s = 10.0"),
+    )
+    .expect("write scenario");
+    let report = out.join("report");
+    let demo = Command::new(env!("CARGO_BIN_EXE_corra"))
+        .arg("demo")
+        .arg("--bin-dir")
+        .arg(&bins)
+        .arg("--out")
+        .arg(&report)
+        .arg("--scenario")
+        .arg(&scenario)
+        .args([
+            "--seconds",
+            "60",
+            "--after-pass",
+            "-1",
+            "--max-bridge-restarts",
+            "0",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("corra demo starts");
+    let config = report.join("config.toml");
+    let started = Instant::now();
+    let snap = loop {
+        if let Some(s) = top(&config).filter(|s| s["all_fresh"] == true) {
+            break s;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "the demo's processes did not come up"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    let bridge = pid_of(&snap, "llm-bridge").expect("bridge pid");
+    // SAFETY: kill(2) on the bridge's pid read from its own health record.
+    unsafe { libc::kill(bridge, libc::SIGKILL) };
+    let output = demo.wait_with_output().expect("demo finishes");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        output.status.success(),
+        "demo failed\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    assert!(stderr.contains("the scenario ended"), "{stderr}");
+    assert!(
+        stderr.contains("no more restarts") && stderr.contains("--max-bridge-restarts 0"),
+        "{stderr}"
+    );
+    assert!(stdout.contains("== corra demo summary"), "{stdout}");
+    let m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(report.join("metrics.json")).expect("metrics.json"),
+    )
+    .expect("metrics JSON");
+    assert_eq!(m["bridge_restarts"], 0, "{m}");
+    assert!(m["frames"].as_u64() > Some(50), "{m}");
+    let _ = std::fs::remove_dir_all(&out);
+}
