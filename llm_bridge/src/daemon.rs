@@ -231,6 +231,11 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
         *seq += 1;
         advice(&d, *seq)
     };
+    // A new decision keeps counting the publications (`seq`) where the last one was.
+    let replace = |current: &mut Option<LambdaAdvice>, mut new: LambdaAdvice| {
+        new.seq = current.map_or(0, |c| c.seq);
+        *current = Some(new);
+    };
 
     while !stop.load(Ordering::Relaxed) {
         if let Some(f) = ipc::take_latest(&frames) {
@@ -253,11 +258,17 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
         {
             rules_last = Some((f.seq, Instant::now()));
             let d = decider.decide(&Scene::from_frame_kept(&f, keep_ns));
-            current = Some(take(d, &mut stats, &mut log, &mut decision_seq));
+            replace(
+                &mut current,
+                take(d, &mut stats, &mut log, &mut decision_seq),
+            );
         }
         loop {
             match rx.try_recv() {
-                Ok(d) => current = Some(take(d, &mut stats, &mut log, &mut decision_seq)),
+                Ok(d) => replace(
+                    &mut current,
+                    take(d, &mut stats, &mut log, &mut decision_seq),
+                ),
                 Err(mpsc::TryRecvError::Empty) => break,
                 Err(mpsc::TryRecvError::Disconnected) => {
                     if !rules_only && !worker_dead {

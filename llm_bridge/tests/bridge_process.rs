@@ -161,6 +161,13 @@ fn llm_advice_fallbacks_and_the_decision_log() {
         ascii_str(&f.detail)
     );
     assert_eq!(pairs(&f), rules_a(), "fallback publishes the rules' vector");
+    // `seq` counts publications across decisions (it restarted at every decision).
+    assert!(
+        f.decision_seq > a.decision_seq && f.seq > a.seq,
+        "seq {} -> {}",
+        a.seq,
+        f.seq
+    );
 
     let h = world
         .health_until(Duration::from_secs(2), |h| {
