@@ -71,6 +71,8 @@ enum Src {
 struct Cmd {
     seq: u64,
     stamp_ns: u64,
+    /// `seq` of the advice the command saw (a restarted bridge counts from 1 again).
+    advice_seq: u64,
     mode: u32,
     reason: u32,
     src: Src,
@@ -96,6 +98,7 @@ impl Cmd {
         Self {
             seq: c.seq,
             stamp_ns: c.stamp_ns,
+            advice_seq: c.advice_seq,
             mode: c.mode,
             reason: c.reason,
             src,
@@ -437,6 +440,82 @@ fn bridge_sigkill_repeated_commands_keep_flowing_rules_take_over_and_llm_returns
         w.metric(PROC_VICON_INGEST, "sim_collision_steps"),
         Some(0.0),
         "simulator's own collision count"
+    );
+}
+
+// ---------------------------------------------------------------------------------------
+// A bridge restarted while its advice is still fresh
+// ---------------------------------------------------------------------------------------
+
+#[test]
+fn a_bridge_restarted_while_its_advice_is_fresh_never_interrupts_the_llm_lambdas() {
+    // The restarted bridge published a placeholder ("no traffic frame yet", not LLM
+    // advice) until its first decision, which replaced the killed bridge's still fresh
+    // advice: ~150 ms of rules after every quick restart. advice_stale_ms = 5000 keeps
+    // the old advice fresh far longer than a restart takes, so staleness plays no part.
+    let _g = heavy();
+    let overrides = sim_overrides("paper_2lane_5.toml", 2, "");
+    let params = {
+        let tmp = Sandbox::new("params_quick", "full_scale.toml", &overrides);
+        controller::Params::from_config(&Config::load(&tmp.config_path).expect("config"))
+    };
+    let llm = FakeLlm::start(Mode::Rules, params).expect("fake llm");
+    let mut w = World::new(
+        "bridge_quick",
+        &sim_overrides(
+            "paper_2lane_5.toml",
+            2,
+            &format!("advice_stale_ms = 5000\n{}", llm.config_toml(3000)),
+        ),
+    );
+    start_all(&mut w);
+    let got = w.run_until(Duration::from_secs(10), |c| c.src == Src::AllLlm);
+    assert!(
+        got.is_some(),
+        "the controller never used the fake LLM's advice\n{}",
+        w.logs()
+    );
+    let mut report = Vec::new();
+    for round in 0..3 {
+        w.run_for(Duration::from_millis(1000));
+        let old_seq = w.seen.last().map_or(0, |c| c.advice_seq);
+        assert!(
+            old_seq > 5,
+            "round {round}: advice seq {old_seq} before the kill"
+        );
+        w.sb.kill("llm-bridge");
+        w.sb.spawn("llm-bridge", &[]);
+        let from = w.seen.len();
+        // Until the controller uses the new bridge's advice (its seq counts from 1)...
+        let back = w
+            .run_until(Duration::from_secs(10), |c| {
+                c.advice_seq < old_seq && c.src == Src::AllLlm
+            })
+            .unwrap_or_else(|| panic!("round {round}: new bridge's advice not used\n{}", w.logs()));
+        let window: Vec<Cmd> = w.seen[from..]
+            .iter()
+            .take_while(|c| c.seq <= back.seq)
+            .copied()
+            .collect();
+        // ...every command kept the LLM lambdas: the old advice until the new decision.
+        let rules = window.iter().filter(|c| c.src != Src::AllLlm).count();
+        report.push((window.len(), rules));
+        assert_eq!(
+            rules,
+            0,
+            "round {round}: {rules} of {} commands left the LLM lambdas after a quick restart\n{}",
+            window.len(),
+            w.logs()
+        );
+        assert!(
+            window.iter().all(|c| c.mode == MODE_NORMAL),
+            "round {round}"
+        );
+    }
+    eprintln!(
+        "quick bridge restarts: (commands until the new bridge's advice, of them not LLM) {report:?}; llm requests {} answers {}",
+        llm.requests(),
+        llm.answers()
     );
 }
 
