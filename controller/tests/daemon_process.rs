@@ -243,7 +243,11 @@ fn bad_command_lines_and_configs_are_clear_errors() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     // A configuration it cannot use: EX_CONFIG, not the 2 of other errors.
-    assert_eq!(out.status.code(), Some(controller::config::EX_CONFIG), "{err}");
+    assert_eq!(
+        out.status.code(),
+        Some(controller::config::EX_CONFIG),
+        "{err}"
+    );
     assert!(err.contains("controller.period_us"), "{err}");
 }
 
