@@ -165,7 +165,13 @@ impl TestIpc {
 
 impl Drop for TestIpc {
     fn drop(&mut self) {
+        // The test's nodes are gone (declared after `TestIpc`): the global management
+        // segment in /dev/shm goes too.
+        let removed = ipc::remove_global_mgmt_if_unused(&self.cfg);
         let _ = std::fs::remove_dir_all(&self.root);
+        if !std::thread::panicking() {
+            assert_eq!(removed, Ok(true), "global management segment");
+        }
     }
 }
 
