@@ -290,11 +290,18 @@ fn nspawn_restarts_watchdog_and_target_stop() {
         .map(|a| a.port())
         .expect("free port");
     let cfg = std::fs::read_to_string(deploy.join("corra.toml")).expect("deploy/corra.toml");
-    let cfg = cfg.replace("source = \"udp\"", "source = \"sim\"").replace(
-        "bind = \"0.0.0.0:51001\"",
-        &format!("bind = \"127.0.0.1:{port}\""),
-    );
+    let cfg = cfg
+        .replace("source = \"udp\"", "source = \"sim\"")
+        .replace(
+            "bind = \"192.168.10.2:51001\"",
+            &format!("bind = \"127.0.0.1:{port}\""),
+        )
+        .replace(
+            "allowed_senders = [\"192.168.10.1\"]",
+            "allowed_senders = []",
+        );
     assert!(cfg.contains("source = \"sim\"") && cfg.contains(&port.to_string()));
+    assert!(cfg.contains("allowed_senders = []"));
     assert!(cfg.contains("require_realtime = true"));
     std::fs::write(etc.join("corra.toml"), cfg).expect("config");
     for c in ["openai_api_key", "deepseek_api_key"] {

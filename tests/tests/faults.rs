@@ -1204,3 +1204,267 @@ fn malformed_datagram_flood_is_counted_survived_and_never_published_as_valid_sta
     drop(health);
     drop(node);
 }
+
+// ---------------------------------------------------------------------------------------
+// Attacks on the Vicon stream from the allowed sender
+// ---------------------------------------------------------------------------------------
+
+/// CPU time (user + system) of process `pid` so far, seconds (0 when unreadable).
+fn cpu_seconds(pid: u32) -> f64 {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return 0.0;
+    };
+    // Fields after the parenthesised command name: utime and stime are the 12th and 13th.
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    // SAFETY: sysconf has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    (ticks(11) + ticks(12)) / hz
+}
+
+/// What one attack phase did to the stack.
+#[derive(Debug)]
+struct PhaseResult {
+    name: &'static str,
+    genuine_sent: u64,
+    frames_published: f64,
+    commands: usize,
+    minimum_risk: usize,
+    junk_sent: u64,
+    ingest_cpu_share: f64,
+    health: Vec<String>,
+}
+
+#[test]
+fn frame_jumps_header_only_datagrams_and_a_junk_flood_from_the_allowed_sender_cost_no_frames() {
+    let _g = heavy();
+    let port = free_udp_port();
+    let mut w = World::new(
+        "stream_attack",
+        &format!(
+            "[vicon]\nsource = \"udp\"\nbind = \"127.0.0.1:{port}\"\n\
+             allowed_senders = [\"127.0.0.1\"]\nego = \"ego\"\n\
+             obstacles = [{{ name = \"car_1\", id = 1 }}, {{ name = \"car_2\", id = 2 }}]\n\
+             [controller]\nlock_memory = false\n"
+        ),
+    );
+    let target: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().expect("addr");
+    // The genuine Tracker: ego at 20 m/s in lane 0, two cars 300 m ahead in the other
+    // lanes, one datagram per 10 ms frame; every send is logged with its time.
+    const F0: u32 = 90_000;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let current = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(F0));
+    let sends = std::sync::Arc::new(Mutex::new(Vec::<u64>::new()));
+    let tracker = {
+        let (stop, current, sends) = (stop.clone(), current.clone(), sends.clone());
+        std::thread::spawn(move || {
+            let tx = std::net::UdpSocket::bind("127.0.0.1:0").expect("tracker socket");
+            let start = Instant::now();
+            let mut k = 0u32;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let kf = f64::from(k);
+                let items = [
+                    object_item(b"ego", [200.0 * kf, 2000.0, 0.0], [0.0; 3]),
+                    object_item(b"car_1", [300_000.0 + 150.0 * kf, 6000.0, 0.0], [0.0; 3]),
+                    object_item(b"car_2", [350_000.0 + 150.0 * kf, 10_000.0, 0.0], [0.0; 3]),
+                ];
+                let f = F0 + k;
+                current.store(f, std::sync::atomic::Ordering::Relaxed);
+                if tx.send_to(&datagram(f, &items), target).is_ok() {
+                    sends.lock().expect("sends").push(ipc::monotonic_ns());
+                }
+                k += 1;
+                let next = start + Duration::from_millis(10 * u64::from(k));
+                if let Some(d) = next.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(d);
+                }
+            }
+        })
+    };
+    let pid = w.sb.spawn("vicon-ingest", &[]);
+    start_all_but_ingest(&mut w);
+    let attacker = std::net::UdpSocket::bind("127.0.0.1:0").expect("attacker socket");
+    let mut rng = Rng(0x5EED_0FA7_7AC4);
+
+    // Each phase: `send` is called every 10 ms with the current genuine frame number and
+    // sends junk; the phase is measured between two ingest health records.
+    let mut phase = |w: &mut World,
+                     name: &'static str,
+                     secs: f64,
+                     send: &mut dyn FnMut(u32, &mut Rng) -> Vec<Vec<u8>>|
+     -> PhaseResult {
+        let h0 = w
+            .fresh_health(PROC_VICON_INGEST, ipc::monotonic_ns())
+            .expect("ingest health");
+        let cpu0 = cpu_seconds(pid);
+        let from = w.seen.len();
+        let end = Instant::now() + Duration::from_secs_f64(secs);
+        let mut junk_sent = 0u64;
+        while Instant::now() < end {
+            let cur = current.load(std::sync::atomic::Ordering::Relaxed);
+            for d in send(cur, &mut rng) {
+                if attacker.send_to(&d, target).is_ok() {
+                    junk_sent += 1;
+                }
+            }
+            w.poll();
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let h1 = w
+            .fresh_health(PROC_VICON_INGEST, ipc::monotonic_ns())
+            .expect("ingest health");
+        let cpu1 = cpu_seconds(pid);
+        let wall = (h1.stamp_ns - h0.stamp_ns) as f64 * 1e-9;
+        // Genuine datagrams that arrived between the two records (sent a few us before).
+        let genuine_sent = sends
+            .lock()
+            .expect("sends")
+            .iter()
+            .filter(|&&t| t > h0.stamp_ns && t <= h1.stamp_ns)
+            .count() as u64;
+        let cmds: Vec<&Cmd> = w.seen[from..]
+            .iter()
+            .filter(|c| c.stamp_ns > h0.stamp_ns && c.stamp_ns <= h1.stamp_ns)
+            .collect();
+        let d = |k: &str| h1.get(k).unwrap_or(0.0) - h0.get(k).unwrap_or(0.0);
+        let health = [
+            "frames",
+            "datagrams",
+            "rej_unanchored",
+            "rej_frame_jump",
+            "rej_frame_back",
+            "rej_late_datagram",
+            "rej_truncated",
+            "unknown_objects",
+            "restarts",
+            "jumps_followed",
+        ]
+        .iter()
+        .map(|k| format!("{k}={}", d(k)))
+        .collect();
+        PhaseResult {
+            name,
+            genuine_sent,
+            frames_published: d("frames"),
+            commands: cmds.len(),
+            minimum_risk: cmds.iter().filter(|c| c.mode == MODE_MINIMUM_RISK).count(),
+            junk_sent,
+            ingest_cpu_share: (cpu1 - cpu0) / wall.max(1e-9),
+            health,
+        }
+    };
+
+    let strays = |n: usize| -> Vec<Vec<u8>> {
+        (0..n)
+            .map(|i| object_item(format!("stray_{i}").as_bytes(), [1.0, 2.0, 0.0], [0.0; 3]))
+            .collect()
+    };
+    let mut results = vec![phase(&mut w, "baseline", 1.0, &mut |_, _| Vec::new())];
+    // One datagram of each kind per 100 ms, 50 and 8 000 000 frames ahead.
+    let mut tick = 0u32;
+    results.push(phase(
+        &mut w,
+        "frame jump +50 / +8e6",
+        3.0,
+        &mut |cur, _| {
+            tick += 1;
+            if !tick.is_multiple_of(10) {
+                return Vec::new();
+            }
+            vec![
+                datagram(cur.wrapping_add(50), &[]),
+                datagram(cur.wrapping_add(8_000_000), &[]),
+                datagram(cur.wrapping_add(50), &strays(15)),
+                datagram(cur.wrapping_add(8_000_000), &strays(3)),
+            ]
+        },
+    ));
+    results.push(phase(&mut w, "header only, 1 ahead", 2.0, &mut |cur, _| {
+        vec![datagram(cur.wrapping_add(1), &[])]
+    }));
+    // 25 000 datagrams/s: header-only, strays and random bytes at numbers ahead, behind
+    // and anywhere.
+    results.push(phase(&mut w, "junk flood 25k/s", 5.0, &mut |cur, rng| {
+        (0..250)
+            .map(|i| {
+                let f = match rng.below(4) {
+                    0 => cur.wrapping_add(1 + rng.below(60) as u32),
+                    1 => cur.wrapping_sub(rng.below(200) as u32),
+                    2 => cur.wrapping_add(8_000_000),
+                    _ => rng.next() as u32,
+                };
+                match i % 3 {
+                    0 => datagram(f, &[]),
+                    1 => datagram(f, &strays(1 + rng.below(15))),
+                    _ => {
+                        let mut d: Vec<u8> =
+                            (0..rng.below(600)).map(|_| rng.next() as u8).collect();
+                        if d.len() >= 4 {
+                            d[..4].copy_from_slice(&f.to_le_bytes());
+                        }
+                        d
+                    }
+                }
+            })
+            .collect()
+    }));
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    tracker.join().expect("tracker thread");
+    for r in &results {
+        eprintln!(
+            "stream attack {:<22}: genuine frames {} sent, {} published ({:.1} %); commands {}, \
+             minimum-risk {} ({:.1} %); junk {} datagrams; ingest CPU {:.1} % of a core; {}",
+            r.name,
+            r.genuine_sent,
+            r.frames_published,
+            100.0 * r.frames_published / r.genuine_sent.max(1) as f64,
+            r.commands,
+            r.minimum_risk,
+            100.0 * r.minimum_risk as f64 / r.commands.max(1) as f64,
+            r.junk_sent,
+            100.0 * r.ingest_cpu_share,
+            r.health.join(" ")
+        );
+    }
+    assert!(w.sb.is_running("vicon-ingest"), "ingest died\n{}", w.logs());
+    for r in &results {
+        let share = r.frames_published / r.genuine_sent.max(1) as f64;
+        assert!(
+            r.genuine_sent >= 50 && share >= 0.95,
+            "{}: {} of {} genuine frames published\n{}",
+            r.name,
+            r.frames_published,
+            r.genuine_sent,
+            w.logs()
+        );
+        assert!(
+            r.commands >= 50 && (r.minimum_risk as f64) < 0.05 * r.commands as f64,
+            "{}: {} of {} commands in the minimum-risk manoeuvre\n{}",
+            r.name,
+            r.minimum_risk,
+            r.commands,
+            w.logs()
+        );
+        assert!(
+            r.health.iter().any(|h| h == "restarts=0"),
+            "{}: false restart {:?}",
+            r.name,
+            r.health
+        );
+    }
+    assert!(results.iter().skip(1).all(|r| r.junk_sent > 0));
+}
+
+/// Starts the controller and the bridge (the ingest is already running) and waits for the
+/// first normal command.
+fn start_all_but_ingest(w: &mut World) {
+    w.sb.spawn("corra-controller", &[]);
+    w.sb.spawn("llm-bridge", &[]);
+    let normal = w.run_until(Duration::from_secs(20), |c| c.mode == MODE_NORMAL);
+    assert!(
+        normal.is_some(),
+        "no MODE_NORMAL command within 20 s\n{}",
+        w.logs()
+    );
+}

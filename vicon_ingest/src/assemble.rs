@@ -16,6 +16,21 @@
 //! [`RESTART_RUN`] consecutive datagrams that are all out of range of the current number
 //! (more than [`REORDER_WINDOW`] behind or more than the forward-jump limit ahead) and
 //! consistent with each other; a wrap never produces such a run.
+//!
+//! Admission: a datagram may open or advance a frame only when it carries a valid object
+//! of a known role (the ego or an obstacle with an id) and its number is within what the
+//! stream's own timing allows ([`STEP_SLACK`] frames beyond the frames elapsed since the
+//! newest frame opened). A jump further ahead, or back beyond [`REORDER_WINDOW`], is
+//! followed only once [`RESTART_RUN`] coherent datagrams spanning at least
+//! [`CONFIRM_SPAN_PERIODS`] frame periods confirm it, with no datagram of the current
+//! numbering in between: the live stream itself breaks any such run, so no datagram an
+//! attacker sends can take the frame counter away from it (docs/ingest.md).
+//!
+//! Obstacle identity without a configured list: only names matching
+//! `vicon.obstacle_pattern` are candidates, and a candidate gets an id once it has been
+//! valid, inside the road and within `vicon.max_speed` in `vicon.confirm_frames`
+//! consecutive frames; a full id table gives up the id of an obstacle unmeasured for
+//! `vicon.evict_after_s`.
 
 #![deny(
     clippy::unwrap_used,
@@ -38,9 +53,21 @@ pub const MAX_FRAME_OBJECTS: usize = 32;
 const MAX_FRAME_DATAGRAMS: usize = 16;
 /// A datagram at most this many frames behind is "late" (reordered); further is "frame back".
 pub const REORDER_WINDOW: u64 = 50;
-/// This many consecutive out-of-range datagrams (frame back or frame jump), consistent with
-/// each other, mean the Tracker restarted its numbering.
-pub const RESTART_RUN: u32 = 20;
+/// This many consecutive out-of-range datagrams (frame back, frame jump, or ahead of the
+/// stream's timing), consistent with each other and spanning [`CONFIRM_SPAN_PERIODS`],
+/// confirm a new numbering (a Tracker restart) or a jump ahead.
+pub const RESTART_RUN: u32 = 3;
+/// The confirming run of out-of-range datagrams spans at least this many frame periods of
+/// arrival time: longer than one period, so a live stream in range always breaks the run
+/// first.
+pub const CONFIRM_SPAN_PERIODS: f64 = 1.5;
+/// A datagram may advance the frame number by at most `1 + STEP_SLACK` frames beyond the
+/// frame periods elapsed since the newest frame's first datagram (plus 5 % for a Tracker
+/// rate off its nominal value): one lost frame, or two datagrams read back to back, pass
+/// at once; a larger step needs a confirming run.
+pub const STEP_SLACK: u64 = 1;
+/// Most name-pattern candidates (objects not yet promoted to obstacles) remembered.
+const MAX_CANDIDATES: usize = 32;
 /// A forward jump of more than this many seconds' worth of frames (at `vicon.rate_hz`,
 /// capped at 2^31 - 1 frames) is not taken as a gap but as out of range ("frame jump"): a
 /// stray number, or the start of a new numbering (a restart from a number in the upper
@@ -64,6 +91,9 @@ enum Place {
     Late,
     /// Behind by more than [`REORDER_WINDOW`].
     Back,
+    /// Ahead by more than the stream's timing allows but within the forward-jump limit:
+    /// its extended number, followed as a gap once confirmed.
+    Ahead(u64),
     /// Ahead by more than the forward-jump limit.
     Jump,
 }
@@ -94,6 +124,10 @@ pub struct Stats {
     pub restarts: u64,
     /// Wraps of the u32 frame number (0xFFFF_FFFF to 0) followed without a break.
     pub frame_wraps: u64,
+    /// Jumps ahead followed as gaps after a confirming run.
+    pub jumps_followed: u64,
+    /// Obstacle ids given up by a full id table (no configured obstacle list).
+    pub evictions: u64,
     /// Objects currently occluded or not valid in the last frame.
     pub last_not_valid: u32,
 }
@@ -102,6 +136,19 @@ pub struct Stats {
 struct Pending {
     raw: RawObject,
     conflict: bool,
+    /// The ego or an obstacle with an id when it arrived (never displaced by a candidate).
+    role: bool,
+}
+
+/// An object whose name matches the obstacle pattern, not (yet) an obstacle.
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    name: Name,
+    /// Consecutive frames (ending with `last_frame`) seen valid and plausible.
+    seen: u32,
+    last_frame: u64,
+    /// Road position at `last_frame`, m.
+    last: (f64, f64),
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -120,6 +167,14 @@ pub struct Assembler {
     slots: [Option<Slot>; MAX_OBSTACLES],
     auto_ids: bool,
     next_auto_id: u32,
+    pattern: Name,
+    confirm_frames: u32,
+    evict_after_ns: u64,
+    candidates: [Option<Candidate>; MAX_CANDIDATES],
+    /// Road-frame y range an obstacle candidate must be in, m (None: not checked).
+    road_y: Option<(f64, f64)>,
+    /// Arrival time of the newest frame's first datagram, ns (the admission clock).
+    ref_arrival_ns: u64,
     tf: Transform,
     lim: Limits,
     timeout_ns: u64,
@@ -142,6 +197,9 @@ pub struct Assembler {
     /// frame number among them.
     jump_run: u32,
     jump_newest: u32,
+    /// Arrival times of the run's first and newest datagrams, ns.
+    jump_first_ns: u64,
+    jump_last_ns: u64,
     out: TrafficFrame,
     stats: Stats,
 }
@@ -180,6 +238,16 @@ impl Assembler {
             slots,
             auto_ids: cfg.obstacles.is_empty(),
             next_auto_id: 1,
+            pattern: name_from_str(&cfg.obstacle_pattern),
+            confirm_frames: cfg.confirm_frames.max(1),
+            evict_after_ns: if cfg.evict_after_s.is_finite() && cfg.evict_after_s > 0.0 {
+                (cfg.evict_after_s * 1e9) as u64
+            } else {
+                1_000_000_000
+            },
+            candidates: [None; MAX_CANDIDATES],
+            road_y: None,
+            ref_arrival_ns: 0,
             tf: Transform::new(&cfg.transform),
             lim: Limits {
                 rate_hz: rate,
@@ -201,12 +269,22 @@ impl Assembler {
             n_last_names: 0,
             jump_run: 0,
             jump_newest: 0,
+            jump_first_ns: 0,
+            jump_last_ns: 0,
             out: TrafficFrame {
                 source,
                 ..TrafficFrame::default()
             },
             stats: Stats::default(),
         }
+    }
+
+    /// Obstacle candidates (no configured obstacle list) must have a road-frame `y` in
+    /// `[y_min, y_max]` metres: the road with a margin, so objects off the road (a wand,
+    /// markers on the wall) never become obstacles.
+    pub fn with_road(mut self, y_min: f64, y_max: f64) -> Self {
+        self.road_y = Some((y_min, y_max));
+        self
     }
 
     pub fn stats(&self) -> &Stats {
@@ -227,6 +305,19 @@ impl Assembler {
     /// Offers one datagram received at `now_ns`; every frame it completes is passed to
     /// `emit` (zero, one or two: the previous frame and this one).
     pub fn datagram(&mut self, bytes: &[u8], now_ns: u64, emit: &mut impl FnMut(&TrafficFrame)) {
+        self.datagram_at(bytes, now_ns, now_ns, emit);
+    }
+
+    /// [`Assembler::datagram`] with the admission rule's timing judged on `arrival_ns`
+    /// (any clock in ns, e.g. a replay's recorded arrival times) rather than on `now_ns`,
+    /// which still stamps the frames and drives the timeout.
+    pub fn datagram_at(
+        &mut self,
+        bytes: &[u8],
+        now_ns: u64,
+        arrival_ns: u64,
+        emit: &mut impl FnMut(&TrafficFrame),
+    ) {
         self.stats.datagrams += 1;
         let dg = match Datagram::parse(bytes) {
             Ok(d) => d,
@@ -236,8 +327,14 @@ impl Assembler {
             }
         };
         // Where does this frame number stand? (Serial arithmetic: wrap-safe.)
+        let place = self.place(dg.frame, arrival_ns);
+        let joins_pending = matches!(place, Place::Accept(f) if self.pending_frame == Some(f));
+        if !joins_pending && !self.anchored(&dg) {
+            self.count_unanchored(&dg);
+            return;
+        }
         let reference = self.pending_frame.or(self.last_done);
-        let f = match self.place(dg.frame) {
+        let f = match place {
             Place::Accept(f) => {
                 if reference.is_some_and(|r| f >> 32 != r >> 32) {
                     self.stats.frame_wraps += 1;
@@ -249,19 +346,31 @@ impl Assembler {
                 self.stats.rejects.add(Reject::LateDatagram);
                 return;
             }
-            out @ (Place::Back | Place::Jump) => {
-                if !self.out_of_range_run(dg.frame) {
-                    self.stats.rejects.add(if out == Place::Back {
+            Place::Ahead(_) | Place::Back | Place::Jump => {
+                if !self.out_of_range_run(dg.frame, arrival_ns) {
+                    self.stats.rejects.add(if place == Place::Back {
                         Reject::FrameBack
                     } else {
                         Reject::FrameJump
                     });
                     return;
                 }
-                // The numbering restarted: publish nothing old, start over, and follow
-                // the new numbering from this datagram's number.
-                self.restart();
-                dg.frame as u64
+                match place {
+                    // Confirmed jump ahead within the gap limit: followed as a gap.
+                    Place::Ahead(f) => {
+                        self.stats.jumps_followed += 1;
+                        if reference.is_some_and(|r| f >> 32 != r >> 32) {
+                            self.stats.frame_wraps += 1;
+                        }
+                        f
+                    }
+                    // The numbering restarted: publish nothing old, start over, and
+                    // follow the new numbering from this datagram's number.
+                    _ => {
+                        self.restart();
+                        dg.frame as u64
+                    }
+                }
             }
         };
         self.jump_run = 0;
@@ -281,6 +390,7 @@ impl Assembler {
             }
             self.pending_frame = Some(f);
             self.pending_first_ns = now_ns;
+            self.ref_arrival_ns = arrival_ns;
         }
         let h = fnv1a(bytes);
         if self
@@ -307,6 +417,38 @@ impl Assembler {
         }
     }
 
+    /// The name of the ego or of an obstacle with an id (configured or promoted).
+    fn has_role(&self, name: &Name) -> bool {
+        *name == self.ego_name || self.slots.iter().flatten().any(|s| s.name == *name)
+    }
+
+    /// True when the datagram carries a valid object of a known role: only such datagrams
+    /// may open or advance a frame.
+    fn anchored(&self, dg: &Datagram) -> bool {
+        dg.items()
+            .any(|item| matches!(item, Item::Object(o) if self.has_role(&o.name)))
+    }
+
+    /// Counts what an unanchored datagram held: its rejected items by their reasons,
+    /// unknown items and objects; a datagram with no rejected item counts as
+    /// [`Reject::Unanchored`].
+    fn count_unanchored(&mut self, dg: &Datagram) {
+        let mut rejected = false;
+        for item in dg.items() {
+            match item {
+                Item::Unknown { .. } => self.stats.unknown_items += 1,
+                Item::Rejected(r) => {
+                    self.stats.rejects.add(r);
+                    rejected = true;
+                }
+                Item::Object(_) => self.stats.unknown_objects += 1,
+            }
+        }
+        if !rejected {
+            self.stats.rejects.add(Reject::Unanchored);
+        }
+    }
+
     /// Completes the pending frame if its timeout has passed.
     pub fn poll(&mut self, now_ns: u64, emit: &mut impl FnMut(&TrafficFrame)) {
         if self.pending_frame.is_some()
@@ -326,7 +468,7 @@ impl Assembler {
 
     /// Classifies frame number `raw` against the pending frame (or, with none pending, the
     /// last published one) in serial arithmetic; accepted numbers get their extended value.
-    fn place(&self, raw: u32) -> Place {
+    fn place(&self, raw: u32, arrival_ns: u64) -> Place {
         let (reference, pending) = match (self.pending_frame, self.last_done) {
             (Some(p), _) => (p, true),
             (None, Some(d)) => (d, false),
@@ -338,6 +480,13 @@ impl Assembler {
         if d > 0 {
             if dist > self.max_jump {
                 Place::Jump
+            } else if dist
+                > step_limit(
+                    self.lim.rate_hz,
+                    arrival_ns.saturating_sub(self.ref_arrival_ns),
+                )
+            {
+                Place::Ahead(reference.saturating_add(dist))
             } else {
                 Place::Accept(reference.saturating_add(dist))
             }
@@ -351,21 +500,34 @@ impl Assembler {
     }
 
     /// Counts an out-of-range datagram of frame `raw` into the current run when it is
-    /// consistent with the run (within [`REORDER_WINDOW`] behind to the forward-jump limit
-    /// ahead of the run's newest number), else starts a new run with it. True when the run
-    /// is long enough to be a new numbering.
-    fn out_of_range_run(&mut self, raw: u32) -> bool {
+    /// consistent with the run (newer than the run's newest number by at most what the
+    /// time since allows: the run counts up like a live stream; a number at most
+    /// [`REORDER_WINDOW`] behind the newest neither counts nor breaks it), else starts a
+    /// new run with it. True when the run is long enough, and spans enough arrival time,
+    /// to be a new numbering or a real jump ahead.
+    fn out_of_range_run(&mut self, raw: u32, arrival_ns: u64) -> bool {
         let d = serial_diff(raw, self.jump_newest) as i64;
-        if self.jump_run > 0 && d >= -(REORDER_WINDOW as i64) && d <= self.max_jump as i64 {
+        if self.jump_run > 0
+            && d > 0
+            && d as u64
+                <= step_limit(
+                    self.lim.rate_hz,
+                    arrival_ns.saturating_sub(self.jump_last_ns),
+                )
+        {
             self.jump_run += 1;
-            if d > 0 {
-                self.jump_newest = raw;
-            }
+            self.jump_newest = raw;
+            self.jump_last_ns = arrival_ns;
+        } else if self.jump_run > 0 && d <= 0 && d >= -(REORDER_WINDOW as i64) {
+            // A reordered or repeated datagram of the run's numbering.
         } else {
             self.jump_run = 1;
             self.jump_newest = raw;
+            self.jump_first_ns = arrival_ns;
+            self.jump_last_ns = arrival_ns;
         }
-        self.jump_run >= RESTART_RUN
+        let span = arrival_ns.saturating_sub(self.jump_first_ns) as f64 * 1e-9 * self.lim.rate_hz;
+        self.jump_run >= RESTART_RUN && span >= CONFIRM_SPAN_PERIODS
     }
 
     fn restart(&mut self) {
@@ -376,13 +538,130 @@ impl Assembler {
         self.last_done = None;
         self.n_last_names = 0;
         self.jump_run = 0;
+        self.candidates = [None; MAX_CANDIDATES];
         self.ego = Track::default();
         for s in self.slots.iter_mut().flatten() {
             s.track = Track::default();
         }
     }
 
+    /// Updates the candidates with this frame's objects that have no role, and promotes
+    /// those seen valid, inside the road and within `max_speed` in `confirm_frames`
+    /// consecutive frames to obstacles (a free id slot, or the slot of the obstacle
+    /// unmeasured longest once that is at least `evict_after_s` old).
+    fn promote_candidates(&mut self, frame: u64, now_ns: u64) {
+        let prev = self.last_done;
+        for i in 0..self.n_pending {
+            let Some(Some(p)) = self.pending.get(i).copied() else {
+                continue;
+            };
+            if self.has_role(&p.raw.name) {
+                continue;
+            }
+            let [x_mm, y_mm, _] = p.raw.translation_mm;
+            let (x, y) = self.tf.to_road(x_mm, y_mm);
+            let in_road = x.is_finite()
+                && y.is_finite()
+                && self.road_y.is_none_or(|(lo, hi)| y >= lo && y <= hi);
+            let idx = self
+                .candidates
+                .iter()
+                .position(|c| c.is_some_and(|c| c.name == p.raw.name));
+            let plausible = !p.conflict && in_road;
+            let seen = match idx.and_then(|k| self.candidates.get(k).copied().flatten()) {
+                Some(c) if plausible && Some(c.last_frame) == prev => {
+                    let dt = (frame - c.last_frame) as f64 / self.lim.rate_hz;
+                    let speed = (x - c.last.0).hypot(y - c.last.1) / dt;
+                    if speed <= self.lim.max_speed {
+                        c.seen + 1
+                    } else {
+                        1
+                    }
+                }
+                _ if plausible => 1,
+                _ => 0,
+            };
+            let cand = Candidate {
+                name: p.raw.name,
+                seen,
+                last_frame: frame,
+                last: (x, y),
+            };
+            if seen >= self.confirm_frames && self.give_slot(p.raw.name, now_ns) {
+                if let Some(k) = idx
+                    && let Some(c) = self.candidates.get_mut(k)
+                {
+                    *c = None;
+                }
+                continue;
+            }
+            let target = match idx {
+                Some(k) => self.candidates.get_mut(k),
+                None => {
+                    // A free entry, else the one seen longest ago.
+                    let k = self
+                        .candidates
+                        .iter()
+                        .enumerate()
+                        .min_by_key(|(_, c)| c.map_or(0, |c| c.last_frame + 1))
+                        .map(|(k, _)| k);
+                    k.and_then(|k| self.candidates.get_mut(k))
+                }
+            };
+            if let Some(t) = target {
+                *t = Some(cand);
+            }
+        }
+    }
+
+    /// Gives `name` an obstacle id: a free slot, else the slot of the auto-id obstacle
+    /// unmeasured longest, if that is at least `evict_after_s` old. False: the table is
+    /// full of obstacles measured recently.
+    fn give_slot(&mut self, name: Name, now_ns: u64) -> bool {
+        let free = self.slots.iter().position(|s| s.is_none());
+        let k = match free {
+            Some(k) => k,
+            None => {
+                let stale = self
+                    .slots
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(k, s)| s.map(|s| (k, s.last_valid_ns)))
+                    .min_by_key(|&(_, t)| t)
+                    .filter(|&(_, t)| now_ns.saturating_sub(t) >= self.evict_after_ns);
+                let Some((k, _)) = stale else {
+                    return false;
+                };
+                self.stats.evictions += 1;
+                k
+            }
+        };
+        let id = self.next_auto_id;
+        self.next_auto_id = self.next_auto_id.checked_add(1).unwrap_or(1);
+        match self.slots.get_mut(k) {
+            Some(slot) => {
+                *slot = Some(Slot {
+                    name,
+                    id,
+                    track: Track::default(),
+                    last_valid_ns: now_ns,
+                });
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Adds an object to the frame being assembled. Objects of no role that cannot become
+    /// obstacles are only counted; a candidate never takes the place of an object with a
+    /// role: when the table is full, a role object displaces a candidate.
     fn add_pending(&mut self, o: RawObject) {
+        let role = self.has_role(&o.name);
+        let candidate = self.auto_ids && glob_match(&self.pattern, &o.name);
+        if !(role || candidate) {
+            self.stats.unknown_objects += 1;
+            return;
+        }
         let n = self.n_pending;
         if let Some(p) = self
             .pending
@@ -393,13 +672,29 @@ impl Assembler {
             self.stats.rejects.add(Reject::DuplicateName);
             return;
         }
-        match self.pending.get_mut(n) {
+        let entry = Some(Pending {
+            raw: o,
+            conflict: false,
+            role,
+        });
+        if let Some(slot) = self.pending.get_mut(n) {
+            *slot = entry;
+            self.n_pending += 1;
+            return;
+        }
+        let displaced = if role {
+            self.pending
+                .iter_mut()
+                .find(|p| p.is_none() || p.is_some_and(|p| !p.role))
+        } else {
+            self.pending.iter_mut().find(|p| p.is_none())
+        };
+        match displaced {
             Some(slot) => {
-                *slot = Some(Pending {
-                    raw: o,
-                    conflict: false,
-                });
-                self.n_pending += 1;
+                if slot.is_some() {
+                    self.stats.rejects.add(Reject::TooManyObjects);
+                }
+                *slot = entry;
             }
             None => self.stats.rejects.add(Reject::TooManyObjects),
         }
@@ -487,26 +782,10 @@ impl Assembler {
             not_valid += 1;
         }
 
-        // Obstacles without a slot get one (ids by first appearance) when auto ids are on.
+        // Without a configured list, candidates that have been plausible for long enough
+        // become obstacles with the next id.
         if self.auto_ids {
-            for i in 0..self.n_pending {
-                let Some(Some(p)) = self.pending.get(i) else {
-                    continue;
-                };
-                let name = p.raw.name;
-                if self.slots.iter().flatten().any(|s| s.name == name) {
-                    continue;
-                }
-                if let Some(free) = self.slots.iter_mut().find(|s| s.is_none()) {
-                    *free = Some(Slot {
-                        name,
-                        id: self.next_auto_id,
-                        track: Track::default(),
-                        last_valid_ns: 0,
-                    });
-                    self.next_auto_id += 1;
-                }
-            }
+            self.promote_candidates(frame, now_ns);
         }
 
         let mut n_out = 0usize;
@@ -564,6 +843,49 @@ impl Assembler {
         self.out.source = self.source;
         emit(&self.out);
     }
+}
+
+/// Largest forward step of the frame number that `elapsed_ns` of arrival time allows at
+/// `rate_hz`: `1 + STEP_SLACK` plus the frame periods elapsed, with 5 % tolerance on the
+/// rate.
+fn step_limit(rate_hz: f64, elapsed_ns: u64) -> u64 {
+    let periods = elapsed_ns as f64 * 1e-9 * rate_hz * 1.05;
+    1 + STEP_SLACK + periods.min(u32::MAX as f64) as u64
+}
+
+/// Glob match of a NUL-padded name against a NUL-padded pattern over the whole name: `*`
+/// matches any run of characters (also none), `?` exactly one.
+pub fn glob_match(pattern: &Name, name: &Name) -> bool {
+    let len = |n: &Name| n.iter().position(|&b| b == 0).unwrap_or(n.len());
+    let (p, t) = (
+        pattern.get(..len(pattern)).unwrap_or(&[]),
+        name.get(..len(name)).unwrap_or(&[]),
+    );
+    // Greedy with one backtrack point: the last `*` and where its match ended.
+    let (mut i, mut j) = (0usize, 0usize);
+    let mut star: Option<(usize, usize)> = None;
+    while j < t.len() {
+        match p.get(i) {
+            Some(b'*') => {
+                star = Some((i, j));
+                i += 1;
+            }
+            Some(&c) if c == b'?' || Some(&c) == t.get(j) => {
+                i += 1;
+                j += 1;
+            }
+            _ => match star {
+                Some((si, sj)) => {
+                    i = si + 1;
+                    j = sj + 1;
+                    star = Some((si, sj + 1));
+                }
+                None => return false,
+            },
+        }
+    }
+    p.get(i..)
+        .is_some_and(|rest| rest.iter().all(|&b| b == b'*'))
 }
 
 /// Feeds one object's measurement (or its absence) to its track; returns the state to

@@ -84,10 +84,14 @@ pub enum Reject {
     /// A frame number implausibly far ahead of the current one (more than the assembler's
     /// forward-jump limit): a stray number, or the first datagrams of a new numbering.
     FrameJump = 13,
+    /// A datagram with no valid object of a known role (the ego or an obstacle with an
+    /// id) that is not part of the frame being assembled: it may not open or advance a
+    /// frame (header-only datagrams, strays, junk).
+    Unanchored = 14,
 }
 
 impl Reject {
-    pub const COUNT: usize = 14;
+    pub const COUNT: usize = 15;
     pub const ALL: [Reject; Self::COUNT] = [
         Reject::Truncated,
         Reject::ItemOverrun,
@@ -103,6 +107,7 @@ impl Reject {
         Reject::LateDatagram,
         Reject::DuplicateDatagram,
         Reject::FrameJump,
+        Reject::Unanchored,
     ];
 
     /// The health metric name of this reason's counter.
@@ -122,6 +127,7 @@ impl Reject {
             Reject::LateDatagram => "rej_late_datagram",
             Reject::DuplicateDatagram => "rej_dup_datagram",
             Reject::FrameJump => "rej_frame_jump",
+            Reject::Unanchored => "rej_unanchored",
         }
     }
 

@@ -131,6 +131,8 @@ impl HealthReporter {
         h.set("timeout_frames", stats.timeout_frames as f64);
         h.set("restarts", stats.restarts as f64);
         h.set("frame_wraps", stats.frame_wraps as f64);
+        h.set("jumps_followed", stats.jumps_followed as f64);
+        h.set("obstacle_evictions", stats.evictions as f64);
         h.set("not_valid_now", stats.last_not_valid as f64);
         h.set("parse_p50_us", parse.quantile_us(0.5));
         h.set("parse_p99_us", parse.quantile_us(0.99));

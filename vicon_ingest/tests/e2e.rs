@@ -382,14 +382,24 @@ fn udp_mode_counts_bad_input_by_reason_records_and_replays() {
             std::thread::sleep(Duration::from_millis(1));
         }
     }
-    // A jump ahead to frame 2000, then numbers from before it: "frame back".
+    // A datagram far ahead (frame 2000) and one far behind (frame 1): out of range, not
+    // confirmed by the live stream, which goes on undisturbed.
     tx.send_to(&dgram(2000, &scene(61)), &to).unwrap();
     for f in 61..=63u32 {
         std::thread::sleep(Duration::from_millis(10));
         tx.send_to(&dgram(f, &scene(f)), &to).unwrap();
+        if f == 62 {
+            tx.send_to(&dgram(1, &scene(1)), &to).unwrap();
+        }
         collect(&mut seen);
     }
-    let h = wait_health(&health, |h| h.get("rej_frame_back").unwrap_or(0.0) >= 3.0);
+    // A header-only datagram one frame ahead: it may not open a frame.
+    tx.send_to(&dgram(64, &[]), &to).unwrap();
+    std::thread::sleep(Duration::from_millis(10));
+    tx.send_to(&dgram(64, &scene(64)), &to).unwrap();
+    let h = wait_health(&health, |h| {
+        h.get("rej_unanchored").unwrap_or(0.0) >= 1.0 && h.get("frames").unwrap_or(0.0) >= 59.0
+    });
     for (metric, want) in [
         ("rej_truncated", 1.0),
         ("rej_item_overrun", 1.0),
@@ -399,11 +409,16 @@ fn udp_mode_counts_bad_input_by_reason_records_and_replays() {
         ("rej_duplicate_name", 1.0),
         ("rej_sender", 1.0),
         ("rej_late_datagram", 1.0),
-        ("rej_frame_back", 3.0),
+        ("rej_frame_jump", 1.0),
+        ("rej_frame_back", 1.0),
+        ("rej_unanchored", 1.0),
+        ("restarts", 0.0),
     ] {
         assert_eq!(h.get(metric), Some(want), "{metric}");
     }
-    assert!(h.get("frames_missing").unwrap() >= 1000.0);
+    // Frames 20-25 carried only bad input: 22 and 23 are missing (no valid object with a
+    // role), the others published with what was valid.
+    assert!(h.get("frames_missing").unwrap() <= 6.0);
     // No bad value reached a subscriber as a valid state.
     assert!(seen.len() > 20);
     for f in &seen {
@@ -438,7 +453,9 @@ fn udp_mode_counts_bad_input_by_reason_records_and_replays() {
     };
     let live = summary(&err);
     assert!(
-        live.contains("rej_sender=1") && live.contains("rej_frame_back=3"),
+        live.contains("rej_sender=1")
+            && live.contains("rej_frame_back=1")
+            && live.contains("rej_frame_jump=1"),
         "{live}"
     );
     let out = Command::new(env!("CARGO_BIN_EXE_vicon-ingest"))
@@ -542,7 +559,8 @@ fn sim_mode_runs_across_the_u32_frame_number_wrap_without_a_gap_or_a_restart() {
     assert_eq!((m("frames_missing"), m("gap_events")), (0.0, 0.0));
     assert!(m("frames") >= 240.0, "frames {}", m("frames"));
     assert!(
-        err.contains("missing frames 0 in 0 gaps") && err.contains("restarts 0; frame wraps 1"),
+        err.contains("missing frames 0 in 0 gaps")
+            && err.contains("restarts 0; jumps followed 0; frame wraps 1"),
         "{err}"
     );
 }

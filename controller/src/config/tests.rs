@@ -113,6 +113,37 @@ fn vicon_section_is_checked() {
     assert!(err_of(dup).to_string().contains("vicon.obstacles[1].id"));
     let ego = "[vicon]\nego = \"car\"\nobstacles = [{name = \"car\", id = 1}]\n";
     assert!(err_of(ego).to_string().contains("vicon.obstacles[0].name"));
+    for (text, key) in [
+        ("obstacle_pattern = \"\"", "vicon.obstacle_pattern"),
+        (
+            "obstacle_pattern = \"car_\\u0001\"",
+            "vicon.obstacle_pattern",
+        ),
+        (
+            "obstacle_pattern = \"a_pattern_longer_than_24_bytes\"",
+            "vicon.obstacle_pattern",
+        ),
+        ("confirm_frames = 0", "vicon.confirm_frames"),
+        ("confirm_frames = 101", "vicon.confirm_frames"),
+        ("evict_after_s = 0.0", "vicon.evict_after_s"),
+        ("evict_after_s = -1.0", "vicon.evict_after_s"),
+    ] {
+        let msg = err_of(&format!("[vicon]\n{text}\n")).to_string();
+        assert!(
+            msg.contains(key) && msg.contains("expected"),
+            "{text}: {msg}"
+        );
+    }
+    let ok = "[vicon]\nobstacle_pattern = \"car_*\"\nconfirm_frames = 5\nevict_after_s = 2.5\n";
+    let c = Config::from_toml_str(ok, "ok").expect("valid");
+    assert_eq!(
+        (
+            c.vicon.obstacle_pattern.as_str(),
+            c.vicon.confirm_frames,
+            c.vicon.evict_after_s
+        ),
+        ("car_*", 5, 2.5)
+    );
 }
 
 #[test]

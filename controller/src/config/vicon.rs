@@ -60,9 +60,20 @@ pub struct ViconConfig {
     pub rate_hz: f64,
     /// Vicon object name of the ego vehicle.
     pub ego: String,
-    /// Obstacles by Vicon name with stable ids; empty = every other object, ids by first
-    /// appearance starting at 1.
+    /// Obstacles by Vicon name with stable ids; empty = objects whose name matches
+    /// `obstacle_pattern` and that pass the plausibility test, ids by promotion order
+    /// starting at 1.
     pub obstacles: Vec<ObstacleName>,
+    /// With an empty `obstacles` list: the names that may be obstacles, a glob over the
+    /// whole name (`*` any run of characters, `?` one character). Default `"*"`.
+    pub obstacle_pattern: String,
+    /// With an empty `obstacles` list: consecutive frames an object must be seen valid,
+    /// inside the road and within `max_speed`, before it is published as an obstacle.
+    /// Default 3.
+    pub confirm_frames: u32,
+    /// With an empty `obstacles` list: when every obstacle id is taken, an obstacle not
+    /// measured for this long (s) gives its id up to a new one. Default 1.0 s.
+    pub evict_after_s: f64,
     pub transform: ViconTransform,
     /// Outlier rejection: a sample implying more than this speed (m/s) is rejected.
     pub max_speed: f64,
@@ -85,6 +96,9 @@ impl Default for ViconConfig {
             rate_hz: 100.0,
             ego: "ego".to_string(),
             obstacles: Vec::new(),
+            obstacle_pattern: "*".to_string(),
+            confirm_frames: 3,
+            evict_after_s: 1.0,
             transform: ViconTransform::default(),
             max_speed: 60.0,
             max_accel: 50.0,
@@ -152,6 +166,9 @@ impl ViconConfig {
                 ));
             }
         }
+        check_name("vicon.obstacle_pattern", &self.obstacle_pattern)?;
+        int_range("vicon.confirm_frames", self.confirm_frames as u64, 1, 100)?;
+        positive("vicon.evict_after_s", self.evict_after_s, 3600.0)?;
         let t = &self.transform;
         in_range("vicon.transform.origin_x_mm", t.origin_x_mm, -1e9, 1e9)?;
         in_range("vicon.transform.origin_y_mm", t.origin_y_mm, -1e9, 1e9)?;

@@ -149,10 +149,10 @@ fn newer_frame_or_timeout_completes_a_partial_frame() {
 fn gaps_duplicates_and_reordering_are_counted() {
     let mut a = Assembler::new(&cfg(&[("car_a", 1), ("car_b", 2)]), 1);
     let d1 = dgram(1, &scene(1));
-    feed(&mut a, &d1, MS);
-    feed(&mut a, &dgram(2, &scene(2)), 2 * MS);
+    feed(&mut a, &d1, 10 * MS);
+    feed(&mut a, &dgram(2, &scene(2)), 20 * MS);
     // Frames 3 and 4 lost.
-    let f = feed(&mut a, &dgram(5, &scene(5)), 5 * MS).remove(0);
+    let f = feed(&mut a, &dgram(5, &scene(5)), 50 * MS).remove(0);
     assert_eq!(f.seq, 3, "seq counts published frames");
     assert_eq!(f.vicon_frame, 5);
     // The velocity uses frame-number time across the gap: still 10 m/s.
@@ -161,17 +161,17 @@ fn gaps_duplicates_and_reordering_are_counted() {
     assert_eq!(a.stats().gap_events, 1);
     assert_eq!(a.stats().max_gap_frames, 2);
     // A late (reordered) datagram of frame 4 and a repeat of frame 1: dropped, counted.
-    assert!(feed(&mut a, &dgram(4, &scene(4)), 6 * MS).is_empty());
-    assert!(feed(&mut a, &d1, 6 * MS).is_empty());
+    assert!(feed(&mut a, &dgram(4, &scene(4)), 55 * MS).is_empty());
+    assert!(feed(&mut a, &d1, 55 * MS).is_empty());
     assert_eq!(a.stats().rejects.get(Reject::LateDatagram), 2);
     // The same datagram twice within one (partial) frame.
     let s6 = scene(6);
     let part = dgram(6, &s6[..1]);
-    feed(&mut a, &part, 7 * MS);
-    feed(&mut a, &part, 7 * MS);
+    feed(&mut a, &part, 60 * MS);
+    feed(&mut a, &part, 60 * MS);
     assert_eq!(a.stats().rejects.get(Reject::DuplicateDatagram), 1);
     assert_eq!(a.stats().rejects.get(Reject::DuplicateName), 0);
-    let f = feed(&mut a, &dgram(6, &s6[1..]), 8 * MS).remove(0);
+    let f = feed(&mut a, &dgram(6, &s6[1..]), 61 * MS).remove(0);
     assert!(f.ego.is_valid() && f.obstacles().iter().all(|o| o.is_valid()));
     assert_eq!(a.stats().frames, 4);
 }
@@ -180,14 +180,14 @@ fn gaps_duplicates_and_reordering_are_counted() {
 fn frame_numbers_jumping_back_are_rejected_until_a_restart_is_clear() {
     let mut a = Assembler::new(&cfg(&[("car_a", 1), ("car_b", 2)]), 1);
     for f in 1000..1010 {
-        feed(&mut a, &dgram(f, &scene(f)), f as u64 * MS);
+        feed(&mut a, &dgram(f, &scene(f)), f as u64 * 10 * MS);
     }
     let mut published = 0;
     for k in 0..RESTART_RUN {
         published += feed(
             &mut a,
             &dgram(10 + k, &scene(10 + k)),
-            (2000 + k as u64) * MS,
+            (20_000 + 10 * k as u64) * MS,
         )
         .len();
     }
@@ -258,52 +258,209 @@ fn outliers_are_flagged_not_published() {
     assert_eq!(a.stats().outliers, 1);
 }
 
+/// Auto-id mode (no configured obstacles) with pattern `pattern` on a 3-lane road of 4 m
+/// (candidates must have y in [-2, 14] m).
+fn auto(pattern: &str) -> Assembler {
+    let mut c = cfg(&[]);
+    c.obstacle_pattern = pattern.to_string();
+    Assembler::new(&c, 1).with_road(-2.0, 14.0)
+}
+
+/// Feeds frame `f` (one datagram, at f * 10 ms) and completes it by the timeout; returns
+/// the published frame.
+fn frame_of(a: &mut Assembler, f: u32, objs: &[RawObject]) -> TrafficFrame {
+    let now = f as u64 * 10 * MS;
+    let mut out = feed(a, &dgram(f, objs), now);
+    a.poll(now + 6 * MS, &mut |fr| out.push(*fr));
+    assert_eq!(out.len(), 1, "frame {f}");
+    out.remove(0)
+}
+
+/// `name` at frame `f`: x0 + 0.1 m per frame (10 m/s), lane centre y.
+fn mover(name: &str, f: u32, x0: f64, y: f64) -> RawObject {
+    obj(name, x0 + 0.1 * f as f64, y)
+}
+
+fn ids(f: &TrafficFrame) -> Vec<u32> {
+    f.obstacles().iter().map(|o| o.id).collect()
+}
+
 #[test]
-fn ids_by_first_appearance_without_a_configured_list() {
-    let mut a = Assembler::new(&cfg(&[]), 1);
-    let d = dgram(
-        1,
-        &[
-            obj("ego", 0.0, 2.0),
-            obj("zeta", 10.0, 2.0),
-            obj("alpha", 20.0, 6.0),
-        ],
-    );
-    // First frame: the expected set is unknown, so it completes by the next frame/timeout.
-    assert!(feed(&mut a, &d, MS).is_empty());
-    let mut out = Vec::new();
-    a.poll(10 * MS, &mut |f| out.push(*f));
-    let f = out.remove(0);
-    assert_eq!(f.n_obstacles, 2);
-    assert_eq!((f.obstacles[0].id, f.obstacles[1].id), (1, 2));
-    assert!((f.obstacles[0].x - 10.0).abs() < 1e-9);
-    // A new object gets the next id; the known ones keep theirs. Now the frame completes
-    // once the previous frame's objects are all present.
-    let d = dgram(
-        2,
-        &[
-            obj("beta", 30.0, 2.0),
-            obj("alpha", 20.1, 6.0),
-            obj("ego", 0.1, 2.0),
-            obj("zeta", 10.1, 2.0),
-        ],
-    );
-    let f = feed(&mut a, &d, 11 * MS).remove(0);
-    let ids: Vec<(u32, f64)> = f.obstacles().iter().map(|o| (o.id, o.x)).collect();
-    assert_eq!(ids.len(), 3);
-    assert_eq!(ids[0].0, 1);
-    assert!((ids[0].1 - 10.1).abs() < 1e-9);
-    assert_eq!(ids[2].0, 3);
-    // Over capacity: counted, not published.
-    let mut many = vec![obj("ego", 0.2, 2.0)];
-    for i in 0..20 {
-        many.push(obj(&format!("o{i}"), i as f64, 1.0));
+fn without_a_configured_list_plausible_objects_get_ids_after_confirm_frames() {
+    let mut a = auto("*");
+    let confirm = ViconConfig::default().confirm_frames;
+    assert_eq!(confirm, 3);
+    let scene = |f: u32, with_beta: bool| {
+        let mut v = vec![
+            mover("ego", f, 0.0, 2.0),
+            mover("zeta", f, 10.0, 2.0),
+            mover("alpha", f, 20.0, 6.0),
+            // Off the road (a wand on a table), too fast (jumps 5 m a frame), and one
+            // seen only every other frame: never obstacles.
+            obj("wand", 5.0, 40.0),
+            obj("blur", 5.0 * f as f64, 10.0),
+        ];
+        if f.is_multiple_of(2) {
+            v.push(mover("flicker", f, 30.0, 10.0));
+        }
+        if with_beta {
+            v.push(mover("beta", f, 40.0, 10.0));
+        }
+        v
+    };
+    for f in 1..confirm {
+        let fr = frame_of(&mut a, f, &scene(f, false));
+        assert_eq!(fr.n_obstacles, 0, "frame {f}: not confirmed yet");
+        assert!(fr.ego.is_valid() || f == 1);
     }
-    feed(&mut a, &dgram(3, &many), 21 * MS);
-    let mut out = Vec::new();
-    a.poll(40 * MS, &mut |f| out.push(*f));
-    assert_eq!(out[0].n_obstacles as usize, MAX_OBSTACLES);
-    assert!(a.stats().unknown_objects >= 20 + 3 - MAX_OBSTACLES as u64);
+    let fr = frame_of(&mut a, confirm, &scene(confirm, false));
+    assert_eq!(ids(&fr), vec![1, 2], "promoted in datagram order");
+    assert!((fr.obstacles[0].x - (10.0 + 0.1 * confirm as f64)).abs() < 1e-9);
+    // beta appears: the next id after its own confirm frames; the others keep theirs.
+    for f in confirm + 1..confirm + 1 + confirm {
+        let fr = frame_of(&mut a, f, &scene(f, true));
+        let want = if f == 2 * confirm {
+            vec![1, 2, 3]
+        } else {
+            vec![1, 2]
+        };
+        assert_eq!(ids(&fr), want, "frame {f}");
+    }
+    // Nothing else ever got an id, and the strays were counted.
+    for f in 2 * confirm + 1..30 {
+        assert_eq!(ids(&frame_of(&mut a, f, &scene(f, true))), vec![1, 2, 3]);
+    }
+    assert!(a.stats().unknown_objects >= 3 * 20);
+    assert_eq!(a.stats().evictions, 0);
+}
+
+#[test]
+fn fifteen_stray_objects_then_five_cars_all_five_published() {
+    let cars = |f: u32| -> Vec<RawObject> {
+        (0..5)
+            .map(|i| {
+                mover(
+                    &format!("car_{i}"),
+                    f,
+                    20.0 + 15.0 * i as f64,
+                    2.0 + 4.0 * (i % 3) as f64,
+                )
+            })
+            .collect()
+    };
+    let strays = |f: u32| -> Vec<RawObject> {
+        (0..15)
+            .map(|i| {
+                mover(
+                    &format!("stray_{i}"),
+                    f,
+                    3.0 * i as f64,
+                    2.0 + 4.0 * (i % 3) as f64,
+                )
+            })
+            .collect()
+    };
+    // (a) Default pattern: 15 strays in one frame (on the road), then the 5 cars.
+    let mut a = auto("*");
+    let mut first = vec![mover("ego", 1, 0.0, 2.0)];
+    first.extend(strays(1));
+    assert_eq!(frame_of(&mut a, 1, &first).n_obstacles, 0);
+    let mut last = TrafficFrame::default();
+    for f in 2..10 {
+        let mut v = vec![mover("ego", f, 0.0, 2.0)];
+        v.extend(cars(f));
+        last = frame_of(&mut a, f, &v);
+    }
+    assert_eq!(ids(&last), vec![1, 2, 3, 4, 5]);
+    assert!(last.obstacles().iter().all(|o| o.is_valid()));
+    // (b) Pattern "car_*": the strays stay in every frame, moving like cars, and never
+    // take an id; all five cars do.
+    let mut a = auto("car_*");
+    for f in 1..10 {
+        let mut v = vec![mover("ego", f, 0.0, 2.0)];
+        v.extend(strays(f));
+        if f >= 2 {
+            v.extend(cars(f));
+        }
+        last = frame_of(&mut a, f, &v);
+    }
+    assert_eq!(ids(&last), vec![1, 2, 3, 4, 5]);
+    assert!(a.stats().unknown_objects >= 15 * 9);
+    // (c) Configured obstacles: strays first in the datagram never crowd out a car,
+    // even beyond the per-frame capacity.
+    let named: Vec<(String, u32)> = (0..5).map(|i| (format!("car_{i}"), i + 1)).collect();
+    let refs: Vec<(&str, u32)> = named.iter().map(|(n, i)| (n.as_str(), *i)).collect();
+    let mut a = Assembler::new(&cfg(&refs), 1);
+    let many: Vec<RawObject> = (0..40)
+        .map(|i| mover(&format!("prop_{i}"), 1, i as f64, 1.0))
+        .collect();
+    let mut v = vec![mover("ego", 1, 0.0, 2.0)];
+    v.extend(many);
+    v.extend(cars(1));
+    let mut buf = vec![0u8; 8192];
+    let mut e = Encoder::new(&mut buf, 1).unwrap();
+    for o in &v {
+        assert!(e.push_object(o));
+    }
+    let fr = feed(&mut a, e.finish(), 10 * MS).remove(0);
+    assert_eq!(ids(&fr), vec![1, 2, 3, 4, 5]);
+    assert_eq!(a.stats().rejects.get(Reject::TooManyObjects), 0);
+    assert_eq!(a.stats().unknown_objects, 40);
+}
+
+#[test]
+fn a_full_id_table_gives_up_ids_of_obstacles_unmeasured_for_evict_after() {
+    let mut a = auto("*");
+    let evict_frames = (ViconConfig::default().evict_after_s * 100.0) as u32;
+    let squatters = |f: u32| -> Vec<RawObject> {
+        (0..MAX_OBSTACLES)
+            .map(|i| mover(&format!("s{i}"), f, 2.0 * i as f64, 2.0))
+            .collect()
+    };
+    let mut f = 1;
+    while f <= 5 {
+        let mut v = vec![mover("ego", f, 0.0, 2.0)];
+        v.extend(squatters(f));
+        frame_of(&mut a, f, &v);
+        f += 1;
+    }
+    assert_eq!(a.last_frame().n_obstacles as usize, MAX_OBSTACLES);
+    // The squatters leave; a real car comes. It waits while the table is full of
+    // obstacles measured recently, then takes the id of one unmeasured for evict_after_s.
+    let gone_at = f;
+    let mut got_id_at = None;
+    while f < gone_at + evict_frames + 10 {
+        let fr = frame_of(
+            &mut a,
+            f,
+            &[mover("ego", f, 0.0, 2.0), mover("car", f, 50.0, 6.0)],
+        );
+        let car = fr.obstacles().iter().find(|o| o.is_valid());
+        if let Some(c) = car {
+            got_id_at.get_or_insert((f, c.id));
+        }
+        f += 1;
+    }
+    let (at, id) = got_id_at.expect("the car never got an id");
+    assert_eq!(id, MAX_OBSTACLES as u32 + 1, "a new id, never a squatter's");
+    assert!(
+        at >= gone_at + evict_frames - 1 && at <= gone_at + evict_frames + 1,
+        "at {at}"
+    );
+    assert_eq!(a.stats().evictions, 1);
+    assert_eq!(a.last_frame().n_obstacles as usize, MAX_OBSTACLES);
+}
+
+#[test]
+fn glob_patterns_match_the_whole_name() {
+    let m = |p: &str, n: &str| glob_match(&name_from_str(p), &name_from_str(n));
+    assert!(m("*", "anything") && m("*", ""));
+    assert!(m("car_*", "car_1") && m("car_*", "car_") && !m("car_*", "xcar_1"));
+    assert!(m("car_?", "car_1") && !m("car_?", "car_12"));
+    assert!(m("*_car", "red_car") && !m("*_car", "red_cart"));
+    assert!(m("a*b*c", "aXbYc") && m("a*b*c", "abc") && !m("a*b*c", "aXbY"));
+    assert!(m("ego", "ego") && !m("ego", "ego2") && !m("ego2", "ego"));
+    assert!(m("**x", "x") && m("?*", "a") && !m("?*", ""));
     assert!(name_str(&name_from_str("o1")) == "o1");
 }
 
@@ -444,14 +601,17 @@ fn wire(base: u64, off: i64, part: Part) -> Vec<u8> {
     dgram(ext as u32, objs)
 }
 
-/// Feeds the pattern (frame offset from `base`, part), one datagram every 2 ms with a poll
-/// before each; returns every published frame and the counters.
+/// Feeds the pattern (frame offset from `base`, part) with a poll before each datagram;
+/// returns every published frame and the counters. A datagram arrives at its frame's
+/// Tracker time (10 ms per frame offset), or 1 ms after the one before when that is later
+/// (the second part of a split frame, a repeat, a reordered datagram).
 fn run(base: u64, pattern: &[(i64, Part)]) -> (Vec<TrafficFrame>, Stats) {
     let mut a = Assembler::new(&cfg(&[("car_a", 1), ("car_b", 2)]), 1);
     let mut out = Vec::new();
     let mut now = 0u64;
     for &(off, part) in pattern {
-        now += 2 * MS;
+        let tracker_time = 10 * MS * (off.max(0) as u64 + 1);
+        now = tracker_time.max(now + MS);
         a.poll(now, &mut |f| out.push(*f));
         a.datagram(&wire(base, off, part), now, &mut |f| out.push(*f));
     }
@@ -648,11 +808,13 @@ fn duplicates_at_the_wrap_are_counted_as_duplicates_only() {
 }
 
 /// Feeds whole frames `raw_numbers` (a scene moving with the datagram's index) and returns
-/// the frames published.
+/// the frames published. Each arrives at `t0` plus its frame offset from the first number
+/// (serial arithmetic) times the 10 ms period, as a Tracker's numbers follow its clock.
 fn feed_numbers(a: &mut Assembler, raw: &[u32], t0: u64) -> Vec<TrafficFrame> {
     let mut out = Vec::new();
+    let first = raw.first().copied().unwrap_or(0);
     for (k, &n) in raw.iter().enumerate() {
-        let now = t0 + k as u64 * 10 * MS;
+        let now = t0 + u64::from(n.wrapping_sub(first)) * 10 * MS;
         a.datagram(&dgram(n, &scene_rel(k as i64)), now, &mut |f| out.push(*f));
     }
     out
@@ -688,7 +850,7 @@ fn a_real_restart_to_a_small_number_is_detected_before_and_after_the_wrap() {
         let st0 = *a.stats();
         assert_eq!(st0.restarts, 0, "{case}");
         let new: Vec<u32> = (0..RESTART_RUN + 5).map(|k| new_start + k).collect();
-        let after = feed_numbers(&mut a, &new, 10_000 * MS);
+        let after = feed_numbers(&mut a, &new, 2_000_000 * MS);
         let st = *a.stats();
         assert_eq!(st.restarts, 1, "{case}");
         let out_of_range = st.rejects.get(Reject::FrameBack) + st.rejects.get(Reject::FrameJump);
@@ -786,7 +948,8 @@ fn a_long_but_plausible_gap_is_a_gap_and_one_beyond_the_limit_needs_a_run() {
     let cur = start.wrapping_add(limit);
     let far = cur.wrapping_add(limit + 1);
     let nums: Vec<u32> = (0..RESTART_RUN).map(|k| far.wrapping_add(k)).collect();
-    let out = feed_numbers(&mut a, &nums, 1_000 * MS);
+    let day_ns = (MAX_GAP_S * 1e9) as u64;
+    let out = feed_numbers(&mut a, &nums, day_ns + 1_000 * MS);
     assert_eq!(
         a.stats().rejects.get(Reject::FrameJump),
         RESTART_RUN as u64 - 1
@@ -864,4 +1027,189 @@ proptest! {
         let k = wrap_at.index(n + 1) as u64 + 1;
         same_as_far_from_the_wrap(WRAP - k, &p);
     }
+}
+
+/// Junk an attacker on an allowed address can send without knowing the objects' names:
+/// header-only datagrams, datagrams of strays only, random bytes, and replays of genuine
+/// datagrams already sent, at frame numbers anywhere (far ahead, just ahead, behind).
+#[derive(Debug, Clone)]
+enum Junk {
+    HeaderOnly(i64),
+    Strays(i64, u8),
+    Bytes(Vec<u8>),
+    Replay(proptest::sample::Index),
+}
+
+fn junk_strategy() -> impl Strategy<Value = Junk> {
+    let offset = prop_oneof![
+        1i64..60,
+        -60i64..0,
+        Just(50),
+        Just(1000),
+        Just(8_000_000),
+        any::<i32>()
+            .prop_filter("not the frame itself", |v| *v != 0)
+            .prop_map(i64::from),
+    ];
+    prop_oneof![
+        offset.clone().prop_map(Junk::HeaderOnly),
+        (offset, 1u8..16).prop_map(|(o, n)| Junk::Strays(o, n)),
+        proptest::collection::vec(any::<u8>(), 0..200).prop_map(Junk::Bytes),
+        any::<proptest::sample::Index>().prop_map(Junk::Replay),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(200))]
+
+    /// A genuine 100 Hz stream (whole or split frames) with junk interleaved anywhere
+    /// between its datagrams: every genuine frame is published, in order, with the
+    /// genuine poses; nothing restarts; every junk datagram is counted as rejected.
+    #[test]
+    fn genuine_frames_of_an_interleaved_stream_are_all_published_in_order(
+        start in any::<u32>(),
+        n in 5usize..120,
+        split in proptest::collection::vec(any::<bool>(), 0..120),
+        junk in proptest::collection::vec((any::<proptest::sample::Index>(), junk_strategy()), 0..200),
+    ) {
+        let mut a = Assembler::new(&cfg(&[("car_a", 1), ("car_b", 2)]), 1);
+        // The genuine datagrams, each with its arrival time (frame k at 10 ms k, a split
+        // frame's tail 1 ms after its head).
+        let mut genuine: Vec<(u64, Vec<u8>, u32)> = Vec::new();
+        for k in 0..n {
+            let f = start.wrapping_add(k as u32);
+            let t = 10 * MS * (k as u64 + 1);
+            let s = scene_rel(k as i64);
+            if split.get(k).copied().unwrap_or(false) {
+                genuine.push((t, dgram(f, &s[..2]), f));
+                genuine.push((t + MS, dgram(f, &s[2..]), f));
+            } else {
+                genuine.push((t, dgram(f, &s), f));
+            }
+        }
+        // Junk goes after genuine datagram i, in the 8 ms before the next frame.
+        let mut after: Vec<Vec<Junk>> = vec![Vec::new(); genuine.len()];
+        for (at, j) in junk {
+            after[at.index(genuine.len())].push(j);
+        }
+        let mut out = Vec::new();
+        let mut n_junk = 0u64;
+        for (i, (t, bytes, f)) in genuine.iter().enumerate() {
+            a.poll(*t, &mut |fr| out.push(*fr));
+            a.datagram(bytes, *t, &mut |fr| out.push(*fr));
+            // Junk arrives before the next genuine datagram (within a split frame's 1 ms).
+            let window = genuine.get(i + 1).map_or(8 * MS, |g| g.0 - t - 2).min(8 * MS);
+            for (j, junk) in after[i].iter().enumerate() {
+                let now = t + 1 + (j as u64 * window) / (after[i].len() as u64 + 1);
+                let number = |off: i64| (i64::from(*f) + off) as u32;
+                let d = match junk {
+                    Junk::HeaderOnly(off) => dgram(number(*off), &[]),
+                    Junk::Strays(off, k) => {
+                        let strays: Vec<RawObject> = (0..*k)
+                            .map(|s| obj(&format!("stray_{s}"), s as f64, 2.0))
+                            .collect();
+                        dgram(number(*off), &strays)
+                    }
+                    Junk::Bytes(b) => b.clone(),
+                    Junk::Replay(idx) => genuine[idx.index(i + 1)].1.clone(),
+                };
+                n_junk += 1;
+                a.poll(now, &mut |fr| out.push(*fr));
+                a.datagram(&d, now, &mut |fr| out.push(*fr));
+            }
+        }
+        a.poll(u64::MAX, &mut |fr| out.push(*fr));
+        let st = a.stats();
+        let got: Vec<u32> = out.iter().map(|fr| fr.vicon_frame as u32).collect();
+        let want: Vec<u32> = (0..n).map(|k| start.wrapping_add(k as u32)).collect();
+        prop_assert_eq!(got, want);
+        for (k, fr) in out.iter().enumerate() {
+            let s = scene_rel(k as i64);
+            prop_assert!(fr.ego.is_valid(), "frame {} ego not valid", k);
+            prop_assert!((fr.ego.x - s[0].translation_mm[0] * 1e-3).abs() < 1e-9);
+            prop_assert_eq!(fr.n_obstacles, 2);
+            for (o, raw) in fr.obstacles().iter().zip(&s[1..]) {
+                prop_assert!(o.is_valid(), "frame {} obstacle {} not valid", k, o.id);
+                prop_assert!((o.x - raw.translation_mm[0] * 1e-3).abs() < 1e-9);
+            }
+        }
+        prop_assert_eq!(st.restarts, 0);
+        prop_assert_eq!(st.frames_missing, 0);
+        prop_assert_eq!(st.datagrams, genuine.len() as u64 + n_junk);
+        prop_assert_eq!(st.rejects.total(), n_junk);
+    }
+}
+
+#[test]
+fn one_datagram_ahead_of_the_stream_cannot_take_the_frame_counter() {
+    // +50 and +8 000 000 frames, header only or strays only: rejected at once; the live
+    // stream goes on without losing a frame.
+    for (ahead, with_strays) in [(50u32, false), (50, true), (8_000_000, false), (1, false)] {
+        let mut a = Assembler::new(&cfg(&[("car_a", 1), ("car_b", 2)]), 1);
+        let mut out = Vec::new();
+        for k in 0..40u32 {
+            let now = u64::from(k) * 10 * MS;
+            let f = 7000 + k;
+            a.datagram(&dgram(f, &scene_rel(i64::from(k))), now, &mut |fr| {
+                out.push(*fr)
+            });
+            if k == 10 {
+                let objs = if with_strays {
+                    vec![obj("stray", 1.0, 1.0)]
+                } else {
+                    vec![]
+                };
+                a.datagram(&dgram(f + ahead, &objs), now + MS, &mut |fr| out.push(*fr));
+            }
+            a.poll(now + 2 * MS, &mut |fr| out.push(*fr));
+        }
+        let nums: Vec<u64> = out.iter().map(|f| f.vicon_frame).collect();
+        assert_eq!(nums, (7000..7040).collect::<Vec<u64>>(), "ahead {ahead}");
+        assert_eq!(a.stats().rejects.get(Reject::Unanchored), 1);
+        assert_eq!(a.stats().unknown_objects, u64::from(with_strays));
+        assert_eq!(a.stats().restarts, 0);
+    }
+}
+
+#[test]
+fn a_named_datagram_far_ahead_needs_a_confirming_run_and_the_live_stream_breaks_it() {
+    // A datagram with the known names 50 frames ahead (a forger, or a burst after a
+    // stall): not followed while the live stream goes on; followed as a gap when a
+    // stream continues from there alone for RESTART_RUN datagrams.
+    let mut a = Assembler::new(&cfg(&[("car_a", 1), ("car_b", 2)]), 1);
+    let mut out = Vec::new();
+    let mut now = 0;
+    for k in 0..20u32 {
+        now = u64::from(k) * 10 * MS;
+        a.datagram(&dgram(100 + k, &scene_rel(i64::from(k))), now, &mut |f| {
+            out.push(*f)
+        });
+        // Three forged datagrams counting up from +50, between two live ones.
+        for j in 0..3 {
+            let forged = dgram(150 + k + j, &scene_rel(i64::from(k)));
+            a.datagram(&forged, now + MS + u64::from(j) * MS, &mut |f| out.push(*f));
+        }
+    }
+    assert_eq!(out.len(), 20);
+    assert_eq!(out.last().map(|f| f.vicon_frame), Some(119));
+    assert_eq!(a.stats().rejects.get(Reject::FrameJump), 60);
+    // The live stream jumps by 200 frames in 10 ms (no time for them to pass): a gap,
+    // confirmed by the RESTART_RUN-th datagram spanning 1.5 periods; tracks kept.
+    for j in 0..5u32 {
+        let t = now + u64::from(j + 1) * 10 * MS;
+        a.datagram(
+            &dgram(320 + j, &scene_rel(i64::from(220 + j))),
+            t,
+            &mut |f| out.push(*f),
+        );
+    }
+    let nums: Vec<u64> = out.iter().skip(20).map(|f| f.vicon_frame).collect();
+    assert_eq!(nums, vec![322, 323, 324]);
+    assert_eq!((a.stats().restarts, a.stats().jumps_followed), (0, 1));
+    let last = out.last().map(|f| f.ego.vx).unwrap_or(0.0);
+    assert!((last - 10.0).abs() < 1e-6, "velocity across the gap {last}");
+    // After a real silence the same jump is timely: accepted at once.
+    let t = now + 5_000 * MS;
+    let f = feed(&mut a, &dgram(324 + 450, &scene_rel(674)), t);
+    assert_eq!(f.len(), 1);
 }

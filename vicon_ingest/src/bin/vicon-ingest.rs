@@ -291,7 +291,13 @@ fn run(args: &Args) -> Result<()> {
                 .bind
                 .parse()
                 .map_err(|e| anyhow!("vicon.bind {:?}: {e}", cfg.vicon.bind))?;
-            let s = UdpSource::bind(addr).with_context(|| format!("binding UDP {addr}"))?;
+            let s = UdpSource::bind(addr).with_context(|| {
+                format!("vicon.bind = \"{addr}\": cannot bind (is it this computer's address on the Vicon network?)")
+            })?;
+            eprintln!(
+                "vicon-ingest: receiving on UDP {addr}, kernel receive buffer {} bytes",
+                s.recv_buffer_bytes()
+            );
             (Box::new(s), SOURCE_UDP, None)
         }
         SourceKind::Replay => {
@@ -333,8 +339,17 @@ fn run(args: &Args) -> Result<()> {
         None => None,
     };
 
-    let allow = Allowlist::new(&cfg.vicon.allowed_senders);
-    let mut asm = Assembler::new(&cfg.vicon, code);
+    // The simulator sends from loopback to an ephemeral loopback port: only it is allowed
+    // there, whatever `vicon.allowed_senders` names for the live stream.
+    let allow = if cfg.vicon.source == SourceKind::Sim {
+        Allowlist::new(&["127.0.0.1".to_string()])
+    } else {
+        Allowlist::new(&cfg.vicon.allowed_senders)
+    };
+    // Obstacle candidates must be on the road, with half a lane of margin.
+    let lane_w = cfg.road.lane_width;
+    let road_w = f64::from(cfg.road.n_lanes) * lane_w;
+    let mut asm = Assembler::new(&cfg.vicon, code).with_road(-0.5 * lane_w, road_w + 0.5 * lane_w);
     let start = monotonic_ns();
     let mut reporter = HealthReporter::new(start);
     let mut parse_lat = Latency::new();
@@ -430,7 +445,11 @@ fn run(args: &Args) -> Result<()> {
             wait = wait.min(due);
         }
         match source.recv(&mut buf, Duration::from_nanos(wait.max(50_000)))? {
-            Received::Datagram { len, from } => {
+            Received::Datagram {
+                len,
+                from,
+                recorded_ns,
+            } => {
                 let t0 = monotonic_ns();
                 let a0 = allocations();
                 let bytes = buf.get(..len).unwrap_or(&[]);
@@ -443,7 +462,9 @@ fn run(args: &Args) -> Result<()> {
                     asm.count_reject(Reject::SenderNotAllowed);
                     continue;
                 }
-                asm.datagram(bytes, t0, &mut |f| {
+                // The admission rule judges timing by arrival times: a replay's own,
+                // whatever its speed, so that it decides as the live run did.
+                asm.datagram_at(bytes, t0, recorded_ns.unwrap_or(t0), &mut |f| {
                     let t1 = monotonic_ns();
                     parse_lat.record(t1.saturating_sub(t0));
                     if !publish(&frame_pub, f) {
@@ -512,14 +533,16 @@ fn print_summary(st: &Stats, parse: &Latency, publish: &Latency) {
         .map(|r| format!("{}={}", r.metric(), st.rejects.get(*r)))
         .collect();
     eprintln!(
-        "vicon-ingest: {} frames from {} datagrams; missing frames {} in {} gaps (max {}); restarts {}; frame wraps {}; occluded {}; outliers {}; rejected {} [{}]; parse p50/p99 {:.1}/{:.1} us; publish p50/p99 {:.1}/{:.1} us",
+        "vicon-ingest: {} frames from {} datagrams; missing frames {} in {} gaps (max {}); restarts {}; jumps followed {}; frame wraps {}; obstacle evictions {}; occluded {}; outliers {}; rejected {} [{}]; parse p50/p99 {:.1}/{:.1} us; publish p50/p99 {:.1}/{:.1} us",
         st.frames,
         st.datagrams,
         st.frames_missing,
         st.gap_events,
         st.max_gap_frames,
         st.restarts,
+        st.jumps_followed,
         st.frame_wraps,
+        st.evictions,
         st.occluded,
         st.outliers,
         st.rejects.total(),
