@@ -1,6 +1,6 @@
 //! A baseline planner for comparisons: a potential-field MPC.
 //!
-//! Same double-integrator dynamics and the same quadratic cost as CorrA (`shared/design/ocp.md`),
+//! Same double-integrator dynamics and the same quadratic cost as CorrA (`docs/ocp.md`),
 //! but no corridor: every obstacle adds a smooth repulsive Gaussian potential around its
 //! predicted position (elongated along x), the road edges are soft quadratic penalties and
 //! the longitudinal limits `max(-vx/T, ux_min) <= ux <= ux_max` are enforced by clamping.

@@ -986,7 +986,7 @@ fn unsettled_sweeps_stop_for_the_rest_of_the_solve() {
 /// few scenes end elsewhere, either way (printed): one (seed 9) is 33 % above the deep
 /// retries' cost, both solves at the iteration cap and still descending; without it the
 /// geometric mean is below 1. On the bench's 200 cold solves it is 1 - 2e-5
-/// (`docs/core.md`, session 9).
+/// (`docs/core.md`).
 #[test]
 fn retried_line_searches_stop_at_the_retry_step() {
     let ab = cold_solves_against(|ddp, short| {
@@ -1008,7 +1008,7 @@ fn retried_line_searches_stop_at_the_retry_step() {
 /// step), fewer in all than with plain halving; and the costs are not worse at the
 /// median, and by at most 0.5 % in geometric mean (as for the retries above; measured
 /// here 1.0003, 2 scenes worse by up to 3.8 %, 4 better; on the bench's 200 cold solves
-/// 0.994, `docs/core.md` session 9).
+/// 0.994, `docs/core.md`).
 #[test]
 fn line_search_resumes_near_the_last_accepted_step() {
     let ab = cold_solves_against(|ddp, resume| {

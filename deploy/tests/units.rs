@@ -1,6 +1,8 @@
 //! Offline checks of the deployment files in `deploy/`: `systemd-analyze verify` with no
 //! output at all, `systemd-analyze security --offline` under stated thresholds, the rules
-//! of `shared/notes/realtime.md` on the unit contents, the consistency of the iceoryx2
+//! that shared memory and real time need on the unit contents (`RemoveIPC=no`, no
+//! `PrivateTmp=`/`DynamicUser=`, no `Requires=` between services, the controller's
+//! capabilities and memlock limit; `docs/deploy.md`), the consistency of the iceoryx2
 //! root path across units, tmpfiles rule and configs, and a staged run of `install.sh`.
 //!
 //! Tools that are missing make a test print SKIPPED with the reason, unless the variable

@@ -792,7 +792,7 @@ impl Rng {
 }
 
 /// One Vicon object item (id 0, size 72): name (24 bytes, NUL padded), translation mm,
-/// rotation rad, little-endian (layout: `/work/shared/notes/vicon.md`, docs/ingest.md).
+/// rotation rad, little-endian (layout: `docs/ingest.md`).
 fn object_item(name: &[u8], t: [f64; 3], r: [f64; 3]) -> Vec<u8> {
     let mut v = vec![0u8];
     v.extend_from_slice(&72u16.to_le_bytes());

@@ -1,4 +1,4 @@
-//! The sigmoid corridor boundaries of `shared/design/ocp.md`, evaluated for plotting: the
+//! The sigmoid corridor boundaries of `docs/ocp.md`, evaluated for plotting: the
 //! upper boundary y~l(x) and lower boundary y~r(x) at the obstacles' recorded positions
 //! (stage 0 of the horizon) and the lambdas the controller used. Written from the
 //! contract's formulas, independently of the controller's implementation, so that the

@@ -10,7 +10,7 @@ now() { date +%s.%N; }
 prop() { systemctl show -p "$2" --value "$1"; }
 fact() { echo "$1=$2" >> "$out/facts.txt"; }
 # corra top as the service user (root-owned iceoryx2 files would lock the services out).
-# (setpriv, not runuser/su: no PAM session in the throwaway system).
+# (setpriv, not runuser/su: those go through PAM, which the throwaway system lacks).
 snap() {
   local rc=0
   setpriv --reuid="$(id -u corra)" --regid="$(id -g corra)" --clear-groups -- \
