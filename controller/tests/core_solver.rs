@@ -978,7 +978,7 @@ fn unsettled_sweeps_stop_for_the_rest_of_the_solve() {
 
 /// After a failed line search the next one stops at `Ddp::retry_min_step` (the failed one
 /// went down to `min_step` from the same nominal). On bench-like cold solves at the shipped
-/// limits, with plain halving (`Ddp::ls_resume = 0`, as when this was measured): every
+/// limits, with plain halving (`Ddp::ls_resume = 0`, so that only the retry floor differs): every
 /// plan is a feasible clamped rollout with an honest status; each solve's rollouts are at
 /// most what its trace accounts for with the shorter retries (so the test fails when a
 /// retry searches as deep as a first search), fewer in all than with full-depth retries;
