@@ -169,6 +169,24 @@ fn publish<T: Copy + core::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
     }
 }
 
+/// The traffic-frame publisher with its latency figures and error count.
+struct FramePublisher {
+    port: Pub<TrafficFrame>,
+    latency: Latency,
+    errors: u64,
+}
+
+impl FramePublisher {
+    /// Publishes one completed frame, timing the publish; a failure is counted.
+    fn publish_frame(&mut self, f: &TrafficFrame) {
+        let t = monotonic_ns();
+        if !publish(&self.port, f) {
+            self.errors += 1;
+        }
+        self.latency.record(monotonic_ns().saturating_sub(t));
+    }
+}
+
 struct SimThread {
     handle: std::thread::JoinHandle<Result<()>>,
     done: Arc<AtomicBool>,
@@ -280,7 +298,11 @@ fn run(args: &Args) -> Result<()> {
 
     let ipc_cfg = ipc::config(&cfg.ipc.prefix, &cfg.ipc.root_path)?;
     let node = ipc::node("vicon_ingest", &ipc_cfg)?;
-    let frame_pub = ipc::publisher::<TrafficFrame>(&node, service::TRAFFIC_FRAME)?;
+    let mut frames_out = FramePublisher {
+        port: ipc::publisher::<TrafficFrame>(&node, service::TRAFFIC_FRAME)?,
+        latency: Latency::new(),
+        errors: 0,
+    };
     let health_pub = ipc::publisher::<Health>(&node, service::HEALTH)?;
 
     let (mut source, code, sim): (Box<dyn Source>, u32, Option<SimThread>) = match cfg.vicon.source
@@ -353,8 +375,6 @@ fn run(args: &Args) -> Result<()> {
     let start = monotonic_ns();
     let mut reporter = HealthReporter::new(start);
     let mut parse_lat = Latency::new();
-    let mut publish_lat = Latency::new();
-    let mut publish_errors = 0u64;
     let health_period_ns = (1e9 / cfg.controller.health_rate_hz) as u64;
     let mut next_health = start;
     let deadline = args.duration.map(|d| start + (d * 1e9) as u64);
@@ -375,11 +395,7 @@ fn run(args: &Args) -> Result<()> {
         }
         if sim.as_ref().is_some_and(|s| s.done.load(Ordering::Relaxed)) {
             // Publish what is pending, then stop.
-            asm.poll(u64::MAX, &mut |f| {
-                if !publish(&frame_pub, f) {
-                    publish_errors += 1;
-                }
-            });
+            asm.poll(u64::MAX, &mut |f| frames_out.publish_frame(f));
             break;
         }
         if now >= next_health {
@@ -433,8 +449,8 @@ fn run(args: &Args) -> Result<()> {
                 state,
                 asm.stats(),
                 &parse_lat,
-                &publish_lat,
-                publish_errors,
+                &frames_out.latency,
+                frames_out.errors,
                 &extra,
             );
             publish(&health_pub, h);
@@ -465,34 +481,19 @@ fn run(args: &Args) -> Result<()> {
                 // The admission rule judges timing by arrival times: a replay's own,
                 // whatever its speed, so that it decides as the live run did.
                 asm.datagram_at(bytes, t0, recorded_ns.unwrap_or(t0), &mut |f| {
-                    let t1 = monotonic_ns();
-                    parse_lat.record(t1.saturating_sub(t0));
-                    if !publish(&frame_pub, f) {
-                        publish_errors += 1;
-                    }
-                    publish_lat.record(monotonic_ns().saturating_sub(t1));
+                    parse_lat.record(monotonic_ns().saturating_sub(t0));
+                    frames_out.publish_frame(f);
                 });
                 path_allocs += allocations() - a0;
                 path_datagrams += 1;
             }
             Received::Timeout => {}
             Received::End => {
-                asm.poll(u64::MAX, &mut |f| {
-                    if !publish(&frame_pub, f) {
-                        publish_errors += 1;
-                    }
-                });
+                asm.poll(u64::MAX, &mut |f| frames_out.publish_frame(f));
                 break;
             }
         }
-        let now = monotonic_ns();
-        asm.poll(now, &mut |f| {
-            let t1 = monotonic_ns();
-            if !publish(&frame_pub, f) {
-                publish_errors += 1;
-            }
-            publish_lat.record(monotonic_ns().saturating_sub(t1));
-        });
+        asm.poll(monotonic_ns(), &mut |f| frames_out.publish_frame(f));
     }
     stop.store(true, Ordering::Relaxed);
     if let Some(r) = recorder.as_mut() {
@@ -504,12 +505,12 @@ fn run(args: &Args) -> Result<()> {
         STATE_STOPPING,
         asm.stats(),
         &parse_lat,
-        &publish_lat,
-        publish_errors,
+        &frames_out.latency,
+        frames_out.errors,
         &[],
     );
     publish(&health_pub, h);
-    print_summary(asm.stats(), &parse_lat, &publish_lat);
+    print_summary(asm.stats(), &parse_lat, &frames_out.latency);
     if let Some(s) = &sim {
         eprintln!(
             "vicon-ingest: simulator: {} new commands, {} collision steps (ground truth), min ego-obstacle gap {:.3} m",
