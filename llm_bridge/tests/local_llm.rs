@@ -7,7 +7,8 @@
 //! published advice is either the model's valid vector or the rules' vector marked as a
 //! fallback with its reason.
 //!
-//! Without the venv the test fails when `CI` is set and otherwise prints a skip message.
+//! Without the venv the test fails when `CI` is set and otherwise prints SKIPPED (visible
+//! without `--nocapture`).
 
 mod support;
 
@@ -30,8 +31,12 @@ fn real_small_model_end_to_end() {
         if std::env::var_os("CI").is_some() {
             panic!("local LLM venv missing: CI must run scripts/local_llm/setup.sh first");
         }
-        eprintln!(
-            "SKIP real_small_model_end_to_end: no local LLM venv (run scripts/local_llm/setup.sh)"
+        // Straight to the process's stderr: the harness captures `eprintln!` of passing
+        // tests, and a skip must be seen without `--nocapture`.
+        use std::io::Write as _;
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED real_small_model_end_to_end: no local LLM venv (run scripts/local_llm/setup.sh)"
         );
         return;
     };
