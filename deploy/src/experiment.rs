@@ -72,6 +72,11 @@ pub struct ExperimentArgs {
     /// Table I: seconds of closed loop with the provider's vector held.
     #[arg(long, default_value_t = 15.0, value_name = "S")]
     pub hold: f64,
+    /// Scenes run at once for Fig. 4 and Table II (default: the cores available). The
+    /// results do not depend on it (the fingerprint printed at the end stays the same);
+    /// Table II's times are least disturbed with 1.
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
 }
 
 /// Horizons of Table II (T = 0.25 s: 6, 8, 10, 12 s).
@@ -89,6 +94,7 @@ pub struct Settings {
     pub table2_every: usize,
     pub llm_scenes: usize,
     pub hold: f64,
+    pub threads: usize,
 }
 
 fn settings(a: &ExperimentArgs, cfg: &Config) -> Result<Settings> {
@@ -141,7 +147,14 @@ fn settings(a: &ExperimentArgs, cfg: &Config) -> Result<Settings> {
             a.providers
         );
     }
+    let threads = a.threads.unwrap_or_else(|| {
+        std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+    });
+    if threads == 0 || threads > 256 {
+        bail!("--threads {threads}: expected 1..=256");
+    }
     Ok(Settings {
+        threads,
         runs,
         seed: a.seed,
         providers,
@@ -657,7 +670,9 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
     let mut shadow_times: Vec<Vec<f64>> = vec![Vec::new(); HORIZONS.len() * 2];
     let mut shadow_iters: Vec<Vec<u32>> = vec![Vec::new(); HORIZONS.len() * 2];
     let mut runs: Vec<(usize, bool, RunResult)> = Vec::new();
-    for s in &scenes {
+    // Scenes in parallel, merged in scene order: the same results for any thread count.
+    let progress = std::sync::Mutex::new(&mut prog);
+    let per_scene = in_parallel(&scenes, st.threads, |s| -> Result<_> {
         let p = Params::from_config(&s.cfg);
         let mut sh = Shadows::new(&p, st.table2_every);
         let rc = closed_loop(
@@ -668,13 +683,18 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             st.period,
             Some(&mut sh),
         )?;
-        prog.tick(&format!("scene {} corra", s.index));
-        for (i, t) in sh.times.iter().enumerate() {
-            shadow_times[i].extend_from_slice(t);
-            shadow_iters[i].extend_from_slice(&sh.iterations[i]);
-        }
+        tick(&progress, &format!("scene {} corra", s.index));
         let rb = closed_loop(s, false, &LambdaMode::Rules, st.duration, st.period, None)?;
-        prog.tick(&format!("scene {} baseline", s.index));
+        tick(&progress, &format!("scene {} baseline", s.index));
+        Ok((rc, rb, sh.times, sh.iterations))
+    });
+    drop(progress);
+    for (s, out) in scenes.iter().zip(per_scene) {
+        let (rc, rb, times, iterations) = out?;
+        for (i, (t, it)) in times.iter().zip(&iterations).enumerate() {
+            shadow_times[i].extend_from_slice(t);
+            shadow_iters[i].extend_from_slice(it);
+        }
         runs.push((s.index, true, rc));
         runs.push((s.index, false, rb));
     }
@@ -707,79 +727,50 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             Some(llm::Asker::configured(base, prov)?)
         };
         let n = if asker.is_some() { llm_n } else { scenes.len() };
-        for s in scenes.iter().take(n) {
-            let p = Params::from_config(&s.cfg);
-            let sim = Simulator::new(&s.scenario, &s.cfg).map_err(|e| anyhow!("{e}"))?;
-            let frame = *sim.truth();
-            let (ego, obs) = observe(&frame);
-            let mut rl = vec![0i8; obs.len()];
-            rules_lambda(&p, &ego, &obs, &mut rl);
-            let rules_v: Vec<(u32, i8)> =
-                obs.iter().map(|o| o.id).zip(rl.iter().copied()).collect();
-            let (answer, latency_ms, reason): (Option<Vec<(u32, i8)>>, f64, String) = match &asker {
-                None => (Some(rules_v.clone()), 0.0, String::new()),
-                Some(a) => a.ask(&s.cfg, &frame),
-            };
+        // The rules' scenes in parallel; an LLM is asked one scene at a time.
+        let threads = if asker.is_some() { 1 } else { st.threads };
+        let progress = std::sync::Mutex::new(&mut prog);
+        let outcomes = in_parallel(scenes.get(..n).unwrap_or(&[]), threads, |s| {
+            let o = lambda_outcome(s, asker.as_ref(), st);
+            tick(&progress, &format!("lambda {prov} scene {}", s.index));
+            o
+        });
+        drop(progress);
+        for (s, o) in scenes.iter().zip(outcomes) {
+            let o = o?;
             row.scenes += 1;
-            let lanes = s.cfg.road.n_lanes as usize;
-            row.by_lanes[lanes.min(4)].0 += 1;
-            let mut check_ok = false;
-            let mut collisions = None;
-            let mut agrees = false;
-            let mut reason = reason;
-            if let Some(v) = &answer {
+            row.by_lanes[o.lanes.min(4)].0 += 1;
+            if o.valid {
                 row.valid += 1;
-                row.latency_ms.push(latency_ms);
-                agrees = *v == rules_v;
-                let vec: Vec<i8> = obs
-                    .iter()
-                    .map(|o| {
-                        v.iter()
-                            .find(|(id, _)| *id == o.id)
-                            .map(|(_, l)| *l)
-                            .unwrap_or(0)
-                    })
-                    .collect();
-                match check_lambda(&p, &ego, &obs, &vec) {
-                    Ok(()) => {
-                        check_ok = true;
-                        let r = closed_loop(
-                            s,
-                            true,
-                            &LambdaMode::Fixed(v.clone()),
-                            st.hold,
-                            st.period,
-                            None,
-                        )?;
-                        collisions = Some(r.collision_steps);
-                    }
-                    Err(e) => reason = format!("check_lambda: {e:?}"),
-                }
+                row.latency_ms.push(o.latency_ms);
             }
-            if check_ok {
+            if o.check_ok {
                 row.check_ok += 1;
             }
-            if agrees {
+            if o.agrees {
                 row.agrees_rules += 1;
             }
-            let success = check_ok && collisions == Some(0);
-            if collisions == Some(0) {
+            let success = o.check_ok && o.collisions == Some(0);
+            if o.collisions == Some(0) {
                 row.no_collision += 1;
             }
             if success {
                 row.success += 1;
-                row.by_lanes[lanes.min(4)].1 += 1;
+                row.by_lanes[o.lanes.min(4)].1 += 1;
             }
             let _ = writeln!(
                 lambda_csv,
-                "{prov},{},{lanes},{},{},{check_ok},{},{success},{agrees},{latency_ms},\"{}\"",
+                "{prov},{},{},{},{},{},{},{success},{},{},\"{}\"",
                 s.index,
-                obs.len(),
-                answer.is_some(),
-                collisions.map(|c| c.to_string()).unwrap_or_default(),
-                reason.replace('"', "'")
+                o.lanes,
+                o.obstacles,
+                o.valid,
+                o.check_ok,
+                o.collisions.map(|c| c.to_string()).unwrap_or_default(),
+                o.agrees,
+                o.latency_ms,
+                o.reason.replace('"', "'")
             );
-            prog.tick(&format!("lambda {prov} scene {}", s.index));
         }
         rows.push(row);
     }
@@ -1003,7 +994,7 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         }));
     }
 
-    let json = json!({
+    let mut json = json!({
         "settings": {
             "runs": st.runs, "seed": st.seed, "providers": st.providers, "duration_s": st.duration,
             "period_s": st.period, "table2_every": st.table2_every, "llm_scenes": llm_n, "hold_s": st.hold,
@@ -1014,6 +1005,13 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         "fig4": json_fig4,
         "runs": json_runs,
     });
+    let fp = results_fingerprint(&json);
+    json["fingerprint"] = json!(format!("{fp:016x}"));
+    let _ = writeln!(
+        text,
+        "\nfingerprint of the results without wall-clock figures: {fp:016x} ({} threads)",
+        st.threads
+    );
     let w = |name: &str, body: &str| -> Result<()> {
         let path = st.out.join(name);
         std::fs::write(&path, body).with_context(|| format!("writing {}", path.display()))
@@ -1049,6 +1047,136 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             .join(", ")
     );
     Ok(Summary { text })
+}
+
+/// What one scene gave one lambda provider (Table I).
+struct LambdaOutcome {
+    lanes: usize,
+    obstacles: usize,
+    /// A valid vector came back.
+    valid: bool,
+    /// The answer's latency, ms (also of an invalid one).
+    latency_ms: f64,
+    agrees: bool,
+    check_ok: bool,
+    /// Collision steps of the closed loop with the vector held (when it passed the check).
+    collisions: Option<u64>,
+    reason: String,
+}
+
+/// Asks the provider (None: the rules) for the scene's vector, checks it and runs the
+/// closed loop with it held.
+fn lambda_outcome(s: &Scene, asker: Option<&llm::Asker>, st: &Settings) -> Result<LambdaOutcome> {
+    let p = Params::from_config(&s.cfg);
+    let sim = Simulator::new(&s.scenario, &s.cfg).map_err(|e| anyhow!("{e}"))?;
+    let frame = *sim.truth();
+    let (ego, obs) = observe(&frame);
+    let mut rl = vec![0i8; obs.len()];
+    rules_lambda(&p, &ego, &obs, &mut rl);
+    let rules_v: Vec<(u32, i8)> = obs.iter().map(|o| o.id).zip(rl.iter().copied()).collect();
+    let (answer, latency_ms, mut reason): (Option<Vec<(u32, i8)>>, f64, String) = match asker {
+        None => (Some(rules_v.clone()), 0.0, String::new()),
+        Some(a) => a.ask(&s.cfg, &frame),
+    };
+    let mut out = LambdaOutcome {
+        lanes: s.cfg.road.n_lanes as usize,
+        obstacles: obs.len(),
+        valid: answer.is_some(),
+        latency_ms,
+        agrees: answer.as_ref().is_some_and(|v| *v == rules_v),
+        check_ok: false,
+        collisions: None,
+        reason: String::new(),
+    };
+    if let Some(v) = &answer {
+        let vec: Vec<i8> = obs
+            .iter()
+            .map(|o| {
+                v.iter()
+                    .find(|(id, _)| *id == o.id)
+                    .map(|(_, l)| *l)
+                    .unwrap_or(0)
+            })
+            .collect();
+        match check_lambda(&p, &ego, &obs, &vec) {
+            Ok(()) => {
+                out.check_ok = true;
+                let r = closed_loop(
+                    s,
+                    true,
+                    &LambdaMode::Fixed(v.clone()),
+                    st.hold,
+                    st.period,
+                    None,
+                )?;
+                out.collisions = Some(r.collision_steps);
+            }
+            Err(e) => reason = format!("check_lambda: {e:?}"),
+        }
+    }
+    out.reason = reason;
+    Ok(out)
+}
+
+/// Runs `f` on every item with `threads` scoped threads taking items in turn; the results
+/// come back in item order.
+fn in_parallel<T: Sync, R: Send>(
+    items: &[T],
+    threads: usize,
+    f: impl Fn(&T) -> R + Sync,
+) -> Vec<R> {
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let slots: Vec<std::sync::Mutex<Option<R>>> =
+        items.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..threads.clamp(1, items.len().max(1)) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(item) = items.get(i) else { break };
+                    let r = f(item);
+                    if let Some(slot) = slots.get(i) {
+                        *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+                    }
+                }
+            });
+        }
+    });
+    slots
+        .into_iter()
+        .filter_map(|m| m.into_inner().unwrap_or_else(|e| e.into_inner()))
+        .collect()
+}
+
+fn tick(progress: &std::sync::Mutex<&mut Progress>, what: &str) {
+    progress
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .tick(what);
+}
+
+/// FNV-1a over the results' JSON text without its wall-clock figures (every key ending in
+/// `_ms`): equal for equal closed loops, whatever the load or the thread count.
+pub fn results_fingerprint(v: &Value) -> u64 {
+    fn strip(v: &Value) -> Value {
+        match v {
+            Value::Object(m) => Value::Object(
+                m.iter()
+                    .filter(|(k, _)| !k.ends_with("_ms") && k.as_str() != "fingerprint")
+                    .map(|(k, v)| (k.clone(), strip(v)))
+                    .collect(),
+            ),
+            Value::Array(a) => Value::Array(a.iter().map(strip).collect()),
+            other => other.clone(),
+        }
+    }
+    let text = strip(v).to_string();
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in text.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
 }
 
 /// JSON has no NaN/inf: those become null.

@@ -194,10 +194,58 @@ fn bad_options_are_refused_by_name() {
         (vec!["--providers", "nonesuch"], "nonesuch"),
         (vec!["--duration", "nan"], "--duration"),
         (vec!["--period-ms", "0.5"], "--period-ms"),
+        (vec!["--threads", "0"], "--threads"),
     ] {
         let res = corra().arg("experiment").args(&args).output().unwrap();
         let err = String::from_utf8_lossy(&res.stderr);
         assert!(!res.status.success(), "{args:?} accepted");
         assert!(err.contains(needle), "{args:?}: {err}");
     }
+}
+
+/// The same scenes on one thread and on three give the same results: every closed-loop
+/// figure, row for row, and the fingerprint `corra experiment` prints (over results.json
+/// without its wall-clock `_ms` figures).
+#[test]
+fn results_do_not_depend_on_the_thread_count() {
+    let run = |threads: &str| -> (Value, String, Vec<HashMap<String, String>>) {
+        let out = std::env::temp_dir().join(format!(
+            "corra-experiment-threads-{threads}-{}",
+            std::process::id()
+        ));
+        let _ = std::fs::remove_dir_all(&out);
+        let res = corra()
+            .args(["experiment", "--quick", "--runs", "3", "--seed", "11"])
+            .args(["--threads", threads, "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(
+            res.status.success(),
+            "{}",
+            String::from_utf8_lossy(&res.stderr)
+        );
+        let json: Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap())
+                .unwrap();
+        let lambda = std::fs::read_to_string(out.join("lambda.csv")).unwrap();
+        let runs = csv(&out.join("runs.csv"));
+        let _ = std::fs::remove_dir_all(&out);
+        (json, lambda, runs)
+    };
+    let (j1, l1, r1) = run("1");
+    let (j3, l3, r3) = run("3");
+    let fp = |j: &Value| j["fingerprint"].as_str().unwrap_or("").to_string();
+    assert_eq!(fp(&j1).len(), 16, "{j1}");
+    assert_eq!(fp(&j1), fp(&j3));
+    assert_eq!(l1, l3);
+    assert_eq!(r1.len(), r3.len());
+    for (a, b) in r1.iter().zip(&r3) {
+        for (k, v) in a {
+            if !k.ends_with("_ms") {
+                assert_eq!(Some(v), b.get(k), "runs.csv column {k}");
+            }
+        }
+    }
+    assert_eq!(j1["runs"].as_array().map(Vec::len), Some(6));
 }
