@@ -688,7 +688,6 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         tick(&progress, &format!("scene {} baseline", s.index));
         Ok((rc, rb, sh.times, sh.iterations))
     });
-    drop(progress);
     for (s, out) in scenes.iter().zip(per_scene) {
         let (rc, rb, times, iterations) = out?;
         for (i, (t, it)) in times.iter().zip(&iterations).enumerate() {
@@ -735,7 +734,6 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             tick(&progress, &format!("lambda {prov} scene {}", s.index));
             o
         });
-        drop(progress);
         for (s, o) in scenes.iter().zip(outcomes) {
             let o = o?;
             row.scenes += 1;
