@@ -40,8 +40,8 @@
 )]
 
 use crate::datagram::{Datagram, Item, Name, RawObject, Reject, RejectCounts, name_from_str};
-use crate::estimate::{Limits, Track, Transform, Update};
-use controller::config::ViconConfig;
+use crate::estimate::{KalmanParams, Limits, Track, Transform, Update};
+use controller::config::{Estimator, ViconConfig};
 use shm_types::{
     MAX_OBSTACLES, OBJ_OCCLUDED, OBJ_OUTLIER, OBJ_VALID, OBJ_WARMING_UP, ObjectState,
     SCHEMA_VERSION, TrafficFrame,
@@ -254,6 +254,10 @@ impl Assembler {
                 fit_window: cfg.fit_window as usize,
                 max_speed: cfg.max_speed,
                 max_accel: cfg.max_accel,
+                kalman: (cfg.estimator == Estimator::Kalman).then_some(KalmanParams {
+                    jerk_psd: cfg.kalman_jerk_psd,
+                    position_sigma: cfg.kalman_position_sigma_m,
+                }),
             },
             timeout_ns: (0.5e9 / rate) as u64,
             source,

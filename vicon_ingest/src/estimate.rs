@@ -199,12 +199,154 @@ pub enum Update {
 }
 
 /// Estimation limits from `[vicon]`.
+/// The Kalman filter's model: per axis a constant-acceleration state (position, velocity,
+/// acceleration) driven by white jerk of spectral density `jerk_psd` (m^2/s^5), measured
+/// in position with white noise of standard deviation `position_sigma` (road m).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KalmanParams {
+    pub jerk_psd: f64,
+    pub position_sigma: f64,
+}
+
+/// 3x3 matrices of the filter.
+type M3 = [[f64; 3]; 3];
+
+fn mul(a: &M3, b: &M3) -> M3 {
+    let bt = transpose(b);
+    let mut c = [[0.0; 3]; 3];
+    for (crow, arow) in c.iter_mut().zip(a) {
+        for (cij, bcol) in crow.iter_mut().zip(&bt) {
+            *cij = arow.iter().zip(bcol).map(|(x, y)| x * y).sum();
+        }
+    }
+    c
+}
+
+fn transpose(a: &M3) -> M3 {
+    [
+        [a[0][0], a[1][0], a[2][0]],
+        [a[0][1], a[1][1], a[2][1]],
+        [a[0][2], a[1][2], a[2][2]],
+    ]
+}
+
+/// The constant-acceleration transition over `dt` seconds.
+pub fn transition(dt: f64) -> M3 {
+    [[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]]
+}
+
+/// The process noise of white jerk of spectral density `q` over `dt` seconds.
+pub fn process_noise(q: f64, dt: f64) -> M3 {
+    let (d2, d3) = (dt * dt, dt * dt * dt);
+    let (d4, d5) = (d3 * dt, d3 * d2);
+    [
+        [q * d5 / 20.0, q * d4 / 8.0, q * d3 / 6.0],
+        [q * d4 / 8.0, q * d3 / 3.0, q * d2 / 2.0],
+        [q * d3 / 6.0, q * d2 / 2.0, q * dt],
+    ]
+}
+
+/// The Kalman filter of one track: both axes share the covariance (same model, same
+/// measurement times, same noise), so one `p` serves x and y exactly.
+#[derive(Debug, Clone, Copy, Default)]
+struct Kalman {
+    /// [x, vx, ax] and [y, vy, ay].
+    state: [[f64; 3]; 2],
+    p: M3,
+    frame: u64,
+    /// Samples taken since the (re)start: 0, 1, or 2 and more (the filter runs).
+    samples: u8,
+    started: bool,
+}
+
+impl Kalman {
+    /// Feeds the position measured at `frame`; returns the filtered velocity and
+    /// acceleration.
+    fn step(&mut self, frame: u64, z: [f64; 2], lim: &Limits, k: &KalmanParams) -> Fit {
+        let r = k.position_sigma * k.position_sigma;
+        if !self.started || frame <= self.frame {
+            // First sample: position only (velocity 0, as the fit gives for one sample).
+            self.state = [[z[0], 0.0, 0.0], [z[1], 0.0, 0.0]];
+            self.frame = frame;
+            self.started = true;
+            self.samples = 1;
+            return Fit::default();
+        }
+        let dt = (frame - self.frame) as f64 / lim.rate_hz;
+        self.frame = frame;
+        if self.samples == 1 {
+            // Second sample: the two-point velocity, acceleration unknown (its variance
+            // from max_accel); exact from here on for a constant-velocity object.
+            let [x, y] = self.state;
+            let v = [(z[0] - x[0]) / dt, (z[1] - y[0]) / dt];
+            self.state = [[z[0], v[0], 0.0], [z[1], v[1], 0.0]];
+            let a2 = lim.max_accel * lim.max_accel;
+            self.p = [
+                [r, r / dt, 0.0],
+                [r / dt, 2.0 * r / (dt * dt), 0.0],
+                [0.0, 0.0, a2],
+            ];
+            self.samples = 2;
+            return Fit {
+                vx: v[0],
+                vy: v[1],
+                ax: 0.0,
+                ay: 0.0,
+            };
+        }
+        let f = transition(dt);
+        let q = process_noise(k.jerk_psd, dt);
+        let mut p = mul(&mul(&f, &self.p), &transpose(&f));
+        for (row, qrow) in p.iter_mut().zip(q.iter()) {
+            for (v, qv) in row.iter_mut().zip(qrow.iter()) {
+                *v += qv;
+            }
+        }
+        let s = p[0][0] + r;
+        let gain = [p[0][0] / s, p[1][0] / s, p[2][0] / s];
+        for (axis, x) in self.state.iter_mut().enumerate() {
+            let pred = [
+                x[0] + dt * x[1] + 0.5 * dt * dt * x[2],
+                x[1] + dt * x[2],
+                x[2],
+            ];
+            let innovation = z.get(axis).copied().unwrap_or(pred[0]) - pred[0];
+            for ((xi, pi), gi) in x.iter_mut().zip(pred).zip(gain) {
+                *xi = pi + gi * innovation;
+            }
+        }
+        // Joseph form: (I - K H) P (I - K H)' + K r K', symmetric and positive for any gain.
+        let a = [
+            [1.0 - gain[0], 0.0, 0.0],
+            [-gain[1], 1.0, 0.0],
+            [-gain[2], 0.0, 1.0],
+        ];
+        let mut np = mul(&mul(&a, &p), &transpose(&a));
+        for (row, gi) in np.iter_mut().zip(gain) {
+            for (v, gj) in row.iter_mut().zip(gain) {
+                *v += gi * r * gj;
+            }
+        }
+        self.p = np;
+        let [x, y] = self.state;
+        Fit {
+            vx: x[1],
+            vy: y[1],
+            ax: x[2],
+            ay: y[2],
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Limits {
     pub rate_hz: f64,
     pub fit_window: usize,
     pub max_speed: f64,
     pub max_accel: f64,
+    /// Velocity and acceleration from the Kalman filter instead of the least-squares fit
+    /// (None: the fit).
+    pub kalman: Option<KalmanParams>,
 }
 
 /// The estimated state of one object.
@@ -233,6 +375,7 @@ pub struct Track {
     estimate: Option<Estimate>,
     /// Consecutive rejected outliers (a run of `fit_window` restarts the track).
     outlier_run: usize,
+    kalman: Kalman,
 }
 
 impl Default for Track {
@@ -243,6 +386,7 @@ impl Default for Track {
             last_raw: None,
             estimate: None,
             outlier_run: 0,
+            kalman: Kalman::default(),
         }
     }
 }
@@ -333,6 +477,7 @@ impl Track {
                     self.len = 0;
                     self.outlier_run = 0;
                     self.estimate = None;
+                    self.kalman.started = false;
                 } else {
                     return Update::Outlier;
                 }
@@ -340,7 +485,15 @@ impl Track {
         }
         self.outlier_run = 0;
         self.push(sample, cap);
-        let f = fit(self.samples(), frame, lim.rate_hz).unwrap_or_default();
+        let f = match &lim.kalman {
+            Some(k) => {
+                if self.len == 1 {
+                    self.kalman.started = false;
+                }
+                self.kalman.step(frame, [x, y], lim, k)
+            }
+            None => fit(self.samples(), frame, lim.rate_hz).unwrap_or_default(),
+        };
         let yaw = match &self.estimate {
             Some(e) => unwrap_near(e.yaw, yaw_w),
             None => yaw_w,

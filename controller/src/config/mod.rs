@@ -10,7 +10,7 @@ mod llm;
 mod vicon;
 
 pub use llm::{LlmConfig, OutputMode, ProviderConfig};
-pub use vicon::{ObstacleName, SourceKind, ViconConfig, ViconTransform};
+pub use vicon::{Estimator, ObstacleName, SourceKind, ViconConfig, ViconTransform};
 
 use serde::Deserialize;
 use shm_types::{MAX_HORIZON, MAX_OBSTACLES};

@@ -16,6 +16,18 @@ pub enum SourceKind {
     Replay,
 }
 
+/// How the ingest estimates velocity and acceleration from the positions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Estimator {
+    /// Least-squares quadratic over the last `fit_window` samples.
+    LeastSquares,
+    /// Kalman filter, constant acceleration driven by white jerk (`kalman_jerk_psd`),
+    /// position noise `kalman_position_sigma_m`.
+    #[default]
+    Kalman,
+}
+
 /// Vicon world (mm, rad) to road frame (m): `road = scale * R(-heading) (world - origin)`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -79,8 +91,17 @@ pub struct ViconConfig {
     pub max_speed: f64,
     /// Outlier rejection: a sample implying more than this acceleration (m/s^2) is rejected.
     pub max_accel: f64,
-    /// Samples in the least-squares velocity/acceleration fit.
+    /// Samples in the least-squares velocity/acceleration fit; also the warm-up length and
+    /// the outlier run that restarts a track. Default 5.
     pub fit_window: u32,
+    /// Velocity and acceleration estimator. Default `"kalman"`.
+    pub estimator: Estimator,
+    /// Kalman filter: spectral density of the white jerk driving each axis, m^2/s^5.
+    /// Default 20 (full scale).
+    pub kalman_jerk_psd: f64,
+    /// Kalman filter: standard deviation of the measured position per axis, road m.
+    /// Default 0.002.
+    pub kalman_position_sigma_m: f64,
     /// Replay source: the datagram log to read.
     pub replay_file: String,
     /// Simulator: the scenario file (empty = the built-in default scenario).
@@ -103,6 +124,9 @@ impl Default for ViconConfig {
             max_speed: 60.0,
             max_accel: 50.0,
             fit_window: 5,
+            estimator: Estimator::default(),
+            kalman_jerk_psd: 20.0,
+            kalman_position_sigma_m: 0.002,
             replay_file: String::new(),
             scenario: String::new(),
         }
@@ -182,6 +206,12 @@ impl ViconConfig {
         positive("vicon.max_speed", self.max_speed, 1000.0)?;
         positive("vicon.max_accel", self.max_accel, 10_000.0)?;
         int_range("vicon.fit_window", self.fit_window as u64, 2, 32)?;
+        positive("vicon.kalman_jerk_psd", self.kalman_jerk_psd, 1e9)?;
+        positive(
+            "vicon.kalman_position_sigma_m",
+            self.kalman_position_sigma_m,
+            10.0,
+        )?;
         if self.source == SourceKind::Replay && self.replay_file.is_empty() {
             return Err(invalid(
                 "vicon.replay_file",

@@ -8,6 +8,7 @@
 use super::*;
 use crate::datagram::name_from_str;
 use crate::sim::Rng;
+use controller::config::ViconConfig;
 use std::f64::consts::{FRAC_PI_2, PI};
 
 fn tf(ox: f64, oy: f64, h: f64, scale: f64) -> Transform {
@@ -25,6 +26,7 @@ fn lim(window: usize) -> Limits {
         fit_window: window,
         max_speed: 60.0,
         max_accel: 50.0,
+        kalman: None,
     }
 }
 
@@ -213,6 +215,7 @@ fn velocity_error_on_noisy_trajectories_meets_the_stated_bound() {
             fit_window: window,
             max_speed: 60.0,
             max_accel: 500.0,
+            kalman: None,
         };
         let mut track = Track::default();
         let mut rng = Rng::new(window as u64 * 7 + 1);
@@ -363,5 +366,304 @@ fn wrap_is_in_range() {
                 || ((a - w) / (2.0 * PI)).fract().abs() > 1.0 - 1e-9
         );
         assert!((unwrap_near(a, w) - a).abs() < 1e-9);
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Kalman filter against the least-squares fit
+
+fn mat_mul(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    let mut c = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            for k in 0..3 {
+                c[i][j] += a[i][k] * b[k][j];
+            }
+        }
+    }
+    c
+}
+
+fn mat_t(a: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    let mut t = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            t[j][i] = a[i][j];
+        }
+    }
+    t
+}
+
+/// The Kalman filter's stated accuracy on an object with (nearly) no jerk: the steady
+/// gain K from the Riccati recursion, then the error covariance of the estimate from the
+/// measurement noise alone, Sigma = A Sigma A' + K r K' with A = (I - K H) F (iterated to
+/// convergence). Returns (sigma_v, sigma_a): the velocity and acceleration error standard
+/// deviations per axis. Written apart from the filter (same model, its own recursion).
+fn kalman_theory(q: f64, sigma: f64, rate: f64) -> (f64, f64) {
+    let dt = 1.0 / rate;
+    let f = [[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]];
+    let qm = process_noise(q, dt);
+    let r = sigma * sigma;
+    let mut p = [[1.0, 0.0, 0.0], [0.0, 100.0, 0.0], [0.0, 0.0, 100.0]];
+    let mut k = [0.0; 3];
+    for _ in 0..20_000 {
+        let mut pp = mat_mul(&mat_mul(&f, &p), &mat_t(&f));
+        for i in 0..3 {
+            for j in 0..3 {
+                pp[i][j] += qm[i][j];
+            }
+        }
+        let s = pp[0][0] + r;
+        k = [pp[0][0] / s, pp[1][0] / s, pp[2][0] / s];
+        for i in 0..3 {
+            for j in 0..3 {
+                p[i][j] = pp[i][j] - k[i] * pp[0][j];
+            }
+        }
+    }
+    let mut ikh = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    for i in 0..3 {
+        ikh[i][0] -= k[i];
+    }
+    let a = mat_mul(&ikh, &f);
+    let mut sig = [[0.0; 3]; 3];
+    for _ in 0..20_000 {
+        let mut n = mat_mul(&mat_mul(&a, &sig), &mat_t(&a));
+        for i in 0..3 {
+            for j in 0..3 {
+                n[i][j] += k[i] * r * k[j];
+            }
+        }
+        sig = n;
+    }
+    (sig[1][1].sqrt(), sig[2][2].sqrt())
+}
+
+/// A 4 m lane change over 3 s (cosine), starting at 1 s, at 20 m/s: (y, vy) at time t.
+fn lane_change(t: f64) -> (f64, f64) {
+    let u = ((t - 1.0) / 3.0).clamp(0.0, 1.0);
+    let y = 2.0 + 2.0 * (1.0 - (PI * u).cos());
+    let vy = if (0.0..1.0).contains(&u) {
+        2.0 * PI / 3.0 * (PI * u).sin()
+    } else {
+        0.0
+    };
+    (y, vy)
+}
+
+/// Feeds 100 Hz samples of `truth(t) -> (x, y)` with position noise `sigma` (seed `seed`)
+/// and returns the estimated (t, vx, vy) of every accepted frame.
+fn run_estimator(
+    l: &Limits,
+    sigma: f64,
+    seed: u64,
+    frames: u64,
+    truth: impl Fn(f64) -> (f64, f64),
+) -> Vec<(f64, f64, f64)> {
+    let t = tf(0.0, 0.0, 0.0, 0.001);
+    let mut track = Track::default();
+    let mut rng = Rng::new(seed);
+    let mut out = Vec::new();
+    for f in 1..frames {
+        let time = f as f64 / 100.0;
+        let (x, y) = truth(time);
+        let r = raw(x + sigma * rng.normal(), y + sigma * rng.normal(), 0.0);
+        assert_eq!(track.update(&r, f, &t, l), Update::Accepted);
+        let e = track.estimate().unwrap();
+        out.push((time, e.vx, e.vy));
+    }
+    out
+}
+
+#[test]
+fn kalman_filter_meets_its_stated_bound_and_beats_the_fit_on_noise_at_a_stated_lag() {
+    let sigma = 0.002;
+    let q = ViconConfig::default().kalman_jerk_psd;
+    let kalman = Limits {
+        kalman: Some(KalmanParams {
+            jerk_psd: q,
+            position_sigma: sigma,
+        }),
+        ..lim(5)
+    };
+    let lsq = lim(5);
+    let (sv, sa) = kalman_theory(q, sigma, 100.0);
+    // 1. The stated bound, on 20 000 noisy frames of a slowly accelerating object.
+    let straight = |t: f64| {
+        (
+            10.0 * t + 0.5 * (0.2 * t).sin(),
+            6.0 + 0.05 * (0.3 * t).sin(),
+        )
+    };
+    let true_v = |t: f64| (10.0 + 0.1 * (0.2 * t).cos(), 0.015 * (0.3 * t).cos());
+    let rms = |est: &[(f64, f64, f64)]| {
+        let (mut s2, mut n, mut bias, mut worst) = (0.0, 0.0, 0.0, 0.0f64);
+        for &(t, vx, vy) in est.iter().skip(200) {
+            let (tx, ty) = true_v(t);
+            s2 += (vx - tx).powi(2) + (vy - ty).powi(2);
+            bias += vx - tx;
+            worst = worst.max((vx - tx).abs()).max((vy - ty).abs());
+            n += 2.0;
+        }
+        ((s2 / n).sqrt(), bias / (n / 2.0), worst)
+    };
+    let (k_rms, k_bias, k_worst) = rms(&run_estimator(&kalman, sigma, 5, 20_000, straight));
+    let (l_rms, _, _) = rms(&run_estimator(&lsq, sigma, 5, 20_000, straight));
+    println!(
+        "2 mm noise, 100 Hz: Kalman (jerk psd {q}) velocity rms {k_rms:.4} m/s (theory {sv:.4}, \
+         worst {k_worst:.4}, bias {k_bias:.5}); least squares (window 5) {l_rms:.4} m/s; \
+         Kalman acceleration sigma {sa:.3} m/s^2"
+    );
+    assert!((k_rms / sv - 1.0).abs() < 0.1, "rms {k_rms} vs theory {sv}");
+    assert!(k_worst < 5.5 * sv, "worst {k_worst} vs {sv}");
+    assert!(k_bias.abs() < 0.05 * sv, "bias {k_bias}");
+    assert!(
+        k_rms < 0.5 * l_rms,
+        "Kalman {k_rms} not below half the fit's {l_rms}"
+    );
+    // 2. Lag under a lane change, without noise: the delay that best aligns the estimated
+    // vy with the true one; and the vy error during the manoeuvre with noise.
+    let lc = |t: f64| (20.0 * t, lane_change(t).0);
+    let lag_ms = |est: &[(f64, f64, f64)]| -> f64 {
+        (0..200)
+            .map(|d| {
+                let tau = d as f64 * 1e-3;
+                let e: f64 = est
+                    .iter()
+                    .filter(|(t, _, _)| (0.5..5.0).contains(t))
+                    .map(|&(t, _, vy)| (vy - lane_change(t - tau).1).powi(2))
+                    .sum();
+                (e, d as f64)
+            })
+            .fold((f64::INFINITY, 0.0), |a, b| if b.0 < a.0 { b } else { a })
+            .1
+    };
+    let manoeuvre_rms = |est: &[(f64, f64, f64)]| -> f64 {
+        let v: Vec<f64> = est
+            .iter()
+            .filter(|(t, _, _)| (1.0..4.5).contains(t))
+            .map(|&(t, _, vy)| (vy - lane_change(t).1).powi(2))
+            .collect();
+        (v.iter().sum::<f64>() / v.len() as f64).sqrt()
+    };
+    let (k_lag, l_lag) = (
+        lag_ms(&run_estimator(&kalman, 0.0, 1, 600, lc)),
+        lag_ms(&run_estimator(&lsq, 0.0, 1, 600, lc)),
+    );
+    let (k_m, l_m) = (
+        manoeuvre_rms(&run_estimator(&kalman, sigma, 9, 600, lc)),
+        manoeuvre_rms(&run_estimator(&lsq, sigma, 9, 600, lc)),
+    );
+    println!(
+        "lane change (4 m in 3 s): lag Kalman {k_lag} ms, least squares {l_lag} ms; \
+         vy rms during it with 2 mm noise: Kalman {k_m:.4} m/s, least squares {l_m:.4} m/s"
+    );
+    assert!(k_lag <= 60.0, "Kalman lag {k_lag} ms");
+    assert!(
+        k_m < l_m,
+        "Kalman {k_m} vs least squares {l_m} during the lane change"
+    );
+}
+
+/// The track's filter against a textbook Kalman filter written here (standard covariance
+/// update, explicit matrices), on 3000 noisy frames with gaps of 1-4 frames: the same
+/// velocities and accelerations to 1e-9 at every frame.
+#[test]
+fn kalman_filter_equals_a_textbook_filter_step_by_step() {
+    let (q, sigma) = (20.0, 0.002);
+    let l = Limits {
+        kalman: Some(KalmanParams {
+            jerk_psd: q,
+            position_sigma: sigma,
+        }),
+        ..lim(5)
+    };
+    let t = tf(0.0, 0.0, 0.0, 0.001);
+    let mut track = Track::default();
+    let mut rng = Rng::new(77);
+    let r = sigma * sigma;
+    // Textbook filter state, per axis, started like the track's (two-point velocity).
+    let mut xs = [[0.0f64; 3]; 2];
+    let mut p = [[0.0f64; 3]; 3];
+    let mut last: Option<(u64, [f64; 2])> = None;
+    let mut frame = 0u64;
+    for k in 0..3000u64 {
+        frame += 1 + (k * 7 % 11) / 8; // gaps of up to 2 frames now and then
+        let time = frame as f64 / 100.0;
+        let truth = [10.0 * time + 0.3 * time * time, 2.0 + (0.5 * time).sin()];
+        let z = [
+            truth[0] + sigma * rng.normal(),
+            truth[1] + sigma * rng.normal(),
+        ];
+        assert_eq!(
+            track.update(&raw(z[0], z[1], 0.0), frame, &t, &l),
+            Update::Accepted
+        );
+        let e = *track.estimate().unwrap();
+        match last {
+            None => {}
+            Some((f0, z0)) if k == 1 => {
+                let dt = (frame - f0) as f64 / 100.0;
+                for a in 0..2 {
+                    xs[a] = [z[a], (z[a] - z0[a]) / dt, 0.0];
+                }
+                p = [
+                    [r, r / dt, 0.0],
+                    [r / dt, 2.0 * r / (dt * dt), 0.0],
+                    [0.0, 0.0, 2500.0],
+                ];
+            }
+            Some((f0, _)) => {
+                let dt = (frame - f0) as f64 / 100.0;
+                let f = [[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]];
+                let qm = [
+                    [
+                        q * dt.powi(5) / 20.0,
+                        q * dt.powi(4) / 8.0,
+                        q * dt.powi(3) / 6.0,
+                    ],
+                    [
+                        q * dt.powi(4) / 8.0,
+                        q * dt.powi(3) / 3.0,
+                        q * dt.powi(2) / 2.0,
+                    ],
+                    [q * dt.powi(3) / 6.0, q * dt.powi(2) / 2.0, q * dt],
+                ];
+                let mut pp = mat_mul(&mat_mul(&f, &p), &mat_t(&f));
+                for i in 0..3 {
+                    for j in 0..3 {
+                        pp[i][j] += qm[i][j];
+                    }
+                }
+                let s = pp[0][0] + r;
+                let kg = [pp[0][0] / s, pp[1][0] / s, pp[2][0] / s];
+                for a in 0..2 {
+                    let mut pred = [0.0; 3];
+                    for i in 0..3 {
+                        pred[i] = (0..3).map(|j| f[i][j] * xs[a][j]).sum();
+                    }
+                    let innov = z[a] - pred[0];
+                    for i in 0..3 {
+                        xs[a][i] = pred[i] + kg[i] * innov;
+                    }
+                }
+                for i in 0..3 {
+                    for j in 0..3 {
+                        p[i][j] = pp[i][j] - kg[i] * pp[0][j];
+                    }
+                }
+            }
+        }
+        last = Some((frame, z));
+        if k >= 1 {
+            let want = [xs[0][1], xs[1][1], xs[0][2], xs[1][2]];
+            let got = [e.vx, e.vy, e.ax, e.ay];
+            for (g, w) in got.iter().zip(want) {
+                assert!(
+                    (g - w).abs() < 1e-9 * (1.0 + w.abs()),
+                    "frame {frame}: {got:?} vs {want:?}"
+                );
+            }
+        }
     }
 }

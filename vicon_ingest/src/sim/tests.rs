@@ -60,6 +60,9 @@ fn cfg_with_ids(s: &Scenario) -> Config {
 fn round_trip_to_the_truth(extra: &str) -> crate::assemble::Stats {
     let s = scenario(extra, TWO);
     let mut cfg = cfg_with_ids(&s);
+    // The fit is exact for the quadratic pieces of the lane change (the bounds below);
+    // the Kalman filter has its own test in estimate::tests.
+    cfg.vicon.estimator = controller::config::Estimator::LeastSquares;
     // A non-trivial Vicon placement of the road.
     cfg.vicon.transform.origin_x_mm = 12_345.0;
     cfg.vicon.transform.origin_y_mm = -6_789.0;
