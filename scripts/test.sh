@@ -3,10 +3,11 @@
 # binaries the system tests start, then runs every test of the workspace.
 #
 # What the tests need beyond the Rust toolchain: systemd-nspawn and systemd-analyze (the
-# deployment tests), the DejaVu fonts (plots), cyclictest (the real-time benchmark's test)
-# and the local LLM venv (the bridge's end-to-end test). When one is missing, this runs
-# .ci/install-deps if it can (root with apt-get); otherwise it says what is missing and
-# how to get it, and the tests that need it print SKIPPED.
+# deployment tests), the DejaVu fonts (plots), cyclictest (the real-time benchmark's test),
+# the local LLM venv (the bridge's end-to-end test) and iceoryx2's Python binding (the
+# Python client's live test). When one is missing, this runs .ci/install-deps if it can
+# (root with apt-get); otherwise it says what is missing and how to get it, and the tests
+# that need it print SKIPPED.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -17,6 +18,8 @@ command -v cyclictest >/dev/null 2>&1 || missing+=("cyclictest (Debian: rt-tests
 [ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || missing+=("DejaVu fonts (Debian: fonts-dejavu-core)")
 venv="${CORRA_LLM_VENV:-target/llm-venv}"
 [ -x "$venv/bin/python" ] || missing+=("the local LLM venv $venv (scripts/local_llm/setup.sh)")
+target/py-venv/bin/python -c "import iceoryx2" >/dev/null 2>&1 ||
+  missing+=("the Python client's venv target/py-venv with iceoryx2==0.10.0 (.ci/install-deps)")
 
 if [ ${#missing[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
