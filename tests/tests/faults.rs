@@ -278,6 +278,11 @@ fn start_all(w: &mut World) {
     w.sb.spawn("corra-controller", &[]);
     w.sb.spawn("llm-bridge", &[]);
     w.sb.spawn("vicon-ingest", &[]);
+    wait_for_normal(w);
+}
+
+/// Waits for the first normal command (20 s at most).
+fn wait_for_normal(w: &mut World) {
     let normal = w.run_until(Duration::from_secs(20), |c| c.mode == MODE_NORMAL);
     assert!(
         normal.is_some(),
@@ -1461,10 +1466,5 @@ fn frame_jumps_header_only_datagrams_and_a_junk_flood_from_the_allowed_sender_co
 fn start_all_but_ingest(w: &mut World) {
     w.sb.spawn("corra-controller", &[]);
     w.sb.spawn("llm-bridge", &[]);
-    let normal = w.run_until(Duration::from_secs(20), |c| c.mode == MODE_NORMAL);
-    assert!(
-        normal.is_some(),
-        "no MODE_NORMAL command within 20 s\n{}",
-        w.logs()
-    );
+    wait_for_normal(w);
 }
