@@ -184,6 +184,24 @@ fn publish<T: Copy + core::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
     }
 }
 
+/// The traffic-frame publisher with its latency figures and error count.
+struct FramePublisher {
+    port: Pub<TrafficFrame>,
+    latency: Latency,
+    errors: u64,
+}
+
+impl FramePublisher {
+    /// Publishes one completed frame, timing the publish; a failure is counted.
+    fn publish_frame(&mut self, f: &TrafficFrame) {
+        let t = monotonic_ns();
+        if !publish(&self.port, f) {
+            self.errors += 1;
+        }
+        self.latency.record(monotonic_ns().saturating_sub(t));
+    }
+}
+
 struct SimThread {
     handle: std::thread::JoinHandle<Result<()>>,
     done: Arc<AtomicBool>,
@@ -297,7 +315,11 @@ fn run(args: &Args) -> Result<()> {
 
     let ipc_cfg = ipc::config(&cfg.ipc.prefix, &cfg.ipc.root_path)?;
     let node = ipc::node("vicon_ingest", &ipc_cfg)?;
-    let frame_pub = ipc::publisher::<TrafficFrame>(&node, service::TRAFFIC_FRAME)?;
+    let mut frames_out = FramePublisher {
+        port: ipc::publisher::<TrafficFrame>(&node, service::TRAFFIC_FRAME)?,
+        latency: Latency::new(),
+        errors: 0,
+    };
     let health_pub = ipc::publisher::<Health>(&node, service::HEALTH)?;
 
     let (mut source, code, sim): (Box<dyn Source>, u32, Option<SimThread>) = match cfg.vicon.source
@@ -308,7 +330,13 @@ fn run(args: &Args) -> Result<()> {
                 .bind
                 .parse()
                 .map_err(|e| anyhow!("vicon.bind {:?}: {e}", cfg.vicon.bind))?;
-            let s = UdpSource::bind(addr).with_context(|| format!("binding UDP {addr}"))?;
+            let s = UdpSource::bind(addr).with_context(|| {
+                format!("vicon.bind = \"{addr}\": cannot bind (is it this computer's address on the Vicon network?)")
+            })?;
+            eprintln!(
+                "vicon-ingest: receiving on UDP {addr}, kernel receive buffer {} bytes",
+                s.recv_buffer_bytes()
+            );
             (Box::new(s), SOURCE_UDP, None)
         }
         SourceKind::Replay => {
@@ -352,13 +380,20 @@ fn run(args: &Args) -> Result<()> {
         None => None,
     };
 
-    let allow = Allowlist::new(&cfg.vicon.allowed_senders);
-    let mut asm = Assembler::new(&cfg.vicon, code);
+    // The simulator sends from loopback to an ephemeral loopback port: only it is allowed
+    // there, whatever `vicon.allowed_senders` names for the live stream.
+    let allow = if cfg.vicon.source == SourceKind::Sim {
+        Allowlist::new(&["127.0.0.1".to_string()])
+    } else {
+        Allowlist::new(&cfg.vicon.allowed_senders)
+    };
+    // Obstacle candidates must be on the road, with half a lane of margin.
+    let lane_w = cfg.road.lane_width;
+    let road_w = f64::from(cfg.road.n_lanes) * lane_w;
+    let mut asm = Assembler::new(&cfg.vicon, code).with_road(-0.5 * lane_w, road_w + 0.5 * lane_w);
     let start = monotonic_ns();
     let mut reporter = HealthReporter::new(start);
     let mut parse_lat = Latency::new();
-    let mut publish_lat = Latency::new();
-    let mut publish_errors = 0u64;
     let health_period_ns = (1e9 / cfg.controller.health_rate_hz) as u64;
     let mut next_health = start;
     let deadline = args.duration.map(|d| start + (d * 1e9) as u64);
@@ -379,11 +414,7 @@ fn run(args: &Args) -> Result<()> {
         }
         if sim.as_ref().is_some_and(|s| s.done.load(Ordering::Relaxed)) {
             // Publish what is pending, then stop.
-            asm.poll(u64::MAX, &mut |f| {
-                if !publish(&frame_pub, f) {
-                    publish_errors += 1;
-                }
-            });
+            asm.poll(u64::MAX, &mut |f| frames_out.publish_frame(f));
             break;
         }
         if now >= next_health {
@@ -437,8 +468,8 @@ fn run(args: &Args) -> Result<()> {
                 state,
                 asm.stats(),
                 &parse_lat,
-                &publish_lat,
-                publish_errors,
+                &frames_out.latency,
+                frames_out.errors,
                 &extra,
             );
             publish(&health_pub, h);
@@ -449,7 +480,11 @@ fn run(args: &Args) -> Result<()> {
             wait = wait.min(due);
         }
         match source.recv(&mut buf, Duration::from_nanos(wait.max(50_000)))? {
-            Received::Datagram { len, from } => {
+            Received::Datagram {
+                len,
+                from,
+                recorded_ns,
+            } => {
                 let t0 = monotonic_ns();
                 let a0 = allocations();
                 let bytes = buf.get(..len).unwrap_or(&[]);
@@ -462,35 +497,22 @@ fn run(args: &Args) -> Result<()> {
                     asm.count_reject(Reject::SenderNotAllowed);
                     continue;
                 }
-                asm.datagram(bytes, t0, &mut |f| {
-                    let t1 = monotonic_ns();
-                    parse_lat.record(t1.saturating_sub(t0));
-                    if !publish(&frame_pub, f) {
-                        publish_errors += 1;
-                    }
-                    publish_lat.record(monotonic_ns().saturating_sub(t1));
+                // The admission rule judges timing by arrival times: a replay's own,
+                // whatever its speed, so that it decides as the live run did.
+                asm.datagram_at(bytes, t0, recorded_ns.unwrap_or(t0), &mut |f| {
+                    parse_lat.record(monotonic_ns().saturating_sub(t0));
+                    frames_out.publish_frame(f);
                 });
                 path_allocs += allocations() - a0;
                 path_datagrams += 1;
             }
             Received::Timeout => {}
             Received::End => {
-                asm.poll(u64::MAX, &mut |f| {
-                    if !publish(&frame_pub, f) {
-                        publish_errors += 1;
-                    }
-                });
+                asm.poll(u64::MAX, &mut |f| frames_out.publish_frame(f));
                 break;
             }
         }
-        let now = monotonic_ns();
-        asm.poll(now, &mut |f| {
-            let t1 = monotonic_ns();
-            if !publish(&frame_pub, f) {
-                publish_errors += 1;
-            }
-            publish_lat.record(monotonic_ns().saturating_sub(t1));
-        });
+        asm.poll(monotonic_ns(), &mut |f| frames_out.publish_frame(f));
     }
     stop.store(true, Ordering::Relaxed);
     if let Some(r) = recorder.as_mut() {
@@ -502,12 +524,12 @@ fn run(args: &Args) -> Result<()> {
         STATE_STOPPING,
         asm.stats(),
         &parse_lat,
-        &publish_lat,
-        publish_errors,
+        &frames_out.latency,
+        frames_out.errors,
         &[],
     );
     publish(&health_pub, h);
-    print_summary(asm.stats(), &parse_lat, &publish_lat);
+    print_summary(asm.stats(), &parse_lat, &frames_out.latency);
     if let Some(s) = &sim {
         eprintln!(
             "vicon-ingest: simulator: {} new commands, {} collision steps (ground truth), min ego-obstacle gap {:.3} m",
@@ -531,14 +553,16 @@ fn print_summary(st: &Stats, parse: &Latency, publish: &Latency) {
         .map(|r| format!("{}={}", r.metric(), st.rejects.get(*r)))
         .collect();
     eprintln!(
-        "vicon-ingest: {} frames from {} datagrams; missing frames {} in {} gaps (max {}); restarts {}; frame wraps {}; occluded {}; outliers {}; rejected {} [{}]; parse p50/p99 {:.1}/{:.1} us; publish p50/p99 {:.1}/{:.1} us",
+        "vicon-ingest: {} frames from {} datagrams; missing frames {} in {} gaps (max {}); restarts {}; jumps followed {}; frame wraps {}; obstacle evictions {}; occluded {}; outliers {}; rejected {} [{}]; parse p50/p99 {:.1}/{:.1} us; publish p50/p99 {:.1}/{:.1} us",
         st.frames,
         st.datagrams,
         st.frames_missing,
         st.gap_events,
         st.max_gap_frames,
         st.restarts,
+        st.jumps_followed,
         st.frame_wraps,
+        st.evictions,
         st.occluded,
         st.outliers,
         st.rejects.total(),
