@@ -1,4 +1,4 @@
-//! Constrained DDP for the CorrA problem (paper section IV, `shared/design/ocp.md`).
+//! Constrained DDP for the CorrA problem (paper section IV, `docs/ocp.md`).
 //!
 //! - Dynamics `s' = A s + B u` (double integrator per axis), quadratic cost; all the
 //!   nonlinearity is in the state-dependent control bounds of [`crate::corridor`].
@@ -164,8 +164,7 @@ pub struct Ddp {
     /// (`min_step`, or `retry_min_step` in a retry) only the full step is tried. With
     /// `ls_start = 0` (the default) the full step is always tried first (near the solution
     /// it converges); the steps between 1/2 and `f alpha` that plain halving would try
-    /// first rarely pass after a short step. Measured in session 9 (`docs/core.md`) with
-    /// `f = 8`: the bench's 200 cold solves at N = 48 with 9 obstacles took 28 % fewer
+    /// first rarely pass after a short step. Measured (`docs/core.md`) with `f = 8`: the bench's 200 cold solves at N = 48 with 9 obstacles took 28 % fewer
     /// stage evaluations and 3 % more iterations (39 at the cap instead of 34), costs
     /// 0.6 % lower in geometric mean (18 solves worse by more than 1e-6, the worst 2.2x,
     /// 19 better); the closed loop's Table II warm p99 at N = 48 0.60-0.70 ms instead of
@@ -179,8 +178,7 @@ pub struct Ddp {
     /// (raised, or lowered when that search's last complete trial moved less than the
     /// tolerance), the curvature flag (off after a failure) and the sweeps' pins differ.
     /// A shorter retry also has fewer chances to end on a trial below the tolerance, so
-    /// `mu` is raised more often. Measured in session 9 (`docs/core.md`) against
-    /// full-depth retries: the bench's 200 cold solves at N = 48 with 9 obstacles took
+    /// `mu` is raised more often. Measured (`docs/core.md`) against full-depth retries: the bench's 200 cold solves at N = 48 with 9 obstacles took
     /// 24 % fewer stage evaluations for costs equal in geometric mean (1 - 2e-5; 9 solves
     /// worse by more than 1e-6, the worst by 5.5 %, 13 better); its warm steps are
     /// unchanged; the closed loop's Table II warm p99 at N = 48 fell from 1.6-1.7 to
@@ -199,10 +197,10 @@ pub struct Ddp {
     /// the iteration cap they ran to the cap nearly every iteration, ~1100 backward passes
     /// per solve); a settled one is the start of the next iteration's. Not in cold solves
     /// ([`Ddp::next_solve_cold`]) nor while the nominal has crossed bounds. On by default
-    /// since session 7 (`docs/core.md`): off in session 6, when closed-loop runs collided
+    /// (`docs/core.md`): with the plain minimum-risk manoeuvre, closed-loop runs collided
     /// with them on seeds 2 and 4 of six experiment seeds (2 runs with the sweeps alone, 3
-    /// with the earlier infeasible exit too), which the minimum-risk manoeuvre's evasive
-    /// target fixed.
+    /// with the earlier infeasible exit too); the manoeuvre's evasive target removed
+    /// those collisions.
     pub pin_sweeps: u32,
     /// Settled pins carry over to the next solve (an MPC warm step), not only to the
     /// next iteration of the same solve.
@@ -216,9 +214,8 @@ pub struct Ddp {
     /// (default [`INFEASIBLE_PATIENCE`]).
     pub infeasible_patience: u32,
     /// A line search that fails while the nominal has crossed bounds ends the solve as
-    /// infeasible at once (on by default since session 7; with the patience of 4 instead
-    /// of session 6's 8 it makes the bench's infeasible warm steps ~4x cheaper;
-    /// `docs/core.md`).
+    /// infeasible at once (on by default; with a patience of 4 instead of 8 it makes the
+    /// bench's infeasible warm steps ~4x cheaper; `docs/core.md`).
     pub infeasible_on_fail: bool,
     /// Per-iteration trace of the last solve: (cost, step norm, alpha, crossing); alpha = 0
     /// when no step was accepted.
@@ -1076,8 +1073,8 @@ impl Ddp {
             }
             // Lowered also after a failed line search whose last (shortest) trial moved
             // less than the tolerance. Raising it after every failed search instead (as
-            // a plain Levenberg-Marquardt rule would) was measured in session 8 and not
-            // kept: Table I 202 of 240 closed-loop scenes against 206 without it (docs/core.md).
+            // a plain Levenberg-Marquardt rule would) was measured and not kept: Table I
+            // 202 of 240 closed-loop scenes against 207 without it (docs/core.md).
             if accepted || self.stats.last_step_norm < tol {
                 mu = if mu > 1e-9 { mu * self.mu_shrink } else { 0.0 };
             } else {

@@ -1,4 +1,4 @@
-//! The problem parameters of `shared/design/ocp.md`, derived once from the configuration.
+//! The problem parameters of `docs/ocp.md`, derived once from the configuration.
 
 use crate::config::{Config, PredictionModel};
 

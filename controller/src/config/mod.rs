@@ -1,6 +1,6 @@
 //! The one configuration format of the whole system (TOML, read once at start-up).
 //!
-//! Every section has defaults (the full-scale values of `shared/design/ocp.md`), so a file
+//! Every section has defaults (the full-scale values of `docs/ocp.md`), so a file
 //! only needs what differs; unknown keys are refused (`deny_unknown_fields`), and
 //! [`Config::validate`] checks every value against its allowed range, naming the key, the
 //! value and the range on error. Shipped examples: `configs/full_scale.toml` and

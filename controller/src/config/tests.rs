@@ -165,7 +165,7 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
         "[solver]\nactive_set_sweeps = 0\ninfeasible_patience = 8\nstop_crossed_on_failed_search = false\n",
         "off.toml",
     )
-    .expect("the session-6 solver settings are valid");
+    .expect("the solver settings of that config are valid");
     let mpc = crate::mpc::Mpc::new(&crate::Params::from_config(&off));
     let ddp = mpc.solver();
     assert_eq!(
