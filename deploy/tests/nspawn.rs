@@ -191,7 +191,8 @@ fn nspawn_install_sh_installs_starts_and_purges() {
         bind(&bin, "/opt/bins"),
         bind(&test, "/opt/test"),
         format!("--bind={}:/out", out.display()),
-        // The vehicle config binds UDP 0.0.0.0:51001: keep it off the host's network.
+        // The vehicle config binds UDP 192.168.10.2:51001: the scenario gives the
+        // container's own network that address, off the host's.
         "--private-network".to_string(),
     ];
     let status = boot(&stage, &args, "corra-install-test.target");
@@ -210,6 +211,7 @@ fn nspawn_install_sh_installs_starts_and_purges() {
     let g = |k: &str| f.get(k).cloned().unwrap_or_default();
     assert_eq!(g("done"), "1", "scenario did not finish\n{context}");
     assert_eq!(g("install1_rc"), "0", "{context}");
+    assert_eq!(g("vicon_addr"), "1", "the Vicon address on lo\n{context}");
     for s in SERVICES {
         assert_eq!(g(&format!("active1_{s}")), "active", "{s}\n{context}");
         assert_eq!(

@@ -9,6 +9,11 @@ wait_for() { local n=$(( $1 * 10 )); shift; for _ in $(seq 1 "$n"); do "$@" && r
 active() { [ "$(systemctl is-active "$1")" = active ]; }
 services="corra-vicon-ingest.service corra-controller.service corra-llm-bridge.service"
 : > "$out/facts.txt"
+# The shipped vehicle config binds the vehicle computer's address on the Vicon network
+# (192.168.10.2): the container's private network gets that address, as the vehicle has.
+ip link set lo up 2>/dev/null
+ip addr add 192.168.10.2/32 dev lo 2>/dev/null
+fact vicon_addr "$(ip -o addr show dev lo | grep -c '192.168.10.2/')"
 
 /src/deploy/install.sh --bin-dir /opt/bins --prefix /opt/corra --start > "$out/install1.log" 2>&1
 fact install1_rc $?
