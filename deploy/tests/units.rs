@@ -1,6 +1,8 @@
 //! Offline checks of the deployment files in `deploy/`: `systemd-analyze verify` with no
 //! output at all, `systemd-analyze security --offline` under stated thresholds, the rules
-//! of `shared/notes/realtime.md` on the unit contents, the consistency of the iceoryx2
+//! that shared memory and real time need on the unit contents (`RemoveIPC=no`, no
+//! `PrivateTmp=`/`DynamicUser=`, no `Requires=` between services, the controller's
+//! capabilities and memlock limit; `docs/deploy.md`), the consistency of the iceoryx2
 //! root path across units, tmpfiles rule and configs, and a staged run of `install.sh`.
 //!
 //! Tools that are missing make a test print SKIPPED with the reason, unless the variable
@@ -243,6 +245,12 @@ fn units_follow_the_realtime_notes() {
         assert!(
             get(&u, "Service", "Restart").is_some(),
             "{s}: no restart policy"
+        );
+        // A configuration the daemon cannot use exits 78 (EX_CONFIG): no restart loop.
+        assert_eq!(
+            get(&u, "Service", "RestartPreventExitStatus"),
+            Some("78"),
+            "{s}"
         );
         for k in ["PrivateTmp", "DynamicUser"] {
             assert!(get(&u, "Service", k).is_none(), "{s} must not set {k}=");

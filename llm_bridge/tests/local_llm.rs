@@ -7,7 +7,8 @@
 //! published advice is either the model's valid vector or the rules' vector marked as a
 //! fallback with its reason.
 //!
-//! Without the venv the test fails when `CI` is set and otherwise prints a skip message.
+//! Without the venv the test fails when `CI` is set and otherwise prints SKIPPED (visible
+//! without `--nocapture`).
 
 mod support;
 
@@ -30,8 +31,12 @@ fn real_small_model_end_to_end() {
         if std::env::var_os("CI").is_some() {
             panic!("local LLM venv missing: CI must run scripts/local_llm/setup.sh first");
         }
-        eprintln!(
-            "SKIP real_small_model_end_to_end: no local LLM venv (run scripts/local_llm/setup.sh)"
+        // Straight to the process's stderr: the harness captures `eprintln!` of passing
+        // tests, and a skip must be seen without `--nocapture`.
+        use std::io::Write as _;
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED real_small_model_end_to_end: no local LLM venv (run scripts/local_llm/setup.sh)"
         );
         return;
     };
@@ -119,10 +124,13 @@ fn real_small_model_end_to_end() {
     );
     let world = World::new(&sb);
     sb.spawn_bridge(&[], &[]);
-    let (a, _) = world.advice_until(Duration::from_secs(120), |a| {
-        world.frames.send_copy(scene_a(1)).unwrap();
-        a.decision_seq >= 1
-    });
+    let (a, _) = world.advice_until_ticking(
+        Duration::from_secs(120),
+        || {
+            world.frames.send_copy(scene_a(1)).unwrap();
+        },
+        |a| a.decision_seq >= 1,
+    );
     let a = a.unwrap_or_else(|| panic!("no advice within 120 s; log:\n{}", sb.log()));
     eprintln!(
         "llm-bridge advice: source {} reason {} detail {:?} lambdas {:?}",
