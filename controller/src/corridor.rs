@@ -1,4 +1,4 @@
-//! The sigmoid safe corridor of `shared/design/ocp.md`: obstacle prediction over the
+//! The sigmoid safe corridor of `docs/ocp.md`: obstacle prediction over the
 //! horizon, per-obstacle sigmoid pulses oriented by lambda, the min/max composition into
 //! the upper boundary `y~l_k(x)` and the lower boundary `y~r_k(x)`, and the state-dependent
 //! control bounds with their first derivatives with respect to the state.

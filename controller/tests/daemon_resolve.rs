@@ -369,12 +369,12 @@ fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_not_called_infea
 /// LLM advises passing above the car (-1), which the road does not allow (`y_i + c >
 /// y_hi`). At the ego's current speed the car stays ahead, so the check passes; warm
 /// started from the accelerating plan the solver ends `Infeasible`, though a cold solve of
-/// the same vector from the same state is not (it stays behind the car). The solve from
-/// the warm start ends crossed; the feasibility test then gives the phase-1 start that
-/// stays behind, and the LLM's vector is kept. (Replaces the test that asserted the
-/// resolve by the rules after that false `infeasible`.)
+/// the same vector from the same state is not (it stays behind the car). By default
+/// (`Mpc::phase1_warm` off) the warm step's crossed solve is reported infeasible and the
+/// rules' vector gets its cold solve; with it on, the feasibility test gives the phase-1
+/// start that stays behind, and the LLM's vector is kept.
 #[test]
-fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_kept() {
+fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_kept_with_warm_phase1() {
     let mut c = Config::default();
     c.road.n_lanes = 2;
     c.validate().unwrap();
@@ -383,9 +383,13 @@ fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_kept(
     let mut e: State = [0.0, 2.0, 20.0, 0.0];
     let mut car: State = [40.0, 6.0, 21.0, 0.0];
     let mut ctl = Controller::from_config(&c);
+    let mut ctl_off = Controller::from_config(&c);
+    ctl.mpc_mut().phase1_warm = true;
     let mut now = NOW;
     for cycle in 0..20 {
         let cmd = step(&mut ctl, &frame(now, e, &[(1, car)]), None, now);
+        let cmd_off = step(&mut ctl_off, &frame(now, e, &[(1, car)]), None, now);
+        assert_eq!((cmd_off.ux, cmd_off.uy), (cmd.ux, cmd.uy), "cycle {cycle}");
         assert_eq!(
             (cmd.mode, cmd.lambda[0].lambda),
             (MODE_NORMAL, 1),
@@ -433,6 +437,13 @@ fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_kept(
     assert_eq!((cmd.mode, cmd.reason), (MODE_NORMAL, CMD_REASON_OK));
     assert!(cmd.solve_status != SOLVE_INFEASIBLE);
     assert_eq!((n.infeasible, n.minimum_risk), (0, 0));
+    // The default: the warm step's crossed solve counts as infeasible and the rules'
+    // vector is solved cold instead.
+    let cmd = step(&mut ctl_off, &frame(now, e, &scene), Some(&a), now);
+    let n = ctl_off.counters();
+    assert_eq!((n.lambda_llm, n.llm_resolved_by_rules), (1, 1));
+    assert_eq!(used(&cmd)[0].2, LAMBDA_SRC_RULES);
+    assert_eq!(cmd.mode, MODE_NORMAL);
 }
 
 /// When the rules' vector is infeasible too, the re-solve does not rescue the cycle: the

@@ -223,6 +223,11 @@ impl Controller {
         &self.counters
     }
 
+    /// The MPC, for its settings (e.g. [`Mpc::phase1_warm`]).
+    pub fn mpc_mut(&mut self) -> &mut Mpc {
+        &mut self.mpc
+    }
+
     /// One control cycle. `frame` / `advice` are the newest ones received so far (None:
     /// never received), `now_ns` the cycle's start on CLOCK_MONOTONIC. Writes every field
     /// of `out`.
