@@ -106,6 +106,23 @@ const START_KP: f64 = 1.0;
 const START_KD: f64 = 2.0;
 const START_KV: f64 = 0.5;
 
+/// The lateral target of the start laws at stage `k`: `y` clamped into the corridor common
+/// to stages `k..k + START_LOOKAHEAD` (`window(j)`: stage `j`'s lower and upper boundary at
+/// the x the start expects there), or the middle of that intersection when it is empty.
+fn lookahead_target(y: f64, k: usize, n: usize, window: impl Fn(usize) -> (f64, f64)) -> f64 {
+    let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+    for j in k..(k + START_LOOKAHEAD).min(n) {
+        let (l, h) = window(j);
+        lo = lo.max(l);
+        hi = hi.min(h);
+    }
+    if lo <= hi {
+        y.clamp(lo, hi)
+    } else {
+        0.5 * (lo + hi)
+    }
+}
+
 /// A cold start inside the corridor, into `out[..n]`: a clamped rollout from `ego` that
 /// steers smoothly towards the corridor it will meet over the next [`START_LOOKAHEAD`]
 /// stages (along its current speed), instead of zero controls that drive straight into
@@ -123,17 +140,10 @@ pub fn corridor_start(
     let dt = p.dt;
     let mut s = *ego;
     for (k, o) in out.iter_mut().enumerate().take(n) {
-        let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
-        for j in k..(k + START_LOOKAHEAD).min(n) {
+        let target = lookahead_target(s[1], k, n, |j| {
             let lat = corr.lateral(j, s[0] + s[2] * (j - k) as f64 * dt);
-            lo = lo.max(lat.lower);
-            hi = hi.min(lat.upper);
-        }
-        let target = if lo <= hi {
-            s[1].clamp(lo, hi)
-        } else {
-            0.5 * (lo + hi)
-        };
+            (lat.lower, lat.upper)
+        });
         let b = corr.bounds_value(k, &s);
         if b.crossed_axis().is_some() {
             return false;
@@ -188,18 +198,9 @@ pub fn phase1_start_with(
     }
     let mut s = *ego;
     for k in 0..n {
-        let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
-        for j in k..(k + START_LOOKAHEAD).min(n) {
-            let x = xs.get(j).map_or(s[0], |q| q[0]);
-            let (l, h) = corr.boundaries(j, x);
-            lo = lo.max(l);
-            hi = hi.min(h);
-        }
-        let target = if lo <= hi {
-            s[1].clamp(lo, hi)
-        } else {
-            0.5 * (lo + hi)
-        };
+        let target = lookahead_target(s[1], k, n, |j| {
+            corr.boundaries(j, xs.get(j).map_or(s[0], |q| q[0]))
+        });
         let b = corr.bounds_value(k, &s);
         if b.crossed_axis().is_some() {
             return false;
