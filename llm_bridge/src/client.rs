@@ -376,20 +376,29 @@ mod tests {
         assert!(e.contains("llm.providers.l.reasoning_max_length"), "{e}");
     }
 
-    #[test]
-    fn provider_debug_does_not_show_the_key() {
-        let cfg = ProviderConfig {
-            base_url: "http://127.0.0.1:1/v1".into(),
+    /// A provider config with `model = "m"` and every optional setting off.
+    fn test_config(
+        base_url: &str,
+        output: OutputMode,
+        api_key_env: Option<&str>,
+    ) -> ProviderConfig {
+        ProviderConfig {
+            base_url: base_url.to_string(),
             model: "m".into(),
             temperature: None,
-            output: OutputMode::Text,
+            output,
             reasoning_effort: None,
             max_completion_tokens: None,
             reasoning_max_length: None,
             credential: None,
             api_key_file: None,
-            api_key_env: Some("K".into()),
-        };
+            api_key_env: api_key_env.map(String::from),
+        }
+    }
+
+    #[test]
+    fn provider_debug_does_not_show_the_key() {
+        let cfg = test_config("http://127.0.0.1:1/v1", OutputMode::Text, Some("K"));
         let p = Provider::new("p", cfg, Ok(Some(Secret::new("sk-abcdef123456"))));
         let text = format!("{p:?}");
         assert!(!text.contains("sk-abcdef"), "{text}");
@@ -448,18 +457,7 @@ mod tests {
     }
 
     fn keyed_provider(base_url: &str) -> Provider {
-        let cfg = ProviderConfig {
-            base_url: base_url.to_string(),
-            model: "m".into(),
-            temperature: None,
-            output: OutputMode::JsonSchema,
-            reasoning_effort: None,
-            max_completion_tokens: None,
-            reasoning_max_length: None,
-            credential: None,
-            api_key_file: None,
-            api_key_env: Some("K".into()),
-        };
+        let cfg = test_config(base_url, OutputMode::JsonSchema, Some("K"));
         Provider::new("fake", cfg, Ok(Some(Secret::new(FAKE_KEY))))
     }
 
@@ -585,18 +583,11 @@ mod tests {
                 let _ = s.write_all(b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\n\r\n{}");
             }
         });
-        let cfg = ProviderConfig {
-            base_url: format!("https://127.0.0.1:{port}/v1"),
-            model: "m".into(),
-            temperature: None,
-            output: OutputMode::JsonSchema,
-            reasoning_effort: None,
-            max_completion_tokens: None,
-            reasoning_max_length: None,
-            credential: None,
-            api_key_file: None,
-            api_key_env: None,
-        };
+        let cfg = test_config(
+            &format!("https://127.0.0.1:{port}/v1"),
+            OutputMode::JsonSchema,
+            None,
+        );
         let p = Provider::new("tls", cfg, Ok(None));
         assert!(p.unusable.is_none(), "https providers are usable");
         let limits = CallLimits {
