@@ -187,11 +187,18 @@ proptest! {
             Verdict::Infeasible { stage, .. } => {
                 let found = sampled_open_profile(&sc, stage, seed);
                 prop_assert!(found.is_none(), "certificate at stage {stage}, but {:?} keeps it open: {sc:?}", found);
-                prop_assert!(
-                    matches!(lam_check, Err(LambdaIssue::Infeasible { stage: s, .. }) if s == stage)
-                        || matches!(lam_check, Err(LambdaIssue::ThroughObstacle { .. })),
-                    "check_lambda {lam_check:?} against the certificate at stage {stage}"
-                );
+                // check_lambda's own test (`Feasibility::certify`) prunes its outer
+                // approximation differently, so its first empty stage may differ from
+                // `decide`'s; each must be a certificate: sampling finds no profile open
+                // up to its stage either.
+                match lam_check {
+                    Err(LambdaIssue::Infeasible { stage: s, .. }) => {
+                        let found = sampled_open_profile(&sc, s, seed);
+                        prop_assert!(found.is_none(), "check_lambda's certificate at stage {s}, but {:?} keeps it open: {sc:?}", found);
+                    }
+                    Err(LambdaIssue::ThroughObstacle { .. }) => {}
+                    other => prop_assert!(false, "check_lambda {other:?} against the certificate at stage {stage}"),
+                }
             }
             Verdict::Feasible => {
                 let r = check_phase1(&sc, &f, &corr);
