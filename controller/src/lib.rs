@@ -8,6 +8,7 @@ pub mod corridor;
 pub mod daemon;
 pub mod ddp;
 pub mod feasibility;
+pub mod ipddp;
 pub mod lambda;
 pub mod mpc;
 pub mod problem;

@@ -25,6 +25,7 @@
 use crate::corridor::Corridor;
 use crate::ddp::Ddp;
 use crate::feasibility::{Feasibility, Verdict};
+use crate::ipddp::Ipddp;
 use crate::problem::{Control, Obstacle, Params, State};
 use shm_types::MAX_HORIZON;
 
@@ -300,6 +301,12 @@ pub struct Mpc {
     /// region the solver creeps to the cap. Off, the same run gives 2.65 % minimum-risk
     /// steps, 4.2 % at the cap, 0.81 m/s and 0.64 ms.
     pub phase1_warm: bool,
+    /// Whether a solve that stops at the iteration cap is continued by the interior-point
+    /// solver ([`crate::ipddp`]) from its plan, within what is left of the time budget;
+    /// its plan replaces the capped one when it is cheaper (default true).
+    pub polish: bool,
+    ip: Ipddp,
+    ip_plan: Box<Plan>,
 }
 
 impl Mpc {
@@ -324,6 +331,9 @@ impl Mpc {
             verdict: None,
             phase1: false,
             phase1_warm: false,
+            polish: true,
+            ip: Ipddp::new(),
+            ip_plan: Box::default(),
         }
     }
 
@@ -454,9 +464,48 @@ impl Mpc {
                 info.status = SolveStatus::Infeasible { stage, axis };
             }
         }
+        if self.polish && info.status == SolveStatus::IterationCap {
+            self.polish_capped(&p, ego, n, clock, t_step, &mut info);
+        }
         std::mem::swap(&mut self.plan, &mut *self.scratch);
         let u0 = self.plan.controls.first().copied().unwrap_or([0.0; 2]);
         (u0, info)
+    }
+
+    /// Continues a capped solve (its plan in `scratch`) with the interior-point solver,
+    /// within what is left of the time budget since `t_step`; a cheaper plan that
+    /// crosses no bound replaces the capped one, and `Converged` is reported when the
+    /// interior-point solve converged.
+    fn polish_capped(
+        &mut self,
+        p: &Params,
+        ego: &State,
+        n: usize,
+        clock: &dyn Clock,
+        t_step: u64,
+        info: &mut SolveInfo,
+    ) {
+        let used = clock.now_ns().saturating_sub(t_step);
+        let left = p.time_budget_ns.saturating_sub(used);
+        let start = self.scratch.controls.get(..n).unwrap_or(&[]);
+        let r = self.ip.solve(
+            p,
+            &self.corridor,
+            ego,
+            start,
+            &mut self.ip_plan,
+            clock,
+            left,
+        );
+        info.iterations = info.iterations.saturating_add(r.iterations);
+        info.solve_ns = clock.now_ns().saturating_sub(t_step);
+        if r.started && r.crossed.is_none() && r.cost.is_finite() && r.cost <= info.cost {
+            std::mem::swap(&mut self.scratch, &mut self.ip_plan);
+            info.cost = r.cost;
+            if r.converged {
+                info.status = SolveStatus::Converged;
+            }
+        }
     }
 
     /// Runs the feasibility test (into `verdict`) and, when it finds a profile, writes the

@@ -224,3 +224,24 @@ fn feasibility_and_phase1_steps_do_not_allocate() {
     assert!(seen[0] > 0 && seen[1] > 0 && seen[3] > 0, "{seen:?}");
     assert_eq!(total, 0);
 }
+
+/// Capped MPC steps continued by the interior-point polish (a low iteration cap makes
+/// every crowded cold step stop at it) allocate nothing; the polish is seen to run.
+#[test]
+fn interior_point_polish_does_not_allocate() {
+    let mut p = params(3, 48);
+    p.max_iterations = 5;
+    let o = traffic();
+    let mut mpc = Mpc::new(&p);
+    let (mut total, mut polished) = (0, 0);
+    for i in 0..40 {
+        let x0 = [0.0, 2.0 + (i % 9) as f64, 10.0 + (i % 17) as f64, 0.0];
+        let lam = [-1i8, 1, 1, -1, 1, 1, -1, -1, 1];
+        mpc.reset();
+        let (info, n) = count(|| mpc.step(&x0, &o, &lam, 0.0, &NoClock).1);
+        total += n;
+        polished += usize::from(info.iterations > p.max_iterations);
+    }
+    assert!(polished > 0, "no step reached the polish");
+    assert_eq!(total, 0, "{total} heap allocations in 40 polished steps");
+}

@@ -20,34 +20,13 @@ use core_common::check_independent;
 use serde_json::Value;
 use std::path::PathBuf;
 
-/// Problems that stop at the iteration cap (50) on a feasible plan, with the reason.
-const KNOWN_CAPPED: &[(&str, &str)] = &[
-    (
-        "l2_o3_N24",
-        "the zero start crosses the corridor; from the phase-1 start the clamped line search creeps (cost +32 %)",
-    ),
-    (
-        "l2_o7_N48",
-        "the zero start crosses the corridor; from the phase-1 start the clamped line search creeps (cost 3.7x)",
-    ),
-    (
-        "l2_o9_N32",
-        "recovers from its crossed zero start, then creeps (its plan is 53 % cheaper than IPOPT's)",
-    ),
-    ("l3_o9_N40", "the clamped line search creeps (cost +3.2e-5)"),
-    (
-        "l3_o9_N48",
-        "the clamped line search creeps (its plan is 17 % cheaper than IPOPT's)",
-    ),
-    ("l4_o9_N40", "the clamped line search creeps (cost +4.4 %)"),
-];
+/// Problems that stop at the iteration cap on a feasible plan, with the reason.
+const KNOWN_CAPPED: &[(&str, &str)] = &[(
+    "l2_o7_N48",
+    "the zero start crosses the corridor; from the phase-1 start the active-set DDP and the interior-point polish head for a local optimum 2.5x IPOPT's, and the polish stops at its cap (KKT error 3e-4 at barrier 1.8e-6)",
+)];
 /// Problems whose cost is above IPOPT's by more than 1e-6 relative, with the reason.
-const KNOWN_ABOVE: &[(&str, &str)] = &[
-    ("l2_o3_N24", "at the iteration cap (see KNOWN_CAPPED)"),
-    ("l2_o7_N48", "at the iteration cap (see KNOWN_CAPPED)"),
-    ("l3_o9_N40", "at the iteration cap (see KNOWN_CAPPED)"),
-    ("l4_o9_N40", "at the iteration cap (see KNOWN_CAPPED)"),
-];
+const KNOWN_ABOVE: &[(&str, &str)] = &[("l2_o7_N48", "at the iteration cap (see KNOWN_CAPPED)")];
 
 fn data() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/reference")
@@ -215,6 +194,124 @@ fn reference_set_matches_or_beats_ipopt() {
         }
     }
     for (n, _) in KNOWN_ABOVE {
+        if !above_names.iter().any(|c| c == n) {
+            failures.push(format!("{n}: listed as above IPOPT but not above"));
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// Problems on which the interior-point solver alone, from the phase-1 start, ends above
+/// IPOPT's cost, with the reason.
+const IP_KNOWN_ABOVE: &[(&str, &str)] = &[
+    (
+        "l2_o7_N48",
+        "a local optimum 2.5x IPOPT's, reached from the phase-1 profile; not converged in 200 iterations",
+    ),
+    (
+        "l3_o9_N40",
+        "converges to a local optimum 2x IPOPT's from the phase-1 profile (the active-set DDP from zero controls finds IPOPT's)",
+    ),
+];
+
+/// The interior-point solver on its own ([`controller::ipddp`], the feasible variant) from
+/// the phase-1 start of every problem of the reference set: it converges, its plan is
+/// feasible by the independent check, and its cost is at most IPOPT's (1 + 1e-6) except
+/// [`IP_KNOWN_ABOVE`]. Prints iterations and rollouts per problem.
+#[test]
+fn interior_point_from_phase1_matches_ipopt() {
+    use controller::corridor::Corridor;
+    use controller::feasibility::{Feasibility, Verdict};
+    use controller::ipddp::Ipddp;
+    use controller::mpc::{Plan, phase1_start};
+    let mut names: Vec<String> = std::fs::read_dir(data().join("scenarios"))
+        .expect("scenarios")
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".json"))
+        .collect();
+    names.sort();
+    let mut ip = Ipddp::new();
+    let mut feas = Feasibility::new();
+    let mut plan = Plan::default();
+    let mut failures = Vec::new();
+    let mut above_names = Vec::new();
+    let (mut iters, mut solved) = (Vec::new(), 0);
+    for name in &names {
+        let read = |dir: &str| -> Value {
+            serde_json::from_str(&std::fs::read_to_string(data().join(dir).join(name)).unwrap())
+                .unwrap()
+        };
+        let (s, r) = (read("scenarios"), read("ref"));
+        let stem = name.trim_end_matches(".json");
+        let (p, x0, obs, lam) = problem(&s);
+        let mut corr = Corridor::new(&p);
+        corr.build_within_reach(&p, &obs, &lam, &x0);
+        let v = feas.decide(&p, &corr, &x0);
+        assert_eq!(
+            v,
+            Verdict::Feasible,
+            "{stem}: every reference problem is feasible"
+        );
+        let mut init = vec![[0.0; 2]; p.n];
+        assert!(
+            phase1_start(
+                &p,
+                &corr,
+                &x0,
+                feas.profile(),
+                feas.profile_states(),
+                &mut init,
+                p.n
+            ),
+            "{stem}: phase-1 start"
+        );
+        let info = ip.solve(&p, &corr, &x0, &init, &mut plan, &NoClock, u64::MAX);
+        let ipopt_ok = r["success"].as_bool().unwrap_or(false);
+        let ipopt = f(&r["cost"], "cost");
+        let rel = (info.cost - ipopt) / ipopt.abs().max(1e-12);
+        println!(
+            "{stem}: converged {} after {} iterations, {} rollouts, cost {:.9e} (IPOPT {:.9e}, relative {rel:+.2e}), barrier {:.1e}, KKT error {:.1e}",
+            info.converged, info.iterations, info.rollouts, info.cost, ipopt, info.mu, info.kkt
+        );
+        if !info.started {
+            failures.push(format!(
+                "{stem}: the phase-1 start is not strictly feasible"
+            ));
+            continue;
+        }
+        if let Err(e) = check_independent(
+            &p,
+            &obs,
+            &lam,
+            &x0,
+            &plan.states[..=plan.n],
+            &plan.controls[..plan.n],
+            1e-6,
+        ) {
+            failures.push(format!("{stem}: plan not feasible: {e}"));
+        }
+        let known = IP_KNOWN_ABOVE.iter().any(|(n, _)| *n == stem);
+        if info.converged {
+            solved += 1;
+            iters.push(info.iterations);
+        } else if !known {
+            failures.push(format!("{stem}: not converged"));
+        }
+        if ipopt_ok && rel > 1e-6 {
+            above_names.push(stem.to_string());
+            if !known {
+                failures.push(format!("{stem}: cost {rel:+.2e} relative above IPOPT's"));
+            }
+        }
+    }
+    iters.sort_unstable();
+    println!(
+        "interior point from phase 1: {solved} of {} converged, iterations p50 {} max {}",
+        names.len(),
+        iters.get(iters.len() / 2).copied().unwrap_or(0),
+        iters.last().copied().unwrap_or(0)
+    );
+    for (n, _) in IP_KNOWN_ABOVE {
         if !above_names.iter().any(|c| c == n) {
             failures.push(format!("{n}: listed as above IPOPT but not above"));
         }
