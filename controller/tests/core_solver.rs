@@ -641,6 +641,8 @@ fn corridor_cold_start_beats_zero_controls() {
         let mut res = Vec::new();
         for corridor in [true, false] {
             let mut mpc = Mpc::new(&p);
+            // The active-set DDP's starts are compared: no interior-point polish.
+            mpc.polish = false;
             mpc.cold_start = corridor;
             let (_, info) = mpc.step(&x0, &o, &l, 0.0, &NoClock);
             assert_honest_plan(
@@ -1051,6 +1053,8 @@ fn cold_solves_against(set: impl Fn(&mut Ddp, bool)) -> ColdAb {
         let mut res = Vec::new();
         for (i, first) in [true, false].into_iter().enumerate() {
             let mut mpc = Mpc::new(&p);
+            // The active-set DDP's own settings are compared: no interior-point polish.
+            mpc.polish = false;
             set(mpc.solver_mut().0, first);
             let (_, info) = mpc.step(&x0, &o, &l, 0.0, &NoClock);
             assert_honest_plan(&p, &mpc, &x0, info, &format!("seed {seed} first {first}"));
