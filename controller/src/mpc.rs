@@ -330,8 +330,8 @@ impl Mpc {
             guide: Box::new([[0.0; 2]; MAX_HORIZON]),
             verdict: None,
             phase1: false,
-            phase1_warm: false,
-            polish: true,
+            phase1_warm: params.phase1_warm,
+            polish: params.interior_point_polish,
             ip: Ipddp::new(),
             ip_plan: Box::default(),
         }

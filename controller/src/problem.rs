@@ -49,6 +49,10 @@ pub struct Params {
     pub active_set_sweeps: u32,
     pub infeasible_patience: u32,
     pub stop_crossed_on_failed_search: bool,
+    /// `solver.interior_point_polish` and `solver.phase1_warm`, applied by
+    /// [`crate::mpc::Mpc::new`].
+    pub interior_point_polish: bool,
+    pub phase1_warm: bool,
 }
 
 impl Params {
@@ -87,6 +91,8 @@ impl Params {
             active_set_sweeps: c.solver.active_set_sweeps,
             infeasible_patience: c.solver.infeasible_patience,
             stop_crossed_on_failed_search: c.solver.stop_crossed_on_failed_search,
+            interior_point_polish: c.solver.interior_point_polish,
+            phase1_warm: c.solver.phase1_warm,
         }
     }
 

@@ -320,6 +320,12 @@ pub struct SolverConfig {
     /// A failed line search of an iterate with crossed bounds stops the solve as
     /// infeasible at once (`Ddp::infeasible_on_fail`).
     pub stop_crossed_on_failed_search: bool,
+    /// A solve that stops at the iteration cap is continued by the interior-point solver
+    /// within the time budget (`Mpc::polish`, default true).
+    pub interior_point_polish: bool,
+    /// A warm MPC step that ends with crossed bounds is solved again from the phase-1
+    /// trajectory when the feasibility test finds a profile (`Mpc::phase1_warm`).
+    pub phase1_warm: bool,
 }
 
 impl Default for SolverConfig {
@@ -331,6 +337,8 @@ impl Default for SolverConfig {
             active_set_sweeps: crate::ddp::PIN_SWEEPS,
             infeasible_patience: crate::ddp::INFEASIBLE_PATIENCE,
             stop_crossed_on_failed_search: crate::ddp::INFEASIBLE_ON_FAIL,
+            interior_point_polish: true,
+            phase1_warm: false,
         }
     }
 }
