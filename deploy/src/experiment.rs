@@ -14,13 +14,14 @@
 
 mod llm;
 mod plots;
+mod shard;
 
 use anyhow::{Context, Result, anyhow, bail};
 use controller::baseline::Baseline;
 use controller::config::Config;
 use controller::daemon::step::Controller as StepController;
 use controller::lambda::{check_lambda, rules_lambda, static_rule};
-use controller::mpc::{Mpc, NoClock, SolveInfo, SolveStatus};
+use controller::mpc::{Mpc, NoClock, SolveInfo};
 use controller::{Control, Obstacle, Params, State};
 use serde_json::{Value, json};
 use shm_types::{
@@ -77,6 +78,60 @@ pub struct ExperimentArgs {
     /// Table II's times are least disturbed with 1.
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
+    /// Run only shard I of N (0-based, 0 <= I < N <= the runs): the scenes whose index i
+    /// has i % N == I. Its results.json names the shard and the sweep, and
+    /// `corra experiment merge` combines the N shards' folders into the unsharded outputs.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<String>,
+    #[command(subcommand)]
+    pub command: Option<ExperimentCommand>,
+}
+
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum ExperimentCommand {
+    /// Combine the output folders of the N `--shard I/N` runs of one sweep into the
+    /// outputs the unsharded run writes (results.json, tables, CSV, plots).
+    Merge(MergeArgs),
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct MergeArgs {
+    /// The shards' output folders (each with results.json and shard_records.json).
+    #[arg(required = true, value_name = "DIR")]
+    pub dirs: Vec<PathBuf>,
+    /// Output folder of the merged results.
+    #[arg(long, default_value = "target/corra-experiment", value_name = "DIR")]
+    pub out: PathBuf,
+}
+
+/// One shard of a sweep: the scenes with index % count == index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Shard {
+    pub fn has(&self, scene: usize) -> bool {
+        scene % self.count == self.index
+    }
+
+    /// Parses `I/N` (0-based I) for a sweep of `runs` scenes.
+    pub fn parse(text: &str, runs: usize) -> Result<Self> {
+        let expected = || {
+            format!(
+                "--shard {text:?}: expected I/N with 0 <= I < N <= {runs} (the --runs), I 0-based (as SLURM_ARRAY_TASK_ID of --array=0-(N-1) or JOB_COMPLETION_INDEX)"
+            )
+        };
+        let (i, n) = text.split_once('/').ok_or_else(|| anyhow!(expected()))?;
+        let (Ok(index), Ok(count)) = (i.trim().parse::<usize>(), n.trim().parse::<usize>()) else {
+            bail!(expected());
+        };
+        if count == 0 || index >= count || count > runs {
+            bail!(expected());
+        }
+        Ok(Self { index, count })
+    }
 }
 
 /// Horizons of Table II (T = 0.25 s: 6, 8, 10, 12 s).
@@ -95,6 +150,7 @@ pub struct Settings {
     pub llm_scenes: usize,
     pub hold: f64,
     pub threads: usize,
+    pub shard: Option<Shard>,
 }
 
 fn settings(a: &ExperimentArgs, cfg: &Config) -> Result<Settings> {
@@ -153,7 +209,13 @@ fn settings(a: &ExperimentArgs, cfg: &Config) -> Result<Settings> {
     if threads == 0 || threads > 256 {
         bail!("--threads {threads}: expected 1..=256");
     }
+    let shard = a
+        .shard
+        .as_deref()
+        .map(|t| Shard::parse(t, runs))
+        .transpose()?;
     Ok(Settings {
+        shard,
         threads,
         runs,
         seed: a.seed,
@@ -403,6 +465,12 @@ pub struct RunResult {
     pub vx: Vec<f64>,
     pub solve_s: Vec<f64>,
     pub iterations: Vec<u32>,
+    /// The solve status of every command (`shm_types::SOLVE_*`): the controller step's
+    /// `solve_status` for CorrA with the rules, `SolveStatus::code` otherwise.
+    pub status: Vec<u32>,
+    /// Every command: the controller was in the minimum-risk manoeuvre (CorrA with the
+    /// rules only; always false otherwise).
+    pub mrm: Vec<bool>,
     pub infeasible_steps: u64,
     pub cap_steps: u64,
     /// Controller cycles in the minimum-risk manoeuvre (CorrA with the rules only).
@@ -458,14 +526,11 @@ fn closed_loop(
             } else {
                 per_cmd as f64 * sim.dt()
             };
-            let (u, iterations, infeasible, capped, secs) = if let Some(d) = daemon.as_deref_mut() {
+            let (u, iterations, status, mrm, secs) = if let Some(d) = daemon.as_deref_mut() {
                 let now_ns = (sim.time_s() * 1e9).round() as u64;
                 let t = Instant::now();
                 d.step(Some(&truth), None, now_ns, &NoClock, &mut out);
                 let secs = t.elapsed().as_secs_f64();
-                if out.mode == MODE_MINIMUM_RISK {
-                    r.mrm_steps += 1;
-                }
                 // The lambdas it used, in the order of `obs`, for the Table II planners.
                 lambdas_for(&p, &ego, &obs, &LambdaMode::Rules, &mut lam);
                 let used = out.lambda.iter().take(out.n_obstacles as usize);
@@ -477,23 +542,20 @@ fn closed_loop(
                 (
                     [out.ux, out.uy],
                     out.iterations,
-                    out.solve_status == SOLVE_INFEASIBLE,
-                    out.solve_status == SOLVE_ITERATION_CAP,
+                    out.solve_status,
+                    out.mode == MODE_MINIMUM_RISK,
                     secs,
                 )
             } else {
                 lambdas_for(&p, &ego, &obs, mode, &mut lam);
                 let (u, info, secs) = planner.step(&ego, &obs, &lam, elapsed);
-                (
-                    u,
-                    info.iterations,
-                    matches!(info.status, SolveStatus::Infeasible { .. }),
-                    info.status == SolveStatus::IterationCap,
-                    secs,
-                )
+                (u, info.iterations, info.status.code(), false, secs)
             };
-            r.infeasible_steps += u64::from(infeasible);
-            r.cap_steps += u64::from(capped);
+            r.infeasible_steps += u64::from(status == SOLVE_INFEASIBLE);
+            r.cap_steps += u64::from(status == SOLVE_ITERATION_CAP);
+            r.mrm_steps += u64::from(mrm);
+            r.status.push(status);
+            r.mrm.push(mrm);
             if let Some(sh) = shadows.as_deref_mut()
                 && n_cmd.is_multiple_of(sh.every)
             {
@@ -630,6 +692,12 @@ impl Progress {
 }
 
 pub fn run(a: &ExperimentArgs) -> Result<()> {
+    if let Some(ExperimentCommand::Merge(m)) = &a.command {
+        let text = shard::merge(m)?;
+        print!("{text}");
+        eprintln!("corra experiment merge: results in {}", m.out.display());
+        return Ok(());
+    }
     let base = match &a.config {
         Some(path) => Config::load(path).map_err(|e| anyhow!("{e}"))?,
         None => Config::default(),
@@ -645,12 +713,122 @@ pub struct Summary {
     pub text: String,
 }
 
+/// The settings every figure of a sweep depends on (after defaults), and the identity of
+/// the sweep: a hash of these settings, the base config and every generated scene of the
+/// sweep (not only a shard's). Shards of one sweep have equal identities.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sweep {
+    pub runs: usize,
+    pub seed: u64,
+    pub providers: Vec<String>,
+    pub duration: f64,
+    pub period: f64,
+    pub table2_every: usize,
+    /// Scenes asked per LLM provider (at most `runs`).
+    pub llm_scenes: usize,
+    pub hold: f64,
+    pub dt: f64,
+    pub n: usize,
+    pub vdx: f64,
+    pub identity: String,
+}
+
+fn sweep_of(base: &Config, st: &Settings, scenes: &[Scene]) -> Sweep {
+    let p0 = Params::from_config(base);
+    let mut sw = Sweep {
+        runs: st.runs,
+        seed: st.seed,
+        providers: st.providers.clone(),
+        duration: st.duration,
+        period: st.period,
+        table2_every: st.table2_every,
+        llm_scenes: st.llm_scenes.min(st.runs),
+        hold: st.hold,
+        dt: p0.dt,
+        n: p0.n,
+        vdx: p0.vdx,
+        identity: String::new(),
+    };
+    // Debug formatting of f64 is exact (shortest round-trip), so equal text means equal
+    // settings; the config's maps are ordered (BTreeMap).
+    let mut text = format!("{sw:?}\n{base:?}\n");
+    for s in scenes {
+        text.push_str(&s.toml);
+    }
+    sw.identity = format!("{:016x}", fnv1a(text.as_bytes()));
+    sw
+}
+
+/// Counts of a CorrA closed loop's commands by how the controller step ended.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StepCounts {
+    pub commands: u64,
+    pub iteration_cap: u64,
+    pub infeasible: u64,
+    pub minimum_risk: u64,
+}
+
+impl RunResult {
+    pub fn counts(&self) -> StepCounts {
+        StepCounts {
+            commands: self.t.len() as u64,
+            iteration_cap: self.cap_steps,
+            infeasible: self.infeasible_steps,
+            minimum_risk: self.mrm_steps,
+        }
+    }
+}
+
+/// The horizons of the solve-status table: Table II's, and the config's own N (the Fig. 4
+/// closed loop) when it is not one of them.
+pub fn status_horizons(n: usize) -> Vec<usize> {
+    let mut v = HORIZONS.to_vec();
+    if !v.contains(&n) {
+        v.push(n);
+        v.sort_unstable();
+    }
+    v
+}
+
+/// What one scene gave the closed loops (Fig. 4, Table II, the solve-status table).
+#[derive(Debug, Clone)]
+pub struct SceneRecord {
+    pub index: usize,
+    pub lanes: u32,
+    pub obstacles: usize,
+    pub density: String,
+    pub corra: RunResult,
+    pub baseline: RunResult,
+    /// CorrA's closed loop at each of `status_horizons` (the one at the config's N is
+    /// `corra`).
+    pub horizon_counts: Vec<(usize, StepCounts)>,
+    /// Table II: wall times (s) and iterations of the side planners' warm steps, in
+    /// `Shadows` order.
+    pub shadow_times: Vec<Vec<f64>>,
+    pub shadow_iters: Vec<Vec<u32>>,
+}
+
+/// Table I: one provider's outcomes by global scene index, in scene order.
+#[derive(Debug, Clone)]
+pub struct ProviderOutcomes {
+    pub provider: String,
+    pub outcomes: Vec<(usize, LambdaOutcome)>,
+}
+
+/// Runs the sweep (or the scenes of `st.shard`) and writes its outputs.
 pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
     std::fs::create_dir_all(st.out.join("scenarios"))
         .with_context(|| format!("creating {}", st.out.display()))?;
-    let scenes: Vec<Scene> = (0..st.runs)
+    // Every scene of the sweep is generated (cheap) for the sweep's identity; a shard runs
+    // its own.
+    let all: Vec<Scene> = (0..st.runs)
         .map(|i| generate(base, st.seed, i, st.duration))
         .collect::<Result<_>>()?;
+    let sweep = sweep_of(base, st, &all);
+    let scenes: Vec<Scene> = all
+        .into_iter()
+        .filter(|s| st.shard.is_none_or(|sh| sh.has(s.index)))
+        .collect();
     for s in &scenes {
         let path = st
             .out
@@ -659,17 +837,15 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         std::fs::write(&path, &s.toml).with_context(|| format!("writing {}", path.display()))?;
     }
     let llm_providers: Vec<&String> = st.providers.iter().filter(|p| *p != "rules").collect();
-    let llm_n = st.llm_scenes.min(scenes.len());
+    // LLMs get the sweep's first `llm_scenes` scenes, whichever shard runs them.
+    let llm_n = scenes.iter().filter(|s| s.index < sweep.llm_scenes).count();
     let rules_in = st.providers.iter().any(|p| p == "rules");
     let total =
         scenes.len() * 2 + if rules_in { scenes.len() } else { 0 } + llm_providers.len() * llm_n;
     let mut prog = Progress::new(total);
 
-    // Fig. 4 and Table II.
-    let p0 = Params::from_config(base);
-    let mut shadow_times: Vec<Vec<f64>> = vec![Vec::new(); HORIZONS.len() * 2];
-    let mut shadow_iters: Vec<Vec<u32>> = vec![Vec::new(); HORIZONS.len() * 2];
-    let mut runs: Vec<(usize, bool, RunResult)> = Vec::new();
+    // Fig. 4, Table II and the solve-status table.
+    let horizons = status_horizons(sweep.n);
     // Scenes in parallel, merged in scene order: the same results for any thread count.
     let progress = std::sync::Mutex::new(&mut prog);
     let per_scene = in_parallel(&scenes, st.threads, |s| -> Result<_> {
@@ -683,32 +859,38 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             st.period,
             Some(&mut sh),
         )?;
+        let mut horizon_counts = Vec::new();
+        for &n in &horizons {
+            let counts = if n == p.n {
+                rc.counts()
+            } else {
+                let mut sn = s.clone();
+                sn.cfg.horizon.steps = n as u32;
+                closed_loop(&sn, true, &LambdaMode::Rules, st.duration, st.period, None)?.counts()
+            };
+            horizon_counts.push((n, counts));
+        }
         tick(&progress, &format!("scene {} corra", s.index));
         let rb = closed_loop(s, false, &LambdaMode::Rules, st.duration, st.period, None)?;
         tick(&progress, &format!("scene {} baseline", s.index));
-        Ok((rc, rb, sh.times, sh.iterations))
+        Ok(SceneRecord {
+            index: s.index,
+            lanes: s.cfg.road.n_lanes,
+            obstacles: s.scenario.obstacles.len(),
+            density: s.density.to_string(),
+            corra: rc,
+            baseline: rb,
+            horizon_counts,
+            shadow_times: sh.times,
+            shadow_iters: sh.iterations,
+        })
     });
-    for (s, out) in scenes.iter().zip(per_scene) {
-        let (rc, rb, times, iterations) = out?;
-        for (i, (t, it)) in times.iter().zip(&iterations).enumerate() {
-            shadow_times[i].extend_from_slice(t);
-            shadow_iters[i].extend_from_slice(it);
-        }
-        runs.push((s.index, true, rc));
-        runs.push((s.index, false, rb));
-    }
+    let records: Vec<SceneRecord> = per_scene.into_iter().collect::<Result<_>>()?;
 
     // Table I.
-    let mut rows: Vec<LambdaRow> = Vec::new();
-    let mut lambda_csv = String::from(
-        "provider,scene,lanes,obstacles,valid,check_ok,collision_steps,success,agrees_rules,latency_ms,reason\n",
-    );
+    let mut lambda: Vec<ProviderOutcomes> = Vec::new();
     let mut local = None;
     for prov in &st.providers {
-        let mut row = LambdaRow {
-            provider: prov.clone(),
-            ..Default::default()
-        };
         let asker: Option<llm::Asker> = if prov == "rules" {
             None
         } else if prov == "local" {
@@ -729,13 +911,92 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         // The rules' scenes in parallel; an LLM is asked one scene at a time.
         let threads = if asker.is_some() { 1 } else { st.threads };
         let progress = std::sync::Mutex::new(&mut prog);
-        let outcomes = in_parallel(scenes.get(..n).unwrap_or(&[]), threads, |s| {
+        let asked = scenes.get(..n).unwrap_or(&[]);
+        let outcomes = in_parallel(asked, threads, |s| {
             let o = lambda_outcome(s, asker.as_ref(), st);
             tick(&progress, &format!("lambda {prov} scene {}", s.index));
             o
         });
-        for (s, o) in scenes.iter().zip(outcomes) {
-            let o = o?;
+        let outcomes = asked
+            .iter()
+            .zip(outcomes)
+            .map(|(s, o)| o.map(|o| (s.index, o)))
+            .collect::<Result<_>>()?;
+        lambda.push(ProviderOutcomes {
+            provider: prov.clone(),
+            outcomes,
+        });
+    }
+    drop(local);
+
+    let mut out = report(&sweep, &records, &lambda);
+    let footer = match st.shard {
+        None => format!("{} threads", st.threads),
+        Some(sh) => {
+            out.json["shard"] = shard::write_records(&st.out, &sweep, sh, &records, &lambda)?;
+            format!(
+                "{} threads; shard {}/{} of sweep {}",
+                st.threads, sh.index, sh.count, sweep.identity
+            )
+        }
+    };
+    let text = write_outputs(&st.out, out, &footer)?;
+    Ok(Summary { text })
+}
+
+/// The tables, JSON, CSV texts and runs of a set of scene records, before writing.
+pub struct Outputs {
+    text: String,
+    json: Value,
+    runs_csv: String,
+    solve_csv: String,
+    lambda_csv: String,
+    profile_csv: String,
+    runs: Vec<(usize, bool, RunResult)>,
+    json_solve: Vec<Value>,
+    vdx: f64,
+}
+
+fn status_name(code: u32) -> &'static str {
+    match code {
+        shm_types::SOLVE_CONVERGED => "converged",
+        SOLVE_ITERATION_CAP => "iteration_cap",
+        shm_types::SOLVE_TIME_BUDGET => "time_budget",
+        SOLVE_INFEASIBLE => "infeasible",
+        shm_types::SOLVE_NOT_RUN => "not_run",
+        _ => "unknown",
+    }
+}
+
+/// Tables, JSON and CSV from the records (in scene order). A merge of shards calls this
+/// with the union of their records, so its outputs are those of the unsharded run.
+pub fn report(sw: &Sweep, records: &[SceneRecord], lambda: &[ProviderOutcomes]) -> Outputs {
+    let mut runs: Vec<(usize, bool, RunResult)> = Vec::new();
+    let mut shadow_times: Vec<Vec<f64>> = vec![Vec::new(); HORIZONS.len() * 2];
+    let mut shadow_iters: Vec<Vec<u32>> = vec![Vec::new(); HORIZONS.len() * 2];
+    for s in records {
+        for (i, (t, it)) in s.shadow_times.iter().zip(&s.shadow_iters).enumerate() {
+            if let (Some(at), Some(ai)) = (shadow_times.get_mut(i), shadow_iters.get_mut(i)) {
+                at.extend_from_slice(t);
+                ai.extend_from_slice(it);
+            }
+        }
+        runs.push((s.index, true, s.corra.clone()));
+        runs.push((s.index, false, s.baseline.clone()));
+    }
+    let by_index: std::collections::BTreeMap<usize, &SceneRecord> =
+        records.iter().map(|s| (s.index, s)).collect();
+    let mut rows: Vec<LambdaRow> = Vec::new();
+    let mut lambda_csv = String::from(
+        "provider,scene,lanes,obstacles,valid,check_ok,collision_steps,success,agrees_rules,latency_ms,reason\n",
+    );
+    for po in lambda {
+        let prov = &po.provider;
+        let mut row = LambdaRow {
+            provider: prov.clone(),
+            ..Default::default()
+        };
+        for (index, o) in &po.outcomes {
             row.scenes += 1;
             row.by_lanes[o.lanes.min(4)].0 += 1;
             if o.valid {
@@ -758,8 +1019,7 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             }
             let _ = writeln!(
                 lambda_csv,
-                "{prov},{},{},{},{},{},{},{success},{},{},\"{}\"",
-                s.index,
+                "{prov},{index},{},{},{},{},{},{success},{},{},\"{}\"",
                 o.lanes,
                 o.obstacles,
                 o.valid,
@@ -772,7 +1032,6 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         }
         rows.push(row);
     }
-    drop(local);
 
     // Outputs.
     let mut text = String::new();
@@ -780,7 +1039,7 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
     let _ = writeln!(
         text,
         "\nTable I: lambda success rate (success = valid vector, check_lambda passes, {} s closed loop of CorrA with it held: no collision)",
-        st.hold
+        sw.hold
     );
     let _ = writeln!(
         text,
@@ -828,14 +1087,18 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             "latency_ms_p50": finite(quantile(&r.latency_ms, 0.5)),
         }));
     }
-    if llm_providers.iter().any(|_| true) {
-        let _ = writeln!(text, "(LLM providers: the first {llm_n} scenes only)");
+    if sw.providers.iter().any(|p| p != "rules") {
+        let _ = writeln!(
+            text,
+            "(LLM providers: the first {} scenes only)",
+            sw.llm_scenes
+        );
     }
 
     let _ = writeln!(
         text,
         "\nTable II: solve time of warm MPC steps, T = {} s, on identical inputs (CorrA's closed loops, every {} periods), no time budget",
-        p0.dt, st.table2_every
+        sw.dt, sw.table2_every
     );
     let _ = writeln!(
         text,
@@ -856,7 +1119,7 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
                 quantile(&t, 1.0),
                 mean(t.iter().copied()),
             );
-            let hs = *n as f64 * p0.dt;
+            let hs = *n as f64 * sw.dt;
             let _ = writeln!(
                 text,
                 "{:<8} {:>4} {:>8} {:>11.4} {:>11.4} {:>11.4} {:>12} {:>10}",
@@ -887,11 +1150,11 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
     let _ = writeln!(
         text,
         "\nFig. 4 comparison: closed loop on {} scenes of {} s, command every {} ms, N = {}, desired speed {} m/s",
-        scenes.len(),
-        st.duration,
-        st.period * 1e3,
-        p0.n,
-        p0.vdx
+        records.len(),
+        sw.duration,
+        sw.period * 1e3,
+        sw.n,
+        sw.vdx
     );
     let _ = writeln!(
         text,
@@ -951,14 +1214,14 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         }));
     }
     for (idx, corra, r) in &runs {
-        let s = &scenes[*idx];
+        let Some(s) = by_index.get(idx) else { continue };
         let sol: Vec<f64> = r.solve_s.iter().map(|v| v * 1e3).collect();
         let (p50, p99) = (quantile(&sol, 0.5), quantile(&sol, 0.99));
         let _ = writeln!(
             runs_csv,
             "{idx},{},{},{},{},{},{},{},{},{},{},{p50},{p99},{},{},{},{},{},{}",
-            s.cfg.road.n_lanes,
-            s.scenario.obstacles.len(),
+            s.lanes,
+            s.obstacles,
             s.density,
             planner_name(*corra),
             r.mean_speed_deficit,
@@ -981,7 +1244,7 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
                 .unwrap_or_default()
         );
         json_runs.push(json!({
-            "scene": idx, "lanes": s.cfg.road.n_lanes, "obstacles": s.scenario.obstacles.len(),
+            "scene": idx, "lanes": s.lanes, "obstacles": s.obstacles,
             "density": s.density, "planner": planner_name(*corra),
             "mean_speed_deficit": finite(r.mean_speed_deficit), "mean_speed": finite(r.mean_speed),
             "time_to_pass": r.time_to_pass, "collision_steps": r.collision_steps,
@@ -994,24 +1257,117 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
 
     let mut json = json!({
         "settings": {
-            "runs": st.runs, "seed": st.seed, "providers": st.providers, "duration_s": st.duration,
-            "period_s": st.period, "table2_every": st.table2_every, "llm_scenes": llm_n, "hold_s": st.hold,
-            "dt": p0.dt, "n": p0.n, "desired_speed": p0.vdx,
+            "runs": sw.runs, "seed": sw.seed, "providers": sw.providers, "duration_s": sw.duration,
+            "period_s": sw.period, "table2_every": sw.table2_every, "llm_scenes": sw.llm_scenes, "hold_s": sw.hold,
+            "dt": sw.dt, "n": sw.n, "desired_speed": sw.vdx,
         },
         "table1_lambda": json_rows,
         "table2_solve": json_solve,
         "fig4": json_fig4,
         "runs": json_runs,
     });
+    status_table(sw, records, &mut text, &mut json);
+    let mut profile_csv = String::from("scene,planner,t,x,y,vx,solve_status,minimum_risk\n");
+    for (idx, corra, r) in &runs {
+        for i in 0..r.t.len() {
+            let _ = writeln!(
+                profile_csv,
+                "{idx},{},{},{},{},{},{},{}",
+                planner_name(*corra),
+                r.t[i],
+                r.x[i],
+                r.y[i],
+                r.vx[i],
+                status_name(r.status.get(i).copied().unwrap_or(0)),
+                r.mrm.get(i).copied().unwrap_or(false)
+            );
+        }
+    }
+    Outputs {
+        text,
+        json,
+        runs_csv,
+        solve_csv,
+        lambda_csv,
+        profile_csv,
+        runs,
+        json_solve,
+        vdx: sw.vdx,
+    }
+}
+
+/// The solve-status table: per horizon, CorrA's closed-loop commands (the controller step
+/// with the rules, as Fig. 4) that ended at the iteration cap, were reported infeasible, or
+/// were in the minimum-risk manoeuvre, summed over the scenes, with their shares of all
+/// commands. The three overlap (an infeasible step starts the manoeuvre).
+fn status_table(sw: &Sweep, records: &[SceneRecord], text: &mut String, json: &mut Value) {
+    let _ = writeln!(
+        text,
+        "\nCorrA closed-loop commands by solve outcome, per horizon ({} scenes; N = {} is the Fig. 4 loop)",
+        records.len(),
+        sw.n
+    );
+    let _ = writeln!(
+        text,
+        "{:<8} {:>4} {:>9} {:>20} {:>20} {:>20}",
+        "horizon", "N", "commands", "iteration cap", "infeasible", "minimum risk"
+    );
+    let mut rows = Vec::new();
+    for n in status_horizons(sw.n) {
+        let mut c = StepCounts::default();
+        for s in records {
+            if let Some((_, k)) = s.horizon_counts.iter().find(|(h, _)| *h == n) {
+                c.commands += k.commands;
+                c.iteration_cap += k.iteration_cap;
+                c.infeasible += k.infeasible;
+                c.minimum_risk += k.minimum_risk;
+            }
+        }
+        let share = |k: u64| k as f64 / c.commands.max(1) as f64;
+        let cell = |k: u64| format!("{k} ({:.2} %)", 100.0 * share(k));
+        let hs = n as f64 * sw.dt;
+        let _ = writeln!(
+            text,
+            "{:<8} {:>4} {:>9} {:>20} {:>20} {:>20}",
+            format!("{hs} s"),
+            n,
+            c.commands,
+            cell(c.iteration_cap),
+            cell(c.infeasible),
+            cell(c.minimum_risk)
+        );
+        rows.push(json!({
+            "horizon_s": hs, "n": n, "commands": c.commands,
+            "iteration_cap": c.iteration_cap, "iteration_cap_share": share(c.iteration_cap),
+            "infeasible": c.infeasible, "infeasible_share": share(c.infeasible),
+            "minimum_risk": c.minimum_risk, "minimum_risk_share": share(c.minimum_risk),
+        }));
+    }
+    json["closed_loop_status"] = Value::Array(rows);
+}
+
+/// Writes the outputs into `dir` (with the fingerprint and `footer` on the tables' last
+/// line) and returns the tables' text.
+pub fn write_outputs(dir: &std::path::Path, out: Outputs, footer: &str) -> Result<String> {
+    let Outputs {
+        mut text,
+        mut json,
+        runs_csv,
+        solve_csv,
+        lambda_csv,
+        profile_csv,
+        runs,
+        json_solve,
+        vdx,
+    } = out;
     let fp = results_fingerprint(&json);
     json["fingerprint"] = json!(format!("{fp:016x}"));
     let _ = writeln!(
         text,
-        "\nfingerprint of the results without wall-clock figures: {fp:016x} ({} threads)",
-        st.threads
+        "\nfingerprint of the results without wall-clock figures: {fp:016x} ({footer})"
     );
     let w = |name: &str, body: &str| -> Result<()> {
-        let path = st.out.join(name);
+        let path = dir.join(name);
         std::fs::write(&path, body).with_context(|| format!("writing {}", path.display()))
     };
     w("runs.csv", &runs_csv)?;
@@ -1019,22 +1375,8 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
     w("lambda.csv", &lambda_csv)?;
     w("results.json", &serde_json::to_string_pretty(&json)?)?;
     w("tables.txt", &text)?;
-    let mut profile_csv = String::from("scene,planner,t,x,y,vx\n");
-    for (idx, corra, r) in &runs {
-        for i in 0..r.t.len() {
-            let _ = writeln!(
-                profile_csv,
-                "{idx},{},{},{},{},{}",
-                planner_name(*corra),
-                r.t[i],
-                r.x[i],
-                r.y[i],
-                r.vx[i]
-            );
-        }
-    }
     w("profiles.csv", &profile_csv)?;
-    let files = plots::write(&st.out, &runs, &json_solve, p0.vdx)?;
+    let files = plots::write(dir, &runs, &json_solve, vdx)?;
     let _ = writeln!(
         text,
         "\nplots: {}",
@@ -1044,22 +1386,23 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             .collect::<Vec<_>>()
             .join(", ")
     );
-    Ok(Summary { text })
+    Ok(text)
 }
 
 /// What one scene gave one lambda provider (Table I).
-struct LambdaOutcome {
-    lanes: usize,
-    obstacles: usize,
+#[derive(Debug, Clone)]
+pub struct LambdaOutcome {
+    pub lanes: usize,
+    pub obstacles: usize,
     /// A valid vector came back.
-    valid: bool,
+    pub valid: bool,
     /// The answer's latency, ms (also of an invalid one).
-    latency_ms: f64,
-    agrees: bool,
-    check_ok: bool,
+    pub latency_ms: f64,
+    pub agrees: bool,
+    pub check_ok: bool,
     /// Collision steps of the closed loop with the vector held (when it passed the check).
-    collisions: Option<u64>,
-    reason: String,
+    pub collisions: Option<u64>,
+    pub reason: String,
 }
 
 /// Asks the provider (None: the rules) for the scene's vector, checks it and runs the
@@ -1168,10 +1511,14 @@ pub fn results_fingerprint(v: &Value) -> u64 {
             other => other.clone(),
         }
     }
-    let text = strip(v).to_string();
+    fnv1a(strip(v).to_string().as_bytes())
+}
+
+/// 64-bit FNV-1a.
+pub fn fnv1a(bytes: &[u8]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in text.bytes() {
-        h ^= u64::from(b);
+    for b in bytes {
+        h ^= u64::from(*b);
         h = h.wrapping_mul(0x0000_0100_0000_01b3);
     }
     h

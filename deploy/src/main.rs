@@ -37,7 +37,9 @@ enum Command {
     /// The demo's report (summary, metrics, plots) for a controller flight recording.
     Plot(plot::PlotArgs),
     /// The paper's tables (lambda success, solve time per horizon, travel efficiency)
-    /// for CorrA against a potential-field baseline on generated scenes.
+    /// for CorrA against a potential-field baseline on generated scenes (`merge`: the
+    /// shards of a `--shard I/N` sweep).
+    #[command(args_conflicts_with_subcommands = true)]
     Experiment(experiment::ExperimentArgs),
 }
 
