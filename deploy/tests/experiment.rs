@@ -195,6 +195,10 @@ fn bad_options_are_refused_by_name() {
         (vec!["--duration", "nan"], "--duration"),
         (vec!["--period-ms", "0.5"], "--period-ms"),
         (vec!["--threads", "0"], "--threads"),
+        (vec!["--runs", "3", "--shard", "3/3"], "--shard"),
+        (vec!["--runs", "3", "--shard", "0/4"], "--shard"),
+        (vec!["--shard", "1"], "--shard"),
+        (vec!["--shard", "a/2"], "--shard"),
     ] {
         let res = corra().arg("experiment").args(&args).output().unwrap();
         let err = String::from_utf8_lossy(&res.stderr);
@@ -248,4 +252,243 @@ fn results_do_not_depend_on_the_thread_count() {
         }
     }
     assert_eq!(j1["runs"].as_array().map(Vec::len), Some(6));
+}
+
+/// A small sweep (3 scenes of 4 s, Table I held 1 s, seed 11 unless `extra` names one)
+/// into `out` with `extra` options; returns results.json and stdout.
+fn small_sweep(out: &Path, extra: &[&str]) -> (Value, String) {
+    let seed = if extra.contains(&"--seed") {
+        &[][..]
+    } else {
+        &["--seed", "11"][..]
+    };
+    let _ = std::fs::remove_dir_all(out);
+    let res = corra()
+        .args(["experiment", "--quick", "--runs", "3", "--duration", "4"])
+        .args(["--hold", "1"])
+        .args(seed)
+        .args(extra)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
+    assert!(
+        res.status.success(),
+        "{extra:?}: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let json: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    (json, String::from_utf8_lossy(&res.stdout).into_owned())
+}
+
+fn merge(dirs: &[&Path], out: &Path) -> std::process::Output {
+    let _ = std::fs::remove_dir_all(out);
+    corra()
+        .args(["experiment", "merge"])
+        .args(dirs)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("corra-experiment-{name}-{}", std::process::id()))
+}
+
+/// Two shards of a sweep, merged (given in either order), give the unsharded run's
+/// results: the same fingerprint, the same closed-loop rows, lambda rows, per-command
+/// profiles and scene files.
+#[test]
+fn sharded_runs_merge_to_the_unsharded_results() {
+    let (whole, s0, s1, merged) = (tmp("whole"), tmp("shard0"), tmp("shard1"), tmp("merged"));
+    let (jw, _) = small_sweep(&whole, &[]);
+    let (j0, _) = small_sweep(&s0, &["--shard", "0/2"]);
+    let (j1, _) = small_sweep(&s1, &["--shard", "1/2"]);
+    assert!(
+        jw.get("shard").is_none(),
+        "an unsharded run is marked as a shard"
+    );
+    for (j, index, scenes) in [(&j0, 0, vec![0, 2]), (&j1, 1, vec![1])] {
+        let sh = &j["shard"];
+        assert_eq!(sh["index"], index, "{sh}");
+        assert_eq!(sh["count"], 2, "{sh}");
+        assert_eq!(sh["scenes"], serde_json::json!(scenes), "{sh}");
+        assert_eq!(sh["sweep"], j0["shard"]["sweep"]);
+        // A shard's tables cover its scenes only; its settings are the whole sweep's.
+        assert_eq!(j["runs"].as_array().map(Vec::len), Some(2 * scenes.len()));
+        assert_eq!(j["settings"], jw["settings"]);
+    }
+    let res = merge(&[&s1, &s0], &merged);
+    assert!(
+        res.status.success(),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let jm: Value =
+        serde_json::from_str(&std::fs::read_to_string(merged.join("results.json")).unwrap())
+            .unwrap();
+    let fp = |j: &Value| j["fingerprint"].as_str().unwrap_or("").to_string();
+    assert_eq!(fp(&jw).len(), 16, "{jw}");
+    assert_eq!(fp(&jm), fp(&jw));
+    assert_ne!(
+        fp(&j0),
+        fp(&jw),
+        "a shard alone has the whole sweep's fingerprint"
+    );
+    assert!(jm.get("shard").is_none());
+    assert_eq!(jm["closed_loop_status"], jw["closed_loop_status"]);
+    for f in ["lambda.csv", "profiles.csv"] {
+        let a = std::fs::read_to_string(whole.join(f)).unwrap();
+        let b = std::fs::read_to_string(merged.join(f)).unwrap();
+        assert!(a == b, "{f} differs");
+    }
+    let (rw, rm) = (csv(&whole.join("runs.csv")), csv(&merged.join("runs.csv")));
+    assert_eq!(rw.len(), 6);
+    assert_eq!(rw.len(), rm.len());
+    for (a, b) in rw.iter().zip(&rm) {
+        for (k, v) in a {
+            if !k.ends_with("_ms") {
+                assert_eq!(Some(v), b.get(k), "runs.csv column {k}");
+            }
+        }
+    }
+    for i in 0..3 {
+        let name = format!("scenarios/scene_{i:03}.toml");
+        assert_eq!(
+            std::fs::read_to_string(whole.join(&name)).unwrap(),
+            std::fs::read_to_string(merged.join(&name)).unwrap(),
+            "{name}"
+        );
+    }
+    for f in [
+        "tables.txt",
+        "solve_times.csv",
+        "speed_profiles.svg",
+        "solve_times.png",
+    ] {
+        assert!(merged.join(f).is_file(), "{f} missing from the merge");
+    }
+    for d in [&whole, &s0, &s1, &merged] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
+
+/// A merge refuses, naming the problem: a missing shard, a shard given twice, shards of
+/// sweeps with different seeds or shard counts, an unsharded folder, and a records file
+/// that does not match its results.json.
+#[test]
+fn merge_refuses_incomplete_or_mixed_shards() {
+    let (a0, a1, b1, c0, whole, out) = (
+        tmp("a0"),
+        tmp("a1"),
+        tmp("b1"),
+        tmp("c0"),
+        tmp("unsharded"),
+        tmp("refused"),
+    );
+    small_sweep(&a0, &["--shard", "0/2"]);
+    small_sweep(&a1, &["--shard", "1/2"]);
+    small_sweep(&b1, &["--shard", "1/2", "--seed", "12"]);
+    small_sweep(&c0, &["--shard", "0/3"]);
+    small_sweep(&whole, &[]);
+    let cases: [(Vec<&Path>, &[&str]); 6] = [
+        (vec![&a0], &["missing shard", "1/2"]),
+        (vec![&a0, &a0, &a1], &["given twice", "0/2"]),
+        (vec![&a0, &b1], &["different sweeps", "seed"]),
+        (vec![&a0, &c0], &["0/3", "one shard count"]),
+        (vec![&a0, &whole], &["not a shard", "results.json"]),
+        (vec![&a1], &["missing shard", "0/2"]),
+    ];
+    for (dirs, needles) in &cases {
+        let res = merge(dirs, &out);
+        let err = String::from_utf8_lossy(&res.stderr);
+        assert!(!res.status.success(), "{dirs:?} merged");
+        for n in *needles {
+            assert!(err.contains(n), "{dirs:?}: {n:?} not in: {err}");
+        }
+        assert!(!out.join("results.json").exists(), "{dirs:?} wrote results");
+    }
+    // The same shards merge once nothing is wrong, and not after a records file changed.
+    assert!(merge(&[&a0, &a1], &out).status.success());
+    let records = a1.join("shard_records.json");
+    let text = std::fs::read_to_string(&records).unwrap();
+    std::fs::write(&records, text.replacen("\"index\":1", "\"index\":2", 1)).unwrap();
+    let res = merge(&[&a0, &a1], &out);
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        !res.status.success() && err.contains("shard_records.json"),
+        "{err}"
+    );
+    for d in [&a0, &a1, &b1, &c0, &whole, &out] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
+
+/// The per-horizon counts of CorrA's closed-loop commands at the iteration cap, reported
+/// infeasible and in the minimum-risk manoeuvre: at the Fig. 4 loop's N they equal an
+/// independent count over profiles.csv's per-command records and the sums of the per-run
+/// rows; at every horizon they are within the commands, with shares = count / commands,
+/// and printed in the table.
+#[test]
+fn closed_loop_status_counts_match_the_per_command_records() {
+    let out = tmp("status");
+    let (json, stdout) = small_sweep(&out, &[]);
+    let rows = json["closed_loop_status"].as_array().unwrap();
+    let ns: Vec<u64> = rows.iter().map(|r| r["n"].as_u64().unwrap()).collect();
+    assert_eq!(ns, [24, 32, 40, 48]);
+    let profiles = csv(&out.join("profiles.csv"));
+    let corra: Vec<_> = profiles
+        .iter()
+        .filter(|r| r["planner"] == "corra")
+        .collect();
+    let count =
+        |f: &dyn Fn(&HashMap<String, String>) -> bool| corra.iter().filter(|r| f(r)).count() as u64;
+    let runs: Vec<_> = json["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| r["planner"] == "corra")
+        .collect();
+    let run_sum = |k: &str| runs.iter().map(|r| r[k].as_u64().unwrap()).sum::<u64>();
+    let fig4_n = json["settings"]["n"].as_u64().unwrap();
+    let mut any = 0;
+    for r in rows {
+        let commands = r["commands"].as_u64().unwrap();
+        // Every horizon runs the same scenes for the same time at the same period.
+        assert_eq!(commands, corra.len() as u64, "{r}");
+        for k in ["iteration_cap", "infeasible", "minimum_risk"] {
+            let c = r[k].as_u64().unwrap();
+            any += c;
+            assert!(c <= commands, "{r}");
+            let share = num(&r[&format!("{k}_share")]);
+            assert!((share - c as f64 / commands as f64).abs() < 1e-12, "{r}");
+        }
+        let line = format!("{} s", num(&r["horizon_s"]));
+        assert!(
+            stdout.lines().any(|l| l.starts_with(&line)
+                && l.contains(&format!(
+                    " {} ({:.2} %)",
+                    r["minimum_risk"],
+                    100.0 * num(&r["minimum_risk_share"])
+                ))),
+            "{line} row missing:\n{stdout}"
+        );
+        if r["n"] == fig4_n {
+            let cap = count(&|p| p["solve_status"] == "iteration_cap");
+            let inf = count(&|p| p["solve_status"] == "infeasible");
+            let mrm = count(&|p| p["minimum_risk"] == "true");
+            assert_eq!(r["iteration_cap"].as_u64(), Some(cap), "{r}");
+            assert_eq!(r["infeasible"].as_u64(), Some(inf), "{r}");
+            assert_eq!(r["minimum_risk"].as_u64(), Some(mrm), "{r}");
+            assert_eq!(run_sum("cap_steps"), cap);
+            assert_eq!(run_sum("infeasible_steps"), inf);
+            assert_eq!(run_sum("mrm_steps"), mrm);
+        }
+    }
+    // These scenes do reach the cap and the manoeuvre, so zero counts would be caught.
+    assert!(any > 0, "{rows:?}");
+    assert!(stdout.contains("minimum risk"), "{stdout}");
+    let _ = std::fs::remove_dir_all(&out);
 }
