@@ -7,7 +7,13 @@
 //!   configured LLM);
 //! - Table II: solve time per horizon (N = 24/32/40/48 at T = 0.25 s) of CorrA's `Mpc`
 //!   and the potential-field baseline (`controller::baseline`) on identical inputs;
-//! - Fig. 4 comparison: closed-loop speed deficit, time to pass, collisions, minimum gaps.
+//! - Fig. 4 comparison: closed-loop speed deficit, time to pass, collisions, minimum gaps;
+//! - per horizon, CorrA's closed-loop commands at the iteration cap, reported infeasible
+//!   and in the minimum-risk manoeuvre.
+//!
+//! The scenes run into per-scene records, and one function (`report`) turns records into
+//! the outputs, so a sweep split with `--shard I/N` and put together by
+//! `corra experiment merge` (module `shard`) gives the unsharded outputs.
 //!
 //! Outputs: the tables on stdout, CSV + JSON + plots in `--out`. Definitions in
 //! `docs/experiment.md`.
