@@ -332,7 +332,12 @@ impl Mpc {
             phase1: false,
             phase1_warm: params.phase1_warm,
             polish: params.interior_point_polish,
-            ip: Ipddp::new(),
+            ip: {
+                // The polish has the same iteration cap as the active-set solve.
+                let mut ip = Ipddp::new();
+                ip.settings.max_iterations = params.max_iterations;
+                ip
+            },
             ip_plan: Box::default(),
         }
     }
