@@ -553,12 +553,9 @@ fn the_step_is_deterministic() {
     assert_eq!(run(), run());
 }
 
-fn from_bytes<T: Copy + Default>(b: &[u8]) -> T {
-    let mut v = T::default();
-    let n = b.len().min(std::mem::size_of::<T>());
-    // SAFETY (test): T is a padding-free shm type of integers and floats; any bytes are valid.
-    unsafe { std::ptr::copy_nonoverlapping(b.as_ptr(), (&mut v as *mut T).cast::<u8>(), n) };
-    v
+/// A shm type from its bytes (any bit pattern is a value of a Pod type).
+fn from_bytes<T: bytemuck::Pod>(b: &[u8]) -> T {
+    bytemuck::pod_read_unaligned(b)
 }
 
 proptest::proptest! {

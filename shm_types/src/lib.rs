@@ -3,7 +3,9 @@
 //! Every payload is `#[repr(C)]`, `Copy`, `ZeroCopySend`, has no implicit padding and holds
 //! only integers, floats and fixed arrays (no `Option`, no `heapless::Vec`, no enums whose
 //! discriminant could be invalid in shared memory: codes are plain integers with named
-//! constants). Each payload type pins its iceoryx2 type name, which carries the schema
+//! constants). Every payload derives `bytemuck::Pod`, whose derive rejects a type with
+//! padding at compile time, so byte views of the payloads (the controller's flight
+//! recorder) need no `unsafe`. Each payload type pins its iceoryx2 type name, which carries the schema
 //! version, so a process built against another schema fails to open the service
 //! (`IncompatibleTypes`) instead of misreading bytes.
 //!
@@ -15,6 +17,7 @@
 
 pub mod ipc;
 
+use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of the shared-memory schema. Bump on any change of a payload layout.
@@ -66,7 +69,7 @@ pub const OBJ_WARMING_UP: u32 = 1 << 3;
 /// One object (ego or obstacle) in the road frame: x along the road, y lateral from the
 /// right road edge, SI units.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("corra.ObjectState.v1")]
 pub struct ObjectState {
     pub x: f64,
@@ -98,7 +101,7 @@ pub const SOURCE_SIM: u32 = 3;
 
 /// One assembled motion-capture frame in the road frame.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("corra.TrafficFrame.v1")]
 pub struct TrafficFrame {
     pub schema: u32,
@@ -161,7 +164,7 @@ pub const REASON_LLM_TRANSPORT: u32 = 6;
 
 /// One lambda value for one obstacle, keyed by the obstacle id.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("corra.LambdaEntry.v1")]
 pub struct LambdaEntry {
     pub obstacle_id: u32,
@@ -171,7 +174,7 @@ pub struct LambdaEntry {
 
 /// A lambda vector proposed by the LLM bridge.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("corra.LambdaAdvice.v1")]
 pub struct LambdaAdvice {
     pub schema: u32,
@@ -273,7 +276,7 @@ pub const LREASON_NOT_LLM: u32 = 6;
 
 /// The lambda the controller used for one obstacle, and why.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("corra.LambdaUsed.v1")]
 pub struct LambdaUsed {
     pub obstacle_id: u32,
@@ -286,7 +289,7 @@ pub struct LambdaUsed {
 
 /// The controller's output every period: the control to apply now and the whole plan.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("corra.ControlCommand.v1")]
 pub struct ControlCommand {
     pub schema: u32,
@@ -376,7 +379,7 @@ pub const STATE_STOPPING: u32 = 4;
 
 /// One named figure of a health record.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
 #[type_name("corra.Metric.v1")]
 pub struct Metric {
     /// ASCII name, NUL padded (e.g. `wake_p99_us`).
@@ -401,7 +404,7 @@ impl Metric {
 /// A process's health record, published at ~10 Hz. The metrics are named so that a
 /// generic monitor (`corra top`) shows every process without knowing its figures.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
 #[type_name("corra.Health.v1")]
 pub struct Health {
     pub schema: u32,

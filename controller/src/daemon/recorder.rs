@@ -14,6 +14,7 @@ use super::step::{Controller, Limits};
 use crate::config::Config;
 use crate::mpc::Clock;
 use crate::problem::Params;
+use bytemuck::{Pod, Zeroable};
 use shm_types::{ControlCommand, LambdaAdvice, SCHEMA_VERSION, TrafficFrame};
 use std::cell::Cell;
 use std::io::{Read, Write};
@@ -39,7 +40,7 @@ pub const REC_CLOCK_OVERFLOW: u32 = 1 << 2;
 
 /// One cycle: the step's inputs and its output.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 pub struct Record {
     pub magic: u32,
     /// `REC_*` bits.
@@ -61,7 +62,8 @@ pub struct Record {
 /// Bytes of one record.
 pub const RECORD_LEN: usize = std::mem::size_of::<Record>();
 
-// No padding anywhere: the byte comparison and the byte view below rely on it.
+// No padding anywhere (the Pod derive checks it too): the file format is the plain
+// concatenation of the fields, and the byte comparison of commands sees only field bytes.
 const _: () = assert!(
     RECORD_LEN
         == 32
@@ -91,16 +93,9 @@ impl Default for Record {
     }
 }
 
-/// The bytes of a padding-free `repr(C)` value.
-fn bytes_of<T: Copy>(v: &T) -> &[u8] {
-    // SAFETY: only used for Record and ControlCommand, which have no padding (asserted
-    // above), so every byte is initialised; the slice borrows `v`.
-    unsafe { std::slice::from_raw_parts((v as *const T).cast::<u8>(), std::mem::size_of::<T>()) }
-}
-
 impl Record {
     pub fn as_bytes(&self) -> &[u8] {
-        bytes_of(self)
+        bytemuck::bytes_of(self)
     }
 
     /// Parses one record (any bit pattern of the right length and magic is a record:
@@ -112,16 +107,8 @@ impl Record {
                 b.len()
             ));
         }
-        let mut r = Box::new(Record::default());
-        // SAFETY: the destination is a valid Record of RECORD_LEN bytes; every bit pattern
-        // is a valid Record (integers, floats, arrays of them).
-        unsafe {
-            std::ptr::copy_nonoverlapping(
-                b.as_ptr(),
-                (&mut *r as *mut Record).cast::<u8>(),
-                RECORD_LEN,
-            )
-        };
+        let mut r = Box::new(Record::zeroed());
+        bytemuck::bytes_of_mut(&mut *r).copy_from_slice(b);
         if r.magic != RECORD_MAGIC {
             return Err(format!(
                 "record magic {:#010x}, expected {RECORD_MAGIC:#010x} (\"CREC\")",
@@ -140,7 +127,7 @@ impl Record {
 
 /// The byte view of a command (for byte-for-byte comparison).
 pub fn command_bytes(c: &ControlCommand) -> &[u8] {
-    bytes_of(c)
+    bytemuck::bytes_of(c)
 }
 
 /// Identifies the step's configuration: a recording replays only under the same one.
@@ -403,8 +390,8 @@ fn differing_fields(a: &ControlCommand, b: &ControlCommand) -> String {
     macro_rules! cmp {
         ($($name:ident),*) => { $( if command_bytes_field(&a.$name) != command_bytes_field(&b.$name) { f.push(stringify!($name)); } )* };
     }
-    fn command_bytes_field<T: Copy>(v: &T) -> &[u8] {
-        bytes_of(v)
+    fn command_bytes_field<T: Pod>(v: &T) -> &[u8] {
+        bytemuck::bytes_of(v)
     }
     cmp!(
         schema,
