@@ -306,9 +306,10 @@ fn classify_status(status: u16, body: &[u8], redactor: &Redactor) -> (RejectKind
 }
 
 /// The server's requested wait: `retry-after-ms` (ms, may be fractional), else
-/// `Retry-After` in seconds or as an HTTP date (the time from now until then; zero for a
-/// date in the past). A wait of more than an hour, a negative number or garbage gives
-/// `None` (use the backoff).
+/// `Retry-After` in seconds or as an HTTP date in any of RFC 9110's three forms, parsed
+/// by the `httpdate` crate (the time from now until then; zero for a date in the past).
+/// A wait of more than an hour, a negative number or garbage gives `None` (use the
+/// backoff).
 pub fn retry_after(h: &ureq::http::HeaderMap) -> Option<Duration> {
     retry_after_at(h, std::time::SystemTime::now())
 }
@@ -328,7 +329,19 @@ pub fn retry_after_at(h: &ureq::http::HeaderMap, now: std::time::SystemTime) -> 
         return (s.is_finite() && (0.0..=MAX_WAIT.as_secs_f64()).contains(&s))
             .then(|| Duration::from_secs_f64(s));
     }
-    crate::http_date::until(value, now).filter(|d| *d <= MAX_WAIT)
+    until_http_date(value, now).filter(|d| *d <= MAX_WAIT)
+}
+
+/// How long from `now` until the HTTP date `s`: zero for a date in the past, `None` when
+/// `s` is not an HTTP date. HTTP dates are whole seconds, so `now`'s fraction of a second
+/// is dropped: the wait may be up to a second longer than exact, never shorter.
+fn until_http_date(s: &str, now: std::time::SystemTime) -> Option<Duration> {
+    let at = httpdate::parse_http_date(s).ok()?;
+    let now = match now.duration_since(std::time::UNIX_EPOCH) {
+        Ok(d) => std::time::UNIX_EPOCH + Duration::from_secs(d.as_secs()),
+        Err(_) => now,
+    };
+    Some(at.duration_since(now).unwrap_or(Duration::ZERO))
 }
 
 /// Exponential backoff with jitter: 0.5 s * 2^(n-1), capped at 8 s, times [0.5, 1).
@@ -664,6 +677,17 @@ mod tests {
             Some(Duration::from_secs(7))
         );
         assert_eq!(wait("Wed, 21 Oct 2015 07:27:00 GMT"), Some(Duration::ZERO));
+        assert_eq!(wait("Wed, 21 Oct 2015 07:28:00 GMT"), Some(Duration::ZERO));
+        // A fraction of a second on the clock: the wait is counted from the whole second.
+        let mut h = ureq::http::HeaderMap::new();
+        h.insert(
+            "retry-after",
+            "Wed, 21 Oct 2015 07:28:01 GMT".parse().unwrap(),
+        );
+        assert_eq!(
+            retry_after_at(&h, now + Duration::from_millis(400)),
+            Some(Duration::from_secs(1))
+        );
         // An hour at most, as for seconds.
         assert_eq!(
             wait("Wed, 21 Oct 2015 08:28:00 GMT"),
@@ -680,6 +704,29 @@ mod tests {
         );
         h.insert("retry-after-ms", "20".parse().unwrap());
         assert_eq!(retry_after_at(&h, now), Some(Duration::from_millis(20)));
+    }
+
+    proptest::proptest! {
+        /// A provider's header is outside input: no value panics, and a wait is never
+        /// more than an hour.
+        #[test]
+        fn no_retry_after_value_panics(
+            v in "\\PC{0,40}",
+            ms in proptest::option::of("\\PC{0,12}"),
+            now_s in 0u64..300_000_000_000,
+        ) {
+            let mut h = ureq::http::HeaderMap::new();
+            if let Ok(v) = ureq::http::HeaderValue::from_str(&v) {
+                h.insert("retry-after", v);
+            }
+            if let Some(Ok(ms)) = ms.map(|m| ureq::http::HeaderValue::from_str(&m)) {
+                h.insert("retry-after-ms", ms);
+            }
+            let now = std::time::UNIX_EPOCH + Duration::from_secs(now_s);
+            if let Some(d) = retry_after_at(&h, now) {
+                proptest::prop_assert!(d <= Duration::from_secs(3600), "{d:?}");
+            }
+        }
     }
 
     #[test]

@@ -2,8 +2,7 @@
 //! newest traffic frame, validates the answer and publishes it as advice.
 //!
 //! Modules: [`secret`] (API keys), [`scene`] (the frame as the algorithm sees it),
-//! [`prompt`] (template and answer schema), [`client`] (one bounded HTTP query;
-//! [`http_date`] for `Retry-After` dates),
+//! [`prompt`] (template and answer schema), [`client`] (one bounded HTTP query),
 //! [`validate`] (nothing the provider says is trusted), [`local_server`] (the local test
 //! LLM's server, for tests and `corra experiment`).
 
@@ -11,7 +10,6 @@ pub mod client;
 pub mod daemon;
 pub mod decide;
 pub mod decision_log;
-pub mod http_date;
 pub mod local_server;
 pub mod prompt;
 pub mod scene;

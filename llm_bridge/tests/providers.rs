@@ -269,8 +269,7 @@ fn rate_limit_with_retry_after_is_honoured() {
     );
 
     // Retry-After as an HTTP date, 2 s after the current whole second: a wait of 1 to 2 s.
-    let now = llm_bridge::http_date::unix_seconds(std::time::SystemTime::now());
-    let date = llm_bridge::http_date::format_imf_fixdate(now + 2).unwrap();
+    let date = httpdate::fmt_http_date(std::time::SystemTime::now() + Duration::from_secs(2));
     let limited = Act::Reply(
         429,
         vec![("Retry-After".into(), date.clone())],
