@@ -9,13 +9,6 @@
 //!   `Retry-After` (seconds or an HTTP date) honoured when they fit in the deadline. Not retried: 400, 401, 402,
 //!   403, 422, other 4xx, timeouts.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use crate::secret::{Redactor, Secret};
 use crate::validate::{
     Decision, Meta, RejectKind, Rejection, truncate_utf8, validate_completion_redacted,
@@ -364,12 +357,6 @@ fn jitter() -> f64 {
 }
 
 #[cfg(test)]
-#[allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
 mod tests {
     use super::*;
 

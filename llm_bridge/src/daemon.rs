@@ -12,13 +12,6 @@
 //! With provider `rules` there is no query thread: the main thread decides on each new
 //! frame at most every `llm.min_period_ms` (the rules take microseconds).
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use crate::client::{CallLimits, Provider};
 use crate::decide::{Decider, Decision, advice, log_record};
 use crate::decision_log::DecisionLog;

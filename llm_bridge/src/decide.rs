@@ -1,13 +1,6 @@
 //! One decision for one scene: ask the provider (or the rules), validate, fall back to the
 //! rules' vector on any rejection; and what a decision becomes (advice, log record).
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use crate::client::{CallLimits, CallOutcome, Provider, ask};
 use crate::prompt::{Road, Template};
 use crate::scene::Scene;

@@ -3,13 +3,6 @@
 //! file past `max_bytes`, it is renamed to `<path>.1` (replacing an older one) and a new
 //! file is started, so the log never takes more than about twice `max_bytes` on disk.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use serde_json::Value;
 use std::fs::{File, OpenOptions};
 use std::io::{self, Write};
@@ -75,12 +68,6 @@ fn open_append(p: &Path) -> io::Result<File> {
 }
 
 #[cfg(test)]
-#[allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
 mod tests {
     use super::*;
     use serde_json::json;

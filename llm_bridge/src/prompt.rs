@@ -5,13 +5,6 @@
 //! are literal braces. An unknown placeholder or an unclosed `{` is refused when the
 //! template is loaded, naming the placeholder and its line, so a typo cannot reach a query.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use crate::scene::Scene;
 use controller::Params;
 use serde_json::{Value, json};
@@ -283,12 +276,6 @@ pub fn answer_schema(ids: &[u32], reasoning_max_length: Option<u32>) -> Value {
 }
 
 #[cfg(test)]
-#[allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
 mod tests {
     use super::*;
     use shm_types::ObjectState;

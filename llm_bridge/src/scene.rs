@@ -1,13 +1,6 @@
 //! The scene a decision is about: the ego and the obstacles of one traffic frame, in the
 //! terms of the controller library, plus the rules' lambda vector for it.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use controller::{Obstacle, Params, State};
 use shm_types::{MAX_OBSTACLES, ObjectState, TrafficFrame};
 
@@ -101,7 +94,6 @@ impl Scene {
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     use super::*;
     use shm_types::{OBJ_OCCLUDED, OBJ_VALID};

@@ -5,13 +5,6 @@
 //! environment variable `api_key_env`. The key never goes on a command line, never into a
 //! log line: `Debug` and `Display` print `<redacted>`.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use controller::config::ProviderConfig;
 use std::fmt;
 use std::path::Path;
@@ -249,12 +242,6 @@ fn read_key_file(path: &Path) -> Result<Secret, String> {
 }
 
 #[cfg(test)]
-#[allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
 mod tests {
     use super::*;
     use std::collections::HashMap;

@@ -1,12 +1,5 @@
 //! The bridge's counters and latency histogram, and the health record built from them.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use crate::decide::Decision;
 use crate::validate::RejectKind;
 use hdrhistogram::Histogram;

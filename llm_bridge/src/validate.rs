@@ -6,13 +6,6 @@
 //! exactly 1 or -1. Everything else is a [`Rejection`] with a counted [`RejectKind`].
 //! DeepSeek's `reasoning_content` is returned for the log, never used for the decision.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use crate::secret::Redactor;
 use controller::config::OutputMode;
 use serde_json::Value;

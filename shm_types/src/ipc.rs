@@ -191,7 +191,6 @@ pub fn monotonic_ns() -> u64 {
 }
 
 #[cfg(test)]
-#[allow(clippy::expect_used, clippy::unwrap_used, clippy::panic)]
 mod limit_tests {
     use super::*;
 

@@ -13,7 +13,10 @@
 //! exactly between creator and opener) and of node creation with iceoryx2's own signal
 //! handling disabled, so that all three processes open the services the same way.
 
-#![deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+#![allow(
+    clippy::indexing_slicing,
+    reason = "the accessors index the fixed arrays with counts clamped to their lengths"
+)]
 
 pub mod ipc;
 

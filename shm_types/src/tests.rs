@@ -1,4 +1,4 @@
-#![allow(clippy::expect_used, clippy::field_reassign_with_default)]
+#![allow(clippy::field_reassign_with_default)]
 
 //! Layout tests: sizes, alignments and field offsets are pinned, so reordering a field,
 //! adding one, or introducing implicit padding fails here. Round-trip tests send every type

@@ -32,13 +32,6 @@
 //! consecutive frames; a full id table gives up the id of an obstacle unmeasured for
 //! `vicon.evict_after_s`.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use crate::datagram::{Datagram, Item, Name, RawObject, Reject, RejectCounts, name_from_str};
 use crate::estimate::{KalmanParams, Limits, Track, Transform, Update};
 use controller::config::{Estimator, ViconConfig};

@@ -13,13 +13,6 @@
 //! by their declared size, so unknown item ids are stepped over. Nothing here allocates or
 //! panics, whatever the bytes.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 /// Bytes of an object name.
 pub const NAME_LEN: usize = 24;
 /// Bytes of the datagram header (frame number + item count).

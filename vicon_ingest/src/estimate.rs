@@ -4,13 +4,6 @@
 //!
 //! Fixed capacity, no allocation, no panics.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use crate::datagram::RawObject;
 use controller::config::ViconTransform;
 

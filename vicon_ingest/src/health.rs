@@ -1,13 +1,6 @@
 //! The ingest's health record (`PROC_VICON_INGEST`): rates, gaps, rejections by reason,
 //! occlusions, parse and publish latency. Metric names are listed in `docs/ingest.md`.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use crate::assemble::Stats;
 use crate::datagram::Reject;
 use hdrhistogram::Histogram;

@@ -308,10 +308,11 @@ impl Scenario {
             if o.id == 0 {
                 return Err(invalid(&k("id"), 0, "an id >= 1 (0 is the ego)"));
             }
-            if self.obstacles[..i].iter().any(|p| p.id == o.id) {
+            let before = self.obstacles.get(..i).unwrap_or_default();
+            if before.iter().any(|p| p.id == o.id) {
                 return Err(invalid(&k("id"), o.id, "an id no other obstacle has"));
             }
-            if self.obstacles[..i].iter().any(|p| p.name == o.name) {
+            if before.iter().any(|p| p.name == o.name) {
                 return Err(invalid(
                     &k("name"),
                     format!("{:?}", o.name),

@@ -5,13 +5,6 @@
 //! One [`Simulator::step`] advances one Vicon period (`1 / vicon.rate_hz`). After
 //! construction nothing allocates; nothing panics.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use crate::datagram::{Encoder, Name, RawObject, name_from_str};
 use crate::estimate::{Transform, wrap};
 use crate::scenario::{Behaviour, Scenario, ScenarioError};

@@ -1,13 +1,6 @@
 //! Where datagrams come from, behind one interface: the live UDP socket (also used by the
 //! simulator, which sends to it over loopback) and the replay log.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use crate::replay::{ReplayError, ReplayLog};
 use std::io;
 use std::net::{IpAddr, SocketAddr, UdpSocket};
@@ -236,12 +229,6 @@ impl Allowlist {
 }
 
 #[cfg(test)]
-#[allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
 mod tests {
     use super::*;
     use crate::replay::Recorder;

@@ -1,5 +1,13 @@
 //! End to end: the real `vicon-ingest` binary with a private iceoryx2 prefix and root path.
 
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing,
+    reason = "test helpers: a failed setup step fails the test"
+)]
+
 use shm_types::ipc::{self, monotonic_ns};
 use shm_types::{
     ControlCommand, Health, OBJ_VALID, PROC_VICON_INGEST, SOURCE_SIM, SOURCE_UDP, TrafficFrame,

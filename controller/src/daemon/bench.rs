@@ -170,12 +170,6 @@ pub fn wake_table(ours: &HistSummary, theirs: Option<&CyclicResult>) -> String {
 }
 
 #[cfg(test)]
-#[allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
 mod tests {
     use super::*;
     use proptest::prelude::*;

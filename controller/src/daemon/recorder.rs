@@ -512,12 +512,6 @@ pub fn replay_file(cfg: &Config, path: &Path) -> Result<ReplayReport, String> {
 }
 
 #[cfg(test)]
-#[allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
 mod tests {
     use super::*;
     use proptest::prelude::*;

@@ -148,12 +148,6 @@ pub fn next_deadline(next_ns: u64, period_ns: u64, end_ns: u64) -> (u64, u64) {
 }
 
 #[cfg(test)]
-#[allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
 mod tests {
     use super::*;
 

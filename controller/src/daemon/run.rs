@@ -896,12 +896,6 @@ fn watchdog(n: Notifier, interval: Duration, shared: &Shared) {
 }
 
 #[cfg(test)]
-#[allow(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
 mod tests {
     use super::*;
 

@@ -1,6 +1,13 @@
 //! A tiny scripted HTTP/1.1 server on 127.0.0.1 (port 0) for provider tests.
 
 #![allow(dead_code)]
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing,
+    reason = "test helpers: a failed setup step fails the test"
+)]
 
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};

@@ -2,13 +2,6 @@
 //! loopback UDP) to road-frame traffic frames on iceoryx2 at the Vicon rate, plus the
 //! process's health record. See `docs/ingest.md`.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
-
 use anyhow::{Context, Result, anyhow};
 use clap::{Parser, ValueEnum};
 use controller::config::{Config, ConfigError, ObstacleName, SourceKind};
