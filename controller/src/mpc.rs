@@ -332,12 +332,7 @@ impl Mpc {
             phase1: false,
             phase1_warm: params.phase1_warm,
             polish: params.interior_point_polish,
-            ip: {
-                // The polish has the same iteration cap as the active-set solve.
-                let mut ip = Ipddp::new();
-                ip.settings.max_iterations = params.max_iterations;
-                ip
-            },
+            ip: Ipddp::new(),
             ip_plan: Box::default(),
         }
     }
@@ -470,6 +465,15 @@ impl Mpc {
             }
         }
         if self.polish && info.status == SolveStatus::IterationCap {
+            // A warm step's polish has the solve's iteration cap; a cold one (no plan to
+            // follow, and rare in the closed loop) four times that. Measured with `corra
+            // bench --horizons 48 --obstacles 9 --no-budget`: cold solves at the cap 4.0 %
+            // with the solve's cap, 1.0 % with four times it.
+            self.ip.settings.max_iterations = if warm {
+                p.max_iterations
+            } else {
+                p.max_iterations.saturating_mul(4)
+            };
             self.polish_capped(&p, ego, n, clock, t_step, &mut info);
         }
         std::mem::swap(&mut self.plan, &mut *self.scratch);
