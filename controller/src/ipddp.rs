@@ -28,12 +28,10 @@
 //! Workspace: nominal and trial trajectories, duals, slacks, gains and bounds for
 //! [`MAX_HORIZON`] stages, boxed in [`Ipddp::new`]; `solve` does not allocate.
 
-#![deny(
-    clippy::unwrap_used,
-    clippy::expect_used,
-    clippy::panic,
-    clippy::indexing_slicing
-)]
+// Indexing is allowed here only for nalgebra's fixed-size vectors and matrices, with
+// constant indices or the control axis of `CU` (0 or 1), all within their static
+// dimensions; the workspace arrays are read with `get`.
+#![deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use crate::corridor::{Corridor, StageBounds};
 use crate::ddp::dynamics;

@@ -185,7 +185,10 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
     assert!(msg.contains("solver.active_set_sweeps"), "{msg}");
     let msg = err_of("[solver]\nstop_crossed_on_failed_search = 1\n").to_string();
     assert!(msg.contains("stop_crossed_on_failed_search"), "{msg}");
-    assert!(mpc.polish && !mpc.phase1_warm, "defaults: polish on, phase-1 warm off");
+    assert!(
+        mpc.polish && !mpc.phase1_warm,
+        "defaults: polish on, phase-1 warm off"
+    );
     let swapped = Config::from_toml_str(
         "[solver]\ninterior_point_polish = false\nphase1_warm = true\n",
         "swapped.toml",
