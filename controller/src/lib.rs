@@ -6,11 +6,12 @@ pub mod baseline;
 pub mod config;
 pub mod corridor;
 pub mod daemon;
-pub mod ddp;
 pub mod feasibility;
-pub mod ipddp;
 pub mod lambda;
 pub mod mpc;
 pub mod problem;
+pub mod solver;
 
 pub use problem::{Control, Obstacle, Params, State};
+/// The solvers keep their paths `controller::ddp` and `controller::ipddp`.
+pub use solver::{ddp, ipddp};
