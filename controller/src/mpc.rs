@@ -273,13 +273,15 @@ pub struct Mpc {
     /// Cold steps start from [`corridor_start`] instead of zero controls. Off by default:
     /// it cuts cold iterations ~2x on bench scenes, but in `corra experiment --runs 40`
     /// (where every minimum-risk manoeuvre makes the next step cold) it gave one collided
-    /// CorrA run of 40 that zero controls do not (see `docs/core.md`).
+    /// CorrA run of 40 that zero controls do not (see `docs/core.md`). Config
+    /// `solver.cold_start_from_corridor`.
     pub cold_start: bool,
     /// Warm steps start from the last solve's policy, shifted ([`Ddp::solve_shifted`]),
     /// instead of its controls replayed open loop (the controls shifted by
     /// [`shifted_warm_start`]). Off by default: it cuts warm iterations by about 40 % on
     /// the bench, but in `corra experiment` (three seeds, 120 scenes) Table I fell from
     /// 102 to 97 successes and Fig. 4 had 2 collided runs against 0 (see `docs/core.md`).
+    /// Config `solver.warm_start_from_policy`.
     pub track: bool,
     params: Params,
     plan: Plan,
@@ -310,16 +312,14 @@ pub struct Mpc {
 }
 
 impl Mpc {
-    /// Allocates the workspace; the solver takes `params`' `active_set_sweeps`,
-    /// `infeasible_patience` and `stop_crossed_on_failed_search` (config `[solver]`).
+    /// Allocates the workspace; the solvers take `params.solver` (config `[solver]`).
     pub fn new(params: &Params) -> Self {
-        let mut ddp = Ddp::new();
-        ddp.pin_sweeps = params.active_set_sweeps;
-        ddp.infeasible_patience = params.infeasible_patience;
-        ddp.infeasible_on_fail = params.stop_crossed_on_failed_search;
+        let ddp = Ddp::with_settings(&params.solver);
+        let mut ip = Ipddp::new();
+        ip.settings = params.solver.ip;
         Self {
-            cold_start: false,
-            track: false,
+            cold_start: params.cold_start_from_corridor,
+            track: params.warm_start_from_policy,
             params: *params,
             plan: Plan::default(),
             corridor: Box::new(Corridor::new(params)),
@@ -332,7 +332,7 @@ impl Mpc {
             phase1: false,
             phase1_warm: params.phase1_warm,
             polish: params.interior_point_polish,
-            ip: Ipddp::new(),
+            ip,
             ip_plan: Box::default(),
         }
     }

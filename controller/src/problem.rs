@@ -1,6 +1,7 @@
 //! The problem parameters of `docs/ocp.md`, derived once from the configuration.
 
 use crate::config::{Config, PredictionModel};
+use crate::solver::SolverSettings;
 
 /// Everything the corridor, the lambda rules and the solver need, as plain numbers.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -44,15 +45,16 @@ pub struct Params {
     pub max_iterations: u32,
     pub tolerance: f64,
     pub time_budget_ns: u64,
-    /// `solver.active_set_sweeps`, `solver.infeasible_patience` and
-    /// `solver.stop_crossed_on_failed_search`, applied by [`crate::mpc::Mpc::new`].
-    pub active_set_sweeps: u32,
-    pub infeasible_patience: u32,
-    pub stop_crossed_on_failed_search: bool,
-    /// `solver.interior_point_polish` and `solver.phase1_warm`, applied by
+    /// The solvers' tunables from `[solver]` ([`crate::config::SolverConfig::settings`]),
+    /// given to the solvers by [`crate::mpc::Mpc::new`].
+    pub solver: SolverSettings,
+    /// `solver.interior_point_polish`, `solver.phase1_warm`,
+    /// `solver.cold_start_from_corridor` and `solver.warm_start_from_policy`, applied by
     /// [`crate::mpc::Mpc::new`].
     pub interior_point_polish: bool,
     pub phase1_warm: bool,
+    pub cold_start_from_corridor: bool,
+    pub warm_start_from_policy: bool,
 }
 
 impl Params {
@@ -88,11 +90,11 @@ impl Params {
             max_iterations: c.solver.max_iterations,
             tolerance: c.solver.tolerance,
             time_budget_ns: c.solver.time_budget_us.saturating_mul(1000),
-            active_set_sweeps: c.solver.active_set_sweeps,
-            infeasible_patience: c.solver.infeasible_patience,
-            stop_crossed_on_failed_search: c.solver.stop_crossed_on_failed_search,
+            solver: c.solver.settings(),
             interior_point_polish: c.solver.interior_point_polish,
             phase1_warm: c.solver.phase1_warm,
+            cold_start_from_corridor: c.solver.cold_start_from_corridor,
+            warm_start_from_policy: c.solver.warm_start_from_policy,
         }
     }
 

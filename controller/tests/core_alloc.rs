@@ -99,7 +99,7 @@ fn mpc_step_and_lambda_rules_do_not_allocate() {
         // Both warm starts: the shifted controls and the shifted policy (`Mpc::track`),
         // each with and without the active-set sweeps.
         mpc.track = (step / 250) % 2 == 1;
-        mpc.solver_mut().0.pin_sweeps = if (step / 500) % 2 == 1 {
+        mpc.solver_mut().0.settings.pin_sweeps = if (step / 500) % 2 == 1 {
             controller::ddp::PIN_SWEEPS
         } else {
             0

@@ -36,7 +36,7 @@ fn solve_sweeps(
     let mut c = Corridor::new(p);
     c.build(p, o, l);
     let mut ddp = Ddp::new();
-    ddp.pin_sweeps = sweeps;
+    ddp.settings.pin_sweeps = sweeps;
     let mut plan = Plan::default();
     let info = ddp.solve(p, &c, x0, &[], &mut plan, &NoClock);
     (c, plan, info)
@@ -842,7 +842,7 @@ fn active_set_sweeps_solve_a_road_edge_contact_at_once() {
     let mut res = Vec::new();
     for sweeps in [controller::ddp::PIN_SWEEPS, 0] {
         let mut ddp = Ddp::new();
-        ddp.pin_sweeps = sweeps;
+        ddp.settings.pin_sweeps = sweeps;
         let mut plan = Plan::default();
         let info = ddp.solve(&p, &c, &x0, &[], &mut plan, &NoClock);
         assert_eq!(info.status, SolveStatus::Converged, "sweeps {sweeps}");
@@ -895,9 +895,9 @@ fn active_set_sweeps_cut_warm_iterations() {
     let mut ratios = Vec::new();
     for seed in 0..12u64 {
         let mut on = Mpc::new(&p);
-        on.solver_mut().0.pin_sweeps = controller::ddp::PIN_SWEEPS;
+        on.solver_mut().0.settings.pin_sweeps = controller::ddp::PIN_SWEEPS;
         let mut off = Mpc::new(&p);
-        off.solver_mut().0.pin_sweeps = 0;
+        off.solver_mut().0.settings.pin_sweeps = 0;
         drive_two(
             &p,
             seed,
@@ -949,8 +949,8 @@ fn unsettled_sweeps_stop_for_the_rest_of_the_solve() {
         let mut b = Mpc::new(&p);
         for m in [&mut a, &mut b] {
             let ddp = m.solver_mut().0;
-            ddp.pin_sweeps = 1;
-            ddp.curvature = false;
+            ddp.settings.pin_sweeps = 1;
+            ddp.settings.curvature = false;
         }
         drive_two(&p, seed, 50, &mut a, &mut b, |step, m, info, _, _| {
             if step == 0 {
@@ -992,9 +992,9 @@ fn unsettled_sweeps_stop_for_the_rest_of_the_solve() {
 #[test]
 fn retried_line_searches_stop_at_the_retry_step() {
     let ab = cold_solves_against(|ddp, short| {
-        ddp.ls_resume = 0.0;
+        ddp.settings.ls_resume = 0.0;
         if !short {
-            ddp.retry_min_step = ddp.min_step;
+            ddp.settings.retry_min_step = ddp.settings.min_step;
         }
     });
     ab.print("short retries", "deep retries");
@@ -1015,7 +1015,7 @@ fn retried_line_searches_stop_at_the_retry_step() {
 fn line_search_resumes_near_the_last_accepted_step() {
     let ab = cold_solves_against(|ddp, resume| {
         if !resume {
-            ddp.ls_resume = 0.0;
+            ddp.settings.ls_resume = 0.0;
         }
     });
     ab.print("resuming", "halving");
@@ -1134,7 +1134,7 @@ impl ColdAb {
 /// their resume point below 1/2.
 fn trials_accounted(d: &Ddp, iterations: u32) -> (u64, u32, u32) {
     assert_eq!(
-        d.ls_start, 0.0,
+        d.settings.ls_start, 0.0,
         "the accounting assumes searches start at the full step"
     );
     assert!(
@@ -1152,16 +1152,16 @@ fn trials_accounted(d: &Ddp, iterations: u32) -> (u64, u32, u32) {
     let (mut bound, mut retries, mut resumed) = (1u64, 0u32, 0u32);
     let (mut last, mut after_fail) = (1.0f64, false);
     for t in d.trace.iter().take(iterations as usize) {
-        let start = if d.ls_resume > 0.0 {
-            (d.ls_resume * last).min(0.5)
+        let start = if d.settings.ls_resume > 0.0 {
+            (d.settings.ls_resume * last).min(0.5)
         } else {
             0.5
         };
         resumed += u32::from(start < 0.5);
         let floor = if after_fail {
-            d.retry_min_step.max(d.min_step)
+            d.settings.retry_min_step.max(d.settings.min_step)
         } else {
-            d.min_step
+            d.settings.min_step
         };
         bound += 1 + if t.2 == 1.0 {
             0

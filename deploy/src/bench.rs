@@ -293,16 +293,6 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
     let period = cfg.controller.period_us as f64 * 1e-6;
     let mut rng = Rng(0x9E37_79B9_7F4A_7C15 ^ ((n as u64) << 8) ^ m as u64);
     let mut mpc = Mpc::new(&p);
-    tune(mpc.solver_mut().0);
-    // Development: cold steps from `mpc::corridor_start` (off by default, see docs/core.md).
-    if std::env::var_os("CORRA_CORRIDOR_START").is_some() {
-        mpc.cold_start = true;
-    }
-    // Development: warm steps start from the shifted policy (`Ddp::solve_shifted`, off by
-    // default, see docs/core.md).
-    if std::env::var_os("CORRA_TRACK_WARM").is_some() {
-        mpc.track = true;
-    }
     let mut lam = vec![0i8; m];
     let clock = WallClock(Instant::now());
 
@@ -491,64 +481,6 @@ fn diag(p: &Params, ego: &State, obs: &[Obstacle], lam: &[i8]) {
             a *= 0.5;
         }
         println!("{line}");
-    }
-}
-
-/// Development overrides of the solver's tunables from the environment
-/// (`CORRA_DDP_MU_START`, `_MU_GROW`, `_MU_SHRINK`, `_MIN_STEP`, `_RETRY_MIN_STEP`,
-/// `_CURVATURE_STEP`, `_CURVATURE`, `_CURVATURE_ANY`, `_LS_START`, `_LS_RESUME`, `_PIN_SWEEPS`,
-/// `_PIN_CARRY`, `_PATIENCE`, `_INF_FAIL`, `_FOLLOW`, with 0/1 for the switches); unset = defaults. Used by
-/// `corra bench` and `corra solve` (whose single solve is a cold one: no sweeps).
-pub(crate) fn tune(d: &mut controller::ddp::Ddp) {
-    let get = |k: &str| -> Option<f64> {
-        std::env::var(format!("CORRA_DDP_{k}"))
-            .ok()
-            .and_then(|v| v.parse().ok())
-    };
-    if let Some(v) = get("MU_START") {
-        d.mu_start = v;
-    }
-    if let Some(v) = get("MU_GROW") {
-        d.mu_grow = v;
-    }
-    if let Some(v) = get("MU_SHRINK") {
-        d.mu_shrink = v;
-    }
-    if let Some(v) = get("MIN_STEP") {
-        d.min_step = v;
-    }
-    if let Some(v) = get("RETRY_MIN_STEP") {
-        d.retry_min_step = v;
-    }
-    if let Some(v) = get("CURVATURE_STEP") {
-        d.curvature_step = v;
-    }
-    if let Some(v) = get("CURVATURE") {
-        d.curvature = v != 0.0;
-    }
-    if let Some(v) = get("CURVATURE_ANY") {
-        d.curvature_any_alpha = v != 0.0;
-    }
-    if let Some(v) = get("LS_START") {
-        d.ls_start = v;
-    }
-    if let Some(v) = get("LS_RESUME") {
-        d.ls_resume = v;
-    }
-    if let Some(v) = get("PIN_SWEEPS") {
-        d.pin_sweeps = v as u32;
-    }
-    if let Some(v) = get("PIN_CARRY") {
-        d.pin_carry = v != 0.0;
-    }
-    if let Some(v) = get("PATIENCE") {
-        d.infeasible_patience = v as u32;
-    }
-    if let Some(v) = get("INF_FAIL") {
-        d.infeasible_on_fail = v != 0.0;
-    }
-    if let Some(v) = get("FOLLOW") {
-        d.follow_bounds = v != 0.0;
     }
 }
 

@@ -218,7 +218,6 @@ pub fn solve_json(sc: &Scenario, no_budget: bool) -> serde_json::Value {
         .collect();
     let check = check_lambda(&p, &sc.state, &sc.obstacles, &lambdas);
     let mut mpc = Mpc::new(&p);
-    crate::bench::tune(mpc.solver_mut().0);
     let wall = WallClock(Instant::now());
     let clock: &dyn Clock = if no_budget { &NoClock } else { &wall };
     let t0 = Instant::now();

@@ -12,6 +12,7 @@ mod vicon;
 pub use llm::{LlmConfig, OutputMode, ProviderConfig};
 pub use vicon::{Estimator, ObstacleName, SourceKind, ViconConfig, ViconTransform};
 
+use crate::solver::SolverSettings;
 use serde::Deserialize;
 use shm_types::{MAX_HORIZON, MAX_OBSTACLES};
 use std::path::Path;
@@ -302,7 +303,10 @@ impl Default for CorridorConfig {
     }
 }
 
-/// DDP solver limits.
+/// The solvers' limits and tunables (`[solver]`). The tunables reach the solver as a
+/// [`SolverSettings`] ([`SolverConfig::settings`], through [`crate::Params::from_config`]);
+/// each key's default and the measured reason for it are documented on the
+/// [`SolverSettings`] field it sets.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SolverConfig {
@@ -312,33 +316,111 @@ pub struct SolverConfig {
     pub time_budget_us: u64,
     /// Convergence: ||u - u_bar||_2 < tolerance (the paper's eps_1).
     pub tolerance: f64,
-    /// Active-set sweeps per iteration in warm MPC steps (`Ddp::pin_sweeps`); 0 = off.
+    /// Active-set sweeps per iteration in warm MPC steps
+    /// ([`SolverSettings::pin_sweeps`]); 0 = off.
     pub active_set_sweeps: u32,
+    /// A settled active set carries over to the next MPC step
+    /// ([`SolverSettings::pin_carry`]).
+    pub carry_active_set: bool,
     /// Consecutive iterations with crossed bounds after which a solve stops as
-    /// infeasible (`Ddp::infeasible_patience`).
+    /// infeasible ([`SolverSettings::infeasible_patience`]).
     pub infeasible_patience: u32,
     /// A failed line search of an iterate with crossed bounds stops the solve as
-    /// infeasible at once (`Ddp::infeasible_on_fail`).
+    /// infeasible at once ([`SolverSettings::infeasible_on_fail`]).
     pub stop_crossed_on_failed_search: bool,
+    /// Regularisation after the first failed line search ([`SolverSettings::mu_start`]).
+    pub mu_start: f64,
+    /// Regularisation growth factor after a failed line search
+    /// ([`SolverSettings::mu_grow`]).
+    pub mu_grow: f64,
+    /// Regularisation shrink factor after a success ([`SolverSettings::mu_shrink`]).
+    pub mu_shrink: f64,
+    /// Smallest line-search step ([`SolverSettings::min_step`]).
+    pub min_step: f64,
+    /// Smallest step of a line search after a failed one
+    /// ([`SolverSettings::retry_min_step`]).
+    pub retry_min_step: f64,
+    /// Line-search start factor on the last accepted step, 0 = the full step
+    /// ([`SolverSettings::ls_start`]).
+    pub line_search_start: f64,
+    /// Where a line search resumes after a failed full step, in multiples of the last
+    /// accepted step, 0 = halving ([`SolverSettings::ls_resume`]).
+    pub line_search_resume: f64,
+    /// The active bounds' curvature in the backward pass ([`SolverSettings::curvature`]).
+    pub curvature: bool,
+    /// Full-step length below which the curvature is used
+    /// ([`SolverSettings::curvature_step`]).
+    pub curvature_step: f64,
+    /// The curvature after any accepted step, not only a full one
+    /// ([`SolverSettings::curvature_any_alpha`]).
+    pub curvature_after_any_step: bool,
+    /// Feedback of free components on a bound follows the bound
+    /// ([`SolverSettings::follow_bounds`]).
+    pub follow_bounds: bool,
     /// A solve that stops at the iteration cap is continued by the interior-point solver
     /// within the time budget (`Mpc::polish`, default true).
     pub interior_point_polish: bool,
     /// A warm MPC step that ends with crossed bounds is solved again from the phase-1
     /// trajectory when the feasibility test finds a profile (`Mpc::phase1_warm`).
     pub phase1_warm: bool,
+    /// Cold MPC steps start from `mpc::corridor_start` instead of zero controls
+    /// (`Mpc::cold_start`, default false; the measured reason is given there).
+    pub cold_start_from_corridor: bool,
+    /// Warm MPC steps start from the last solve's policy, shifted (`Mpc::track`, default
+    /// false; the measured reason is given there).
+    pub warm_start_from_policy: bool,
 }
 
 impl Default for SolverConfig {
     fn default() -> Self {
+        let d = SolverSettings::default();
         Self {
             max_iterations: 50,
             time_budget_us: 4000,
             tolerance: 1e-4,
-            active_set_sweeps: crate::ddp::PIN_SWEEPS,
-            infeasible_patience: crate::ddp::INFEASIBLE_PATIENCE,
-            stop_crossed_on_failed_search: crate::ddp::INFEASIBLE_ON_FAIL,
+            active_set_sweeps: d.pin_sweeps,
+            carry_active_set: d.pin_carry,
+            infeasible_patience: d.infeasible_patience,
+            stop_crossed_on_failed_search: d.infeasible_on_fail,
+            mu_start: d.mu_start,
+            mu_grow: d.mu_grow,
+            mu_shrink: d.mu_shrink,
+            min_step: d.min_step,
+            retry_min_step: d.retry_min_step,
+            line_search_start: d.ls_start,
+            line_search_resume: d.ls_resume,
+            curvature: d.curvature,
+            curvature_step: d.curvature_step,
+            curvature_after_any_step: d.curvature_any_alpha,
+            follow_bounds: d.follow_bounds,
             interior_point_polish: true,
             phase1_warm: false,
+            cold_start_from_corridor: false,
+            warm_start_from_policy: false,
+        }
+    }
+}
+
+impl SolverConfig {
+    /// The solver's settings: the defaults with this table's tunables.
+    pub fn settings(&self) -> SolverSettings {
+        SolverSettings {
+            pin_sweeps: self.active_set_sweeps,
+            pin_carry: self.carry_active_set,
+            infeasible_patience: self.infeasible_patience,
+            infeasible_on_fail: self.stop_crossed_on_failed_search,
+            mu_start: self.mu_start,
+            mu_grow: self.mu_grow,
+            mu_shrink: self.mu_shrink,
+            min_step: self.min_step,
+            retry_min_step: self.retry_min_step,
+            ls_start: self.line_search_start,
+            ls_resume: self.line_search_resume,
+            curvature: self.curvature,
+            curvature_step: self.curvature_step,
+            curvature_any_alpha: self.curvature_after_any_step,
+            follow_bounds: self.follow_bounds,
+            ..SolverSettings::default()
         }
     }
 }
@@ -550,6 +632,17 @@ impl Config {
             1,
             1000,
         )?;
+        // The regularisation must grow after a failure and shrink after a success; the
+        // line-search floors are steps in (0, 1]; the factors on the last accepted step
+        // are 0 (off) or positive.
+        in_range("solver.mu_start", s.mu_start, 1e-12, 1e3)?;
+        in_range("solver.mu_grow", s.mu_grow, 1.01, 1e6)?;
+        in_range("solver.mu_shrink", s.mu_shrink, 0.0, 0.99)?;
+        in_range("solver.min_step", s.min_step, 1e-12, 1.0)?;
+        in_range("solver.retry_min_step", s.retry_min_step, 1e-12, 1.0)?;
+        in_range("solver.line_search_start", s.line_search_start, 0.0, 1e3)?;
+        in_range("solver.line_search_resume", s.line_search_resume, 0.0, 1e3)?;
+        in_range("solver.curvature_step", s.curvature_step, 0.0, 1e6)?;
 
         let ct = &self.controller;
         int_range("controller.period_us", ct.period_us, 100, 1_000_000)?;

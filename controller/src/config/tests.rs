@@ -158,9 +158,13 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
     let d = Config::default();
     let mpc = crate::mpc::Mpc::new(&crate::Params::from_config(&d));
     let ddp = mpc.solver();
-    assert_eq!(ddp.pin_sweeps, crate::ddp::PIN_SWEEPS);
-    assert_eq!(ddp.infeasible_patience, crate::ddp::INFEASIBLE_PATIENCE);
-    assert!(ddp.infeasible_on_fail);
+    assert_eq!(ddp.settings, crate::solver::SolverSettings::default());
+    assert_eq!(ddp.settings.pin_sweeps, crate::ddp::PIN_SWEEPS);
+    assert_eq!(
+        ddp.settings.infeasible_patience,
+        crate::ddp::INFEASIBLE_PATIENCE
+    );
+    assert!(ddp.settings.infeasible_on_fail);
     let off = Config::from_toml_str(
         "[solver]\nactive_set_sweeps = 0\ninfeasible_patience = 8\nstop_crossed_on_failed_search = false\n",
         "off.toml",
@@ -170,9 +174,9 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
     let ddp = mpc.solver();
     assert_eq!(
         (
-            ddp.pin_sweeps,
-            ddp.infeasible_patience,
-            ddp.infeasible_on_fail
+            ddp.settings.pin_sweeps,
+            ddp.settings.infeasible_patience,
+            ddp.settings.infeasible_on_fail
         ),
         (0, 8, false)
     );

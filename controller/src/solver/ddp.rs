@@ -11,16 +11,17 @@
 //!   free one minimises Q given it. The value function is propagated through that law.
 //! - Forward pass: `u = u_bar + eps k + K (s - s_bar)` clamped into the bounds at the state
 //!   actually reached (every trial is a clamped rollout, hence feasible whenever the
-//!   bounds do not cross), backtracking `eps = 1, 1/2, ... , 2^-16` (`MIN_STEP`), or down
-//!   to [`Ddp::retry_min_step`] in an iteration after one without an accepted step; a trial
-//!   is accepted on a decrease of (total bound crossing, cost) in that order.
+//!   bounds do not cross), backtracking `eps = 1, 1/2, ... , 2^-16`
+//!   ([`SolverSettings::min_step`]), or down to [`SolverSettings::retry_min_step`] in an
+//!   iteration after one without an accepted step; a trial is accepted on a decrease of
+//!   (total bound crossing, cost) in that order.
 //! - Globalisation: Levenberg-Marquardt regularisation `Quu + mu I`, raised tenfold when
 //!   the line search fails and lowered after a success, or after a failed search whose
 //!   last trial moved the controls by less than the tolerance.
 //! - Convergence (the paper's test): `||u - u_bar||_2 < tolerance` for the full step.
-//! - An iterate that keeps crossed bounds for [`INFEASIBLE_PATIENCE`] consecutive
-//!   iterations, or whose line search fails while it has crossed bounds, ends the solve
-//!   (status Infeasible).
+//! - An iterate that keeps crossed bounds for [`SolverSettings::infeasible_patience`]
+//!   consecutive iterations, or whose line search fails while it has crossed bounds, ends
+//!   the solve (status Infeasible).
 //! - Limits: `Params::max_iterations` backward passes and `Params::time_budget_ns` read
 //!   through the caller's [`Clock`]: the solve stops before an iteration that would
 //!   overrun the budget (predicted from the mean iteration time so far).
@@ -30,11 +31,13 @@
 //! they cross, the status is [`SolveStatus::Infeasible`] with the first such stage and axis,
 //! and the plan takes `ux = ux_max` (ux axis) or the midpoint of the crossed `uy` bounds.
 //!
-//! - On by default ([`Ddp::pin_sweeps`], 0 turns them off): active-set sweeps on the linearised
-//!   problem after each backward pass, which find the whole horizon's active set instead of
-//!   deciding it stage by stage at `ds = 0`; partial backward passes from the last changed
-//!   stage; the settled set starts the next iteration and, with [`Ddp::pin_carry`], the
-//!   next MPC step.
+//! - On by default ([`SolverSettings::pin_sweeps`], 0 turns them off): active-set sweeps
+//!   on the linearised problem after each backward pass, which find the whole horizon's
+//!   active set instead of deciding it stage by stage at `ds = 0`; partial backward passes
+//!   from the last changed stage; the settled set starts the next iteration and, with
+//!   [`SolverSettings::pin_carry`], the next MPC step.
+//!
+//! Tunables: [`SolverSettings`] (the `settings` field, [`Ddp::with_settings`]).
 //!
 //! Warm starts: [`Ddp::solve`] takes initial controls (replayed open loop, clamped);
 //! [`Ddp::solve_shifted`] starts from the last solve's policy shifted in time (its controls,
@@ -57,33 +60,13 @@ use crate::problem::{Control, Params, State};
 use nalgebra::{Matrix2, Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
 use shm_types::MAX_HORIZON;
 
-/// Smallest line-search step. Steps far below 2^-10 are often the only ones that decrease
-/// the clamped rollout's cost where a component free at the nominal reaches its bound within
-/// the step (the bound moves with the state); stopping the search at 2^-10 turned those
-/// iterations into failures and raised the regularisation.
-const MIN_STEP: f64 = 1.0 / 65536.0;
-/// Default of [`Ddp::ls_resume`].
-pub const LS_RESUME: f64 = 8.0;
-/// Default of [`Ddp::retry_min_step`].
-pub const RETRY_MIN_STEP: f64 = 1.0 / 64.0;
-/// [`Ddp::pin_sweeps`]: a component released from its bounds by an active-set sweep.
+pub use super::settings::{
+    INFEASIBLE_ON_FAIL, INFEASIBLE_PATIENCE, LS_RESUME, PIN_SWEEPS, RETRY_MIN_STEP, SolverSettings,
+};
+
+/// [`SolverSettings::pin_sweeps`]: a component released from its bounds by an active-set
+/// sweep.
 const PIN_FREE: i8 = 3;
-/// Regularisation after the first failure, and its cap.
-const MU_START: f64 = 1e-6;
-const MU_MAX: f64 = 1e16;
-/// Convergence is only declared with at most this regularisation.
-const MU_CONVERGED: f64 = 1e-3;
-/// A solve whose iterate still has crossed bounds after this many consecutive iterations
-/// stops (status Infeasible): the crossing is a property of the corridor, not of the
-/// iterate, and creeping on it would only spend the cycle's time.
-pub const INFEASIBLE_PATIENCE: u32 = 4;
-/// Default of [`Ddp::infeasible_on_fail`] (and of `solver.stop_crossed_on_failed_search`).
-pub const INFEASIBLE_ON_FAIL: bool = true;
-/// The default cap of [`Ddp::pin_sweeps`]: one sweep per stage at N = 48 (a sweep can
-/// move a contact by one stage).
-pub const PIN_SWEEPS: u32 = 48;
-/// The bounds' curvature enters the backward pass after a full step shorter than this.
-const CURV_STEP: f64 = 1.0;
 
 /// One stage of the last backward pass, for the active-set sweeps: `Q_u`, the
 /// regularised `Q_uu`, `Q_ux` and the active set the law used (as `box_qp2`'s ties).
@@ -137,86 +120,14 @@ pub type StageDiag = ([i8; 2], [i8; 2], Control, [f64; 4], [f64; 2]);
 
 /// The solver and its workspace.
 pub struct Ddp {
-    /// Use the active uy bounds' curvature in the backward pass (Hessian of the Lagrangian).
-    pub curvature: bool,
-    /// Full-step length below which the curvature is used (default 1).
-    pub curvature_step: f64,
-    /// Use the curvature after any accepted step, not only after a full one.
-    pub curvature_any_alpha: bool,
-    /// Feedback of QP-free components whose nominal sits on a bound follows that bound
-    /// (the exact first-order model of the clamped rollout at eps -> 0). Off by default:
-    /// the Q-minimising feedback makes better finite steps (measured at N = 48 with 9
-    /// obstacles: cold solves at the iteration cap 29 % -> 17 %, iterations p50 33 -> 27),
-    /// and the line search needs no exact slope (it accepts any decrease).
-    pub follow_bounds: bool,
-    /// Globalisation tuning: regularisation after the first failed line search, its growth
-    /// factor on failure, its shrink factor on success, and the smallest line-search step.
-    pub mu_start: f64,
-    pub mu_grow: f64,
-    pub mu_shrink: f64,
-    pub min_step: f64,
-    /// Line-search start: 0 starts every line search at the full step; `f > 0` starts it
-    /// at `min(1, f * alpha)` with `alpha` the last accepted step (development tunable).
-    pub ls_start: f64,
-    /// Where a line search goes after its full step fails: `min(1/2, f * alpha)` with
-    /// `f` this (default [`LS_RESUME`]) and `alpha` the solve's last accepted step, then
-    /// halving as before; 0 halves from 1/2. When that point is below the search's floor
-    /// (`min_step`, or `retry_min_step` in a retry) only the full step is tried. With
-    /// `ls_start = 0` (the default) the full step is always tried first (near the solution
-    /// it converges); the steps between 1/2 and `f alpha` that plain halving would try
-    /// first rarely pass after a short step. Measured (`docs/core.md`) with `f = 8`: the bench's 200 cold solves at N = 48 with 9 obstacles took 28 % fewer
-    /// stage evaluations and 3 % more iterations (39 at the cap instead of 34), costs
-    /// 0.6 % lower in geometric mean (18 solves worse by more than 1e-6, the worst 2.2x,
-    /// 19 better); the closed loop's Table II warm p99 at N = 48 0.60-0.70 ms instead of
-    /// 1.0-1.2, Table I 205 instead of 208 of 240, 0 collided runs. With `f = 16` one run
-    /// of 240 collided (rear-ended during a long minimum-risk manoeuvre).
-    pub ls_resume: f64,
-    /// Smallest step of a line search in the iteration after one without an accepted step
-    /// (default [`RETRY_MIN_STEP`]; at most `min_step`, it searches as deep as the
-    /// first). Such a retry starts from the same nominal as the failed search, which went
-    /// down to `min_step` (or, for a failed retry, to this floor); only the regularisation
-    /// (raised, or lowered when that search's last complete trial moved less than the
-    /// tolerance), the curvature flag (off after a failure) and the sweeps' pins differ.
-    /// A shorter retry also has fewer chances to end on a trial below the tolerance, so
-    /// `mu` is raised more often. Measured (`docs/core.md`) against full-depth retries: the bench's 200 cold solves at N = 48 with 9 obstacles took
-    /// 24 % fewer stage evaluations for costs equal in geometric mean (1 - 2e-5; 9 solves
-    /// worse by more than 1e-6, the worst by 5.5 %, 13 better); its warm steps are
-    /// unchanged; the closed loop's Table II warm p99 at N = 48 fell from 1.6-1.7 to
-    /// 1.0-1.2 ms, Table I 207 -> 208 of 240. A floor of 2^-10 found lower costs
-    /// (geometric mean 0.991) but gave Table I 201.
-    pub retry_min_step: f64,
-    /// Active-set sweeps per iteration on the linearised problem (default [`PIN_SWEEPS`];
-    /// 0 = off): after a backward pass, the linear model's trajectory under
-    /// the new law (`ds' = A ds + B du` from `ds = 0`) is checked against every stage's
-    /// linearised bounds; components it drives past a bound are pinned to that bound,
-    /// active ones whose multiplier has the wrong sign along that trajectory are released,
-    /// and the backward pass is redone from the last changed stage, until nothing changes
-    /// (a full-horizon active set instead of one decided stage by stage at `ds = 0`) or
-    /// this many sweeps. A set that does not settle is dropped (the stage-wise law is
-    /// used, and the sweeps are off for the rest of that solve: in closed-loop steps at
-    /// the iteration cap they ran to the cap nearly every iteration, ~1100 backward passes
-    /// per solve); a settled one is the start of the next iteration's. Not in cold solves
-    /// ([`Ddp::next_solve_cold`]) nor while the nominal has crossed bounds. On by default
-    /// (`docs/core.md`): with the plain minimum-risk manoeuvre, closed-loop runs collided
-    /// with them on seeds 2 and 4 of six experiment seeds (2 runs with the sweeps alone, 3
-    /// with the earlier infeasible exit too); the manoeuvre's evasive target removed
-    /// those collisions.
-    pub pin_sweeps: u32,
-    /// Settled pins carry over to the next solve (an MPC warm step), not only to the
-    /// next iteration of the same solve.
-    pub pin_carry: bool,
+    /// The tunables (see [`SolverSettings`]); read at every solve, so a change applies
+    /// from the next one.
+    pub settings: SolverSettings,
     /// Whether `pin` holds a settled set (from the last iteration or solve).
     pins_kept: bool,
     /// Set by [`Ddp::next_solve_cold`] until the end of the next solve, and for the rest
     /// of a solve once its sweeps did not settle (the cap reached, or a failed pass).
     sweeps_off: bool,
-    /// Consecutive iterations with crossed bounds after which a solve stops as infeasible
-    /// (default [`INFEASIBLE_PATIENCE`]).
-    pub infeasible_patience: u32,
-    /// A line search that fails while the nominal has crossed bounds ends the solve as
-    /// infeasible at once (on by default; with a patience of 4 instead of 8 it makes the
-    /// bench's infeasible warm steps ~4x cheaper; `docs/core.md`).
-    pub infeasible_on_fail: bool,
     /// Per-iteration trace of the last solve: (cost, step norm, alpha, crossing); alpha = 0
     /// when no step was accepted.
     pub trace: [(f64, f64, f64, f64); 64],
@@ -228,7 +139,7 @@ pub struct Ddp {
     kff: Box<[Vector2<f64>; MAX_HORIZON]>,
     kfb: Box<[Matrix2x4<f64>; MAX_HORIZON]>,
     /// Pinned components per stage (0 none, -1 lower bound, +1 upper bound) and the last
-    /// backward pass's `(Q_u, H, Q_ux)` per stage, for [`Ddp::pin_sweeps`] (written only
+    /// backward pass's `(Q_u, H, Q_ux)` per stage, for [`SolverSettings::pin_sweeps`] (written only
     /// by passes after which sweeps can run: stale otherwise).
     pin: Box<[[i8; 2]; MAX_HORIZON]>,
     qstore: Box<[StageQ; MAX_HORIZON]>,
@@ -359,26 +270,18 @@ pub fn box_qp2(
 }
 
 impl Ddp {
-    /// Allocates the workspace (the only allocation of the solver).
+    /// Allocates the workspace (the only allocation of the solver), with the default
+    /// settings.
     pub fn new() -> Self {
+        Self::with_settings(&SolverSettings::default())
+    }
+
+    /// Allocates the workspace (the only allocation of the solver), with `settings`.
+    pub fn with_settings(settings: &SolverSettings) -> Self {
         Self {
-            curvature: true,
-            curvature_step: CURV_STEP,
-            curvature_any_alpha: false,
-            follow_bounds: false,
-            mu_start: MU_START,
-            mu_grow: 10.0,
-            mu_shrink: 0.25,
-            min_step: MIN_STEP,
-            ls_start: 0.0,
-            ls_resume: LS_RESUME,
-            retry_min_step: RETRY_MIN_STEP,
-            pin_sweeps: PIN_SWEEPS,
-            pin_carry: true,
+            settings: *settings,
             pins_kept: false,
             sweeps_off: false,
-            infeasible_patience: INFEASIBLE_PATIENCE,
-            infeasible_on_fail: INFEASIBLE_ON_FAIL,
             trace: [(0.0, 0.0, 0.0, 0.0); 64],
             trace_ties: [0; 64],
             nom: Box::default(),
@@ -535,7 +438,7 @@ impl Ddp {
         let luu = Matrix2::new(p.w_ux, 0.0, 0.0, p.w_uy);
         let mut slope = 0.0;
         let mut vx0;
-        let follow = self.follow_bounds;
+        let follow = self.settings.follow_bounds;
         // What the active-set sweeps read (only in a `backward_pinned` that runs them).
         let store = self.sweeps_can_run();
         let nom = &*self.nom;
@@ -697,7 +600,7 @@ impl Ddp {
         true
     }
 
-    /// One active-set sweep (see [`Ddp::pin_sweeps`]) over the last backward pass's law:
+    /// One active-set sweep (see [`SolverSettings::pin_sweeps`]) over the last backward pass's law:
     /// runs the linear model `ds' = A ds + B du`, `du = k + K ds` from `ds = 0`, pins every
     /// free component that passes its linearised bound (`b + grad b . ds`) and releases
     /// every active one whose multiplier `(Q_u + H du + Q_ux ds)_j` pushes away from its
@@ -778,7 +681,7 @@ impl Ddp {
         changed
     }
 
-    /// Backward pass with up to [`Ddp::pin_sweeps`] active-set sweeps. Falls back to the
+    /// Backward pass with up to [`SolverSettings::pin_sweeps`] active-set sweeps. Falls back to the
     /// pass without pins when a pinned one fails or the pins do not settle.
     fn backward_pinned(&mut self, p: &Params, n: usize, mu: f64, curvature: bool) -> bool {
         let sweeps = self.sweeps_can_run();
@@ -796,7 +699,7 @@ impl Ddp {
             return ok;
         }
         let mut settled = false;
-        for _ in 0..self.pin_sweeps {
+        for _ in 0..self.settings.pin_sweeps {
             let Some(from) = self.pin_sweep(p, n) else {
                 settled = true;
                 break;
@@ -823,7 +726,7 @@ impl Ddp {
     /// Whether a backward pass about the current nominal is followed by active-set sweeps
     /// (on, not turned off for this solve, and the nominal crosses no bound).
     fn sweeps_can_run(&self) -> bool {
-        self.pin_sweeps > 0 && !self.sweeps_off && self.nom.viol == 0.0
+        self.settings.pin_sweeps > 0 && !self.sweeps_off && self.nom.viol == 0.0
     }
 
     /// Clears the active-set sweeps' pins (the next solve starts its active set afresh).
@@ -926,7 +829,7 @@ impl Ddp {
         let t0 = clock.now_ns();
         self.stats = SolveStats::default();
         // Outside `backward_pinned` the pins are non-zero only when kept.
-        if self.pins_kept && !self.pin_carry {
+        if self.pins_kept && !self.settings.pin_carry {
             self.forget_pins();
         }
         let n = p.n.min(MAX_HORIZON).min(corr.stages());
@@ -971,17 +874,17 @@ impl Ddp {
             if !ok && use_curv {
                 ok = self.backward_pinned(p, n, mu, false);
             }
-            let mut alpha = if self.ls_start > 0.0 {
-                (self.ls_start * last_alpha).min(1.0)
+            let mut alpha = if self.settings.ls_start > 0.0 {
+                (self.settings.ls_start * last_alpha).min(1.0)
             } else {
                 1.0
             };
             let mut accepted = false;
             let mut converged = false;
             let floor = if last_failed {
-                self.retry_min_step.max(self.min_step)
+                self.settings.retry_min_step.max(self.settings.min_step)
             } else {
-                self.min_step
+                self.settings.min_step
             };
             loop {
                 if !ok {
@@ -1001,7 +904,7 @@ impl Ddp {
                 if alpha == 1.0 && step < tol {
                     // A short step only means convergence when the regularisation does
                     // not shorten it; otherwise relax the regularisation and go on.
-                    converged = mu <= MU_CONVERGED;
+                    converged = mu <= self.settings.mu_converged;
                     accepted = better;
                     break;
                 }
@@ -1009,8 +912,8 @@ impl Ddp {
                     accepted = true;
                     break;
                 }
-                alpha = if alpha == 1.0 && self.ls_resume > 0.0 {
-                    (self.ls_resume * last_alpha).min(0.5)
+                alpha = if alpha == 1.0 && self.settings.ls_resume > 0.0 {
+                    (self.settings.ls_resume * last_alpha).min(0.5)
                 } else {
                     alpha * 0.5
                 };
@@ -1045,10 +948,10 @@ impl Ddp {
             }
             // Near the solution (full steps, short) the multipliers are meaningful: use the
             // bounds' curvature from then on (Newton on the Lagrangian).
-            use_curv = self.curvature
+            use_curv = self.settings.curvature
                 && accepted
-                && (alpha == 1.0 || self.curvature_any_alpha)
-                && self.stats.last_step_norm < self.curvature_step;
+                && (alpha == 1.0 || self.settings.curvature_any_alpha)
+                && self.stats.last_step_norm < self.settings.curvature_step;
             if let Some(t) = self.trace.get_mut(iterations as usize - 1) {
                 *t = (
                     self.nom.cost,
@@ -1066,8 +969,8 @@ impl Ddp {
             } else {
                 0
             };
-            if crossed_for >= self.infeasible_patience
-                || (self.infeasible_on_fail && crossed_for > 0 && !accepted)
+            if crossed_for >= self.settings.infeasible_patience
+                || (self.settings.infeasible_on_fail && crossed_for > 0 && !accepted)
             {
                 break;
             }
@@ -1076,10 +979,14 @@ impl Ddp {
             // a plain Levenberg-Marquardt rule would) was measured and not kept: Table I
             // 202 of 240 closed-loop scenes against 207 without it (docs/core.md).
             if accepted || self.stats.last_step_norm < tol {
-                mu = if mu > 1e-9 { mu * self.mu_shrink } else { 0.0 };
+                mu = if mu > 1e-9 {
+                    mu * self.settings.mu_shrink
+                } else {
+                    0.0
+                };
             } else {
-                mu = (mu * self.mu_grow).max(self.mu_start);
-                if mu > MU_MAX {
+                mu = (mu * self.settings.mu_grow).max(self.settings.mu_start);
+                if mu > self.settings.mu_max {
                     // No descent even with a vanishing step: stalled, not converged.
                     break;
                 }
@@ -1125,10 +1032,10 @@ impl Ddp {
         if !self.nom_complete {
             self.complete_nominal(corr, n);
         }
-        let keep = self.follow_bounds;
-        self.follow_bounds = true;
+        let keep = self.settings.follow_bounds;
+        self.settings.follow_bounds = true;
         let ok = self.backward_with(p, n, 0.0, false, true, n);
-        self.follow_bounds = keep;
+        self.settings.follow_bounds = keep;
         ok
     }
 

@@ -33,12 +33,14 @@
 // dimensions; the workspace arrays are read with `get`.
 #![deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
+use super::ddp::dynamics;
 use crate::corridor::{Corridor, StageBounds};
-use crate::ddp::dynamics;
 use crate::mpc::{Clock, Plan};
 use crate::problem::{Control, Params, State};
 use nalgebra::{Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
 use shm_types::MAX_HORIZON;
+
+pub use super::settings::IpSettings;
 
 /// Constraints per stage.
 const NC: usize = 4;
@@ -51,38 +53,6 @@ const GAMMA_PHI: f64 = 1e-5;
 const FILTER_LEN: usize = 32;
 /// Smallest line-search step.
 const MIN_ALPHA: f64 = 1.0 / 1048576.0;
-
-/// Settings of [`Ipddp::solve`].
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct IpSettings {
-    /// Initial barrier parameter. 0.1: from the phase-1 starts of the reference set
-    /// (`tests/core_reference.rs`), 1 left two problems creeping at the first barrier for
-    /// 200 iterations, 0.01 four stalled on the way down.
-    pub mu0: f64,
-    /// KKT tolerance (absolute) and final barrier parameter.
-    pub tol: f64,
-    /// Iteration cap (backward passes).
-    pub max_iterations: u32,
-    /// Smallest initial slack.
-    pub y_min: f64,
-    /// Feasible variant: every iterate strictly inside the bounds (slacks `-c`); the
-    /// start is the given controls clamped at `interior` of each bound's width inside.
-    pub feasible: bool,
-    pub interior: f64,
-}
-
-impl Default for IpSettings {
-    fn default() -> Self {
-        Self {
-            mu0: 0.1,
-            tol: 1e-8,
-            max_iterations: 200,
-            y_min: 1e-2,
-            feasible: true,
-            interior: 1e-3,
-        }
-    }
-}
 
 /// What a solve reports.
 #[derive(Debug, Clone, Copy, PartialEq)]
