@@ -358,3 +358,45 @@ fn an_unusable_root_path_is_refused_naming_the_key() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn solver_tunables_reach_the_ddp_and_bad_ones_are_refused_naming_the_key() {
+    let c = Config::from_toml_str(
+        "[solver]\nmu_start = 1e-4\nmu_grow = 4.0\nmu_shrink = 0.5\nmin_step = 0.001\n\
+         retry_min_step = 0.125\nline_search_start = 2.0\nline_search_resume = 0.0\n\
+         curvature = false\ncurvature_step = 0.5\ncurvature_after_any_step = true\n\
+         follow_bounds = true\ncarry_active_set = false\n\
+         cold_start_from_corridor = true\nwarm_start_from_policy = true\n",
+        "tuned.toml",
+    )
+    .expect("the solver tunables of that config are valid");
+    let mpc = crate::mpc::Mpc::new(&crate::Params::from_config(&c));
+    let s = mpc.solver().settings;
+    assert_eq!(
+        (
+            s.mu_start,
+            s.mu_grow,
+            s.mu_shrink,
+            s.min_step,
+            s.retry_min_step
+        ),
+        (1e-4, 4.0, 0.5, 0.001, 0.125)
+    );
+    assert_eq!((s.ls_start, s.ls_resume, s.curvature_step), (2.0, 0.0, 0.5));
+    assert!(!s.curvature && s.curvature_any_alpha && s.follow_bounds && !s.pin_carry);
+    assert!(mpc.cold_start && mpc.track);
+    let d = crate::mpc::Mpc::new(&crate::Params::default());
+    assert!(!d.cold_start && !d.track, "defaults: both starts off");
+
+    let msg = err_of("[solver]\nmu_grow = 1.0\n").to_string();
+    assert!(
+        msg.contains("solver.mu_grow") && msg.contains("[1.01, 1000000]"),
+        "{msg}"
+    );
+    let msg = err_of("[solver]\nmin_step = 0.0\n").to_string();
+    assert!(msg.contains("solver.min_step"), "{msg}");
+    let msg = err_of("[solver]\nline_search_resume = -1.0\n").to_string();
+    assert!(msg.contains("solver.line_search_resume"), "{msg}");
+    let msg = err_of("[solver]\nfollow_bounds = 1\n").to_string();
+    assert!(msg.contains("follow_bounds"), "{msg}");
+}
