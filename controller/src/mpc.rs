@@ -307,6 +307,9 @@ pub struct Mpc {
     /// solver ([`crate::ipddp`]) from its plan, within what is left of the time budget;
     /// its plan replaces the capped one when it is cheaper (default true).
     pub polish: bool,
+    /// A warm step that ends crossed is solved again as a cold one (config
+    /// `solver.cold_retry`).
+    pub cold_retry: bool,
     ip: Ipddp,
     ip_plan: Box<Plan>,
 }
@@ -332,6 +335,7 @@ impl Mpc {
             phase1: false,
             phase1_warm: params.phase1_warm,
             polish: params.interior_point_polish,
+            cold_retry: params.cold_retry,
             ip,
             ip_plan: Box::default(),
         }
@@ -435,6 +439,24 @@ impl Mpc {
         // no way out: it stops within a few iterations) is not the problem's answer: decide
         // over every reachable speed profile, and solve again from the phase-1 trajectory
         // when one keeps the corridor open.
+        if matches!(info.status, SolveStatus::Infeasible { .. }) && warm && self.cold_retry {
+            // The warm start crossed and the solve found no way out: solve this step cold
+            // (zero controls, the phase-1 start when those cross, the polish), within what
+            // is left of the time budget.
+            let left = p
+                .time_budget_ns
+                .saturating_sub(clock.now_ns().saturating_sub(t_step));
+            self.plan.n = 0;
+            self.params.time_budget_ns = left;
+            let (u, again) = self.step(ego, obstacles, lambdas, 0.0, clock);
+            self.params.time_budget_ns = p.time_budget_ns;
+            let info = SolveInfo {
+                iterations: info.iterations.saturating_add(again.iterations),
+                solve_ns: clock.now_ns().saturating_sub(t_step),
+                ..again
+            };
+            return (u, info);
+        }
         if matches!(info.status, SolveStatus::Infeasible { .. }) && (!warm || self.phase1_warm) {
             let shift = warm_shift(self.plan.n, elapsed_s, p.dt).filter(|_| warm);
             if self.try_phase1(&p, ego, n, shift) {

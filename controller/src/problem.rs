@@ -53,6 +53,8 @@ pub struct Params {
     /// [`crate::mpc::Mpc::new`].
     pub interior_point_polish: bool,
     pub phase1_warm: bool,
+    /// `solver.cold_retry`, applied by [`crate::mpc::Mpc::new`].
+    pub cold_retry: bool,
     pub cold_start_from_corridor: bool,
     pub warm_start_from_policy: bool,
 }
@@ -93,6 +95,7 @@ impl Params {
             solver: c.solver.settings(),
             interior_point_polish: c.solver.interior_point_polish,
             phase1_warm: c.solver.phase1_warm,
+            cold_retry: c.solver.cold_retry,
             cold_start_from_corridor: c.solver.cold_start_from_corridor,
             warm_start_from_policy: c.solver.warm_start_from_policy,
         }

@@ -384,11 +384,19 @@ fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_kept_
     let mut car: State = [40.0, 6.0, 21.0, 0.0];
     let mut ctl = Controller::from_config(&c);
     let mut ctl_off = Controller::from_config(&c);
+    let mut ctl_retry = Controller::from_config(&c);
     ctl.mpc_mut().phase1_warm = true;
+    ctl_retry.mpc_mut().cold_retry = true;
     let mut now = NOW;
     for cycle in 0..20 {
         let cmd = step(&mut ctl, &frame(now, e, &[(1, car)]), None, now);
         let cmd_off = step(&mut ctl_off, &frame(now, e, &[(1, car)]), None, now);
+        let cmd_retry = step(&mut ctl_retry, &frame(now, e, &[(1, car)]), None, now);
+        assert_eq!(
+            (cmd_retry.ux, cmd_retry.uy),
+            (cmd.ux, cmd.uy),
+            "cycle {cycle}"
+        );
         assert_eq!((cmd_off.ux, cmd_off.uy), (cmd.ux, cmd.uy), "cycle {cycle}");
         assert_eq!(
             (cmd.mode, cmd.lambda[0].lambda),
@@ -435,6 +443,14 @@ fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_kept_
     assert_eq!((n.lambda_llm, n.llm_resolved_by_rules), (1, 0));
     assert_eq!(used(&cmd), vec![(1, -1, LAMBDA_SRC_LLM, LREASON_USED)]);
     assert_eq!((cmd.mode, cmd.reason), (MODE_NORMAL, CMD_REASON_OK));
+    assert!(cmd.solve_status != SOLVE_INFEASIBLE);
+    assert_eq!((n.infeasible, n.minimum_risk), (0, 0));
+    // With `cold_retry` the crossed warm step is solved again cold (it stays behind the
+    // car): the LLM's vector is kept too.
+    let cmd = step(&mut ctl_retry, &frame(now, e, &scene), Some(&a), now);
+    let n = ctl_retry.counters();
+    assert_eq!((n.lambda_llm, n.llm_resolved_by_rules), (1, 0));
+    assert_eq!(used(&cmd), vec![(1, -1, LAMBDA_SRC_LLM, LREASON_USED)]);
     assert!(cmd.solve_status != SOLVE_INFEASIBLE);
     assert_eq!((n.infeasible, n.minimum_risk), (0, 0));
     // The default: the warm step's crossed solve counts as infeasible and the rules'

@@ -363,6 +363,9 @@ pub struct SolverConfig {
     /// A warm MPC step that ends with crossed bounds is solved again from the phase-1
     /// trajectory when the feasibility test finds a profile (`Mpc::phase1_warm`).
     pub phase1_warm: bool,
+    /// A warm MPC step that ends with crossed bounds is solved again as a cold step
+    /// (`Mpc::cold_retry`).
+    pub cold_retry: bool,
     /// Cold MPC steps start from `mpc::corridor_start` instead of zero controls
     /// (`Mpc::cold_start`, default false; the measured reason is given there).
     pub cold_start_from_corridor: bool,
@@ -395,6 +398,7 @@ impl Default for SolverConfig {
             follow_bounds: d.follow_bounds,
             interior_point_polish: true,
             phase1_warm: false,
+            cold_retry: false,
             cold_start_from_corridor: false,
             warm_start_from_policy: false,
         }
