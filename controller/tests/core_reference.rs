@@ -22,11 +22,11 @@ use std::path::PathBuf;
 
 /// Problems that stop at the iteration cap on a feasible plan, with the reason.
 const KNOWN_CAPPED: &[(&str, &str)] = &[(
-    "l2_o7_N48",
-    "the zero start crosses the corridor; from the phase-1 start the active-set DDP and the interior-point polish head for a local optimum 2.5x IPOPT's, and the polish stops at its cap (KKT error 3e-4 at barrier 1.8e-6)",
+    "l2_o9_N40",
+    "IPOPT fails on it; the zero start crosses, and from the phase-1 start the polish stops at its cap with a plan 88 % cheaper than IPOPT's last iterate",
 )];
 /// Problems whose cost is above IPOPT's by more than 1e-6 relative, with the reason.
-const KNOWN_ABOVE: &[(&str, &str)] = &[("l2_o7_N48", "at the iteration cap (see KNOWN_CAPPED)")];
+const KNOWN_ABOVE: &[(&str, &str)] = &[];
 
 fn data() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/reference")
