@@ -11,51 +11,12 @@ use controller::lambda::{check_lambda, rules_lambda};
 use controller::mpc::{Mpc, NoClock, Plan};
 use controller::{Obstacle, State};
 use core_common::{obs, params};
-use std::alloc::{GlobalAlloc, Layout, System};
+use shm_types::alloc_count::{CountingAlloc, count_thread};
 
-struct Counting;
-
-thread_local! {
-    /// Only allocations of the thread inside `count` are counted, on that thread's own
-    /// counter (tests run in parallel threads; another test's allocations never leak in).
-    static COUNTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-    static ALLOCS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
-}
-
-fn note() {
-    if COUNTING.with(|c| c.get()) {
-        ALLOCS.with(|a| a.set(a.get() + 1));
-    }
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
+/// Only the allocations of the thread inside `count_thread` are counted (tests run in parallel
+/// threads; another test's allocations never leak in).
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn count<R>(f: impl FnOnce() -> R) -> (R, u64) {
-    let before = ALLOCS.with(|a| a.get());
-    COUNTING.with(|c| c.set(true));
-    let r = f();
-    COUNTING.with(|c| c.set(false));
-    (r, ALLOCS.with(|a| a.get()) - before)
-}
+static GLOBAL: CountingAlloc = CountingAlloc;
 
 /// Thousands of calls in all; the solver is unoptimised in test builds, so the counts are
 /// sized to keep this test near a minute there.
@@ -79,7 +40,7 @@ fn traffic() -> Vec<Obstacle> {
 #[test]
 fn counter_sees_allocations() {
     // The instrument works: a Vec allocates.
-    let (_, n) = count(|| vec![1u8; 100]);
+    let (_, n) = count_thread(|| vec![1u8; 100]);
     assert!(n >= 1);
 }
 
@@ -104,7 +65,7 @@ fn mpc_step_and_lambda_rules_do_not_allocate() {
         } else {
             0
         };
-        let (u, n) = count(|| {
+        let (u, n) = count_thread(|| {
             rules_lambda(&p, &ego, &o, &mut lam);
             let _ = check_lambda(&p, &ego, &o, &lam);
             let (u, info) = mpc.step(
@@ -153,7 +114,7 @@ fn cold_solves_do_not_allocate() {
     for i in 0..COLD {
         let x0 = [0.0, 2.0 + (i % 9) as f64, 10.0 + (i % 17) as f64, 0.0];
         let lam = [-1i8, 1, 1, -1, 1, 1, -1, -1, 1];
-        let (_, n) = count(|| {
+        let (_, n) = count_thread(|| {
             c.build(&p, &o, &lam);
             ddp.solve(&p, &c, &x0, &[], &mut plan, &NoClock)
         });
@@ -195,7 +156,7 @@ fn feasibility_and_phase1_steps_do_not_allocate() {
         } else {
             (&o[..], &lam[..])
         };
-        let (v, n) = count(|| {
+        let (v, n) = count_thread(|| {
             c.build_within_reach(&p, o, lam, &x0);
             let v = f.decide(&p, &c, &x0);
             if v == Verdict::Feasible {
@@ -238,7 +199,7 @@ fn interior_point_polish_does_not_allocate() {
         let x0 = [0.0, 2.0 + (i % 9) as f64, 10.0 + (i % 17) as f64, 0.0];
         let lam = [-1i8, 1, 1, -1, 1, 1, -1, -1, 1];
         mpc.reset();
-        let (info, n) = count(|| mpc.step(&x0, &o, &lam, 0.0, &NoClock).1);
+        let (info, n) = count_thread(|| mpc.step(&x0, &o, &lam, 0.0, &NoClock).1);
         total += n;
         polished += usize::from(info.iterations > p.max_iterations);
     }

@@ -5,9 +5,9 @@
 
 use controller::Params;
 use controller::config::Config;
-use controller::daemon::alloc::{self, CountingAlloc};
 use controller::daemon::traffic::TrafficGen;
 use controller::daemon::{InputKind, RunOptions, run};
+use shm_types::alloc_count::{self as alloc, CountingAlloc};
 use shm_types::{ControlCommand, LambdaAdvice, MODE_NORMAL, TrafficFrame, ipc, service};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};

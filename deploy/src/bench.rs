@@ -19,39 +19,9 @@ use controller::lambda::rules_lambda;
 use controller::mpc::{Clock, Mpc, SolveInfo};
 use controller::{Obstacle, Params, State};
 use serde_json::json;
-use std::alloc::{GlobalAlloc, Layout, System};
+use shm_types::alloc_count::total_allocations;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
-
-/// A thin counting wrapper around the system allocator (the `corra` binary's global
-/// allocator): counts allocation calls, so benchmarks can report allocations inside solves.
-pub struct CountingAlloc;
-
-static ALLOC_CALLS: AtomicU64 = AtomicU64::new(0);
-
-unsafe impl GlobalAlloc for CountingAlloc {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOC_CALLS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        ALLOC_CALLS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOC_CALLS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-/// Allocation calls so far (whole process).
-pub fn alloc_calls() -> u64 {
-    ALLOC_CALLS.load(Ordering::Relaxed)
-}
 
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
@@ -304,11 +274,11 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
         let (ego, obs) = scenario(&p, &mut rng, m);
         rules_lambda(&p, &ego, &obs, &mut lam);
         mpc.reset();
-        let a0 = alloc_calls();
+        let a0 = total_allocations();
         let t0 = clock.now_ns();
         let (_, info) = mpc.step(&ego, &obs, &lam, 0.0, &clock);
         let dt = clock.now_ns() - t0;
-        cs.allocs += alloc_calls() - a0;
+        cs.allocs += total_allocations() - a0;
         cs.push(&info, dt, mpc.solver().stats());
         cf.push(&mut feas, &mpc, &ego, &clock);
         if traces < args.trace && info.iterations >= p.max_iterations {
@@ -347,7 +317,7 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
         rules_lambda(&p, &ego, &obs, &mut lam);
         changed |= lam != prev_lam;
         prev_lam.copy_from_slice(&lam);
-        let a0 = alloc_calls();
+        let a0 = total_allocations();
         let t0 = clock.now_ns();
         let (u, info) = mpc.step(
             &ego,
@@ -358,7 +328,7 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
         );
         let dt = clock.now_ns() - t0;
         if step > 0 {
-            ws.allocs += alloc_calls() - a0;
+            ws.allocs += total_allocations() - a0;
             let st = mpc.solver().stats();
             ws.push(&info, dt, st);
             wf.push(&mut feas, &mpc, &ego, &clock);

@@ -12,10 +12,9 @@ mod top;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
-/// Counts heap allocations so that `corra bench` can report them (a thin wrapper around
-/// the system allocator with an atomic counter).
+/// Counts heap allocations so that `corra bench` can report them.
 #[global_allocator]
-static GLOBAL: bench::CountingAlloc = bench::CountingAlloc;
+static GLOBAL: shm_types::alloc_count::CountingAlloc = shm_types::alloc_count::CountingAlloc;
 
 #[derive(Debug, Parser)]
 #[command(name = "corra", version, about = "CorrA workstation command")]

@@ -1,4 +1,5 @@
-//! The types that cross process boundaries in corra, and nothing else.
+//! The types that cross process boundaries in corra, and the small pieces of
+//! infrastructure that every crate of the workspace shares.
 //!
 //! Every payload is `#[repr(C)]`, `Copy`, `ZeroCopySend`, has no implicit padding and holds
 //! only integers, floats and fixed arrays (no `Option`, no `heapless::Vec`, no enums whose
@@ -12,12 +13,17 @@
 //! The [`ipc`] module holds the one definition of the services' QoS (which must match
 //! exactly between creator and opener) and of node creation with iceoryx2's own signal
 //! handling disabled, so that all three processes open the services the same way.
+//!
+//! [`alloc_count`] is the counting global allocator that the binaries and the allocation
+//! tests install (shm_types is the one crate that every process and test links, and it
+//! does not link the solver).
 
 #![allow(
     clippy::indexing_slicing,
     reason = "the accessors index the fixed arrays with counts clamped to their lengths"
 )]
 
+pub mod alloc_count;
 pub mod ipc;
 
 use bytemuck::{Pod, Zeroable};

@@ -1,47 +1,13 @@
 //! The simulator and the assembly path allocate nothing per frame after construction
-//! (counted with a per-thread counting global allocator).
+//! (counted per thread by the counting global allocator).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
+use shm_types::alloc_count::{CountingAlloc, thread_allocations};
 use vicon_ingest::assemble::Assembler;
 use vicon_ingest::scenario::Scenario;
 use vicon_ingest::sim::Simulator;
 
-struct Counting;
-
-thread_local! {
-    static COUNT: Cell<u64> = const { Cell::new(0) };
-}
-
-// SAFETY: forwards to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        let _ = COUNT.try_with(|c| c.set(c.get() + 1));
-        // SAFETY: caller's contract.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        let _ = COUNT.try_with(|c| c.set(c.get() + 1));
-        // SAFETY: caller's contract.
-        unsafe { System.alloc_zeroed(l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        let _ = COUNT.try_with(|c| c.set(c.get() + 1));
-        // SAFETY: caller's contract.
-        unsafe { System.realloc(p, l, n) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: caller's contract.
-        unsafe { System.dealloc(p, l) }
-    }
-}
-
 #[global_allocator]
-static A: Counting = Counting;
-
-fn count() -> u64 {
-    COUNT.with(|c| c.get())
-}
+static A: CountingAlloc = CountingAlloc;
 
 #[test]
 fn simulator_and_assembly_do_not_allocate_per_frame() {
@@ -85,14 +51,14 @@ fn simulator_and_assembly_do_not_allocate_per_frame() {
             }
         };
         run(50, &mut sim, &mut asm, &mut frames);
-        let before = count();
+        let before = thread_allocations();
         run(2000, &mut sim, &mut asm, &mut frames);
-        let allocs = count() - before;
+        let allocs = thread_allocations() - before;
         assert_eq!(allocs, 0, "{scenario}: {allocs} allocations in 2000 frames");
         assert!(frames > 1900, "{frames}");
     }
     // The counter does count.
-    let before = count();
+    let before = thread_allocations();
     let v = std::hint::black_box(vec![1u8; 8]);
-    assert!(count() > before && v.len() == 8);
+    assert!(thread_allocations() > before && v.len() == 8);
 }

@@ -4,13 +4,13 @@
 use anyhow::{Context, Result, anyhow};
 use clap::{Parser, Subcommand};
 use controller::config::Config;
-use controller::daemon::alloc::CountingAlloc;
 use controller::daemon::bench::{
     cyclictest_available, finish_cyclictest, run_cyclictest, spawn_cyclictest, wake_table,
 };
 use controller::daemon::notify::Notifier;
 use controller::daemon::recorder::replay_file;
 use controller::daemon::{InputKind, RunOptions, RunSummary, run};
+use shm_types::alloc_count::CountingAlloc;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;

@@ -1,10 +1,9 @@
 //! The `corra-controller` daemon: the pure step function ([`step`]), the fixed-period
 //! real-time loop and its helper threads ([`run`]), the flight recorder and replay
 //! ([`recorder`]), systemd notification ([`notify`]), real-time primitives ([`rt`]),
-//! the counting allocator ([`alloc`]), a traffic generator for benchmarks and tests
+//! a traffic generator for benchmarks and tests
 //! ([`traffic`]) and the cyclictest comparison ([`bench`]). See `docs/controller.md`.
 
-pub mod alloc;
 pub mod bench;
 pub mod notify;
 pub mod recorder;

@@ -21,7 +21,6 @@
 //! - **recorder**: writes flight records to the file.
 //! - **watchdog**: `WATCHDOG=1` only while the loop's heartbeat counter advances.
 
-use super::alloc;
 use super::notify::{Notifier, watchdog_interval};
 use super::recorder::{
     Header, REC_HAS_ADVICE, REC_HAS_FRAME, Record, RecordWriter, RecordingClock, config_fingerprint,
@@ -33,6 +32,7 @@ use super::triple::{Reader, Writer, triple};
 use crate::config::Config;
 use hdrhistogram::Histogram;
 use heapless::spsc::{Consumer, Producer, Queue};
+use shm_types::alloc_count as alloc;
 use shm_types::{
     ControlCommand, Health, LambdaAdvice, PROC_CONTROLLER, STATE_DEGRADED, STATE_RUNNING,
     STATE_STOPPING, TrafficFrame,

@@ -5,13 +5,12 @@
 use anyhow::{Context, Result, anyhow};
 use clap::{Parser, ValueEnum};
 use controller::config::{Config, ConfigError, ObstacleName, SourceKind};
+use shm_types::alloc_count::{CountingAlloc, thread_allocations};
 use shm_types::ipc::{self, Pub, monotonic_ns};
 use shm_types::{
     ControlCommand, Health, SOURCE_REPLAY, SOURCE_SIM, SOURCE_UDP, STATE_DEGRADED, STATE_RUNNING,
     STATE_STOPPING, TrafficFrame, service,
 };
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -26,47 +25,9 @@ use vicon_ingest::sim::Simulator;
 use vicon_ingest::source::{Allowlist, Received, ReplaySource, Source, UdpSource};
 
 /// Counts heap allocations per thread (for `--bench` and the `allocs_per_datagram`
-/// health metric; a thread-local add per allocation otherwise).
-struct CountingAlloc;
-
-thread_local! {
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn count_one() {
-    let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-}
-
-// SAFETY: forwards every call to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for CountingAlloc {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count_one();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        count_one();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count_one();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
+/// health metric).
 #[global_allocator]
 static GLOBAL: CountingAlloc = CountingAlloc;
-
-/// Allocations made so far by the calling thread.
-fn allocations() -> u64 {
-    ALLOCATIONS.try_with(|c| c.get()).unwrap_or(0)
-}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum SourceArg {
@@ -479,7 +440,7 @@ fn run(args: &Args) -> Result<()> {
                 recorded_ns,
             } => {
                 let t0 = monotonic_ns();
-                let a0 = allocations();
+                let a0 = thread_allocations();
                 let bytes = buf.get(..len).unwrap_or(&[]);
                 if let Some(r) = recorder.as_mut()
                     && r.write(t0, from, bytes).is_err()
@@ -496,7 +457,7 @@ fn run(args: &Args) -> Result<()> {
                     parse_lat.record(monotonic_ns().saturating_sub(t0));
                     frames_out.publish_frame(f);
                 });
-                path_allocs += allocations() - a0;
+                path_allocs += thread_allocations() - a0;
                 path_datagrams += 1;
             }
             Received::Timeout => {}
@@ -640,7 +601,7 @@ fn bench(args: &Args) -> Result<()> {
             let mut frames = 0u64;
             let warm = 50;
             for (k, d) in datagrams.iter().enumerate() {
-                let a0 = allocations();
+                let a0 = thread_allocations();
                 let t0 = monotonic_ns();
                 asm.datagram(d, t0, &mut |f| {
                     frames += 1;
@@ -651,7 +612,7 @@ fn bench(args: &Args) -> Result<()> {
                     }
                 });
                 let t1 = monotonic_ns();
-                let a1 = allocations();
+                let a1 = thread_allocations();
                 if k >= warm {
                     lat.record(t1 - t0);
                     allocs_steady += a1 - a0;
