@@ -37,6 +37,7 @@ use controller::lambda::rules_lambda;
 use controller::mpc::{Mpc, NoClock, Plan, SolveInfo, SolveStatus};
 use controller::{Control, Obstacle, Params, State};
 use shm_types::MAX_HORIZON;
+use shm_types::rng::Rng;
 
 /// Closed-loop controller periods driven before the warm step is benched.
 const WARM_DRIVE_STEPS: usize = 300;
@@ -61,28 +62,14 @@ fn full_scale() -> (Config, Params) {
     (cfg, p)
 }
 
-/// splitmix64: deterministic scenes without a dependency.
-struct Rng(u64);
-
-impl Rng {
-    fn new(seed: u64) -> Self {
-        Self(seed.wrapping_mul(0xA076_1D64_78BD_642F) ^ 0xE703_7ED1_A0B4_28DB)
-    }
-    fn unit(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        (z >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.unit()
-    }
+/// splitmix64 from a scrambled seed: the scenes' generator (the benchmark ids name seeds,
+/// so the scenes must stay those of each seed).
+fn seeded(seed: u64) -> Rng {
+    Rng::splitmix64(seed.wrapping_mul(0xA076_1D64_78BD_642F) ^ 0xE703_7ED1_A0B4_28DB)
 }
 
 fn obstacle(p: &Params, rng: &mut Rng, id: u32, x_lo: f64, x_hi: f64) -> Obstacle {
-    let lane = ((rng.unit() * p.n_lanes as f64) as u32).min(p.n_lanes - 1);
+    let lane = ((rng.uniform() * p.n_lanes as f64) as u32).min(p.n_lanes - 1);
     Obstacle {
         id,
         x: rng.range(x_lo, x_hi),
@@ -95,7 +82,7 @@ fn obstacle(p: &Params, rng: &mut Rng, id: u32, x_lo: f64, x_hi: f64) -> Obstacl
 
 /// Ego in the right lane at 20 m/s, `m` obstacles 15-230 m ahead.
 fn scene(p: &Params, seed: u64, m: usize) -> (State, Vec<Obstacle>) {
-    let mut rng = Rng::new(seed);
+    let mut rng = seeded(seed);
     let ego = [0.0, p.lane_centre(0), 20.0, 0.0];
     let obs = (0..m)
         .map(|i| obstacle(p, &mut rng, i as u32 + 1, 15.0, 230.0))
@@ -141,7 +128,7 @@ impl Drive {
         Self {
             p: *p,
             period,
-            rng: Rng::new(seed ^ 0x5EED),
+            rng: seeded(seed ^ 0x5EED),
             mpc: Mpc::new(p),
             ego,
             obs,
@@ -264,10 +251,10 @@ fn bench_cold(c: &mut Criterion) {
             let (mut ego, obs) = scene(&p, seed, m);
             if m == 0 {
                 // No obstacle: vary the start instead (lane, speed, lateral speed).
-                let mut r = Rng::new(seed);
+                let mut r = seeded(seed);
                 ego = [
                     0.0,
-                    p.lane_centre((r.unit() * 3.0) as u32 % 3),
+                    p.lane_centre((r.uniform() * 3.0) as u32 % 3),
                     r.range(10.0, 30.0),
                     r.range(-0.5, 0.5),
                 ];

@@ -12,6 +12,7 @@ use controller::mpc::{Mpc, NoClock, Plan};
 use controller::{Obstacle, State};
 use core_common::{obs, params};
 use shm_types::alloc_count::{CountingAlloc, count_thread};
+use shm_types::rng::Rng;
 
 /// Only the allocations of the thread inside `count_thread` are counted (tests run in parallel
 /// threads; another test's allocations never leak in).
@@ -139,11 +140,9 @@ fn feasibility_and_phase1_steps_do_not_allocate() {
     let mut out = [[0.0; 2]; shm_types::MAX_HORIZON];
     let mut seen = [0usize; 4];
     let mut total = 0;
-    let mut st = 0x2545_f491_4f6c_dd1du64;
+    let mut rng = Rng::xorshift64(0x2545_f491_4f6c_dd1d);
     for i in 0..200 {
-        st ^= st << 13;
-        st ^= st >> 7;
-        st ^= st << 17;
+        let st = rng.next_u64();
         let lam: Vec<i8> = (0..o.len())
             .map(|j| if (st >> j) & 1 == 1 { 1 } else { -1 })
             .collect();

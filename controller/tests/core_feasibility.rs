@@ -12,6 +12,7 @@ use controller::mpc::phase1_start;
 use controller::{Obstacle, Params, State};
 use core_common::{check_independent, direct_boundaries, params};
 use proptest::prelude::*;
+use shm_types::rng::Rng;
 
 /// A random scene: lanes, horizon, ego speed and lane, obstacles near the ego at lane
 /// centres (jittered) with random lambdas (so that closed corridors are common).
@@ -107,13 +108,8 @@ fn sampled_open_profile(sc: &Scene, last: usize, seed: u64) -> Option<String> {
             }
         }
     }
-    let mut st = seed | 1;
-    let mut rnd = move || {
-        st ^= st << 13;
-        st ^= st >> 7;
-        st ^= st << 17;
-        (st >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut rng = Rng::xorshift64(seed | 1);
+    let mut rnd = move || rng.uniform();
     for _ in 0..400 {
         let s1 = (rnd() * (last + 1) as f64) as usize;
         let s2 = s1 + (rnd() * (last + 1 - s1.min(last)) as f64) as usize;
@@ -216,13 +212,8 @@ proptest! {
 /// or in the property test.
 #[test]
 fn random_scenes_give_both_verdicts() {
-    let mut st = 0x9e37_79b9_7f4a_7c15u64;
-    let mut rnd = move || {
-        st ^= st << 13;
-        st ^= st >> 7;
-        st ^= st << 17;
-        (st >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut rng = Rng::xorshift64(0x9e37_79b9_7f4a_7c15);
+    let mut rnd = move || rng.uniform();
     let mut f = Feasibility::new();
     let (mut inf, mut feas, mut feas_crossing, mut und) = (0, 0, 0, 0);
     for _ in 0..300 {

@@ -15,6 +15,7 @@ use controller::{Obstacle, Params, State};
 use core_common::{Dense, check_plan, dense_cost, obs, params};
 use nalgebra::DVector;
 use proptest::prelude::*;
+use shm_types::rng::Rng;
 
 fn solve(
     p: &Params,
@@ -590,13 +591,8 @@ fn shipped_params() -> Params {
 /// obstacles in random lanes 15-230 m ahead at 8-16 m/s, lambda by the rules), from a
 /// small deterministic generator.
 fn bench_like_scene(p: &Params, seed: u64) -> (State, Vec<Obstacle>, Vec<i8>) {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let mut next = move || {
-        s ^= s >> 12;
-        s ^= s << 25;
-        s ^= s >> 27;
-        (s.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut rng = Rng::xorshift64_star(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+    let mut next = move || rng.uniform();
     let o: Vec<Obstacle> = (0..9)
         .map(|i| {
             let lane = ((next() * 3.0).floor() as u32).min(2);

@@ -20,6 +20,7 @@ use controller::mpc::{Clock, Mpc, SolveInfo};
 use controller::{Obstacle, Params, State};
 use serde_json::json;
 use shm_types::alloc_count::total_allocations;
+use shm_types::rng::Rng;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -61,23 +62,8 @@ impl Clock for WallClock {
     }
 }
 
-/// xorshift64*: deterministic scenarios without a dependency.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.next()
-    }
-}
-
 fn place(p: &Params, rng: &mut Rng, id: u32, x_min: f64, x_max: f64) -> Obstacle {
-    let lane = (rng.next() * p.n_lanes as f64)
+    let lane = (rng.uniform() * p.n_lanes as f64)
         .floor()
         .min(p.n_lanes as f64 - 1.0) as u32;
     Obstacle {
@@ -261,7 +247,8 @@ fn cell(base: &Config, n: usize, m: usize, args: &BenchArgs) -> serde_json::Valu
     cfg.horizon.step = 0.25;
     let p = Params::from_config(&cfg);
     let period = cfg.controller.period_us as f64 * 1e-6;
-    let mut rng = Rng(0x9E37_79B9_7F4A_7C15 ^ ((n as u64) << 8) ^ m as u64);
+    // xorshift64*: the scenes (and so the fingerprints) depend on this exact sequence.
+    let mut rng = Rng::xorshift64_star(0x9E37_79B9_7F4A_7C15 ^ ((n as u64) << 8) ^ m as u64);
     let mut mpc = Mpc::new(&p);
     let mut lam = vec![0i8; m];
     let clock = WallClock(Instant::now());

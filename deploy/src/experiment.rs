@@ -30,6 +30,7 @@ use controller::lambda::{check_lambda, rules_lambda, static_rule};
 use controller::mpc::{Mpc, NoClock, SolveInfo};
 use controller::{Control, Obstacle, Params, State};
 use serde_json::{Value, json};
+use shm_types::rng::Rng;
 use shm_types::{
     ControlCommand, MODE_MINIMUM_RISK, SOLVE_INFEASIBLE, SOLVE_ITERATION_CAP, TrafficFrame,
 };
@@ -38,7 +39,7 @@ use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::Instant;
 use vicon_ingest::scenario::Scenario;
-use vicon_ingest::sim::{Rng, Simulator};
+use vicon_ingest::sim::{Simulator, seeded_rng};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct ExperimentArgs {
@@ -269,7 +270,7 @@ fn pick_int(rng: &mut Rng, lo: u32, hi: u32) -> u32 {
 /// no cut-in beside the ego), 15 % IDM car following (desired speed = its start speed).
 pub fn generate(base: &Config, seed: u64, index: usize, duration: f64) -> Result<Scene> {
     let mut rng =
-        Rng::new(seed.wrapping_mul(0x1000_0000_01b3) ^ (index as u64).wrapping_mul(0x9e37));
+        seeded_rng(seed.wrapping_mul(0x1000_0000_01b3) ^ (index as u64).wrapping_mul(0x9e37));
     for _ in 0..4 {
         rng.next_u64();
     }

@@ -16,7 +16,8 @@
 //!
 //! [`alloc_count`] is the counting global allocator that the binaries and the allocation
 //! tests install (shm_types is the one crate that every process and test links, and it
-//! does not link the solver).
+//! does not link the solver). [`rng`] is the seeded generator of the benchmarks' scenes,
+//! the simulator's noise and the tests' random inputs.
 
 #![allow(
     clippy::indexing_slicing,
@@ -25,6 +26,7 @@
 
 pub mod alloc_count;
 pub mod ipc;
+pub mod rng;
 
 use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;

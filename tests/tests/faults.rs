@@ -6,6 +6,7 @@
 
 use controller::config::Config;
 use shm_types::ipc::{self, Sub};
+use shm_types::rng::Rng;
 use shm_types::{
     CMD_REASON_STALE_FRAME, ControlCommand, Health, LAMBDA_SRC_LLM, LAMBDA_SRC_RULES,
     LREASON_INFEASIBLE, LREASON_STALE, LREASON_UNSAFE, MODE_MINIMUM_RISK, MODE_NORMAL, OBJ_VALID,
@@ -860,21 +861,6 @@ fn wrong_and_hanging_llm_cause_no_collision_and_leave_the_cycle_unchanged() {
 // A flood of malformed datagrams into the live UDP ingest
 // ---------------------------------------------------------------------------------------
 
-/// xorshift64*: a seeded generator for the random datagrams (reproducible runs).
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
-    }
-}
-
 /// One Vicon object item (id 0, size 72): name (24 bytes, NUL padded), translation mm,
 /// rotation rad, little-endian (layout: `docs/ingest.md`).
 fn object_item(name: &[u8], t: [f64; 3], r: [f64; 3]) -> Vec<u8> {
@@ -958,7 +944,7 @@ fn random_structured(rng: &mut Rng, frame: u32) -> Vec<u8> {
             let len = rng.below(100);
             let mut v = vec![id];
             v.extend_from_slice(&(len as u16).to_le_bytes());
-            v.extend((0..len).map(|_| rng.next() as u8));
+            v.extend((0..len).map(|_| rng.next_u64() as u8));
             items.push(v);
             continue;
         }
@@ -970,8 +956,8 @@ fn random_structured(rng: &mut Rng, frame: u32) -> Vec<u8> {
         let mut vals = [0.0f64; 6];
         for v in &mut vals {
             *v = match rng.below(4) {
-                0 | 1 => (rng.next() as f64 / u64::MAX as f64 - 0.5) * 2e7,
-                2 => f64::from_bits(rng.next()),
+                0 | 1 => (rng.next_u64() as f64 / u64::MAX as f64 - 0.5) * 2e7,
+                2 => f64::from_bits(rng.next_u64()),
                 _ => [f64::NAN, f64::INFINITY, f64::NEG_INFINITY][rng.below(3)],
             };
         }
@@ -981,7 +967,7 @@ fn random_structured(rng: &mut Rng, frame: u32) -> Vec<u8> {
             [vals[3], vals[4], vals[5]],
         );
         let extra = if rng.below(4) == 0 { rng.below(30) } else { 0 };
-        item.extend((0..extra).map(|_| rng.next() as u8));
+        item.extend((0..extra).map(|_| rng.next_u64() as u8));
         let size = (72 + extra) as u16;
         item[1..3].copy_from_slice(&size.to_le_bytes());
         items.push(item);
@@ -1084,7 +1070,7 @@ fn malformed_datagram_flood_is_counted_survived_and_never_published_as_valid_sta
     );
     let mut sent = 0u64;
 
-    let mut rng = Rng(0x9E37_79B9_7F4A_7C15);
+    let mut rng = Rng::xorshift64_star(0x9E37_79B9_7F4A_7C15);
     let mut want: HashMap<&str, u64> = HashMap::new();
     let mut n_structured = 0u64;
     let (mut n_random, mut n_prefix, mut n_back, mut n_resend, mut n_nan_car) =
@@ -1130,7 +1116,7 @@ fn malformed_datagram_flood_is_counted_survived_and_never_published_as_valid_sta
         }
         for _ in 0..3 {
             let len = rng.below(1025);
-            let mut d: Vec<u8> = (0..len).map(|_| rng.next() as u8).collect();
+            let mut d: Vec<u8> = (0..len).map(|_| rng.next_u64() as u8).collect();
             if d.len() >= 4 {
                 d[..4].copy_from_slice(&f.to_le_bytes());
             }
@@ -1369,7 +1355,7 @@ fn frame_jumps_header_only_datagrams_and_a_junk_flood_from_the_allowed_sender_co
     let pid = w.sb.spawn("vicon-ingest", &[]);
     start_all_but_ingest(&mut w);
     let attacker = std::net::UdpSocket::bind("127.0.0.1:0").expect("attacker socket");
-    let mut rng = Rng(0x5EED_0FA7_7AC4);
+    let mut rng = Rng::xorshift64_star(0x5EED_0FA7_7AC4);
 
     // Each phase: `send` is called every 10 ms with the current genuine frame number and
     // sends junk; the phase is measured between two ingest health records.
@@ -1476,14 +1462,14 @@ fn frame_jumps_header_only_datagrams_and_a_junk_flood_from_the_allowed_sender_co
                     0 => cur.wrapping_add(1 + rng.below(60) as u32),
                     1 => cur.wrapping_sub(rng.below(200) as u32),
                     2 => cur.wrapping_add(8_000_000),
-                    _ => rng.next() as u32,
+                    _ => rng.next_u64() as u32,
                 };
                 match i % 3 {
                     0 => datagram(f, &[]),
                     1 => datagram(f, &strays(1 + rng.below(15))),
                     _ => {
                         let mut d: Vec<u8> =
-                            (0..rng.below(600)).map(|_| rng.next() as u8).collect();
+                            (0..rng.below(600)).map(|_| rng.next_u64() as u8).collect();
                         if d.len() >= 4 {
                             d[..4].copy_from_slice(&f.to_le_bytes());
                         }

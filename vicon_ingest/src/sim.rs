@@ -9,51 +9,17 @@ use crate::datagram::{Encoder, Name, RawObject, name_from_str};
 use crate::estimate::{Transform, wrap};
 use crate::scenario::{Behaviour, Scenario, ScenarioError};
 use controller::config::Config;
+use shm_types::rng::Rng;
 use shm_types::{ControlCommand, MAX_OBSTACLES, OBJ_VALID, ObjectState, SOURCE_SIM, TrafficFrame};
 
 /// Most bytes of one emitted datagram.
 pub const MAX_DATAGRAM_BYTES: usize = 65_507;
 
-/// A small deterministic generator (splitmix64) with Gaussian draws (Box-Muller).
-#[derive(Debug, Clone)]
-pub struct Rng {
-    state: u64,
-    spare: Option<f64>,
-}
-
-impl Rng {
-    pub fn new(seed: u64) -> Self {
-        Self {
-            state: seed ^ 0x9e37_79b9_7f4a_7c15,
-            spare: None,
-        }
-    }
-
-    pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-
-    /// Standard normal.
-    pub fn normal(&mut self) -> f64 {
-        if let Some(s) = self.spare.take() {
-            return s;
-        }
-        let u1 = self.uniform().max(1e-300);
-        let u2 = self.uniform();
-        let r = (-2.0 * u1.ln()).sqrt();
-        let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
-        self.spare = Some(r * s);
-        r * c
-    }
+/// The simulator's generator for a scenario seed: splitmix64 started at
+/// `seed ^ 0x9e37_79b9_7f4a_7c15` (the scenes and noise of a seed depend on this exact
+/// sequence).
+pub fn seeded_rng(seed: u64) -> Rng {
+    Rng::splitmix64(seed ^ 0x9e37_79b9_7f4a_7c15)
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -166,7 +132,7 @@ impl Simulator {
             step_count: 0,
             frame: u64::from(scenario.first_frame),
             tf: Transform::new(&cfg.vicon.transform),
-            rng: Rng::new(scenario.seed),
+            rng: seeded_rng(scenario.seed),
             ego,
             obstacles,
             cmd: None,

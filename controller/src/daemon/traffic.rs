@@ -5,6 +5,7 @@
 //! traffic to plan around. Deterministic for a given seed.
 
 use crate::problem::{Control, Params, State};
+use shm_types::rng::Rng;
 use shm_types::{
     ADVICE_LLM, LambdaAdvice, LambdaEntry, MAX_OBSTACLES, OBJ_VALID, ObjectState, SCHEMA_VERSION,
     SOURCE_SIM, TrafficFrame,
@@ -20,7 +21,7 @@ pub struct TrafficGen {
     n: usize,
     seq: u64,
     advice_seq: u64,
-    rng: u64,
+    rng: Rng,
 }
 
 impl TrafficGen {
@@ -35,7 +36,7 @@ impl TrafficGen {
             n: n_obstacles.min(MAX_OBSTACLES),
             seq: 0,
             advice_seq: 0,
-            rng: seed | 1,
+            rng: Rng::xorshift64(seed | 1),
         };
         for i in 0..g.n {
             let lane = (i as u32) % p.n_lanes.max(1);
@@ -46,16 +47,6 @@ impl TrafficGen {
             }
         }
         g
-    }
-
-    fn rand01(&mut self) -> f64 {
-        // xorshift64
-        let mut x = self.rng;
-        x ^= x << 13;
-        x ^= x >> 7;
-        x ^= x << 17;
-        self.rng = x;
-        (x >> 11) as f64 / (1u64 << 53) as f64
     }
 
     /// Advances the world by `dt` seconds with the ego's control `u` (non-finite controls
@@ -77,7 +68,7 @@ impl TrafficGen {
         let horizon_len = self.p.vdx * self.p.dt * self.p.n as f64;
         let ego_x = self.ego[0];
         for i in 0..self.n {
-            let r = self.rand01();
+            let r = self.rng.uniform();
             let lane = (r * self.p.n_lanes as f64) as u32;
             let yc = self
                 .p

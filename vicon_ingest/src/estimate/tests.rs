@@ -1,6 +1,6 @@
 use super::*;
 use crate::datagram::name_from_str;
-use crate::sim::Rng;
+use crate::sim::seeded_rng;
 use controller::config::ViconConfig;
 use std::f64::consts::{FRAC_PI_2, PI};
 
@@ -75,7 +75,7 @@ fn heading_by_matrices(rx: f64, ry: f64, rz: f64) -> f64 {
 #[test]
 fn yaw_matches_the_euler_xyz_rotation_matrix() {
     let t = tf(0.0, 0.0, 0.4, 0.001);
-    let mut rng = Rng::new(3);
+    let mut rng = seeded_rng(3);
     for _ in 0..500 {
         let rx = (rng.uniform() - 0.5) * 0.6;
         let ry = (rng.uniform() - 0.5) * 0.6;
@@ -211,7 +211,7 @@ fn velocity_error_on_noisy_trajectories_meets_the_stated_bound() {
             kalman: None,
         };
         let mut track = Track::default();
-        let mut rng = Rng::new(window as u64 * 7 + 1);
+        let mut rng = seeded_rng(window as u64 * 7 + 1);
         let sv = theoretical_velocity_sigma(window, 100.0, sigma);
         let sa = theoretical_accel_sigma(window, 100.0, sigma);
         let (mut sum2, mut n, mut worst, mut bias) = (0.0, 0usize, 0.0f64, 0.0);
@@ -455,7 +455,7 @@ fn run_estimator(
 ) -> Vec<(f64, f64, f64)> {
     let t = tf(0.0, 0.0, 0.0, 0.001);
     let mut track = Track::default();
-    let mut rng = Rng::new(seed);
+    let mut rng = seeded_rng(seed);
     let mut out = Vec::new();
     for f in 1..frames {
         let time = f as f64 / 100.0;
@@ -573,7 +573,7 @@ fn kalman_filter_equals_a_textbook_filter_step_by_step() {
     };
     let t = tf(0.0, 0.0, 0.0, 0.001);
     let mut track = Track::default();
-    let mut rng = Rng::new(77);
+    let mut rng = seeded_rng(77);
     let r = sigma * sigma;
     // Textbook filter state, per axis, started like the track's (two-point velocity).
     let mut xs = [[0.0f64; 3]; 2];

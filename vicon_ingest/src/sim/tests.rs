@@ -368,8 +368,8 @@ fn road_mismatch_is_refused() {
 
 #[test]
 fn rng_is_deterministic_and_normal() {
-    let mut a = Rng::new(1);
-    let mut b = Rng::new(1);
+    let mut a = seeded_rng(1);
+    let mut b = seeded_rng(1);
     let (mut s1, mut s2) = (0.0, 0.0);
     for _ in 0..100_000 {
         let x = a.normal();
