@@ -292,6 +292,42 @@ fn clip(p: &mut Poly, a: [f64; 2], c: f64) {
     if p.verts().iter().all(|q| val(q) <= 0.0) {
         return;
     }
+    if n == 2 {
+        // A segment (the start point's image, cut): Sutherland-Hodgman would walk it as
+        // cut point, inside end, cut point, and `clean` would take the inside end for a
+        // collinear vertex between two equal points and drop it. The outside end moves to
+        // the cut point instead.
+        let (Some(&s), Some(&e)) = (p.v.first(), p.v.get(1)) else {
+            return;
+        };
+        let (vs, ve) = (val(&s), val(&e));
+        if vs > 0.0 && ve > 0.0 {
+            p.n = 0;
+            return;
+        }
+        let (inside, outside, vi, vo) = if vs <= 0.0 {
+            (s, e, vs, ve)
+        } else {
+            (e, s, ve, vs)
+        };
+        let w = vi / (vi - vo);
+        let mut q = [
+            inside[0] + w * (outside[0] - inside[0]),
+            inside[1] + w * (outside[1] - inside[1]),
+        ];
+        if a[1] == 0.0 && a[0] != 0.0 {
+            q[0] = c / a[0];
+        } else if a[0] == 0.0 && a[1] != 0.0 {
+            q[1] = c / a[1];
+        }
+        let parent = p.parent;
+        *p = Poly::EMPTY;
+        p.parent = parent;
+        p.push(inside);
+        p.push(q);
+        clean(p);
+        return;
+    }
     let mut out = Poly::EMPTY;
     out.parent = p.parent;
     let src = p.v;

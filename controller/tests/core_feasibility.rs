@@ -165,6 +165,49 @@ fn check_phase1(sc: &Scene, f: &Feasibility, corr: &Corridor) -> Result<(), Stri
     check_independent(p, &sc.obs, &sc.lam, &sc.ego, &xs, &us[..n], 1e-9)
 }
 
+/// The interior-point solver from the phase-1 start of a feasible verdict: it starts (the
+/// start is strictly feasible after its interior clamp) and its plan is feasible by the
+/// independent check.
+fn check_interior_point(sc: &Scene, f: &Feasibility, corr: &Corridor) -> Result<(), String> {
+    let p = &sc.p;
+    let n = p.n;
+    let mut us = vec![[0.0; 2]; shm_types::MAX_HORIZON];
+    if !phase1_start(
+        p,
+        corr,
+        &sc.ego,
+        f.profile(),
+        f.profile_states(),
+        &mut us,
+        n,
+    ) {
+        return Err("phase1_start failed on a feasible verdict".into());
+    }
+    let mut ip = controller::ipddp::Ipddp::new();
+    let mut plan = controller::mpc::Plan::default();
+    let r = ip.solve(
+        p,
+        corr,
+        &sc.ego,
+        &us[..n],
+        &mut plan,
+        &controller::mpc::NoClock,
+        u64::MAX,
+    );
+    if !r.started {
+        return Err("the interior-point start is not strictly feasible".into());
+    }
+    check_independent(
+        p,
+        &sc.obs,
+        &sc.lam,
+        &sc.ego,
+        &plan.states[..=n],
+        &plan.controls[..n],
+        1e-9,
+    )
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
 
@@ -172,7 +215,8 @@ proptest! {
     /// certificate's stage; check_lambda refuses the vector at that stage (or earlier,
     /// as through an obstacle). Feasible: the phase-1 trajectory is feasible (dynamics,
     /// ux bounds, corridor recomputed from docs/ocp.md) and check_lambda does not call the
-    /// vector infeasible.
+    /// vector infeasible; the interior-point solver from that start returns a feasible
+    /// plan ([`check_interior_point`]).
     #[test]
     fn certificates_and_phase1_hold(sc in scene_strategy(), seed in any::<u64>()) {
         let mut f = Feasibility::new();
@@ -199,6 +243,8 @@ proptest! {
             Verdict::Feasible => {
                 let r = check_phase1(&sc, &f, &corr);
                 prop_assert!(r.is_ok(), "{:?}: {sc:?}", r);
+                let r = check_interior_point(&sc, &f, &corr);
+                prop_assert!(r.is_ok(), "interior point: {:?}: {sc:?}", r);
                 prop_assert!(!matches!(lam_check, Err(LambdaIssue::Infeasible { .. })), "{lam_check:?}");
             }
             Verdict::Undecided => {}
@@ -310,4 +356,39 @@ fn braking_behind_a_blocking_pair_is_found_and_a_stopped_pair_close_ahead_is_not
         "{:?}",
         f.decide(&p, &corr, &ego)
     );
+}
+
+/// A case the property test found: the ego 1.9 m/s faster than a car ahead in the other
+/// lane, passing above it, which the road does not allow (`y_i + c > y_hi`). Braking at
+/// `ux_min` keeps the corridor open (the car pulls away), but the stage-1 piece is a
+/// segment (the start point's image), and clipping it at the strip's end once dropped its
+/// inside end, leaving the cut point alone: stage 2 came out empty and a false certificate
+/// was issued.
+#[test]
+fn a_segment_piece_cut_by_a_strip_keeps_its_inside_end() {
+    let p = params(2, 8);
+    let ego: State = [0.0, 2.0, 26.222510945164142, 0.0];
+    let obs = [Obstacle {
+        id: 100,
+        x: 8.385265497719375,
+        y: 5.440985565193667,
+        vx: 24.346536420516625,
+        vy: 0.0,
+        ax: 0.0,
+    }];
+    let sc = Scene {
+        p,
+        ego,
+        obs: obs.to_vec(),
+        lam: vec![-1],
+    };
+    assert!(
+        keeps_open(&sc, |_| p.ux_min, p.n - 1),
+        "precondition: braking keeps it open"
+    );
+    let mut corr = Corridor::new(&p);
+    corr.build_within_reach(&p, &sc.obs, &sc.lam, &ego);
+    let mut f = Feasibility::new();
+    assert_eq!(f.decide(&p, &corr, &ego), Verdict::Feasible);
+    assert_eq!(check_phase1(&sc, &f, &corr), Ok(()));
 }
