@@ -142,22 +142,21 @@ fn decide(sc: &Scene, f: &mut Feasibility, corr: &mut Corridor) -> Verdict {
     f.decide(&sc.p, corr, &sc.ego)
 }
 
+/// The phase-1 controls of a feasible verdict.
+fn phase1_controls(sc: &Scene, f: &Feasibility, corr: &Corridor) -> Result<Vec<[f64; 2]>, String> {
+    let mut us = vec![[0.0; 2]; shm_types::MAX_HORIZON];
+    let (p, e) = (&sc.p, &sc.ego);
+    if !phase1_start(p, corr, e, f.profile(), f.profile_states(), &mut us, p.n) {
+        return Err("phase1_start failed on a feasible verdict".into());
+    }
+    Ok(us)
+}
+
 /// The phase-1 trajectory of a feasible verdict, checked independently.
 fn check_phase1(sc: &Scene, f: &Feasibility, corr: &Corridor) -> Result<(), String> {
     let p = &sc.p;
     let n = p.n;
-    let mut us = vec![[0.0; 2]; shm_types::MAX_HORIZON];
-    if !phase1_start(
-        p,
-        corr,
-        &sc.ego,
-        f.profile(),
-        f.profile_states(),
-        &mut us,
-        n,
-    ) {
-        return Err("phase1_start failed on a feasible verdict".into());
-    }
+    let us = phase1_controls(sc, f, corr)?;
     let mut xs = vec![sc.ego];
     for k in 0..n {
         xs.push(controller::ddp::dynamics(p.dt, &xs[k], &us[k]));
@@ -171,18 +170,7 @@ fn check_phase1(sc: &Scene, f: &Feasibility, corr: &Corridor) -> Result<(), Stri
 fn check_interior_point(sc: &Scene, f: &Feasibility, corr: &Corridor) -> Result<(), String> {
     let p = &sc.p;
     let n = p.n;
-    let mut us = vec![[0.0; 2]; shm_types::MAX_HORIZON];
-    if !phase1_start(
-        p,
-        corr,
-        &sc.ego,
-        f.profile(),
-        f.profile_states(),
-        &mut us,
-        n,
-    ) {
-        return Err("phase1_start failed on a feasible verdict".into());
-    }
+    let us = phase1_controls(sc, f, corr)?;
     let mut ip = controller::ipddp::Ipddp::new();
     let mut plan = controller::mpc::Plan::default();
     let r = ip.solve(

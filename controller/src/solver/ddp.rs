@@ -173,7 +173,7 @@ impl Default for Ddp {
 
 /// Stage cost l(s, u).
 #[inline]
-fn stage_cost(p: &Params, s: &State, u: &Control) -> f64 {
+pub(crate) fn stage_cost(p: &Params, s: &State, u: &Control) -> f64 {
     let dvx = s[2] - p.vdx;
     let dvy = s[3] - p.vdy;
     0.5 * (p.w_ux * u[0] * u[0] + p.w_uy * u[1] * u[1] + p.w_vx * dvx * dvx + p.w_vy * dvy * dvy)
@@ -181,7 +181,7 @@ fn stage_cost(p: &Params, s: &State, u: &Control) -> f64 {
 
 /// Terminal cost phi(s_N).
 #[inline]
-fn terminal_cost(p: &Params, s: &State) -> f64 {
+pub(crate) fn terminal_cost(p: &Params, s: &State) -> f64 {
     let dvx = s[2] - p.vdx;
     let dvy = s[3] - p.vdy;
     0.5 * (p.w_terminal_vx * dvx * dvx + p.w_terminal_vy * dvy * dvy)

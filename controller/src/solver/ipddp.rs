@@ -33,7 +33,7 @@
 // dimensions; the workspace arrays are read with `get`.
 #![deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use super::ddp::dynamics;
+use super::ddp::{dynamics, stage_cost, terminal_cost};
 use crate::corridor::{Corridor, StageBounds};
 use crate::mpc::{Clock, Plan};
 use crate::problem::{Control, Params, State};
@@ -125,20 +125,6 @@ fn cons(b: &StageBounds, u: &Control) -> Cons {
         cx: [neg(b.d_hi[0]), b.d_lo[0], neg(b.d_hi[1]), b.d_lo[1]],
         cxx: [-b.dd_hi_x[0], b.dd_lo_x[0], -b.dd_hi_x[1], b.dd_lo_x[1]],
     }
-}
-
-#[inline]
-fn stage_cost(p: &Params, s: &State, u: &Control) -> f64 {
-    let dvx = s[2] - p.vdx;
-    let dvy = s[3] - p.vdy;
-    0.5 * (p.w_ux * u[0] * u[0] + p.w_uy * u[1] * u[1] + p.w_vx * dvx * dvx + p.w_vy * dvy * dvy)
-}
-
-#[inline]
-fn terminal_cost(p: &Params, s: &State) -> f64 {
-    let dvx = s[2] - p.vdx;
-    let dvy = s[3] - p.vdy;
-    0.5 * (p.w_terminal_vx * dvx * dvx + p.w_terminal_vy * dvy * dvy)
 }
 
 /// The interior-point solver and its workspace.
