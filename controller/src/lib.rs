@@ -1,17 +1,14 @@
-//! corra's controller library: the CorrA algorithm with no I/O, no clocks and no IPC
-//! (corridor geometry, lambda rules and checks, constrained DDP, MPC step), plus the
-//! system configuration shared by all processes.
+//! The corra-controller daemon (threads, iceoryx2, sd_notify, the flight recorder,
+//! cyclictest) around the algorithm of `corra_core`, configured by `corra_config`.
+//!
+//! The algorithm's modules and the configuration are re-exported under their former paths
+//! (`controller::mpc`, `controller::config`, ...), so the daemon's users need one
+//! dependency.
 
-pub mod baseline;
-pub mod config;
-pub mod corridor;
 pub mod daemon;
-pub mod feasibility;
-pub mod lambda;
-pub mod mpc;
-pub mod problem;
-pub mod solver;
 
-pub use problem::{Control, Obstacle, Params, State};
-/// The solvers keep their paths `controller::ddp` and `controller::ipddp`.
-pub use solver::{ddp, ipddp};
+pub use corra_config as config;
+pub use corra_core::{
+    Control, Obstacle, Params, State, baseline, corridor, ddp, feasibility, ipddp, lambda, mpc,
+    problem, solution, solver, supervisor,
+};

@@ -4,8 +4,9 @@
 
 mod core_common;
 
-use controller::config::{Config, PredictionModel};
+use controller::config::Config;
 use controller::corridor::{Corridor, predict_x};
+use controller::problem::PredictionModel;
 use controller::{Obstacle, Params};
 use core_common::obs;
 use proptest::prelude::*;

@@ -1,5 +1,5 @@
 //! The daemon path "the LLM's vector passes `check_lambda`, the solver then finds its
-//! corridor infeasible, so the rules' vector is solved instead" (`daemon::step`, step 7 in
+//! corridor infeasible, so the rules' vector is solved instead" (`supervisor`, step 7 in
 //! docs/controller.md).
 //!
 //! How a vector that passes the check can be infeasible for the solver: `check_lambda`
@@ -20,9 +20,9 @@
 
 use controller::config::Config;
 use controller::corridor::Corridor;
-use controller::daemon::step::{Controller, lag_compensate};
 use controller::lambda::{check_lambda, rules_lambda};
 use controller::mpc::{Mpc, NoClock, SolveInfo, SolveStatus};
+use controller::supervisor::{Controller, lag_compensate};
 use controller::{Control, Obstacle, Params, State};
 use shm_types::*;
 

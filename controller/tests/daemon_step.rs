@@ -3,12 +3,12 @@
 
 use controller::config::Config;
 use controller::daemon::recorder::command_bytes;
-use controller::daemon::step::{
+use controller::daemon::traffic::TrafficGen;
+use controller::lambda::rules_lambda;
+use controller::supervisor::{
     Controller, Limits, MRM_LEAD_GAP_M, lead_decel, mrm_clearance, mrm_control, mrm_target,
     nearest_lane,
 };
-use controller::daemon::traffic::TrafficGen;
-use controller::lambda::rules_lambda;
 use controller::{Obstacle, Params};
 use shm_types::*;
 
@@ -756,7 +756,7 @@ fn dense_two_lane_slalom_keeps_clear_of_every_footprint() {
 /// nothing else.
 #[test]
 fn lag_compensation_shifts_by_the_closing_distance_over_one_stage() {
-    use controller::daemon::step::lag_compensate;
+    use controller::supervisor::lag_compensate;
     let p = Params::from_config(&cfg(3));
     let ego = [10.0, 6.0, 25.0, 0.0];
     let obs = [

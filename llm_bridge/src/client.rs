@@ -13,7 +13,7 @@ use crate::secret::{Redactor, Secret};
 use crate::validate::{
     Decision, Meta, RejectKind, Rejection, truncate_utf8, validate_completion_redacted,
 };
-use controller::config::{LlmConfig, OutputMode, ProviderConfig};
+use corra_config::{LlmConfig, OutputMode, ProviderConfig};
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 
@@ -360,7 +360,7 @@ mod tests {
 
     #[test]
     fn reasoning_max_length_is_configured_and_checked() {
-        use controller::config::Config;
+        use corra_config::Config;
         let base = "[llm.providers.l]\nbase_url = \"http://127.0.0.1:8080/v1\"\nmodel = \"m\"\n";
         let c = Config::from_toml_str(&format!("{base}reasoning_max_length = 150\n"), "t").unwrap();
         let p = &c.llm.providers["l"];

@@ -20,8 +20,8 @@ use crate::scene::Scene;
 use crate::secret::resolve_key;
 use crate::stats::Stats;
 use anyhow::{Context, bail};
-use controller::Params;
-use controller::config::Config;
+use corra_config::Config;
+use corra_core::Params;
 use shm_types::ipc::{self, monotonic_ns};
 use shm_types::{
     ADVICE_FALLBACK, ADVICE_LLM, Health, LambdaAdvice, PROC_LLM_BRIDGE, STATE_DEGRADED,
@@ -36,12 +36,7 @@ use std::time::{Duration, Instant};
 pub fn build_decider(cfg: &Config, provider: Option<&str>) -> anyhow::Result<Decider> {
     let name = provider.unwrap_or(&cfg.llm.provider);
     let template = Template::load(&cfg.llm.prompt_template).map_err(|e| {
-        controller::config::ConfigError::file(
-            "llm.prompt_template",
-            "",
-            &cfg.llm.prompt_template,
-            e,
-        )
+        corra_config::ConfigError::file("llm.prompt_template", "", &cfg.llm.prompt_template, e)
     })?;
     let provider = if name == "rules" {
         None
@@ -141,7 +136,7 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
 
     let min_period = Duration::from_millis(cfg.llm.min_period_ms);
     // The controller's own rule for which obstacles count (see `Scene::from_frame_kept`).
-    let keep_ns = controller::daemon::step::Limits::from_config(cfg).occluded_keep_ns;
+    let keep_ns = corra_core::supervisor::Limits::from_config(cfg).occluded_keep_ns;
     let period = Duration::from_secs_f64(1.0 / cfg.llm.heartbeat_hz);
     let health_period = Duration::from_millis(100);
     let started = Instant::now();

@@ -5,7 +5,7 @@ use crate::client::{CallLimits, CallOutcome, Provider, ask};
 use crate::prompt::{Road, Template};
 use crate::scene::Scene;
 use crate::validate::Rejection;
-use controller::Params;
+use corra_core::Params;
 use serde_json::{Value, json};
 use shm_types::{
     ADVICE_FALLBACK, ADVICE_LLM, ADVICE_RULES, DETAIL_LEN, LambdaAdvice, LambdaEntry,

@@ -8,7 +8,7 @@
 //! then SIGKILL after 3 s) when the [`LocalServer`] is dropped.
 //!
 //! ```no_run
-//! use controller::config::OutputMode;
+//! use corra_config::OutputMode;
 //! use llm_bridge::local_server::{LocalServer, venv_python};
 //! # fn main() -> Result<(), llm_bridge::local_server::StartError> {
 //! let Some(python) = venv_python() else {
@@ -23,7 +23,7 @@
 //! ```
 
 use crate::secret::Secret;
-use controller::config::{OutputMode, ProviderConfig};
+use corra_config::{OutputMode, ProviderConfig};
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

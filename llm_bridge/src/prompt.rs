@@ -6,7 +6,7 @@
 //! template is loaded, naming the placeholder and its line, so a typo cannot reach a query.
 
 use crate::scene::Scene;
-use controller::Params;
+use corra_core::Params;
 use serde_json::{Value, json};
 use std::fmt::Write as _;
 
@@ -174,7 +174,7 @@ pub struct Road {
 }
 
 impl Road {
-    pub fn from_config(c: &controller::config::Config) -> Self {
+    pub fn from_config(c: &corra_config::Config) -> Self {
         let p = Params::from_config(c);
         Self {
             n_lanes: p.n_lanes,
@@ -303,7 +303,7 @@ mod tests {
     }
 
     fn road() -> Road {
-        Road::from_config(&controller::config::Config::default())
+        Road::from_config(&corra_config::Config::default())
     }
 
     #[test]

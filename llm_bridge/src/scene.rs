@@ -1,7 +1,7 @@
 //! The scene a decision is about: the ego and the obstacles of one traffic frame, in the
 //! terms of the controller library, plus the rules' lambda vector for it.
 
-use controller::{Obstacle, Params, State};
+use corra_core::{Obstacle, Params, State};
 use shm_types::{MAX_OBSTACLES, ObjectState, TrafficFrame};
 
 /// One traffic frame's content as the bridge uses it.
@@ -74,7 +74,7 @@ impl Scene {
     pub fn rules_lambdas(&self, p: &Params) -> Vec<(u32, i8)> {
         let obs = self.problem_obstacles();
         let mut out = vec![0i8; obs.len()];
-        controller::lambda::rules_lambda(p, &self.ego_state(), &obs, &mut out);
+        corra_core::lambda::rules_lambda(p, &self.ego_state(), &obs, &mut out);
         obs.iter().map(|o| o.id).zip(out).collect()
     }
 
@@ -88,7 +88,7 @@ impl Scene {
                 None => return Err(format!("no value for obstacle {}", o.id)),
             }
         }
-        controller::lambda::check_lambda(p, &self.ego_state(), &obs, &v)
+        corra_core::lambda::check_lambda(p, &self.ego_state(), &obs, &v)
             .map_err(|e| format!("{e:?}"))
     }
 }

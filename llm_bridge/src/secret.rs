@@ -5,7 +5,7 @@
 //! environment variable `api_key_env`. The key never goes on a command line, never into a
 //! log line: `Debug` and `Display` print `<redacted>`.
 
-use controller::config::ProviderConfig;
+use corra_config::ProviderConfig;
 use std::fmt;
 use std::path::Path;
 

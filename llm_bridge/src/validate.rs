@@ -7,7 +7,7 @@
 //! DeepSeek's `reasoning_content` is returned for the log, never used for the decision.
 
 use crate::secret::Redactor;
-use controller::config::OutputMode;
+use corra_config::OutputMode;
 use serde_json::Value;
 
 /// Why an answer (or a call) was rejected. The order is the metric order of the health

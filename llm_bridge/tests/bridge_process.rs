@@ -24,7 +24,7 @@ fn pairs(a: &shm_types::LambdaAdvice) -> Vec<(u32, i32)> {
 fn rules_a() -> Vec<(u32, i32)> {
     let scene = llm_bridge::scene::Scene::from_frame(&scene_a(1));
     scene
-        .rules_lambdas(&controller::Params::default())
+        .rules_lambdas(&corra_core::Params::default())
         .into_iter()
         .map(|(i, l)| (i, i32::from(l)))
         .collect()

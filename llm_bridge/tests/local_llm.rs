@@ -12,7 +12,7 @@
 
 mod support;
 
-use controller::config::OutputMode;
+use corra_config::OutputMode;
 use llm_bridge::client::{CallLimits, Provider, ask};
 use llm_bridge::local_server::{LocalServer, venv_python};
 use llm_bridge::prompt::{Road, Template};
@@ -45,8 +45,8 @@ fn real_small_model_end_to_end() {
     let key_file = dir.join("key");
     let server = LocalServer::start(&py, KEY, &key_file).expect("starting the local LLM server");
 
-    let cfg = controller::config::Config::default();
-    let params = controller::Params::from_config(&cfg);
+    let cfg = corra_config::Config::default();
+    let params = corra_core::Params::from_config(&cfg);
     let scene = Scene::from_frame(&scene_a(1));
     let ids = scene.ids();
     let prompt = Template::load("")

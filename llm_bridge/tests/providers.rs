@@ -3,7 +3,7 @@
 
 mod support;
 
-use controller::config::{OutputMode, ProviderConfig};
+use corra_config::{OutputMode, ProviderConfig};
 use llm_bridge::client::{CallLimits, CallOutcome, Provider, ask};
 use llm_bridge::secret::Secret;
 use llm_bridge::validate::RejectKind;

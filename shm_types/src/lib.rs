@@ -25,10 +25,12 @@
 )]
 
 pub mod alloc_count;
+#[cfg(feature = "ipc")]
 pub mod ipc;
 pub mod rng;
 
 use bytemuck::{Pod, Zeroable};
+#[cfg(feature = "ipc")]
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of the shared-memory schema. Bump on any change of a payload layout.
@@ -80,8 +82,12 @@ pub const OBJ_WARMING_UP: u32 = 1 << 3;
 /// One object (ego or obstacle) in the road frame: x along the road, y lateral from the
 /// right road edge, SI units.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
-#[type_name("corra.ObjectState.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
+#[cfg_attr(
+    feature = "ipc",
+    derive(ZeroCopySend),
+    type_name("corra.ObjectState.v1")
+)]
 pub struct ObjectState {
     pub x: f64,
     pub y: f64,
@@ -112,8 +118,12 @@ pub const SOURCE_SIM: u32 = 3;
 
 /// One assembled motion-capture frame in the road frame.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("corra.TrafficFrame.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+#[cfg_attr(
+    feature = "ipc",
+    derive(ZeroCopySend),
+    type_name("corra.TrafficFrame.v1")
+)]
 pub struct TrafficFrame {
     pub schema: u32,
     /// Number of used entries in `obstacles`.
@@ -175,8 +185,12 @@ pub const REASON_LLM_TRANSPORT: u32 = 6;
 
 /// One lambda value for one obstacle, keyed by the obstacle id.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Pod, Zeroable)]
-#[type_name("corra.LambdaEntry.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Pod, Zeroable)]
+#[cfg_attr(
+    feature = "ipc",
+    derive(ZeroCopySend),
+    type_name("corra.LambdaEntry.v1")
+)]
 pub struct LambdaEntry {
     pub obstacle_id: u32,
     /// +1: pass below (right of) the obstacle; -1: pass above (left of) it.
@@ -185,8 +199,12 @@ pub struct LambdaEntry {
 
 /// A lambda vector proposed by the LLM bridge.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("corra.LambdaAdvice.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Pod, Zeroable)]
+#[cfg_attr(
+    feature = "ipc",
+    derive(ZeroCopySend),
+    type_name("corra.LambdaAdvice.v1")
+)]
 pub struct LambdaAdvice {
     pub schema: u32,
     /// Number of used entries in `entries`.
@@ -287,8 +305,12 @@ pub const LREASON_NOT_LLM: u32 = 6;
 
 /// The lambda the controller used for one obstacle, and why.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Pod, Zeroable)]
-#[type_name("corra.LambdaUsed.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Pod, Zeroable)]
+#[cfg_attr(
+    feature = "ipc",
+    derive(ZeroCopySend),
+    type_name("corra.LambdaUsed.v1")
+)]
 pub struct LambdaUsed {
     pub obstacle_id: u32,
     pub lambda: i32,
@@ -300,8 +322,12 @@ pub struct LambdaUsed {
 
 /// The controller's output every period: the control to apply now and the whole plan.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("corra.ControlCommand.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+#[cfg_attr(
+    feature = "ipc",
+    derive(ZeroCopySend),
+    type_name("corra.ControlCommand.v1")
+)]
 pub struct ControlCommand {
     pub schema: u32,
     /// `MODE_*`.
@@ -390,8 +416,8 @@ pub const STATE_STOPPING: u32 = 4;
 
 /// One named figure of a health record.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Pod, Zeroable)]
-#[type_name("corra.Metric.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
+#[cfg_attr(feature = "ipc", derive(ZeroCopySend), type_name("corra.Metric.v1"))]
 pub struct Metric {
     /// ASCII name, NUL padded (e.g. `wake_p99_us`).
     pub name: [u8; METRIC_NAME_LEN],
@@ -415,8 +441,8 @@ impl Metric {
 /// A process's health record, published at ~10 Hz. The metrics are named so that a
 /// generic monitor (`corra top`) shows every process without knowing its figures.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Pod, Zeroable)]
-#[type_name("corra.Health.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+#[cfg_attr(feature = "ipc", derive(ZeroCopySend), type_name("corra.Health.v1"))]
 pub struct Health {
     pub schema: u32,
     /// `PROC_*`.
@@ -507,5 +533,7 @@ pub fn ascii_str(bytes: &[u8]) -> &str {
     std::str::from_utf8(&bytes[..end]).unwrap_or("")
 }
 
+// The layout tests also exercise each type through iceoryx2 (the `ipc` feature, on by
+// default).
 #[cfg(test)]
 mod tests;

@@ -1,3 +1,4 @@
+#![cfg(feature = "ipc")]
 #![allow(clippy::field_reassign_with_default)]
 
 //! Layout tests: sizes, alignments and field offsets are pinned, so reordering a field,

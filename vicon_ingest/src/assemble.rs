@@ -34,7 +34,7 @@
 
 use crate::datagram::{Datagram, Item, Name, RawObject, Reject, RejectCounts, name_from_str};
 use crate::estimate::{KalmanParams, Limits, Track, Transform, Update};
-use controller::config::{Estimator, ViconConfig};
+use corra_config::{Estimator, ViconConfig};
 use shm_types::{
     MAX_OBSTACLES, OBJ_OCCLUDED, OBJ_OUTLIER, OBJ_VALID, OBJ_WARMING_UP, ObjectState,
     SCHEMA_VERSION, TrafficFrame,

@@ -5,7 +5,7 @@
 //! Fixed capacity, no allocation, no panics.
 
 use crate::datagram::RawObject;
-use controller::config::ViconTransform;
+use corra_config::ViconTransform;
 
 /// Most samples a fit window holds (`vicon.fit_window` is validated to 2..=32).
 pub const MAX_WINDOW: usize = 32;

@@ -1,7 +1,7 @@
 //! Simulator scenario files (TOML): road, ego start, obstacles with scripts, noise, seed,
 //! duration. Format documented in `docs/ingest.md`; shipped files in `scenarios/sim/`.
 
-use controller::config::Config;
+use corra_config::Config;
 use serde::Deserialize;
 use std::path::Path;
 

@@ -8,7 +8,7 @@
 use crate::datagram::{Encoder, Name, RawObject, name_from_str};
 use crate::estimate::{Transform, wrap};
 use crate::scenario::{Behaviour, Scenario, ScenarioError};
-use controller::config::Config;
+use corra_config::Config;
 use shm_types::rng::Rng;
 use shm_types::{ControlCommand, MAX_OBSTACLES, OBJ_VALID, ObjectState, SOURCE_SIM, TrafficFrame};
 

@@ -19,14 +19,14 @@ fn simulator_and_assembly_do_not_allocate_per_frame() {
         ),
         ("configs/scaled_city.toml", "scenarios/sim/scaled_city.toml"),
     ] {
-        let cfg = controller::config::Config::load(&root.join(config)).unwrap();
+        let cfg = corra_config::Config::load(&root.join(config)).unwrap();
         let s = Scenario::load(&root.join(scenario)).unwrap();
         let mut cfg = cfg;
         if cfg.vicon.obstacles.is_empty() {
             cfg.vicon.obstacles = s
                 .obstacles
                 .iter()
-                .map(|o| controller::config::ObstacleName {
+                .map(|o| corra_config::ObstacleName {
                     name: o.name.clone(),
                     id: o.id,
                 })

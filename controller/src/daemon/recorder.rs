@@ -10,10 +10,10 @@
 //! runs a recording through the same step function and compares every command byte for
 //! byte. The file format is documented in `docs/controller.md`.
 
-use super::step::{Controller, Limits};
 use crate::config::Config;
 use crate::mpc::Clock;
 use crate::problem::Params;
+use crate::supervisor::{Controller, Limits};
 use bytemuck::{Pod, Zeroable};
 use shm_types::{ControlCommand, LambdaAdvice, SCHEMA_VERSION, TrafficFrame};
 use std::cell::Cell;

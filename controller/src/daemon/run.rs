@@ -26,10 +26,10 @@ use super::recorder::{
     Header, REC_HAS_ADVICE, REC_HAS_FRAME, Record, RecordWriter, RecordingClock, config_fingerprint,
 };
 use super::rt;
-use super::step::{Controller, StepCounters};
 use super::traffic::TrafficGen;
 use super::triple::{Reader, Writer, triple};
 use crate::config::Config;
+use crate::supervisor::{Controller, StepCounters};
 use hdrhistogram::Histogram;
 use heapless::spsc::{Consumer, Producer, Queue};
 use shm_types::alloc_count as alloc;

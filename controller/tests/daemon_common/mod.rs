@@ -2,8 +2,8 @@
 #![allow(dead_code)]
 
 use controller::State;
-use controller::daemon::step::Controller;
 use controller::mpc::NoClock;
+use controller::supervisor::Controller;
 use shm_types::*;
 
 /// A valid tracked object at state `s` = `[x, y, vx, vy]`.

@@ -3,7 +3,7 @@
 
 use anyhow::Context;
 use clap::Parser;
-use controller::config::Config;
+use corra_config::Config;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -33,7 +33,7 @@ fn main() {
     // A configuration it cannot use: 78 (EX_CONFIG); any other failure: 1. The error's
     // chain is printed on one line, never a backtrace.
     if let Err(e) = run(&args) {
-        controller::config::exit_on_error("llm-bridge", &e, 1);
+        corra_config::exit_on_error("llm-bridge", &e, 1);
     }
 }
 

@@ -1,6 +1,6 @@
 use super::*;
 use crate::datagram::{Encoder, name_str};
-use controller::config::{ObstacleName, ViconConfig};
+use corra_config::{ObstacleName, ViconConfig};
 use proptest::prelude::*;
 use shm_types::OBJ_OCCLUDED;
 

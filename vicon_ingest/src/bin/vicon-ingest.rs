@@ -4,7 +4,7 @@
 
 use anyhow::{Context, Result, anyhow};
 use clap::{Parser, ValueEnum};
-use controller::config::{Config, ConfigError, ObstacleName, SourceKind};
+use corra_config::{Config, ConfigError, ObstacleName, SourceKind};
 use shm_types::alloc_count::{CountingAlloc, thread_allocations};
 use shm_types::ipc::{self, Pub, monotonic_ns};
 use shm_types::{
@@ -79,7 +79,7 @@ fn main() {
     };
     // A configuration it cannot use: 78 (EX_CONFIG); any other failure: 1.
     if let Err(e) = result {
-        controller::config::exit_on_error("vicon-ingest", &e, 1);
+        corra_config::exit_on_error("vicon-ingest", &e, 1);
     }
 }
 

@@ -1,7 +1,7 @@
 use super::*;
 use crate::datagram::name_from_str;
 use crate::sim::seeded_rng;
-use controller::config::ViconConfig;
+use corra_config::ViconConfig;
 use std::f64::consts::{FRAC_PI_2, PI};
 
 fn tf(ox: f64, oy: f64, h: f64, scale: f64) -> Transform {

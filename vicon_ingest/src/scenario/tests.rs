@@ -176,7 +176,7 @@ fn mismatch_with_the_config_is_refused() {
             .contains("road.lane_width")
     );
     let mut cfg = full_scale(3);
-    cfg.vicon.obstacles = vec![controller::config::ObstacleName {
+    cfg.vicon.obstacles = vec![corra_config::ObstacleName {
         name: "car_1".into(),
         id: 4,
     }];

@@ -1,7 +1,7 @@
 use super::*;
 use crate::assemble::Assembler;
 use crate::datagram::{Datagram, Item};
-use controller::config::ObstacleName;
+use corra_config::ObstacleName;
 
 fn base_cfg() -> Config {
     Config::default()
@@ -55,7 +55,7 @@ fn round_trip_to_the_truth(extra: &str) -> crate::assemble::Stats {
     let mut cfg = cfg_with_ids(&s);
     // The fit is exact for the quadratic pieces of the lane change (the bounds below);
     // the Kalman filter has its own test in estimate::tests.
-    cfg.vicon.estimator = controller::config::Estimator::LeastSquares;
+    cfg.vicon.estimator = corra_config::Estimator::LeastSquares;
     // A non-trivial Vicon placement of the road.
     cfg.vicon.transform.origin_x_mm = 12_345.0;
     cfg.vicon.transform.origin_y_mm = -6_789.0;

@@ -5,17 +5,21 @@
     clippy::indexing_slicing
 )]
 
-//! The controller's pure step function: newest frame + newest advice + time -> command.
+//! The supervisor, the controller's pure step function: newest frame + newest advice +
+//! time -> command. It chooses the lambda vector (the LLM's when it passes the checks,
+//! else the rules', with hysteresis), runs the MPC step, and enters the minimum-risk
+//! manoeuvre when no plan exists.
 //!
 //! No I/O, no clock reads of its own (the time comes in as `now_ns`, the solver's time
 //! budget reads the [`Clock`] it is given), no allocation: everything lives in the
 //! preallocated [`Controller`]. The flight recorder and `replay` rely on this: the same
 //! inputs in the same order give the same command, byte for byte.
 
-use crate::config::Config;
 use crate::lambda::{LambdaIssue, check_lambda, free_space, rules_lambda};
 use crate::mpc::{Clock, Mpc, SolveStatus};
 use crate::problem::{Control, Obstacle, Params, State};
+#[cfg(feature = "config")]
+use corra_config::Config;
 use shm_types::OBJ_WARMING_UP;
 use shm_types::{
     ADVICE_LLM, CMD_REASON_INFEASIBLE, CMD_REASON_INVALID_EGO, CMD_REASON_NO_FRAME, CMD_REASON_OK,
@@ -61,7 +65,9 @@ pub struct Limits {
     pub mrm_wn: f64,
 }
 
+#[cfg(feature = "config")]
 impl Limits {
+    /// The limits of configuration `c` (`[controller]`).
     pub fn from_config(c: &Config) -> Self {
         let frame_stale_ns = c.controller.frame_stale_ms.saturating_mul(1_000_000);
         Self {
@@ -207,6 +213,8 @@ impl Controller {
         }
     }
 
+    /// The supervisor of configuration `c`.
+    #[cfg(feature = "config")]
     pub fn from_config(c: &Config) -> Self {
         Self::new(&Params::from_config(c), &Limits::from_config(c))
     }

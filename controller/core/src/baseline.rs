@@ -36,8 +36,8 @@
 )]
 
 use crate::corridor::predict_x;
-use crate::mpc::{Clock, Plan, SolveInfo, SolveStatus};
 use crate::problem::{Control, Obstacle, Params, State};
+use crate::solution::{Clock, Plan, SolveInfo, SolveStatus};
 use nalgebra::{Matrix2, Matrix2x4, Matrix4, Vector2, Vector4};
 use shm_types::{MAX_HORIZON, MAX_OBSTACLES};
 

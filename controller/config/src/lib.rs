@@ -12,7 +12,6 @@ mod vicon;
 pub use llm::{LlmConfig, OutputMode, ProviderConfig};
 pub use vicon::{Estimator, ObstacleName, SourceKind, ViconConfig, ViconTransform};
 
-use crate::solver::SolverSettings;
 use serde::Deserialize;
 use shm_types::{MAX_HORIZON, MAX_OBSTACLES};
 use std::path::Path;
@@ -304,9 +303,10 @@ impl Default for CorridorConfig {
 }
 
 /// The solvers' limits and tunables (`[solver]`). The tunables reach the solver as a
-/// [`SolverSettings`] ([`SolverConfig::settings`], through [`crate::Params::from_config`]);
-/// each key's default and the measured reason for it are documented on the
-/// [`SolverSettings`] field it sets.
+/// `corra_core::solver::SolverSettings` (`SolverSettings::from_config`, through
+/// `Params::from_config`); each key's default and the measured reason for it are
+/// documented on the `SolverSettings` field it sets, and a test in the controller crate
+/// checks that the defaults here are the solver's.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SolverConfig {
@@ -317,45 +317,45 @@ pub struct SolverConfig {
     /// Convergence: ||u - u_bar||_2 < tolerance (the paper's eps_1).
     pub tolerance: f64,
     /// Active-set sweeps per iteration in warm MPC steps
-    /// ([`SolverSettings::pin_sweeps`]); 0 = off.
+    /// (`SolverSettings::pin_sweeps`); 0 = off.
     pub active_set_sweeps: u32,
     /// A settled active set carries over to the next MPC step
-    /// ([`SolverSettings::pin_carry`]).
+    /// (`SolverSettings::pin_carry`).
     pub carry_active_set: bool,
     /// Consecutive iterations with crossed bounds after which a solve stops as
-    /// infeasible ([`SolverSettings::infeasible_patience`]).
+    /// infeasible (`SolverSettings::infeasible_patience`).
     pub infeasible_patience: u32,
     /// A failed line search of an iterate with crossed bounds stops the solve as
-    /// infeasible at once ([`SolverSettings::infeasible_on_fail`]).
+    /// infeasible at once (`SolverSettings::infeasible_on_fail`).
     pub stop_crossed_on_failed_search: bool,
-    /// Regularisation after the first failed line search ([`SolverSettings::mu_start`]).
+    /// Regularisation after the first failed line search (`SolverSettings::mu_start`).
     pub mu_start: f64,
     /// Regularisation growth factor after a failed line search
-    /// ([`SolverSettings::mu_grow`]).
+    /// (`SolverSettings::mu_grow`).
     pub mu_grow: f64,
-    /// Regularisation shrink factor after a success ([`SolverSettings::mu_shrink`]).
+    /// Regularisation shrink factor after a success (`SolverSettings::mu_shrink`).
     pub mu_shrink: f64,
-    /// Smallest line-search step ([`SolverSettings::min_step`]).
+    /// Smallest line-search step (`SolverSettings::min_step`).
     pub min_step: f64,
     /// Smallest step of a line search after a failed one
-    /// ([`SolverSettings::retry_min_step`]).
+    /// (`SolverSettings::retry_min_step`).
     pub retry_min_step: f64,
     /// Line-search start factor on the last accepted step, 0 = the full step
-    /// ([`SolverSettings::ls_start`]).
+    /// (`SolverSettings::ls_start`).
     pub line_search_start: f64,
     /// Where a line search resumes after a failed full step, in multiples of the last
-    /// accepted step, 0 = halving ([`SolverSettings::ls_resume`]).
+    /// accepted step, 0 = halving (`SolverSettings::ls_resume`).
     pub line_search_resume: f64,
-    /// The active bounds' curvature in the backward pass ([`SolverSettings::curvature`]).
+    /// The active bounds' curvature in the backward pass (`SolverSettings::curvature`).
     pub curvature: bool,
     /// Full-step length below which the curvature is used
-    /// ([`SolverSettings::curvature_step`]).
+    /// (`SolverSettings::curvature_step`).
     pub curvature_step: f64,
     /// The curvature after any accepted step, not only a full one
-    /// ([`SolverSettings::curvature_any_alpha`]).
+    /// (`SolverSettings::curvature_any_alpha`).
     pub curvature_after_any_step: bool,
     /// Feedback of free components on a bound follows the bound
-    /// ([`SolverSettings::follow_bounds`]).
+    /// (`SolverSettings::follow_bounds`).
     pub follow_bounds: bool,
     /// A solve that stops at the iteration cap is continued by the interior-point solver
     /// within the time budget (`Mpc::polish`, default true).
@@ -376,55 +376,30 @@ pub struct SolverConfig {
 
 impl Default for SolverConfig {
     fn default() -> Self {
-        let d = SolverSettings::default();
         Self {
             max_iterations: 50,
             time_budget_us: 4000,
             tolerance: 1e-4,
-            active_set_sweeps: d.pin_sweeps,
-            carry_active_set: d.pin_carry,
-            infeasible_patience: d.infeasible_patience,
-            stop_crossed_on_failed_search: d.infeasible_on_fail,
-            mu_start: d.mu_start,
-            mu_grow: d.mu_grow,
-            mu_shrink: d.mu_shrink,
-            min_step: d.min_step,
-            retry_min_step: d.retry_min_step,
-            line_search_start: d.ls_start,
-            line_search_resume: d.ls_resume,
-            curvature: d.curvature,
-            curvature_step: d.curvature_step,
-            curvature_after_any_step: d.curvature_any_alpha,
-            follow_bounds: d.follow_bounds,
+            active_set_sweeps: 48,
+            carry_active_set: true,
+            infeasible_patience: 4,
+            stop_crossed_on_failed_search: true,
+            mu_start: 1e-6,
+            mu_grow: 10.0,
+            mu_shrink: 0.25,
+            min_step: 1.0 / 65536.0,
+            retry_min_step: 1.0 / 64.0,
+            line_search_start: 0.0,
+            line_search_resume: 8.0,
+            curvature: true,
+            curvature_step: 1.0,
+            curvature_after_any_step: false,
+            follow_bounds: false,
             interior_point_polish: true,
             phase1_warm: false,
             cold_retry: false,
             cold_start_from_corridor: false,
             warm_start_from_policy: false,
-        }
-    }
-}
-
-impl SolverConfig {
-    /// The solver's settings: the defaults with this table's tunables.
-    pub fn settings(&self) -> SolverSettings {
-        SolverSettings {
-            pin_sweeps: self.active_set_sweeps,
-            pin_carry: self.carry_active_set,
-            infeasible_patience: self.infeasible_patience,
-            infeasible_on_fail: self.stop_crossed_on_failed_search,
-            mu_start: self.mu_start,
-            mu_grow: self.mu_grow,
-            mu_shrink: self.mu_shrink,
-            min_step: self.min_step,
-            retry_min_step: self.retry_min_step,
-            ls_start: self.line_search_start,
-            ls_resume: self.line_search_resume,
-            curvature: self.curvature,
-            curvature_step: self.curvature_step,
-            curvature_any_alpha: self.curvature_after_any_step,
-            follow_bounds: self.follow_bounds,
-            ..SolverSettings::default()
         }
     }
 }

@@ -15,7 +15,7 @@ fn empty_file_gives_the_full_scale_defaults() {
 
 #[test]
 fn shipped_configs_parse() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
     let mut n = 0;
     for entry in std::fs::read_dir(&dir).expect("configs/ exists") {
         let path = entry.expect("dir entry").path();
@@ -32,7 +32,7 @@ fn shipped_configs_parse() {
 
 #[test]
 fn scaled_city_scales_lengths_by_1_25() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
     let full = Config::load(&dir.join("full_scale.toml")).expect("full");
     let city = Config::load(&dir.join("scaled_city.toml")).expect("city");
     assert!((full.road.lane_width / city.road.lane_width - 25.0).abs() < 1e-9);
@@ -151,58 +151,6 @@ fn paper_preset_uses_the_literal_values() {
     let c = Config::from_toml_str("[corridor]\npreset = \"paper\"\n", "t").expect("valid");
     assert_eq!(c.edge_margin(), 2.0);
     assert_eq!(c.lateral_clearance(), 4.0);
-}
-
-#[test]
-fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
-    let d = Config::default();
-    let mpc = crate::mpc::Mpc::new(&crate::Params::from_config(&d));
-    let ddp = mpc.solver();
-    assert_eq!(ddp.settings, crate::solver::SolverSettings::default());
-    assert_eq!(ddp.settings.pin_sweeps, crate::ddp::PIN_SWEEPS);
-    assert_eq!(
-        ddp.settings.infeasible_patience,
-        crate::ddp::INFEASIBLE_PATIENCE
-    );
-    assert!(ddp.settings.infeasible_on_fail);
-    let off = Config::from_toml_str(
-        "[solver]\nactive_set_sweeps = 0\ninfeasible_patience = 8\nstop_crossed_on_failed_search = false\n",
-        "off.toml",
-    )
-    .expect("the solver settings of that config are valid");
-    let mpc = crate::mpc::Mpc::new(&crate::Params::from_config(&off));
-    let ddp = mpc.solver();
-    assert_eq!(
-        (
-            ddp.settings.pin_sweeps,
-            ddp.settings.infeasible_patience,
-            ddp.settings.infeasible_on_fail
-        ),
-        (0, 8, false)
-    );
-    let msg = err_of("[solver]\ninfeasible_patience = 0\n").to_string();
-    assert!(
-        msg.contains("solver.infeasible_patience") && msg.contains("[1, 1000]"),
-        "{msg}"
-    );
-    let msg = err_of("[solver]\nactive_set_sweeps = 5000\n").to_string();
-    assert!(msg.contains("solver.active_set_sweeps"), "{msg}");
-    let msg = err_of("[solver]\nstop_crossed_on_failed_search = 1\n").to_string();
-    assert!(msg.contains("stop_crossed_on_failed_search"), "{msg}");
-    assert!(
-        mpc.polish && !mpc.phase1_warm,
-        "defaults: polish on, phase-1 warm off"
-    );
-    let swapped = Config::from_toml_str(
-        "[solver]\ninterior_point_polish = false\nphase1_warm = true\ncold_retry = true\n",
-        "swapped.toml",
-    )
-    .expect("valid");
-    let m2 = crate::mpc::Mpc::new(&crate::Params::from_config(&swapped));
-    assert!(!m2.polish && m2.phase1_warm && m2.cold_retry);
-    assert!(!mpc.cold_retry, "default: no cold retry");
-    let msg = err_of("[solver]\ninterior_point_polish = \"yes\"\n").to_string();
-    assert!(msg.contains("interior_point_polish"), "{msg}");
 }
 
 #[test]
@@ -358,46 +306,4 @@ fn an_unusable_root_path_is_refused_naming_the_key() {
         std::fs::set_permissions(&ro, std::fs::Permissions::from_mode(0o755)).expect("chmod");
     }
     let _ = std::fs::remove_dir_all(&dir);
-}
-
-#[test]
-fn solver_tunables_reach_the_ddp_and_bad_ones_are_refused_naming_the_key() {
-    let c = Config::from_toml_str(
-        "[solver]\nmu_start = 1e-4\nmu_grow = 4.0\nmu_shrink = 0.5\nmin_step = 0.001\n\
-         retry_min_step = 0.125\nline_search_start = 2.0\nline_search_resume = 0.0\n\
-         curvature = false\ncurvature_step = 0.5\ncurvature_after_any_step = true\n\
-         follow_bounds = true\ncarry_active_set = false\n\
-         cold_start_from_corridor = true\nwarm_start_from_policy = true\n",
-        "tuned.toml",
-    )
-    .expect("the solver tunables of that config are valid");
-    let mpc = crate::mpc::Mpc::new(&crate::Params::from_config(&c));
-    let s = mpc.solver().settings;
-    assert_eq!(
-        (
-            s.mu_start,
-            s.mu_grow,
-            s.mu_shrink,
-            s.min_step,
-            s.retry_min_step
-        ),
-        (1e-4, 4.0, 0.5, 0.001, 0.125)
-    );
-    assert_eq!((s.ls_start, s.ls_resume, s.curvature_step), (2.0, 0.0, 0.5));
-    assert!(!s.curvature && s.curvature_any_alpha && s.follow_bounds && !s.pin_carry);
-    assert!(mpc.cold_start && mpc.track);
-    let d = crate::mpc::Mpc::new(&crate::Params::default());
-    assert!(!d.cold_start && !d.track, "defaults: both starts off");
-
-    let msg = err_of("[solver]\nmu_grow = 1.0\n").to_string();
-    assert!(
-        msg.contains("solver.mu_grow") && msg.contains("[1.01, 1000000]"),
-        "{msg}"
-    );
-    let msg = err_of("[solver]\nmin_step = 0.0\n").to_string();
-    assert!(msg.contains("solver.min_step"), "{msg}");
-    let msg = err_of("[solver]\nline_search_resume = -1.0\n").to_string();
-    assert!(msg.contains("solver.line_search_resume"), "{msg}");
-    let msg = err_of("[solver]\nfollow_bounds = 1\n").to_string();
-    assert!(msg.contains("follow_bounds"), "{msg}");
 }

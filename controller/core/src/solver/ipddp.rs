@@ -35,8 +35,8 @@
 
 use super::ddp::{dynamics, stage_cost, terminal_cost};
 use crate::corridor::{Corridor, StageBounds};
-use crate::mpc::{Clock, Plan};
 use crate::problem::{Control, Params, State};
+use crate::solution::{Clock, Plan};
 use nalgebra::{Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
 use shm_types::MAX_HORIZON;
 

@@ -17,7 +17,7 @@
     clippy::indexing_slicing
 )]
 
-use crate::config::PredictionModel;
+use crate::problem::PredictionModel;
 use crate::problem::{Obstacle, Params, State};
 use shm_types::{MAX_HORIZON, MAX_OBSTACLES};
 
@@ -955,7 +955,6 @@ impl Corridor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Config;
 
     /// A rollout's bounds (values only, over whatever the buffer held) completed by
     /// `complete_slopes` are exactly `bounds`: every field, bit for bit (NaN and -0.0
@@ -965,10 +964,11 @@ mod tests {
     /// `tests/core_corridor.rs`.)
     #[test]
     fn completed_rollout_bounds_equal_the_full_evaluation() {
-        let mut cfg = Config::default();
-        cfg.ego.uy_max = Some(3.0);
-        cfg.ego.uy_min = Some(-3.0);
-        let p = Params::from_config(&cfg);
+        let p = Params {
+            uy_max: 3.0,
+            uy_min: -3.0,
+            ..Params::default()
+        };
         let mk = |id: u32, x: f64, lane: u32, vx: f64| Obstacle {
             id,
             x,

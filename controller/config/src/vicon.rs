@@ -175,14 +175,14 @@ impl ViconConfig {
                 1,
                 u32::MAX as u64,
             )?;
-            if self.obstacles[..i].iter().any(|p| p.id == o.id) {
+            if self.obstacles.iter().take(i).any(|p| p.id == o.id) {
                 return Err(invalid(
                     &format!("vicon.obstacles[{i}].id"),
                     o.id,
                     "an id no other obstacle has",
                 ));
             }
-            if self.obstacles[..i].iter().any(|p| p.name == o.name) {
+            if self.obstacles.iter().take(i).any(|p| p.name == o.name) {
                 return Err(invalid(
                     &format!("vicon.obstacles[{i}].name"),
                     format!("{:?}", o.name),

@@ -55,8 +55,8 @@
 )]
 
 use crate::corridor::{Corridor, StageBounds};
-use crate::mpc::{Clock, Plan, SolveInfo, SolveStatus};
 use crate::problem::{Control, Params, State};
+use crate::solution::{Clock, Plan, SolveInfo, SolveStatus};
 use nalgebra::{Matrix2, Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
 use shm_types::MAX_HORIZON;
 

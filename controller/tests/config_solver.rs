@@ -1,0 +1,116 @@
+//! The `[solver]` table reaches the solver: the file's defaults are the solver's and the
+//! core's, each key sets its field, and bad values are refused naming the key.
+
+use controller::Params;
+use controller::config::{Config, ConfigError};
+
+fn err_of(text: &str) -> ConfigError {
+    Config::from_toml_str(text, "test.toml").expect_err("config must be refused")
+}
+
+#[test]
+fn the_files_defaults_are_the_cores_defaults() {
+    let d = Config::default();
+    assert_eq!(Params::from_config(&d), Params::default());
+    assert_eq!(
+        controller::solver::SolverSettings::from_config(&d.solver),
+        controller::solver::SolverSettings::default()
+    );
+    let mut other = Config::default();
+    other.solver.mu_grow = 4.0;
+    assert_ne!(Params::from_config(&other), Params::default());
+}
+
+#[test]
+fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
+    let d = Config::default();
+    let mpc = controller::mpc::Mpc::new(&controller::Params::from_config(&d));
+    let ddp = mpc.solver();
+    assert_eq!(ddp.settings, controller::solver::SolverSettings::default());
+    assert_eq!(ddp.settings.pin_sweeps, controller::ddp::PIN_SWEEPS);
+    assert_eq!(
+        ddp.settings.infeasible_patience,
+        controller::ddp::INFEASIBLE_PATIENCE
+    );
+    assert!(ddp.settings.infeasible_on_fail);
+    let off = Config::from_toml_str(
+        "[solver]\nactive_set_sweeps = 0\ninfeasible_patience = 8\nstop_crossed_on_failed_search = false\n",
+        "off.toml",
+    )
+    .expect("the solver settings of that config are valid");
+    let mpc = controller::mpc::Mpc::new(&controller::Params::from_config(&off));
+    let ddp = mpc.solver();
+    assert_eq!(
+        (
+            ddp.settings.pin_sweeps,
+            ddp.settings.infeasible_patience,
+            ddp.settings.infeasible_on_fail
+        ),
+        (0, 8, false)
+    );
+    let msg = err_of("[solver]\ninfeasible_patience = 0\n").to_string();
+    assert!(
+        msg.contains("solver.infeasible_patience") && msg.contains("[1, 1000]"),
+        "{msg}"
+    );
+    let msg = err_of("[solver]\nactive_set_sweeps = 5000\n").to_string();
+    assert!(msg.contains("solver.active_set_sweeps"), "{msg}");
+    let msg = err_of("[solver]\nstop_crossed_on_failed_search = 1\n").to_string();
+    assert!(msg.contains("stop_crossed_on_failed_search"), "{msg}");
+    assert!(
+        mpc.polish && !mpc.phase1_warm,
+        "defaults: polish on, phase-1 warm off"
+    );
+    let swapped = Config::from_toml_str(
+        "[solver]\ninterior_point_polish = false\nphase1_warm = true\ncold_retry = true\n",
+        "swapped.toml",
+    )
+    .expect("valid");
+    let m2 = controller::mpc::Mpc::new(&controller::Params::from_config(&swapped));
+    assert!(!m2.polish && m2.phase1_warm && m2.cold_retry);
+    assert!(!mpc.cold_retry, "default: no cold retry");
+    let msg = err_of("[solver]\ninterior_point_polish = \"yes\"\n").to_string();
+    assert!(msg.contains("interior_point_polish"), "{msg}");
+}
+
+#[test]
+fn solver_tunables_reach_the_ddp_and_bad_ones_are_refused_naming_the_key() {
+    let c = Config::from_toml_str(
+        "[solver]\nmu_start = 1e-4\nmu_grow = 4.0\nmu_shrink = 0.5\nmin_step = 0.001\n\
+         retry_min_step = 0.125\nline_search_start = 2.0\nline_search_resume = 0.0\n\
+         curvature = false\ncurvature_step = 0.5\ncurvature_after_any_step = true\n\
+         follow_bounds = true\ncarry_active_set = false\n\
+         cold_start_from_corridor = true\nwarm_start_from_policy = true\n",
+        "tuned.toml",
+    )
+    .expect("the solver tunables of that config are valid");
+    let mpc = controller::mpc::Mpc::new(&controller::Params::from_config(&c));
+    let s = mpc.solver().settings;
+    assert_eq!(
+        (
+            s.mu_start,
+            s.mu_grow,
+            s.mu_shrink,
+            s.min_step,
+            s.retry_min_step
+        ),
+        (1e-4, 4.0, 0.5, 0.001, 0.125)
+    );
+    assert_eq!((s.ls_start, s.ls_resume, s.curvature_step), (2.0, 0.0, 0.5));
+    assert!(!s.curvature && s.curvature_any_alpha && s.follow_bounds && !s.pin_carry);
+    assert!(mpc.cold_start && mpc.track);
+    let d = controller::mpc::Mpc::new(&controller::Params::default());
+    assert!(!d.cold_start && !d.track, "defaults: both starts off");
+
+    let msg = err_of("[solver]\nmu_grow = 1.0\n").to_string();
+    assert!(
+        msg.contains("solver.mu_grow") && msg.contains("[1.01, 1000000]"),
+        "{msg}"
+    );
+    let msg = err_of("[solver]\nmin_step = 0.0\n").to_string();
+    assert!(msg.contains("solver.min_step"), "{msg}");
+    let msg = err_of("[solver]\nline_search_resume = -1.0\n").to_string();
+    assert!(msg.contains("solver.line_search_resume"), "{msg}");
+    let msg = err_of("[solver]\nfollow_bounds = 1\n").to_string();
+    assert!(msg.contains("follow_bounds"), "{msg}");
+}
