@@ -824,6 +824,31 @@ pub struct ProviderOutcomes {
 
 /// Runs the sweep (or the scenes of `st.shard`) and writes its outputs.
 pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
+    let (sweep, scenes) = prepare_scenes(base, st)?;
+    // LLMs get the sweep's first `llm_scenes` scenes, whichever shard runs them.
+    let llm_n = scenes.iter().filter(|s| s.index < sweep.llm_scenes).count();
+    let mut prog = Progress::new(progress_total(st, scenes.len(), llm_n));
+    let records = simulate_scenes(st, &sweep, &scenes, &mut prog)?;
+    let lambda = ask_providers(base, st, &scenes, llm_n, &mut prog)?;
+
+    let mut out = report(&sweep, &records, &lambda);
+    let footer = match st.shard {
+        None => format!("{} threads", st.threads),
+        Some(sh) => {
+            out.json["shard"] = shard::write_records(&st.out, &sweep, sh, &records, &lambda)?;
+            format!(
+                "{} threads; shard {}/{} of sweep {}",
+                st.threads, sh.index, sh.count, sweep.identity
+            )
+        }
+    };
+    let text = write_outputs(&st.out, out, &footer)?;
+    Ok(Summary { text })
+}
+
+/// Generates every scene of the sweep (for its identity) and writes the scene files of
+/// those this run (or shard) runs; returns the sweep and those scenes.
+fn prepare_scenes(base: &Config, st: &Settings) -> Result<(Sweep, Vec<Scene>)> {
     std::fs::create_dir_all(st.out.join("scenarios"))
         .with_context(|| format!("creating {}", st.out.display()))?;
     // Every scene of the sweep is generated (cheap) for the sweep's identity; a shard runs
@@ -843,58 +868,88 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
             .join(format!("scene_{:03}.toml", s.index));
         std::fs::write(&path, &s.toml).with_context(|| format!("writing {}", path.display()))?;
     }
-    let llm_providers: Vec<&String> = st.providers.iter().filter(|p| *p != "rules").collect();
-    // LLMs get the sweep's first `llm_scenes` scenes, whichever shard runs them.
-    let llm_n = scenes.iter().filter(|s| s.index < sweep.llm_scenes).count();
+    Ok((sweep, scenes))
+}
+
+/// The number of progress ticks: two closed loops per scene, and one per scene asked of
+/// each lambda provider (`llm_n` scenes for an LLM).
+fn progress_total(st: &Settings, scenes: usize, llm_n: usize) -> usize {
+    let llm_providers = st.providers.iter().filter(|p| *p != "rules").count();
     let rules_in = st.providers.iter().any(|p| p == "rules");
-    let total =
-        scenes.len() * 2 + if rules_in { scenes.len() } else { 0 } + llm_providers.len() * llm_n;
-    let mut prog = Progress::new(total);
+    scenes * 2 + if rules_in { scenes } else { 0 } + llm_providers * llm_n
+}
 
-    // Fig. 4, Table II and the solve-status table.
+/// The closed loops of Fig. 4, Table II and the solve-status table: the scenes in
+/// parallel, merged in scene order (the same results for any thread count).
+fn simulate_scenes(
+    st: &Settings,
+    sweep: &Sweep,
+    scenes: &[Scene],
+    prog: &mut Progress,
+) -> Result<Vec<SceneRecord>> {
     let horizons = status_horizons(sweep.n);
-    // Scenes in parallel, merged in scene order: the same results for any thread count.
-    let progress = std::sync::Mutex::new(&mut prog);
-    let per_scene = in_parallel(&scenes, st.threads, |s| -> Result<_> {
-        let p = Params::from_config(&s.cfg);
-        let mut sh = Shadows::new(&p, st.table2_every);
-        let rc = closed_loop(
-            s,
-            true,
-            &LambdaMode::Rules,
-            st.duration,
-            st.period,
-            Some(&mut sh),
-        )?;
-        let mut horizon_counts = Vec::new();
-        for &n in &horizons {
-            let counts = if n == p.n {
-                rc.counts()
-            } else {
-                let mut sn = s.clone();
-                sn.cfg.horizon.steps = n as u32;
-                closed_loop(&sn, true, &LambdaMode::Rules, st.duration, st.period, None)?.counts()
-            };
-            horizon_counts.push((n, counts));
-        }
-        tick(&progress, &format!("scene {} corra", s.index));
-        let rb = closed_loop(s, false, &LambdaMode::Rules, st.duration, st.period, None)?;
-        tick(&progress, &format!("scene {} baseline", s.index));
-        Ok(SceneRecord {
-            index: s.index,
-            lanes: s.cfg.road.n_lanes,
-            obstacles: s.scenario.obstacles.len(),
-            density: s.density.to_string(),
-            corra: rc,
-            baseline: rb,
-            horizon_counts,
-            shadow_times: sh.times,
-            shadow_iters: sh.iterations,
-        })
-    });
-    let records: Vec<SceneRecord> = per_scene.into_iter().collect::<Result<_>>()?;
+    let progress = std::sync::Mutex::new(prog);
+    in_parallel(scenes, st.threads, |s| {
+        scene_record(s, st, &horizons, &progress)
+    })
+    .into_iter()
+    .collect()
+}
 
-    // Table I.
+/// One scene's closed loops: CorrA with the side planners of Table II, CorrA at each
+/// other horizon of the solve-status table, and the baseline.
+fn scene_record(
+    s: &Scene,
+    st: &Settings,
+    horizons: &[usize],
+    progress: &std::sync::Mutex<&mut Progress>,
+) -> Result<SceneRecord> {
+    let p = Params::from_config(&s.cfg);
+    let mut sh = Shadows::new(&p, st.table2_every);
+    let rc = closed_loop(
+        s,
+        true,
+        &LambdaMode::Rules,
+        st.duration,
+        st.period,
+        Some(&mut sh),
+    )?;
+    let mut horizon_counts = Vec::new();
+    for &n in horizons {
+        let counts = if n == p.n {
+            rc.counts()
+        } else {
+            let mut sn = s.clone();
+            sn.cfg.horizon.steps = n as u32;
+            closed_loop(&sn, true, &LambdaMode::Rules, st.duration, st.period, None)?.counts()
+        };
+        horizon_counts.push((n, counts));
+    }
+    tick(progress, &format!("scene {} corra", s.index));
+    let rb = closed_loop(s, false, &LambdaMode::Rules, st.duration, st.period, None)?;
+    tick(progress, &format!("scene {} baseline", s.index));
+    Ok(SceneRecord {
+        index: s.index,
+        lanes: s.cfg.road.n_lanes,
+        obstacles: s.scenario.obstacles.len(),
+        density: s.density.to_string(),
+        corra: rc,
+        baseline: rb,
+        horizon_counts,
+        shadow_times: sh.times,
+        shadow_iters: sh.iterations,
+    })
+}
+
+/// Table I's outcomes: every provider of `st.providers` in turn (the local server is
+/// started at most once, and a provider it cannot serve is skipped with a note).
+fn ask_providers(
+    base: &Config,
+    st: &Settings,
+    scenes: &[Scene],
+    llm_n: usize,
+    prog: &mut Progress,
+) -> Result<Vec<ProviderOutcomes>> {
     let mut lambda: Vec<ProviderOutcomes> = Vec::new();
     let mut local = None;
     for prov in &st.providers {
@@ -914,41 +969,39 @@ pub fn run_experiment(base: &Config, st: &Settings) -> Result<Summary> {
         } else {
             Some(llm::Asker::configured(base, prov)?)
         };
+        // The rules are asked about every scene, an LLM about the first `llm_n`.
         let n = if asker.is_some() { llm_n } else { scenes.len() };
-        // The rules' scenes in parallel; an LLM is asked one scene at a time.
-        let threads = if asker.is_some() { 1 } else { st.threads };
-        let progress = std::sync::Mutex::new(&mut prog);
         let asked = scenes.get(..n).unwrap_or(&[]);
-        let outcomes = in_parallel(asked, threads, |s| {
-            let o = lambda_outcome(s, asker.as_ref(), st);
-            tick(&progress, &format!("lambda {prov} scene {}", s.index));
-            o
-        });
-        let outcomes = asked
-            .iter()
-            .zip(outcomes)
-            .map(|(s, o)| o.map(|o| (s.index, o)))
-            .collect::<Result<_>>()?;
-        lambda.push(ProviderOutcomes {
-            provider: prov.clone(),
-            outcomes,
-        });
+        lambda.push(ask_provider(prov, asker.as_ref(), asked, st, prog)?);
     }
-    drop(local);
+    Ok(lambda)
+}
 
-    let mut out = report(&sweep, &records, &lambda);
-    let footer = match st.shard {
-        None => format!("{} threads", st.threads),
-        Some(sh) => {
-            out.json["shard"] = shard::write_records(&st.out, &sweep, sh, &records, &lambda)?;
-            format!(
-                "{} threads; shard {}/{} of sweep {}",
-                st.threads, sh.index, sh.count, sweep.identity
-            )
-        }
-    };
-    let text = write_outputs(&st.out, out, &footer)?;
-    Ok(Summary { text })
+/// One provider's outcomes on `asked` (None: the rules, in parallel; an LLM is asked one
+/// scene at a time).
+fn ask_provider(
+    prov: &str,
+    asker: Option<&llm::Asker>,
+    asked: &[Scene],
+    st: &Settings,
+    prog: &mut Progress,
+) -> Result<ProviderOutcomes> {
+    let threads = if asker.is_some() { 1 } else { st.threads };
+    let progress = std::sync::Mutex::new(prog);
+    let outcomes = in_parallel(asked, threads, |s| {
+        let o = lambda_outcome(s, asker, st);
+        tick(&progress, &format!("lambda {prov} scene {}", s.index));
+        o
+    });
+    let outcomes = asked
+        .iter()
+        .zip(outcomes)
+        .map(|(s, o)| o.map(|o| (s.index, o)))
+        .collect::<Result<_>>()?;
+    Ok(ProviderOutcomes {
+        provider: prov.to_string(),
+        outcomes,
+    })
 }
 
 /// The tables, JSON, CSV texts and runs of a set of scene records, before writing.
@@ -978,21 +1031,49 @@ fn status_name(code: u32) -> &'static str {
 /// Tables, JSON and CSV from the records (in scene order). A merge of shards calls this
 /// with the union of their records, so its outputs are those of the unsharded run.
 pub fn report(sw: &Sweep, records: &[SceneRecord], lambda: &[ProviderOutcomes]) -> Outputs {
-    let mut runs: Vec<(usize, bool, RunResult)> = Vec::new();
-    let mut shadow_times: Vec<Vec<f64>> = vec![Vec::new(); HORIZONS.len() * 2];
-    let mut shadow_iters: Vec<Vec<u32>> = vec![Vec::new(); HORIZONS.len() * 2];
-    for s in records {
-        for (i, (t, it)) in s.shadow_times.iter().zip(&s.shadow_iters).enumerate() {
-            if let (Some(at), Some(ai)) = (shadow_times.get_mut(i), shadow_iters.get_mut(i)) {
-                at.extend_from_slice(t);
-                ai.extend_from_slice(it);
-            }
-        }
-        runs.push((s.index, true, s.corra.clone()));
-        runs.push((s.index, false, s.baseline.clone()));
+    let runs: Vec<(usize, bool, RunResult)> = records
+        .iter()
+        .flat_map(|s| {
+            [
+                (s.index, true, s.corra.clone()),
+                (s.index, false, s.baseline.clone()),
+            ]
+        })
+        .collect();
+    let (rows, lambda_csv) = lambda_rows(lambda);
+    let mut text = String::new();
+    let json_rows = lambda_table(sw, &rows, &mut text);
+    let (solve_csv, json_solve) = solve_time_table(sw, records, &mut text);
+    let json_fig4 = fig4_table(sw, records.len(), &runs, &mut text);
+    let (runs_csv, json_runs) = run_rows(records, &runs);
+    let mut json = json!({
+        "settings": {
+            "runs": sw.runs, "seed": sw.seed, "providers": sw.providers, "duration_s": sw.duration,
+            "period_s": sw.period, "table2_every": sw.table2_every, "llm_scenes": sw.llm_scenes, "hold_s": sw.hold,
+            "dt": sw.dt, "n": sw.n, "desired_speed": sw.vdx,
+        },
+        "table1_lambda": json_rows,
+        "table2_solve": json_solve,
+        "fig4": json_fig4,
+        "runs": json_runs,
+    });
+    status_table(sw, records, &mut text, &mut json);
+    let profile_csv = profiles_csv(&runs);
+    Outputs {
+        text,
+        json,
+        runs_csv,
+        solve_csv,
+        lambda_csv,
+        profile_csv,
+        runs,
+        json_solve,
+        vdx: sw.vdx,
     }
-    let by_index: std::collections::BTreeMap<usize, &SceneRecord> =
-        records.iter().map(|s| (s.index, s)).collect();
+}
+
+/// Table I's rows (one per provider) and lambda.csv (one line per provider and scene).
+fn lambda_rows(lambda: &[ProviderOutcomes]) -> (Vec<LambdaRow>, String) {
     let mut rows: Vec<LambdaRow> = Vec::new();
     let mut lambda_csv = String::from(
         "provider,scene,lanes,obstacles,valid,check_ok,collision_steps,success,agrees_rules,latency_ms,reason\n",
@@ -1039,9 +1120,11 @@ pub fn report(sw: &Sweep, records: &[SceneRecord], lambda: &[ProviderOutcomes]) 
         }
         rows.push(row);
     }
+    (rows, lambda_csv)
+}
 
-    // Outputs.
-    let mut text = String::new();
+/// Table I (lambda success rate per provider) into `text`; returns its JSON rows.
+fn lambda_table(sw: &Sweep, rows: &[LambdaRow], text: &mut String) -> Vec<Value> {
     let mut json_rows = Vec::new();
     let _ = writeln!(
         text,
@@ -1062,7 +1145,7 @@ pub fn report(sw: &Sweep, records: &[SceneRecord], lambda: &[ProviderOutcomes]) 
         "4-lane",
         "latency p50"
     );
-    for r in &rows {
+    for r in rows {
         let rate = 100.0 * r.success as f64 / r.scenes.max(1) as f64;
         let lane_rate = |l: usize| {
             let (n, k) = r.by_lanes[l];
@@ -1101,7 +1184,33 @@ pub fn report(sw: &Sweep, records: &[SceneRecord], lambda: &[ProviderOutcomes]) 
             sw.llm_scenes
         );
     }
+    json_rows
+}
 
+/// The side planners' warm-step wall times (s) and iterations of all records, in
+/// `Shadows` order (planner-major, then horizon).
+fn shadow_samples(records: &[SceneRecord]) -> (Vec<Vec<f64>>, Vec<Vec<u32>>) {
+    let mut shadow_times: Vec<Vec<f64>> = vec![Vec::new(); HORIZONS.len() * 2];
+    let mut shadow_iters: Vec<Vec<u32>> = vec![Vec::new(); HORIZONS.len() * 2];
+    for s in records {
+        for (i, (t, it)) in s.shadow_times.iter().zip(&s.shadow_iters).enumerate() {
+            if let (Some(at), Some(ai)) = (shadow_times.get_mut(i), shadow_iters.get_mut(i)) {
+                at.extend_from_slice(t);
+                ai.extend_from_slice(it);
+            }
+        }
+    }
+    (shadow_times, shadow_iters)
+}
+
+/// Table II (solve times per horizon and planner) into `text`; returns solve_times.csv
+/// and its JSON rows.
+fn solve_time_table(
+    sw: &Sweep,
+    records: &[SceneRecord],
+    text: &mut String,
+) -> (String, Vec<Value>) {
+    let (shadow_times, shadow_iters) = shadow_samples(records);
     let _ = writeln!(
         text,
         "\nTable II: solve time of warm MPC steps, T = {} s, on identical inputs (CorrA's closed loops, every {} periods), no time budget",
@@ -1153,11 +1262,21 @@ pub fn report(sw: &Sweep, records: &[SceneRecord], lambda: &[ProviderOutcomes]) 
             }));
         }
     }
+    (solve_csv, json_solve)
+}
 
+/// The Fig. 4 comparison (speed deficit, passing, collisions per planner over
+/// `scenes` scenes) into `text`; returns its JSON rows.
+fn fig4_table(
+    sw: &Sweep,
+    scenes: usize,
+    runs: &[(usize, bool, RunResult)],
+    text: &mut String,
+) -> Vec<Value> {
     let _ = writeln!(
         text,
         "\nFig. 4 comparison: closed loop on {} scenes of {} s, command every {} ms, N = {}, desired speed {} m/s",
-        records.len(),
+        scenes,
         sw.duration,
         sw.period * 1e3,
         sw.n,
@@ -1176,10 +1295,6 @@ pub fn report(sw: &Sweep, records: &[SceneRecord], lambda: &[ProviderOutcomes]) 
         "min gap",
         "solve p50"
     );
-    let mut runs_csv = String::from(
-        "scene,lanes,obstacles,density,planner,mean_speed_deficit,mean_speed,time_to_pass,collision_steps,collided,min_gap,solve_p50_ms,solve_p99_ms,infeasible_steps,cap_steps,mrm_steps,first_collision_t,first_collision_id,hit_from_behind\n",
-    );
-    let mut json_runs = Vec::new();
     let mut json_fig4 = Vec::new();
     for corra in [true, false] {
         let rs: Vec<&(usize, bool, RunResult)> = runs.iter().filter(|r| r.1 == corra).collect();
@@ -1220,7 +1335,18 @@ pub fn report(sw: &Sweep, records: &[SceneRecord], lambda: &[ProviderOutcomes]) 
             "solve_p50_ms": finite(quantile(&all_solves, 0.5)),
         }));
     }
-    for (idx, corra, r) in &runs {
+    json_fig4
+}
+
+/// runs.csv and the JSON `runs`: one row per closed loop, with its scene's description.
+fn run_rows(records: &[SceneRecord], runs: &[(usize, bool, RunResult)]) -> (String, Vec<Value>) {
+    let by_index: std::collections::BTreeMap<usize, &SceneRecord> =
+        records.iter().map(|s| (s.index, s)).collect();
+    let mut runs_csv = String::from(
+        "scene,lanes,obstacles,density,planner,mean_speed_deficit,mean_speed,time_to_pass,collision_steps,collided,min_gap,solve_p50_ms,solve_p99_ms,infeasible_steps,cap_steps,mrm_steps,first_collision_t,first_collision_id,hit_from_behind\n",
+    );
+    let mut json_runs = Vec::new();
+    for (idx, corra, r) in runs {
         let Some(s) = by_index.get(idx) else { continue };
         let sol: Vec<f64> = r.solve_s.iter().map(|v| v * 1e3).collect();
         let (p50, p99) = (quantile(&sol, 0.5), quantile(&sol, 0.99));
@@ -1261,21 +1387,13 @@ pub fn report(sw: &Sweep, records: &[SceneRecord], lambda: &[ProviderOutcomes]) 
             "first_collision": r.first_collision.map(|c| json!({"t": c.0, "obstacle": c.1, "from_behind": c.2})),
         }));
     }
+    (runs_csv, json_runs)
+}
 
-    let mut json = json!({
-        "settings": {
-            "runs": sw.runs, "seed": sw.seed, "providers": sw.providers, "duration_s": sw.duration,
-            "period_s": sw.period, "table2_every": sw.table2_every, "llm_scenes": sw.llm_scenes, "hold_s": sw.hold,
-            "dt": sw.dt, "n": sw.n, "desired_speed": sw.vdx,
-        },
-        "table1_lambda": json_rows,
-        "table2_solve": json_solve,
-        "fig4": json_fig4,
-        "runs": json_runs,
-    });
-    status_table(sw, records, &mut text, &mut json);
+/// profiles.csv: every closed loop's command-by-command trace.
+fn profiles_csv(runs: &[(usize, bool, RunResult)]) -> String {
     let mut profile_csv = String::from("scene,planner,t,x,y,vx,solve_status,minimum_risk\n");
-    for (idx, corra, r) in &runs {
+    for (idx, corra, r) in runs {
         for i in 0..r.t.len() {
             let _ = writeln!(
                 profile_csv,
@@ -1290,17 +1408,7 @@ pub fn report(sw: &Sweep, records: &[SceneRecord], lambda: &[ProviderOutcomes]) 
             );
         }
     }
-    Outputs {
-        text,
-        json,
-        runs_csv,
-        solve_csv,
-        lambda_csv,
-        profile_csv,
-        runs,
-        json_solve,
-        vdx: sw.vdx,
-    }
+    profile_csv
 }
 
 /// The solve-status table: per horizon, CorrA's closed-loop commands (the controller step
