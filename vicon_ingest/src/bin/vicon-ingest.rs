@@ -250,34 +250,61 @@ fn sim_roles(cfg: &mut Config, scenario: &Scenario) {
 
 fn run(args: &Args) -> Result<()> {
     let mut cfg = load_config(args)?;
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())
-        .context("installing the SIGTERM handler")?;
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())
-        .context("installing the SIGINT handler")?;
-
-    let scenario = match cfg.vicon.source {
-        SourceKind::Sim => {
-            let s = Scenario::for_config(&cfg).map_err(|e| {
-                ConfigError::file("vicon.scenario", "--scenario", &cfg.vicon.scenario, e)
-            })?;
-            sim_roles(&mut cfg, &s);
-            Some(s)
-        }
-        _ => None,
-    };
+    let stop = stop_flag()?;
+    let scenario = sim_scenario(&mut cfg)?;
 
     let ipc_cfg = ipc::config(&cfg.ipc.prefix, &cfg.ipc.root_path)?;
     let node = ipc::node("vicon_ingest", &ipc_cfg)?;
-    let mut frames_out = FramePublisher {
+    let frames_out = FramePublisher {
         port: ipc::publisher::<TrafficFrame>(&node, service::TRAFFIC_FRAME)?,
         latency: Latency::new(),
         errors: 0,
     };
     let health_pub = ipc::publisher::<Health>(&node, service::HEALTH)?;
 
-    let (mut source, code, sim): (Box<dyn Source>, u32, Option<SimThread>) = match cfg.vicon.source
-    {
+    let (mut source, code, sim) = open_source(args, &cfg, scenario.as_ref(), &stop)?;
+    let recorder = open_recorder(args, &cfg)?;
+    let mut ingest = Ingest::new(args, &cfg, code, frames_out, health_pub, recorder);
+    ingest.receive(&mut *source, sim.as_ref(), &stop)?;
+    stop.store(true, Ordering::Relaxed);
+    ingest.finish()?;
+    finish_sim(sim)
+}
+
+/// A flag set by SIGTERM and SIGINT.
+fn stop_flag() -> Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())
+        .context("installing the SIGTERM handler")?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())
+        .context("installing the SIGINT handler")?;
+    Ok(stop)
+}
+
+/// The sim source's scenario (its names and ids become the obstacle list when none is
+/// configured); None for the other sources.
+fn sim_scenario(cfg: &mut Config) -> Result<Option<Scenario>> {
+    match cfg.vicon.source {
+        SourceKind::Sim => {
+            let s = Scenario::for_config(cfg).map_err(|e| {
+                ConfigError::file("vicon.scenario", "--scenario", &cfg.vicon.scenario, e)
+            })?;
+            sim_roles(cfg, &s);
+            Ok(Some(s))
+        }
+        _ => Ok(None),
+    }
+}
+
+/// Opens the configured datagram source with its source code; for the sim source also
+/// starts the simulator thread, sending over loopback.
+fn open_source(
+    args: &Args,
+    cfg: &Config,
+    scenario: Option<&Scenario>,
+    stop: &Arc<AtomicBool>,
+) -> Result<(Box<dyn Source>, u32, Option<SimThread>)> {
+    Ok(match cfg.vicon.source {
         SourceKind::Udp => {
             let addr: SocketAddr = cfg
                 .vicon
@@ -309,181 +336,263 @@ fn run(args: &Args) -> Result<()> {
             let s =
                 UdpSource::bind("127.0.0.1:0".parse()?).context("binding the loopback socket")?;
             let target = s.local_addr()?;
-            let scenario = scenario.as_ref().ok_or_else(|| anyhow!("no scenario"))?;
-            let simulator = Simulator::new(scenario, &cfg).map_err(|e| anyhow!("{e}"))?;
+            let scenario = scenario.ok_or_else(|| anyhow!("no scenario"))?;
+            let simulator = Simulator::new(scenario, cfg).map_err(|e| anyhow!("{e}"))?;
             eprintln!(
                 "vicon-ingest: simulating scenario {:?} ({} obstacles, {} s) over loopback {target}",
                 scenario.name,
                 scenario.obstacles.len(),
                 scenario.duration_s
             );
-            let t = spawn_sim(simulator, &cfg, target, stop.clone())?;
+            let t = spawn_sim(simulator, cfg, target, stop.clone())?;
             (Box::new(s), SOURCE_SIM, Some(t))
         }
-    };
-    let mut recorder = match &args.record {
-        Some(p) if cfg.vicon.source != SourceKind::Replay => Some(
-            Recorder::create(p)
-                .with_context(|| format!("creating the replay log {}", p.display()))?,
-        ),
-        Some(_) => {
-            return Err(anyhow!(
-                "--record is for the udp and sim sources, not replay"
-            ));
-        }
-        None => None,
-    };
+    })
+}
 
-    // The simulator sends from loopback to an ephemeral loopback port: only it is allowed
-    // there, whatever `vicon.allowed_senders` names for the live stream.
-    let allow = if cfg.vicon.source == SourceKind::Sim {
-        Allowlist::new(&["127.0.0.1".to_string()])
-    } else {
-        Allowlist::new(&cfg.vicon.allowed_senders)
-    };
-    // Obstacle candidates must be on the road, with half a lane of margin.
-    let lane_w = cfg.road.lane_width;
-    let road_w = f64::from(cfg.road.n_lanes) * lane_w;
-    let mut asm = Assembler::new(&cfg.vicon, code).with_road(-0.5 * lane_w, road_w + 0.5 * lane_w);
-    let start = monotonic_ns();
-    let mut reporter = HealthReporter::new(start);
-    let mut parse_lat = Latency::new();
-    let health_period_ns = (1e9 / cfg.controller.health_rate_hz) as u64;
-    let mut next_health = start;
-    let deadline = args.duration.map(|d| start + (d * 1e9) as u64);
-    let mut buf = vec![0u8; 65_536];
-    let mut record_errors = 0u64;
-    // Allocations on the datagram path (recv to publish), for the health record.
-    let (mut path_allocs, mut path_datagrams) = (0u64, 0u64);
-    // Vicon frame numbers per second of wall time (to compare with vicon.rate_hz).
-    let (mut prev_rate_frame, mut prev_rate_ns) = (0u64, start);
+/// A replay log written to a file.
+type FileRecorder = Recorder<std::io::BufWriter<std::fs::File>>;
 
-    loop {
-        if stop.load(Ordering::Relaxed) {
-            break;
+/// The replay log of `--record` (refused with the replay source).
+fn open_recorder(args: &Args, cfg: &Config) -> Result<Option<FileRecorder>> {
+    match &args.record {
+        Some(p) if cfg.vicon.source != SourceKind::Replay => {
+            Ok(Some(Recorder::create(p).with_context(|| {
+                format!("creating the replay log {}", p.display())
+            })?))
         }
-        let now = monotonic_ns();
-        if deadline.is_some_and(|d| now >= d) {
-            break;
+        Some(_) => Err(anyhow!(
+            "--record is for the udp and sim sources, not replay"
+        )),
+        None => Ok(None),
+    }
+}
+
+/// The datagram path from the source to the published frames, with the health record's
+/// figures.
+struct Ingest {
+    allow: Allowlist,
+    asm: Assembler,
+    recorder: Option<FileRecorder>,
+    frames_out: FramePublisher,
+    health_pub: Pub<Health>,
+    reporter: HealthReporter,
+    parse_lat: Latency,
+    health_period_ns: u64,
+    next_health: u64,
+    deadline: Option<u64>,
+    buf: Vec<u8>,
+    record_errors: u64,
+    /// Allocations on the datagram path (recv to publish), for the health record.
+    path_allocs: u64,
+    path_datagrams: u64,
+    /// Vicon frame numbers per second of wall time (to compare with vicon.rate_hz).
+    prev_rate_frame: u64,
+    prev_rate_ns: u64,
+}
+
+impl Ingest {
+    fn new(
+        args: &Args,
+        cfg: &Config,
+        code: u32,
+        frames_out: FramePublisher,
+        health_pub: Pub<Health>,
+        recorder: Option<FileRecorder>,
+    ) -> Self {
+        // The simulator sends from loopback to an ephemeral loopback port: only it is
+        // allowed there, whatever `vicon.allowed_senders` names for the live stream.
+        let allow = if cfg.vicon.source == SourceKind::Sim {
+            Allowlist::new(&["127.0.0.1".to_string()])
+        } else {
+            Allowlist::new(&cfg.vicon.allowed_senders)
+        };
+        // Obstacle candidates must be on the road, with half a lane of margin.
+        let lane_w = cfg.road.lane_width;
+        let road_w = f64::from(cfg.road.n_lanes) * lane_w;
+        let asm = Assembler::new(&cfg.vicon, code).with_road(-0.5 * lane_w, road_w + 0.5 * lane_w);
+        let start = monotonic_ns();
+        Self {
+            allow,
+            asm,
+            recorder,
+            frames_out,
+            health_pub,
+            reporter: HealthReporter::new(start),
+            parse_lat: Latency::new(),
+            health_period_ns: (1e9 / cfg.controller.health_rate_hz) as u64,
+            next_health: start,
+            deadline: args.duration.map(|d| start + (d * 1e9) as u64),
+            buf: vec![0u8; 65_536],
+            record_errors: 0,
+            path_allocs: 0,
+            path_datagrams: 0,
+            prev_rate_frame: 0,
+            prev_rate_ns: start,
         }
-        if sim.as_ref().is_some_and(|s| s.done.load(Ordering::Relaxed)) {
-            // Publish what is pending, then stop.
-            asm.poll(u64::MAX, &mut |f| frames_out.publish_frame(f));
-            break;
-        }
-        if now >= next_health {
-            let last = asm.last_frame();
-            let (vicon_rate, frame_age_ms) = if asm.stats().frames == 0 {
-                (0.0, -1.0)
-            } else {
-                let dt = now.saturating_sub(prev_rate_ns) as f64 * 1e-9;
-                let rate = if prev_rate_frame > 0 && dt > 0.0 {
-                    last.vicon_frame.saturating_sub(prev_rate_frame) as f64 / dt
-                } else {
-                    0.0
-                };
-                (rate, now.saturating_sub(last.stamp_ns) as f64 * 1e-6)
-            };
-            prev_rate_frame = last.vicon_frame;
-            prev_rate_ns = now;
-            let extra = [
-                ("vicon_frame_rate_hz", vicon_rate),
-                ("last_frame_age_ms", frame_age_ms),
-                (
-                    "allocs_per_datagram",
-                    path_allocs as f64 / path_datagrams.max(1) as f64,
-                ),
-                (
-                    "sim_commands",
-                    sim.as_ref()
-                        .map_or(0.0, |s| s.commands.load(Ordering::Relaxed) as f64),
-                ),
-                ("record_errors", record_errors as f64),
-                (
-                    "sim_collision_steps",
-                    sim.as_ref()
-                        .map_or(0.0, |s| s.collisions.load(Ordering::Relaxed) as f64),
-                ),
-                (
-                    "sim_min_gap_m",
-                    sim.as_ref().map_or(0.0, |s| {
-                        let g = f64::from_bits(s.min_gap_bits.load(Ordering::Relaxed));
-                        if g.is_finite() { g } else { 1e9 }
-                    }),
-                ),
-            ];
-            let state = if asm.stats().frames == 0 || record_errors > 0 {
-                STATE_DEGRADED
-            } else {
-                STATE_RUNNING
-            };
-            let h = reporter.fill(
-                now,
-                state,
-                asm.stats(),
-                &parse_lat,
-                &frames_out.latency,
-                frames_out.errors,
-                &extra,
-            );
-            publish(&health_pub, h);
-            next_health = now + health_period_ns;
-        }
-        let mut wait = next_health.saturating_sub(now).min(20_000_000);
-        if let Some(due) = asm.poll_due_in(now) {
-            wait = wait.min(due);
-        }
-        match source.recv(&mut buf, Duration::from_nanos(wait.max(50_000)))? {
-            Received::Datagram {
-                len,
-                from,
-                recorded_ns,
-            } => {
-                let t0 = monotonic_ns();
-                let a0 = thread_allocations();
-                let bytes = buf.get(..len).unwrap_or(&[]);
-                if let Some(r) = recorder.as_mut()
-                    && r.write(t0, from, bytes).is_err()
-                {
-                    record_errors += 1;
-                }
-                if !allow.allows(&from) {
-                    asm.count_reject(Reject::SenderNotAllowed);
-                    continue;
-                }
-                // The admission rule judges timing by arrival times: a replay's own,
-                // whatever its speed, so that it decides as the live run did.
-                asm.datagram_at(bytes, t0, recorded_ns.unwrap_or(t0), &mut |f| {
-                    parse_lat.record(monotonic_ns().saturating_sub(t0));
-                    frames_out.publish_frame(f);
-                });
-                path_allocs += thread_allocations() - a0;
-                path_datagrams += 1;
-            }
-            Received::Timeout => {}
-            Received::End => {
-                asm.poll(u64::MAX, &mut |f| frames_out.publish_frame(f));
+    }
+
+    /// Receives, assembles and publishes until `stop`, `--duration`, the simulator's end
+    /// or the replay's end; the health record goes out every health period.
+    fn receive(
+        &mut self,
+        source: &mut dyn Source,
+        sim: Option<&SimThread>,
+        stop: &AtomicBool,
+    ) -> Result<()> {
+        loop {
+            if stop.load(Ordering::Relaxed) {
                 break;
             }
+            let now = monotonic_ns();
+            if self.deadline.is_some_and(|d| now >= d) {
+                break;
+            }
+            if sim.is_some_and(|s| s.done.load(Ordering::Relaxed)) {
+                // Publish what is pending, then stop.
+                self.publish_pending(u64::MAX);
+                break;
+            }
+            if now >= self.next_health {
+                self.report_health(now, sim);
+                self.next_health = now + self.health_period_ns;
+            }
+            let mut wait = self.next_health.saturating_sub(now).min(20_000_000);
+            if let Some(due) = self.asm.poll_due_in(now) {
+                wait = wait.min(due);
+            }
+            match source.recv(&mut self.buf, Duration::from_nanos(wait.max(50_000)))? {
+                Received::Datagram {
+                    len,
+                    from,
+                    recorded_ns,
+                } => {
+                    if !self.datagram(len, from, recorded_ns) {
+                        continue;
+                    }
+                }
+                Received::Timeout => {}
+                Received::End => {
+                    self.publish_pending(u64::MAX);
+                    break;
+                }
+            }
+            self.publish_pending(monotonic_ns());
         }
-        asm.poll(monotonic_ns(), &mut |f| frames_out.publish_frame(f));
+        Ok(())
     }
-    stop.store(true, Ordering::Relaxed);
-    if let Some(r) = recorder.as_mut() {
-        r.flush().context("flushing the replay log")?;
+
+    /// Publishes the frames the assembler completes by `until` (u64::MAX: all pending).
+    fn publish_pending(&mut self, until: u64) {
+        self.asm
+            .poll(until, &mut |f| self.frames_out.publish_frame(f));
     }
-    let now = monotonic_ns();
-    let h = reporter.fill(
-        now,
-        STATE_STOPPING,
-        asm.stats(),
-        &parse_lat,
-        &frames_out.latency,
-        frames_out.errors,
-        &[],
-    );
-    publish(&health_pub, h);
-    print_summary(asm.stats(), &parse_lat, &frames_out.latency);
+
+    /// Records, admits and assembles the datagram of `len` bytes in the buffer, publishing
+    /// the frames it completes; false when its sender is not allowed.
+    fn datagram(&mut self, len: usize, from: SocketAddr, recorded_ns: Option<u64>) -> bool {
+        let t0 = monotonic_ns();
+        let a0 = thread_allocations();
+        let bytes = self.buf.get(..len).unwrap_or(&[]);
+        if let Some(r) = self.recorder.as_mut()
+            && r.write(t0, from, bytes).is_err()
+        {
+            self.record_errors += 1;
+        }
+        if !self.allow.allows(&from) {
+            self.asm.count_reject(Reject::SenderNotAllowed);
+            return false;
+        }
+        // The admission rule judges timing by arrival times: a replay's own, whatever its
+        // speed, so that it decides as the live run did.
+        let (parse_lat, frames_out) = (&mut self.parse_lat, &mut self.frames_out);
+        self.asm
+            .datagram_at(bytes, t0, recorded_ns.unwrap_or(t0), &mut |f| {
+                parse_lat.record(monotonic_ns().saturating_sub(t0));
+                frames_out.publish_frame(f);
+            });
+        self.path_allocs += thread_allocations() - a0;
+        self.path_datagrams += 1;
+        true
+    }
+
+    /// Publishes the running health record (degraded before the first frame or after a
+    /// replay-log write error) with the frame rate, frame age, allocations and the
+    /// simulator's figures.
+    fn report_health(&mut self, now: u64, sim: Option<&SimThread>) {
+        let last = self.asm.last_frame();
+        let (vicon_rate, frame_age_ms) = if self.asm.stats().frames == 0 {
+            (0.0, -1.0)
+        } else {
+            let dt = now.saturating_sub(self.prev_rate_ns) as f64 * 1e-9;
+            let rate = if self.prev_rate_frame > 0 && dt > 0.0 {
+                last.vicon_frame.saturating_sub(self.prev_rate_frame) as f64 / dt
+            } else {
+                0.0
+            };
+            (rate, now.saturating_sub(last.stamp_ns) as f64 * 1e-6)
+        };
+        self.prev_rate_frame = last.vicon_frame;
+        self.prev_rate_ns = now;
+        let sim_count = |a: fn(&SimThread) -> &AtomicU64| {
+            sim.map_or(0.0, |s| a(s).load(Ordering::Relaxed) as f64)
+        };
+        let extra = [
+            ("vicon_frame_rate_hz", vicon_rate),
+            ("last_frame_age_ms", frame_age_ms),
+            (
+                "allocs_per_datagram",
+                self.path_allocs as f64 / self.path_datagrams.max(1) as f64,
+            ),
+            ("sim_commands", sim_count(|s| &s.commands)),
+            ("record_errors", self.record_errors as f64),
+            ("sim_collision_steps", sim_count(|s| &s.collisions)),
+            (
+                "sim_min_gap_m",
+                sim.map_or(0.0, |s| {
+                    let g = f64::from_bits(s.min_gap_bits.load(Ordering::Relaxed));
+                    if g.is_finite() { g } else { 1e9 }
+                }),
+            ),
+        ];
+        let state = if self.asm.stats().frames == 0 || self.record_errors > 0 {
+            STATE_DEGRADED
+        } else {
+            STATE_RUNNING
+        };
+        self.send_health(now, state, &extra);
+    }
+
+    /// Fills the health record with the assembler's and the publisher's figures and
+    /// `extra`, and publishes it.
+    fn send_health(&mut self, now: u64, state: u32, extra: &[(&str, f64)]) {
+        let h = self.reporter.fill(
+            now,
+            state,
+            self.asm.stats(),
+            &self.parse_lat,
+            &self.frames_out.latency,
+            self.frames_out.errors,
+            extra,
+        );
+        publish(&self.health_pub, h);
+    }
+
+    /// Flushes the replay log, publishes the stopping health record and prints the
+    /// summary.
+    fn finish(mut self) -> Result<()> {
+        if let Some(r) = self.recorder.as_mut() {
+            r.flush().context("flushing the replay log")?;
+        }
+        let now = monotonic_ns();
+        self.send_health(now, STATE_STOPPING, &[]);
+        print_summary(self.asm.stats(), &self.parse_lat, &self.frames_out.latency);
+        Ok(())
+    }
+}
+
+/// Prints the simulator's ground-truth figures and waits for its thread.
+fn finish_sim(sim: Option<SimThread>) -> Result<()> {
     if let Some(s) = &sim {
         eprintln!(
             "vicon-ingest: simulator: {} new commands, {} collision steps (ground truth), min ego-obstacle gap {:.3} m",
