@@ -5,12 +5,13 @@
 //! Ctrl-C or after `--seconds`, then prints a summary and writes a report folder.
 
 use crate::report::{self, Geometry, Recording};
-use crate::top::{Watcher, process_name, state_name};
+use crate::top::{Polled, Watcher, process_name, state_name};
 use anyhow::{Context, Result, anyhow, bail};
 use controller::Params;
 use controller::config::Config;
 use std::fs::File;
 use std::io::IsTerminal;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -261,56 +262,9 @@ fn status_line(w: &Watcher, rec: &Recording, restarts: u32) -> String {
 }
 
 pub fn run(args: &DemoArgs) -> Result<()> {
-    if !(args.seconds.is_finite() && args.seconds > 0.0 && args.seconds <= 3600.0) {
-        bail!(
-            "--seconds {}: expected a number of seconds in (0, 3600]",
-            args.seconds
-        );
-    }
-    if !args.after_pass.is_finite() {
-        bail!(
-            "--after-pass {}: expected a number of seconds (negative: never stop early)",
-            args.after_pass
-        );
-    }
-    let snapshots = report::plots::parse_snapshots(&args.snapshots)
-        .map_err(|e| anyhow!("--snapshots {:?}: {e}", args.snapshots))?;
-    let bin_dir = match &args.bin_dir {
-        Some(d) => d.clone(),
-        None => std::env::current_exe()
-            .context("locating the corra executable")?
-            .parent()
-            .map(Path::to_path_buf)
-            .ok_or_else(|| anyhow!("the corra executable has no parent directory"))?,
-    };
-    let names = ["vicon-ingest", "corra-controller", "llm-bridge"];
-    for n in names {
-        let p = bin_dir.join(n);
-        if !p.is_file() {
-            bail!(
-                "{} not found: corra demo starts the three binaries next to corra; build them with `cargo build --release --workspace --bins` (or pass --bin-dir)",
-                p.display()
-            );
-        }
-    }
-    let scenario = match &args.scenario {
-        Some(s) => {
-            let path =
-                std::fs::canonicalize(s).with_context(|| format!("--scenario {}", s.display()))?;
-            let text = std::fs::read_to_string(&path)
-                .with_context(|| format!("--scenario {}: reading it", path.display()))?;
-            Some((path, text))
-        }
-        None => None,
-    };
-    let (base, origin) = match &args.config {
-        Some(p) => (
-            std::fs::read_to_string(p)
-                .with_context(|| format!("--config {}: reading it", p.display()))?,
-            p.display().to_string(),
-        ),
-        None => (String::new(), "the built-in defaults".to_string()),
-    };
+    let snapshots = check_args(args)?;
+    let bin_dir = find_binaries(args)?;
+    let (scenario, base, origin) = read_inputs(args)?;
 
     let out = args.out.clone().unwrap_or_else(default_out);
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -329,17 +283,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         scenario.as_ref().map(|(p, t)| (p.as_path(), t.as_str())),
     )?;
     if args.record {
-        let rec = out.join("flight.rec");
-        let _ = std::fs::remove_file(&rec);
-        let mut table: toml::Table = text.parse()?;
-        if let Some(c) = table
-            .get_mut("controller")
-            .and_then(toml::Value::as_table_mut)
-        {
-            c.insert("recorder_path".into(), rec.display().to_string().into());
-        }
-        text = toml::to_string(&table)?;
-        cfg = Config::from_toml_str(&text, &origin)?;
+        (text, cfg) = with_recorder(&text, &origin, &out.join("flight.rec"))?;
     }
     let cfg_path = out.join("config.toml");
     std::fs::write(
@@ -354,6 +298,91 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     );
     cleanup_ipc(&root, &prefix);
     result
+}
+
+/// Checks `--seconds` and `--after-pass`; returns the `--snapshots` times.
+fn check_args(args: &DemoArgs) -> Result<Vec<f64>> {
+    if !(args.seconds.is_finite() && args.seconds > 0.0 && args.seconds <= 3600.0) {
+        bail!(
+            "--seconds {}: expected a number of seconds in (0, 3600]",
+            args.seconds
+        );
+    }
+    if !args.after_pass.is_finite() {
+        bail!(
+            "--after-pass {}: expected a number of seconds (negative: never stop early)",
+            args.after_pass
+        );
+    }
+    report::plots::parse_snapshots(&args.snapshots)
+        .map_err(|e| anyhow!("--snapshots {:?}: {e}", args.snapshots))
+}
+
+/// The directory of the three binaries (`--bin-dir`, else the corra executable's), once
+/// each is found there.
+fn find_binaries(args: &DemoArgs) -> Result<PathBuf> {
+    let bin_dir = match &args.bin_dir {
+        Some(d) => d.clone(),
+        None => std::env::current_exe()
+            .context("locating the corra executable")?
+            .parent()
+            .map(Path::to_path_buf)
+            .ok_or_else(|| anyhow!("the corra executable has no parent directory"))?,
+    };
+    let names = ["vicon-ingest", "corra-controller", "llm-bridge"];
+    for n in names {
+        let p = bin_dir.join(n);
+        if !p.is_file() {
+            bail!(
+                "{} not found: corra demo starts the three binaries next to corra; build them with `cargo build --release --workspace --bins` (or pass --bin-dir)",
+                p.display()
+            );
+        }
+    }
+    Ok(bin_dir)
+}
+
+/// A scenario of the demo: its canonical path and text.
+type ScenarioFile = (PathBuf, String);
+
+/// Reads the `--scenario` file (if any) and the `--config` text with a name for its
+/// origin (without `--config`: no text, from "the built-in defaults").
+fn read_inputs(args: &DemoArgs) -> Result<(Option<ScenarioFile>, String, String)> {
+    let scenario = match &args.scenario {
+        Some(s) => {
+            let path =
+                std::fs::canonicalize(s).with_context(|| format!("--scenario {}", s.display()))?;
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("--scenario {}: reading it", path.display()))?;
+            Some((path, text))
+        }
+        None => None,
+    };
+    let (base, origin) = match &args.config {
+        Some(p) => (
+            std::fs::read_to_string(p)
+                .with_context(|| format!("--config {}: reading it", p.display()))?,
+            p.display().to_string(),
+        ),
+        None => (String::new(), "the built-in defaults".to_string()),
+    };
+    Ok((scenario, base, origin))
+}
+
+/// The config text with `controller.recorder_path = rec` (an old `rec` is removed), and
+/// its config.
+fn with_recorder(text: &str, origin: &str, rec: &Path) -> Result<(String, Config)> {
+    let _ = std::fs::remove_file(rec);
+    let mut table: toml::Table = text.parse()?;
+    if let Some(c) = table
+        .get_mut("controller")
+        .and_then(toml::Value::as_table_mut)
+    {
+        c.insert("recorder_path".into(), rec.display().to_string().into());
+    }
+    let text = toml::to_string(&table)?;
+    let cfg = Config::from_toml_str(&text, origin)?;
+    Ok((text, cfg))
 }
 
 fn ipc_nanos() -> u64 {
@@ -377,6 +406,32 @@ fn run_inner(
     }
     // Subscribe before the publishers start, so nothing is missed.
     let mut w = Watcher::new(cfg, &format!("corra-demo-{}", std::process::id()))?;
+    let mut procs = start_processes(bin_dir, out, cfg_path)?;
+    let tty = std::io::stderr().is_terminal();
+    let mut run = DemoLoop::new(tty);
+    let failure = run.watch(args, out, &geometry, &stop, &mut w, &mut procs)?;
+    if tty {
+        eprintln!();
+    }
+    let mut rec = run.rec;
+    // Final health records, then stop in reverse order of importance.
+    collect_health(&mut w, &mut rec);
+    rec.bridge_restarts = run.restarts;
+    for p in procs.iter_mut().rev() {
+        p.stop();
+    }
+    if let Some(f) = failure {
+        bail!("corra demo failed: {f}");
+    }
+    if rec.frames.is_empty() {
+        bail!("corra demo: no traffic frame was recorded");
+    }
+    write_report(&rec, out, params, geometry, snapshots)
+}
+
+/// Starts vicon-ingest, corra-controller and llm-bridge from `bin_dir`, each logging to
+/// `out/<name>.log`.
+fn start_processes(bin_dir: &Path, out: &Path, cfg_path: &Path) -> Result<[Proc; 3]> {
     let mk = |name: &'static str| Proc {
         name,
         path: bin_dir.join(name),
@@ -389,73 +444,136 @@ fn run_inner(
     for p in procs.iter_mut() {
         p.spawn()?;
     }
-    let tty = std::io::stderr().is_terminal();
     eprintln!(
         "corra demo: started {} (logs and report in {})",
         procs.iter().map(|p| p.name).collect::<Vec<_>>().join(", "),
         out.display()
     );
+    Ok(procs)
+}
 
-    let mut rec = Recording::default();
-    let started = Instant::now();
-    let mut restarts = 0u32;
-    let mut bridge_down_since: Option<Instant> = None;
-    let mut next_status = Instant::now();
-    let mut failure: Option<String> = None;
-    let mut last_frame_seq = 0;
-    let mut last_cmd_seq = None;
-    let mut last_adv_seq = None;
-    let mut passed_since: Option<f64> = None;
-    loop {
-        if stop.load(Ordering::Relaxed) {
-            eprintln!("\ncorra demo: interrupted, stopping");
-            break;
+/// The demo loop's state: the recording so far and the supervision's bookkeeping.
+struct DemoLoop {
+    rec: Recording,
+    started: Instant,
+    restarts: u32,
+    bridge_down_since: Option<Instant>,
+    next_status: Instant,
+    last_frame_seq: u64,
+    last_cmd_seq: Option<u64>,
+    last_adv_seq: Option<u64>,
+    passed_since: Option<f64>,
+    /// Stderr is a terminal: the status line is redrawn in place.
+    tty: bool,
+}
+
+impl DemoLoop {
+    fn new(tty: bool) -> Self {
+        Self {
+            rec: Recording::default(),
+            started: Instant::now(),
+            restarts: 0,
+            bridge_down_since: None,
+            next_status: Instant::now(),
+            last_frame_seq: 0,
+            last_cmd_seq: None,
+            last_adv_seq: None,
+            passed_since: None,
+            tty,
         }
-        let polled = w.poll();
+    }
+
+    /// Records and supervises until the run ends (interrupt, `--seconds`, every obstacle
+    /// passed, the scenario's end, or a failure); returns the failure, if any.
+    fn watch(
+        &mut self,
+        args: &DemoArgs,
+        out: &Path,
+        geometry: &Geometry,
+        stop: &AtomicBool,
+        w: &mut Watcher,
+        procs: &mut [Proc],
+    ) -> Result<Option<String>> {
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                eprintln!("\ncorra demo: interrupted, stopping");
+                return Ok(None);
+            }
+            self.record(w.poll());
+            if let ControlFlow::Break(failure) = self.check_end(args, geometry) {
+                return Ok(failure);
+            }
+            // Supervision: the bridge is restarted, the others must not die.
+            if stop.load(Ordering::Relaxed) {
+                continue;
+            }
+            if let ControlFlow::Break(failure) = self.supervise(args, out, procs)? {
+                return Ok(failure);
+            }
+            self.print_status(w);
+            std::thread::sleep(Duration::from_millis(3));
+        }
+    }
+
+    /// Adds the polled frame, command and advice to the recording when they are new.
+    fn record(&mut self, polled: Polled) {
         if let Some(f) = polled.frame
-            && f.seq != last_frame_seq
+            && f.seq != self.last_frame_seq
         {
-            last_frame_seq = f.seq;
-            rec.push_frame(&f);
+            self.last_frame_seq = f.seq;
+            self.rec.push_frame(&f);
         }
         if let Some(c) = polled.command
-            && last_cmd_seq != Some(c.seq)
+            && self.last_cmd_seq != Some(c.seq)
         {
-            last_cmd_seq = Some(c.seq);
-            rec.push_command(&c);
+            self.last_cmd_seq = Some(c.seq);
+            self.rec.push_command(&c);
         }
         if let Some(a) = polled.advice
-            && last_adv_seq != Some(a.seq)
+            && self.last_adv_seq != Some(a.seq)
         {
-            last_adv_seq = Some(a.seq);
-            rec.push_advice(&a);
+            self.last_adv_seq = Some(a.seq);
+            self.rec.push_advice(&a);
         }
-        let t = rec.frames.last().map_or(0.0, |f| f.t);
+    }
+
+    /// Breaks at `--seconds` of scenario time, `--after-pass` seconds after every
+    /// obstacle was passed, or (with a failure) when no frame came within the startup time.
+    fn check_end(&mut self, args: &DemoArgs, geometry: &Geometry) -> ControlFlow<Option<String>> {
+        let t = self.rec.frames.last().map_or(0.0, |f| f.t);
         if t >= args.seconds {
-            break;
+            return ControlFlow::Break(None);
         }
-        if let Some(f) = rec.frames.last() {
-            if report::all_passed(f, &geometry) {
-                let since = *passed_since.get_or_insert(f.t);
+        if let Some(f) = self.rec.frames.last() {
+            if report::all_passed(f, geometry) {
+                let since = *self.passed_since.get_or_insert(f.t);
                 if args.after_pass >= 0.0 && f.t - since >= args.after_pass {
                     eprintln!("\ncorra demo: every obstacle passed, stopping");
-                    break;
+                    return ControlFlow::Break(None);
                 }
             } else {
-                passed_since = None;
+                self.passed_since = None;
             }
         }
-        if rec.frames.is_empty() && started.elapsed() > STARTUP_TIMEOUT {
-            failure = Some(format!(
+        if self.rec.frames.is_empty() && self.started.elapsed() > STARTUP_TIMEOUT {
+            return ControlFlow::Break(Some(format!(
                 "no traffic frame within {STARTUP_TIMEOUT:?} of starting the processes"
-            ));
-            break;
+            )));
         }
-        // Supervision: the bridge is restarted, the others must not die.
-        if stop.load(Ordering::Relaxed) {
-            continue;
-        }
+        ControlFlow::Continue(())
+    }
+
+    /// Looks at the processes' exits: breaks at the scenario's end (vicon-ingest exits
+    /// with success) or, with a failure, when ingest or controller died; restarts the
+    /// bridge 300 ms after it exited, at most `--max-bridge-restarts` times.
+    fn supervise(
+        &mut self,
+        args: &DemoArgs,
+        out: &Path,
+        procs: &mut [Proc],
+    ) -> Result<ControlFlow<Option<String>>> {
         let mut scenario_over = false;
+        let mut failure = None;
         for p in procs.iter_mut() {
             if let Some((status, success)) = p.exited() {
                 if p.name == "vicon-ingest" && success {
@@ -466,7 +584,7 @@ fn run_inner(
                     scenario_over = true;
                 } else if p.name == "llm-bridge" {
                     eprintln!("\ncorra demo: llm-bridge exited ({status}), restarting it");
-                    bridge_down_since = Some(Instant::now());
+                    self.bridge_down_since = Some(Instant::now());
                 } else {
                     failure = Some(format!(
                         "{} exited ({status}); last lines of {}:\n{}",
@@ -478,44 +596,51 @@ fn run_inner(
             }
         }
         if failure.is_some() || scenario_over {
-            break;
+            return Ok(ControlFlow::Break(failure));
         }
-        if let Some(since) = bridge_down_since
+        if let Some(since) = self.bridge_down_since
             && since.elapsed() > Duration::from_millis(300)
         {
-            bridge_down_since = None;
-            if restarts >= args.max_bridge_restarts {
+            self.bridge_down_since = None;
+            if self.restarts >= args.max_bridge_restarts {
                 eprintln!(
-                    "\ncorra demo: llm-bridge exited after {restarts} restarts (--max-bridge-restarts {}), no more restarts (see {}); the controller uses its rule-based lambda",
+                    "\ncorra demo: llm-bridge exited after {} restarts (--max-bridge-restarts {}), no more restarts (see {}); the controller uses its rule-based lambda",
+                    self.restarts,
                     args.max_bridge_restarts,
                     out.join("llm-bridge.log").display()
                 );
             } else {
-                restarts += 1;
+                self.restarts += 1;
                 if let Some(b) = procs.iter_mut().find(|p| p.name == "llm-bridge") {
                     b.spawn()?;
                 }
             }
         }
-        if Instant::now() >= next_status {
-            let line = status_line(&w, &rec, restarts);
-            if tty {
+        Ok(ControlFlow::Continue(()))
+    }
+
+    /// The status line when it is due: redrawn every 200 ms on a terminal, a new line
+    /// every second otherwise.
+    fn print_status(&mut self, w: &Watcher) {
+        if Instant::now() >= self.next_status {
+            let line = status_line(w, &self.rec, self.restarts);
+            if self.tty {
                 eprint!("\r\x1b[2K{line}");
             } else {
                 eprintln!("{line}");
             }
-            next_status += if tty {
+            self.next_status += if self.tty {
                 Duration::from_millis(200)
             } else {
                 Duration::from_secs(1)
             };
         }
-        std::thread::sleep(Duration::from_millis(3));
     }
-    if tty {
-        eprintln!();
-    }
-    // Final health records, then stop in reverse order of importance.
+}
+
+/// Polls once more and keeps every process's last health record in the recording,
+/// printing the detail of those that have one.
+fn collect_health(w: &mut Watcher, rec: &mut Recording) {
     w.poll();
     for (code, h) in &w.health {
         let mut m: std::collections::BTreeMap<String, f64> = h
@@ -535,23 +660,23 @@ fn run_inner(
             );
         }
     }
-    rec.bridge_restarts = restarts;
-    for p in procs.iter_mut().rev() {
-        p.stop();
-    }
-    if let Some(f) = failure {
-        bail!("corra demo failed: {f}");
-    }
-    if rec.frames.is_empty() {
-        bail!("corra demo: no traffic frame was recorded");
-    }
+}
 
-    let metrics = report::compute(&rec, &geometry);
+/// Writes metrics.json, the CSVs, summary.txt and the plots into `out`, and prints the
+/// summary and the report's files.
+fn write_report(
+    rec: &Recording,
+    out: &Path,
+    params: &Params,
+    geometry: Geometry,
+    snapshots: &[f64],
+) -> Result<()> {
+    let metrics = report::compute(rec, &geometry);
     std::fs::write(
         out.join("metrics.json"),
         serde_json::to_string_pretty(&metrics)?,
     )?;
-    report::write_csv(&rec, out)?;
+    report::write_csv(rec, out)?;
     let summary = report::summary_text(&metrics);
     std::fs::write(out.join("summary.txt"), &summary)?;
     if report::plots::font().is_none() {
@@ -561,7 +686,7 @@ fn run_inner(
     }
     let files = report::plots::write_all(
         &report::plots::PlotInput {
-            rec: &rec,
+            rec,
             params,
             geometry,
             title: "corra demo",
