@@ -136,24 +136,20 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
     let frames = ipc::subscriber::<TrafficFrame>(&node, service::TRAFFIC_FRAME)?;
     let advice_pub = ipc::publisher::<LambdaAdvice>(&node, service::LAMBDA_ADVICE)?;
     let health_pub = ipc::publisher::<Health>(&node, service::HEALTH)?;
-    let mut log = DecisionLog::open(&cfg.llm.decision_log, cfg.llm.decision_log_max_bytes)
+    let log = DecisionLog::open(&cfg.llm.decision_log, cfg.llm.decision_log_max_bytes)
         .with_context(|| format!("opening llm.decision_log = {:?}", cfg.llm.decision_log))?;
 
-    let min_period = Duration::from_millis(cfg.llm.min_period_ms);
-    // The controller's own rule for which obstacles count (see `Scene::from_frame_kept`).
-    let keep_ns = controller::daemon::step::Limits::from_config(cfg).occluded_keep_ns;
     let period = Duration::from_secs_f64(1.0 / cfg.llm.heartbeat_hz);
     let health_period = Duration::from_millis(100);
     let started = Instant::now();
-    let start_ns = monotonic_ns();
+    let mut bridge = Bridge::new(cfg, decider, log);
     tracing::info!(
         "llm-bridge: provider {}, heartbeat {} Hz, min period {} ms, deadline {} ms",
-        decider.provider_name(),
+        bridge.decider.provider_name(),
         cfg.llm.heartbeat_hz,
         cfg.llm.min_period_ms,
         cfg.llm.deadline_ms
     );
-
     let shared = Arc::new((
         Mutex::new(Slot {
             newest: None,
@@ -162,44 +158,195 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
         Condvar::new(),
     ));
     let (tx, rx) = mpsc::channel::<Decision>();
-    let rules_only = decider.provider.is_none();
-    let provider_unusable = decider
-        .provider
-        .as_ref()
-        .is_some_and(|p| p.unusable.is_some());
-    let worker = if rules_only {
-        None
-    } else {
-        let (d, s) = (decider.clone(), shared.clone());
-        Some(
+    let worker = bridge.start_query_thread(&shared, tx)?;
+
+    let mut next = Instant::now();
+    let mut next_health = Instant::now();
+    while !stop.load(Ordering::Relaxed) {
+        bridge.take_frame(&frames, &shared);
+        bridge.decide_rules();
+        bridge.take_decisions(&rx);
+        bridge.heartbeat(&advice_pub);
+        let now = Instant::now();
+        if now >= next_health {
+            next_health = now + health_period;
+            bridge.publish_health(&health_pub);
+        }
+        next += period;
+        let now = Instant::now();
+        if next > now {
+            std::thread::sleep(next - now);
+        } else {
+            next = now;
+        }
+    }
+
+    tracing::info!(
+        "llm-bridge stopping after {:.1} s: {} decisions, {} queries, {} fallbacks",
+        started.elapsed().as_secs_f64(),
+        bridge.decision_seq,
+        bridge.stats.queries,
+        bridge.stats.fallbacks
+    );
+    stop_query_thread(&shared, worker);
+    let health = &mut bridge.health;
+    health.state = STATE_STOPPING;
+    health.seq += 1;
+    health.stamp_ns = monotonic_ns();
+    let _ = health_pub.send_copy(*health);
+    Ok(())
+}
+
+/// Tells the query thread to stop and gives it 100 ms to end: a query in flight is not
+/// waited for (its call is bounded by the deadline anyway); an idle thread ends at once.
+fn stop_query_thread(shared: &(Mutex<Slot>, Condvar), worker: Option<std::thread::JoinHandle<()>>) {
+    {
+        let (lock, cv) = shared;
+        if let Ok(mut s) = lock.lock() {
+            s.stop = true;
+        }
+        cv.notify_all();
+    }
+    if let Some(w) = worker {
+        let until = Instant::now() + Duration::from_millis(100);
+        while !w.is_finished() && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+/// The main thread's state: the current advice, the decisions' bookkeeping and the
+/// health record.
+struct Bridge {
+    decider: Decider,
+    log: Option<DecisionLog>,
+    min_period: Duration,
+    /// The controller's own rule for which obstacles count (see `Scene::from_frame_kept`).
+    keep_ns: u64,
+    heartbeat_hz: f64,
+    start_ns: u64,
+    rules_only: bool,
+    provider_unusable: bool,
+    /// No advice at all until the first decision: a placeholder would replace the advice
+    /// of a bridge that ran before this one (still fresh in the controller for
+    /// `controller.advice_stale_ms`) with "use your rules" for the length of the first
+    /// query. The health record says the bridge is up in the meantime.
+    current: Option<LambdaAdvice>,
+    stats: Stats,
+    health: Health,
+    decision_seq: u64,
+    newest_seq: Option<u64>,
+    newest: Option<TrafficFrame>,
+    rules_last: Option<(u64, Instant)>,
+    worker_dead: bool,
+}
+
+impl Bridge {
+    fn new(cfg: &Config, decider: Decider, log: Option<DecisionLog>) -> Self {
+        let rules_only = decider.provider.is_none();
+        let provider_unusable = decider
+            .provider
+            .as_ref()
+            .is_some_and(|p| p.unusable.is_some());
+        Self {
+            decider,
+            log,
+            min_period: Duration::from_millis(cfg.llm.min_period_ms),
+            keep_ns: controller::daemon::step::Limits::from_config(cfg).occluded_keep_ns,
+            heartbeat_hz: cfg.llm.heartbeat_hz,
+            start_ns: monotonic_ns(),
+            rules_only,
+            provider_unusable,
+            current: None,
+            stats: Stats::default(),
+            health: Health {
+                process: PROC_LLM_BRIDGE,
+                pid: std::process::id(),
+                ..Health::default()
+            },
+            decision_seq: 0,
+            newest_seq: None,
+            newest: None,
+            rules_last: None,
+            worker_dead: false,
+        }
+    }
+
+    /// Starts the query thread (none with provider `rules`).
+    fn start_query_thread(
+        &self,
+        shared: &Arc<(Mutex<Slot>, Condvar)>,
+        tx: mpsc::Sender<Decision>,
+    ) -> anyhow::Result<Option<std::thread::JoinHandle<()>>> {
+        if self.rules_only {
+            return Ok(None);
+        }
+        let (d, s) = (self.decider.clone(), shared.clone());
+        let (min_period, keep_ns) = (self.min_period, self.keep_ns);
+        Ok(Some(
             std::thread::Builder::new()
                 .name("llm-query".into())
                 .spawn(move || query_loop(d, s, min_period, keep_ns, tx))
                 .context("starting the query thread")?,
-        )
-    };
+        ))
+    }
 
-    // No advice at all until the first decision: a placeholder would replace the advice
-    // of a bridge that ran before this one (still fresh in the controller for
-    // `controller.advice_stale_ms`) with "use your rules" for the length of the first
-    // query. The health record says the bridge is up in the meantime.
-    let mut current: Option<LambdaAdvice> = None;
-    let mut stats = Stats::default();
-    let mut health = Health {
-        process: PROC_LLM_BRIDGE,
-        pid: std::process::id(),
-        ..Health::default()
-    };
-    let mut decision_seq = 0u64;
-    let mut newest_seq: Option<u64> = None;
-    let mut newest: Option<TrafficFrame> = None;
-    let mut rules_last: Option<(u64, Instant)> = None;
-    let mut next = Instant::now();
-    let mut next_health = Instant::now();
-    let mut worker_dead = false;
+    /// Takes the newest traffic frame; a new one is handed to the query thread.
+    fn take_frame(&mut self, frames: &ipc::Sub<TrafficFrame>, shared: &(Mutex<Slot>, Condvar)) {
+        if let Some(f) = ipc::take_latest(frames) {
+            self.stats.frames_seen += 1;
+            if self.newest_seq != Some(f.seq) {
+                self.newest_seq = Some(f.seq);
+                self.newest = Some(f);
+                if !self.rules_only {
+                    let (lock, cv) = shared;
+                    if let Ok(mut s) = lock.lock() {
+                        s.newest = Some(f);
+                    }
+                    cv.notify_one();
+                }
+            }
+        }
+    }
 
-    let take = |d: Decision, stats: &mut Stats, log: &mut Option<DecisionLog>, seq: &mut u64| {
-        stats.record(&d);
+    /// With provider `rules`: decides on a new frame, at most every `llm.min_period_ms`.
+    fn decide_rules(&mut self) {
+        if self.rules_only
+            && let Some(f) = self.newest
+            && self
+                .rules_last
+                .is_none_or(|(seq, t)| seq != f.seq && t.elapsed() >= self.min_period)
+        {
+            self.rules_last = Some((f.seq, Instant::now()));
+            let d = self
+                .decider
+                .decide(&Scene::from_frame_kept(&f, self.keep_ns));
+            self.adopt(d);
+        }
+    }
+
+    /// Adopts the query thread's finished decisions; notes once that the thread ended.
+    fn take_decisions(&mut self, rx: &mpsc::Receiver<Decision>) {
+        loop {
+            match rx.try_recv() {
+                Ok(d) => self.adopt(d),
+                Err(mpsc::TryRecvError::Empty) => break,
+                Err(mpsc::TryRecvError::Disconnected) => {
+                    if !self.rules_only && !self.worker_dead {
+                        self.worker_dead = true;
+                        tracing::error!("the query thread ended; advice is no longer updated");
+                    }
+                    break;
+                }
+            }
+        }
+    }
+
+    /// Counts, logs and writes the decision to the decision log, and makes its advice the
+    /// current one; the advice keeps counting the publications (`seq`) where the last one
+    /// was.
+    fn adopt(&mut self, d: Decision) {
+        self.stats.record(&d);
         match &d.verdict {
             Ok(()) if d.source == ADVICE_LLM => tracing::info!(
                 "frame {}: LLM {:?} (rules {:?}) in {:.0} ms",
@@ -215,139 +362,61 @@ pub fn run(cfg: &Config, decider: Decider, stop: Arc<AtomicBool>) -> anyhow::Res
                 d.lambdas
             ),
         }
-        if let Some(l) = log
-            && let Err(e) = l.write(&log_record(&d, &decider))
+        if let Some(l) = &mut self.log
+            && let Err(e) = l.write(&log_record(&d, &self.decider))
         {
-            stats.log_errors += 1;
+            self.stats.log_errors += 1;
             tracing::warn!("decision log {}: {e}", l.path().display());
         }
-        *seq += 1;
-        advice(&d, *seq)
-    };
-    // A new decision keeps counting the publications (`seq`) where the last one was.
-    let replace = |current: &mut Option<LambdaAdvice>, mut new: LambdaAdvice| {
-        new.seq = current.map_or(0, |c| c.seq);
-        *current = Some(new);
-    };
+        self.decision_seq += 1;
+        let mut new = advice(&d, self.decision_seq);
+        new.seq = self.current.map_or(0, |c| c.seq);
+        self.current = Some(new);
+    }
 
-    while !stop.load(Ordering::Relaxed) {
-        if let Some(f) = ipc::take_latest(&frames) {
-            stats.frames_seen += 1;
-            if newest_seq != Some(f.seq) {
-                newest_seq = Some(f.seq);
-                newest = Some(f);
-                if !rules_only {
-                    let (lock, cv) = &*shared;
-                    if let Ok(mut s) = lock.lock() {
-                        s.newest = Some(f);
-                    }
-                    cv.notify_one();
-                }
-            }
-        }
-        if rules_only
-            && let Some(f) = newest
-            && rules_last.is_none_or(|(seq, t)| seq != f.seq && t.elapsed() >= min_period)
-        {
-            rules_last = Some((f.seq, Instant::now()));
-            let d = decider.decide(&Scene::from_frame_kept(&f, keep_ns));
-            replace(
-                &mut current,
-                take(d, &mut stats, &mut log, &mut decision_seq),
-            );
-        }
-        loop {
-            match rx.try_recv() {
-                Ok(d) => replace(
-                    &mut current,
-                    take(d, &mut stats, &mut log, &mut decision_seq),
-                ),
-                Err(mpsc::TryRecvError::Empty) => break,
-                Err(mpsc::TryRecvError::Disconnected) => {
-                    if !rules_only && !worker_dead {
-                        worker_dead = true;
-                        tracing::error!("the query thread ended; advice is no longer updated");
-                    }
-                    break;
-                }
-            }
-        }
-
-        if let Some(c) = current.as_mut() {
+    /// Republishes the current advice (if any) with a new `seq` and `heartbeat_ns`.
+    fn heartbeat(&mut self, advice_pub: &ipc::Pub<LambdaAdvice>) {
+        if let Some(c) = self.current.as_mut() {
             c.seq += 1;
             c.heartbeat_ns = monotonic_ns();
             if let Err(e) = advice_pub.send_copy(*c) {
                 tracing::warn!("publishing advice: {e:?}");
             }
         }
+    }
 
-        let now = Instant::now();
-        if now >= next_health {
-            next_health = now + health_period;
-            let degraded = provider_unusable
-                || worker_dead
-                || current.is_none_or(|c| c.source == ADVICE_FALLBACK);
-            health.state = if degraded {
-                STATE_DEGRADED
-            } else {
-                STATE_RUNNING
-            };
-            health.seq += 1;
-            health.stamp_ns = monotonic_ns();
-            health.uptime_ns = health.stamp_ns.saturating_sub(start_ns);
-            stats.fill(&mut health);
-            health.set("decision_seq", decision_seq as f64);
-            health.set("advice_seq", current.map_or(0.0, |c| c.seq as f64));
-            health.set(
-                "advice_source",
-                current.map_or(0.0, |c| f64::from(c.source)),
-            );
-            health.set("heartbeat_hz", cfg.llm.heartbeat_hz);
-            let detail = match &current {
-                Some(c) => shm_types::ascii_str(&c.detail).to_string(),
-                None if stats.frames_seen == 0 => "no traffic frame yet".to_string(),
-                None => "first decision pending".to_string(),
-            };
-            health.set_detail(&format!("{}: {detail}", decider.provider_name()));
-            if let Err(e) = health_pub.send_copy(health) {
-                tracing::warn!("publishing health: {e:?}");
-            }
-        }
-
-        next += period;
-        let now = Instant::now();
-        if next > now {
-            std::thread::sleep(next - now);
+    /// Publishes the health record: degraded while the provider is unusable, the query
+    /// thread has ended or the advice is the rules' fallback (or there is none yet).
+    fn publish_health(&mut self, health_pub: &ipc::Pub<Health>) {
+        let current = self.current;
+        let degraded = self.provider_unusable
+            || self.worker_dead
+            || current.is_none_or(|c| c.source == ADVICE_FALLBACK);
+        let health = &mut self.health;
+        health.state = if degraded {
+            STATE_DEGRADED
         } else {
-            next = now;
+            STATE_RUNNING
+        };
+        health.seq += 1;
+        health.stamp_ns = monotonic_ns();
+        health.uptime_ns = health.stamp_ns.saturating_sub(self.start_ns);
+        self.stats.fill(health);
+        health.set("decision_seq", self.decision_seq as f64);
+        health.set("advice_seq", current.map_or(0.0, |c| c.seq as f64));
+        health.set(
+            "advice_source",
+            current.map_or(0.0, |c| f64::from(c.source)),
+        );
+        health.set("heartbeat_hz", self.heartbeat_hz);
+        let detail = match &current {
+            Some(c) => shm_types::ascii_str(&c.detail).to_string(),
+            None if self.stats.frames_seen == 0 => "no traffic frame yet".to_string(),
+            None => "first decision pending".to_string(),
+        };
+        health.set_detail(&format!("{}: {detail}", self.decider.provider_name()));
+        if let Err(e) = health_pub.send_copy(*health) {
+            tracing::warn!("publishing health: {e:?}");
         }
     }
-
-    tracing::info!(
-        "llm-bridge stopping after {:.1} s: {} decisions, {} queries, {} fallbacks",
-        started.elapsed().as_secs_f64(),
-        decision_seq,
-        stats.queries,
-        stats.fallbacks
-    );
-    {
-        let (lock, cv) = &*shared;
-        if let Ok(mut s) = lock.lock() {
-            s.stop = true;
-        }
-        cv.notify_all();
-    }
-    // A query in flight is not waited for (its call is bounded by the deadline anyway);
-    // an idle thread ends at once.
-    if let Some(w) = worker {
-        let until = Instant::now() + Duration::from_millis(100);
-        while !w.is_finished() && Instant::now() < until {
-            std::thread::sleep(Duration::from_millis(5));
-        }
-    }
-    health.state = STATE_STOPPING;
-    health.seq += 1;
-    health.stamp_ns = monotonic_ns();
-    let _ = health_pub.send_copy(health);
-    Ok(())
 }
