@@ -261,6 +261,8 @@ fn status_line(w: &Watcher, rec: &Recording, restarts: u32) -> String {
     s
 }
 
+/// `corra demo`: checks the options, writes the demo config into the report folder, runs
+/// the demo and removes its iceoryx2 files.
 pub fn run(args: &DemoArgs) -> Result<()> {
     let snapshots = check_args(args)?;
     let bin_dir = find_binaries(args)?;
@@ -389,6 +391,8 @@ fn ipc_nanos() -> u64 {
     shm_types::ipc::monotonic_ns()
 }
 
+/// Starts the three processes, records and supervises them until the run ends, stops
+/// them and writes the report.
 #[allow(clippy::too_many_arguments)]
 fn run_inner(
     args: &DemoArgs,
@@ -468,6 +472,7 @@ struct DemoLoop {
 }
 
 impl DemoLoop {
+    /// The state at the start of the run (`tty`: stderr is a terminal).
     fn new(tty: bool) -> Self {
         Self {
             rec: Recording::default(),

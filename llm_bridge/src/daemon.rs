@@ -242,6 +242,7 @@ struct Bridge {
 }
 
 impl Bridge {
+    /// The state before the first frame, with the timing of `cfg.llm`.
     fn new(cfg: &Config, decider: Decider, log: Option<DecisionLog>) -> Self {
         let rules_only = decider.provider.is_none();
         let provider_unusable = decider

@@ -248,6 +248,8 @@ fn sim_roles(cfg: &mut Config, scenario: &Scenario) {
     }
 }
 
+/// The ingest process: opens the source and the publishers, runs the datagram path until
+/// it ends, then publishes the stopping health record and prints the summary.
 fn run(args: &Args) -> Result<()> {
     let mut cfg = load_config(args)?;
     let stop = stop_flag()?;
@@ -392,6 +394,7 @@ struct Ingest {
 }
 
 impl Ingest {
+    /// The path for source `code`, with the allowlist and the assembler of `cfg`.
     fn new(
         args: &Args,
         cfg: &Config,
