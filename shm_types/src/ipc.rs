@@ -4,9 +4,12 @@
 //! stop the process).
 
 use core::fmt::Debug;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::node::{NodeCreationFailure, NodeListFailure};
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
+use iceoryx2::service::service_name::ServiceNameError;
 
 /// The service type every corra process uses (inter-process, not thread-safe ports).
 pub type Svc = ipc::Service;
@@ -41,37 +44,83 @@ pub fn root_path_len(root_path: &str) -> usize {
     root_path.len() + usize::from(!root_path.ends_with('/'))
 }
 
-/// An error opening shared memory, with what was being opened.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct IpcError(pub String);
-
-impl core::fmt::Display for IpcError {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for IpcError {}
-
-fn err(what: &str, e: impl Debug) -> IpcError {
-    IpcError(format!("{what}: {e:?}"))
+/// An error opening shared memory: the variant names what was being opened, the source
+/// is iceoryx2's own error.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("iceoryx2 prefix {prefix:?} is not a valid file name")]
+    Prefix {
+        prefix: String,
+        #[source]
+        source: SemanticStringError,
+    },
+    #[error("iceoryx2 root path {root_path:?} is not a valid path")]
+    RootPath {
+        root_path: String,
+        #[source]
+        source: SemanticStringError,
+    },
+    #[error("node name {name:?}")]
+    NodeName {
+        name: String,
+        #[source]
+        source: SemanticStringError,
+    },
+    #[error("creating iceoryx2 node {name:?}")]
+    Node {
+        name: String,
+        #[source]
+        source: NodeCreationFailure,
+    },
+    #[error("service name {service:?}")]
+    ServiceName {
+        service: String,
+        #[source]
+        source: ServiceNameError,
+    },
+    #[error("opening service {service:?}")]
+    Service {
+        service: String,
+        #[source]
+        source: PublishSubscribeOpenOrCreateError,
+    },
+    #[error("creating publisher on {service:?}")]
+    Publisher {
+        service: String,
+        #[source]
+        source: PublisherCreateError,
+    },
+    #[error("creating subscriber on {service:?}")]
+    Subscriber {
+        service: String,
+        #[source]
+        source: SubscriberCreateError,
+    },
+    #[error("listing the iceoryx2 nodes")]
+    ListNodes {
+        #[source]
+        source: NodeListFailure,
+    },
+    /// The source is iceoryx2's `NamedConceptRemoveError`, boxed: iceoryx2 does not
+    /// re-export the type (it lives in iceoryx2_cal, not a dependency of this crate).
+    #[error("removing the iceoryx2 global management segment")]
+    RemoveGlobalMgmt {
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
 }
 
 /// An iceoryx2 configuration with the given file prefix and root path (both from the
 /// corra config, so parallel test runs and the vehicle's services never meet).
 pub fn config(prefix: &str, root_path: &str) -> Result<Config, IpcError> {
     let mut cfg = Config::default();
-    cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| {
-        err(
-            &format!("iceoryx2 prefix {prefix:?} is not a valid file name"),
-            e,
-        )
+    cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(|source| IpcError::Prefix {
+        prefix: prefix.to_string(),
+        source,
     })?;
-    let root = Path::new(root_path.as_bytes()).map_err(|e| {
-        err(
-            &format!("iceoryx2 root path {root_path:?} is not a valid path"),
-            e,
-        )
+    let root = Path::new(root_path.as_bytes()).map_err(|source| IpcError::RootPath {
+        root_path: root_path.to_string(),
+        source,
     })?;
     cfg.global.set_root_path(&root);
     Ok(cfg)
@@ -79,13 +128,19 @@ pub fn config(prefix: &str, root_path: &str) -> Result<Config, IpcError> {
 
 /// A node named `name`, with iceoryx2's signal handling disabled.
 pub fn node(name: &str, cfg: &Config) -> Result<Node<Svc>, IpcError> {
-    let node_name = NodeName::new(name).map_err(|e| err(&format!("node name {name:?}"), e))?;
+    let node_name = NodeName::new(name).map_err(|source| IpcError::NodeName {
+        name: name.to_string(),
+        source,
+    })?;
     NodeBuilder::new()
         .name(&node_name)
         .config(cfg)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
-        .map_err(|e| err(&format!("creating iceoryx2 node {name:?}"), e))
+        .map_err(|source| IpcError::Node {
+            name: name.to_string(),
+            source,
+        })
 }
 
 /// Opens (or creates) a "latest value" publish-subscribe service: history 1, subscriber
@@ -95,9 +150,10 @@ pub fn latest_service<T: Debug + ZeroCopySend + 'static>(
     node: &Node<Svc>,
     service: &str,
 ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>, IpcError> {
-    let name: ServiceName = service
-        .try_into()
-        .map_err(|e| err(&format!("service name {service:?}"), e))?;
+    let name: ServiceName = service.try_into().map_err(|source| IpcError::ServiceName {
+        service: service.to_string(),
+        source,
+    })?;
     node.service_builder(&name)
         .publish_subscribe::<T>()
         .history_size(1)
@@ -107,7 +163,10 @@ pub fn latest_service<T: Debug + ZeroCopySend + 'static>(
         .max_subscribers(MAX_SUBSCRIBERS)
         .max_nodes(MAX_NODES)
         .open_or_create()
-        .map_err(|e| err(&format!("opening service {service:?}"), e))
+        .map_err(|source| IpcError::Service {
+            service: service.to_string(),
+            source,
+        })
 }
 
 /// A publisher on a "latest value" service.
@@ -118,7 +177,10 @@ pub fn publisher<T: Debug + ZeroCopySend + 'static>(
     latest_service::<T>(node, service)?
         .publisher_builder()
         .create()
-        .map_err(|e| err(&format!("creating publisher on {service:?}"), e))
+        .map_err(|source| IpcError::Publisher {
+            service: service.to_string(),
+            source,
+        })
 }
 
 /// A subscriber on a "latest value" service.
@@ -129,7 +191,10 @@ pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
     latest_service::<T>(node, service)?
         .subscriber_builder()
         .create()
-        .map_err(|e| err(&format!("creating subscriber on {service:?}"), e))
+        .map_err(|source| IpcError::Subscriber {
+            service: service.to_string(),
+            source,
+        })
 }
 
 /// Removes iceoryx2's global management segment of this prefix and root path when no node
@@ -151,21 +216,24 @@ pub fn remove_global_mgmt_if_unused(cfg: &Config) -> Result<bool, IpcError> {
         nodes += 1;
         CallbackProgression::Continue
     })
-    .map_err(|e| err("listing the iceoryx2 nodes", e))?;
+    .map_err(|source| IpcError::ListNodes { source })?;
     if nodes > 0 {
         return Ok(false);
     }
     // SAFETY: no node of this domain exists (listed just above); see the doc comment for
     // a process that starts in between.
-    unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Svc>(cfg) }
-        .map_err(|e| err("removing the iceoryx2 global management segment", e))
+    unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Svc>(cfg) }.map_err(|e| {
+        IpcError::RemoveGlobalMgmt {
+            source: Box::new(e),
+        }
+    })
 }
 
-/// [`remove_global_mgmt_if_unused`] for a daemon's clean exit: best effort, never an
-/// error (a failure is returned as text for the log).
-pub fn release_on_clean_exit(prefix: &str, root_path: &str) -> Result<bool, String> {
-    let cfg = config(prefix, root_path).map_err(|e| e.0)?;
-    remove_global_mgmt_if_unused(&cfg).map_err(|e| e.0)
+/// [`remove_global_mgmt_if_unused`] for a daemon's clean exit, from the corra config's
+/// prefix and root path. Best effort: the caller logs a failure and exits cleanly.
+pub fn release_on_clean_exit(prefix: &str, root_path: &str) -> Result<bool, IpcError> {
+    let cfg = config(prefix, root_path)?;
+    remove_global_mgmt_if_unused(&cfg)
 }
 
 /// Takes the newest sample, if any, by copy. A receive error (e.g. while connecting to a
@@ -221,6 +289,17 @@ mod limit_tests {
         }
     }
 
+    /// An error and its sources, joined by ": ".
+    fn chain(e: &dyn std::error::Error) -> String {
+        let mut s = e.to_string();
+        let mut cause = e.source();
+        while let Some(c) = cause {
+            s.push_str(&format!(": {c}"));
+            cause = c.source();
+        }
+        s
+    }
+
     /// Whether a node, a publisher and a subscriber on every corra service, and one sample
     /// through one of them, work with this prefix length and root path.
     fn works(prefix_len: usize, root: &str) -> Result<(), String> {
@@ -230,9 +309,9 @@ mod limit_tests {
             .take(prefix_len)
             .collect();
         // Some of iceoryx2's length checks panic instead of returning an error.
-        let r = std::panic::catch_unwind(|| -> Result<(), IpcError> {
-            let cfg = config(&prefix, root)?;
-            let node = node("limit-probe", &cfg)?;
+        let r = std::panic::catch_unwind(|| -> Result<(), String> {
+            let cfg = config(&prefix, root).map_err(|e| chain(&e))?;
+            let node = node("limit-probe", &cfg).map_err(|e| chain(&e))?;
             let mut keep = Vec::new();
             for s in [
                 crate::service::TRAFFIC_FRAME,
@@ -240,11 +319,11 @@ mod limit_tests {
                 crate::service::CONTROL_COMMAND,
                 crate::service::HEALTH,
             ] {
-                let p = publisher::<u64>(&node, s)?;
-                let sub = subscriber::<u64>(&node, s)?;
-                p.send_copy(7).map_err(|e| err("send", e))?;
+                let p = publisher::<u64>(&node, s).map_err(|e| chain(&e))?;
+                let sub = subscriber::<u64>(&node, s).map_err(|e| chain(&e))?;
+                p.send_copy(7).map_err(|e| format!("send: {e}"))?;
                 if take_latest(&sub) != Some(7) {
-                    return Err(IpcError(format!("no sample on {s}")));
+                    return Err(format!("no sample on {s}"));
                 }
                 keep.push((p, sub));
             }
@@ -254,7 +333,7 @@ mod limit_tests {
         });
         cleanup(root, &prefix);
         match r {
-            Ok(r) => r.map_err(|e| e.0),
+            Ok(r) => r,
             Err(p) => Err(format!(
                 "panic: {}",
                 p.downcast_ref::<String>().map_or("?", String::as_str)

@@ -170,7 +170,10 @@ impl Drop for TestIpc {
         let removed = ipc::remove_global_mgmt_if_unused(&self.cfg);
         let _ = std::fs::remove_dir_all(&self.root);
         if !std::thread::panicking() {
-            assert_eq!(removed, Ok(true), "global management segment");
+            assert!(
+                matches!(removed, Ok(true)),
+                "global management segment: {removed:?}"
+            );
         }
     }
 }

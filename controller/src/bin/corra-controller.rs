@@ -130,7 +130,11 @@ fn daemon(cli: &Cli) -> Result<()> {
     // The last process of the domain removes iceoryx2's global management segment.
     match shm_types::ipc::release_on_clean_exit(&cfg.ipc.prefix, &cfg.ipc.root_path) {
         Ok(removed) => tracing::debug!("iceoryx2 global management segment removed: {removed}"),
-        Err(e) => tracing::warn!("iceoryx2 global management segment: {e}"),
+        Err(e) => tracing::warn!(
+            "iceoryx2 global management segment: {:#}",
+            anyhow::Error::from(e)
+        ),
+
     }
     Ok(())
 }

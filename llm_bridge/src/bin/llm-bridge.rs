@@ -50,7 +50,10 @@ fn run(args: &Args) -> anyhow::Result<()> {
     // The last process of the domain removes iceoryx2's global management segment.
     match shm_types::ipc::release_on_clean_exit(&cfg.ipc.prefix, &cfg.ipc.root_path) {
         Ok(removed) => tracing::debug!("iceoryx2 global management segment removed: {removed}"),
-        Err(e) => tracing::warn!("iceoryx2 global management segment: {e}"),
+        Err(e) => tracing::warn!(
+            "iceoryx2 global management segment: {:#}",
+            anyhow::Error::from(e)
+        ),
     }
     Ok(())
 }

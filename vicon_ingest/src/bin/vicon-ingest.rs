@@ -89,7 +89,10 @@ fn release_ipc(args: &Args) {
     if let Ok(cfg) = load_config(args)
         && let Err(e) = ipc::release_on_clean_exit(&cfg.ipc.prefix, &cfg.ipc.root_path)
     {
-        eprintln!("vicon-ingest: iceoryx2 global management segment: {e}");
+        eprintln!(
+            "vicon-ingest: iceoryx2 global management segment: {:#}",
+            anyhow::Error::from(e)
+        );
     }
 }
 
