@@ -69,7 +69,7 @@ fn an_easy_period_has_no_misses_and_real_time_set_up_is_reported() {
     match &s.setup.fifo {
         Some(Ok(())) => assert!(s.setup.failures().is_none()),
         Some(Err(e)) => {
-            assert!(e.contains("SCHED_FIFO"), "{e}");
+            assert!(e.to_string().contains("SCHED_FIFO"), "{e}");
             assert!(s.setup.failures().is_some());
         }
         None => panic!("priority 10 was requested"),

@@ -125,7 +125,7 @@ fn daemon(cli: &Cli) -> Result<()> {
         cfg.ipc.prefix,
         cfg.ipc.root_path
     );
-    let s = run(&cfg, &opts).map_err(|e| anyhow!("{e}"))?;
+    let s = run(&cfg, &opts)?;
     tracing::info!("stopped: {}", summary_line(&s));
     // The last process of the domain removes iceoryx2's global management segment.
     match shm_types::ipc::release_on_clean_exit(&cfg.ipc.prefix, &cfg.ipc.root_path) {
@@ -134,7 +134,6 @@ fn daemon(cli: &Cli) -> Result<()> {
             "iceoryx2 global management segment: {:#}",
             anyhow::Error::from(e)
         ),
-
     }
     Ok(())
 }
@@ -271,7 +270,7 @@ fn rt_bench(
     } else {
         None
     };
-    let s = run(&cfg, &opts).map_err(|e| anyhow!("{e}"))?;
+    let s = run(&cfg, &opts)?;
     if let Some(f) = s.setup.failures() {
         println!("REAL-TIME SET-UP FAILED: {f}");
     }

@@ -9,40 +9,87 @@
 //! affinity, absolute-time sleeps, per-thread page-fault counts. Each set-up call returns
 //! an error naming what failed and the OS error, so the caller can be loud about it.
 
+use std::sync::Arc;
+
 /// CLOCK_MONOTONIC now, ns.
 pub fn now_ns() -> u64 {
     shm_types::ipc::monotonic_ns()
 }
 
-fn os_err(what: &str, rc: i32) -> String {
-    let e = if rc > 0 {
+/// A real-time set-up call that failed. Clone (the set-up outcome goes to the loop thread
+/// and into the run summary): the OS error is shared through an `Arc`.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum RtError {
+    #[error("mlockall(MCL_CURRENT|MCL_FUTURE) failed")]
+    LockMemory(#[source] Arc<std::io::Error>),
+    #[error("SCHED_FIFO priority {priority} failed")]
+    Fifo {
+        priority: u32,
+        #[source]
+        source: Arc<std::io::Error>,
+    },
+    #[error("SCHED_FIFO priority {priority} not in effect (policy {policy}, priority {got})")]
+    FifoNotInEffect {
+        priority: u32,
+        policy: i32,
+        got: i32,
+    },
+    #[error("CPU {cpu} is beyond CPU_SETSIZE")]
+    CpuBeyondSetSize { cpu: usize },
+    #[error("CPU affinity {cpus:?} failed")]
+    Affinity {
+        cpus: Vec<usize>,
+        #[source]
+        source: Arc<std::io::Error>,
+    },
+}
+
+/// An error and its sources on one line, joined by ": " (for logs and the health detail,
+/// which are not printed through anyhow).
+pub fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        cause = c.source();
+    }
+    s
+}
+
+/// The OS error of a failed call: `rc` itself when positive (pthread calls return it),
+/// else errno.
+fn os_err(rc: i32) -> Arc<std::io::Error> {
+    Arc::new(if rc > 0 {
         std::io::Error::from_raw_os_error(rc)
     } else {
         std::io::Error::last_os_error()
-    };
-    format!("{what} failed: {e}")
+    })
 }
 
 /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
-pub fn lock_memory() -> Result<(), String> {
+pub fn lock_memory() -> Result<(), RtError> {
     // SAFETY: plain syscall with constant flags.
     let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
     if rc == 0 {
         Ok(())
     } else {
-        Err(os_err("mlockall(MCL_CURRENT|MCL_FUTURE)", rc))
+        Err(RtError::LockMemory(os_err(rc)))
     }
 }
 
 /// SCHED_FIFO at `priority` for the calling thread.
-pub fn set_fifo(priority: u32) -> Result<(), String> {
+pub fn set_fifo(priority: u32) -> Result<(), RtError> {
     let param = libc::sched_param {
         sched_priority: priority as i32,
     };
     // SAFETY: pthread_self is the calling thread; param is a valid sched_param.
     let rc = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
     if rc != 0 {
-        return Err(os_err(&format!("SCHED_FIFO priority {priority}"), rc));
+        return Err(RtError::Fifo {
+            priority,
+            source: os_err(rc),
+        });
     }
     // Verify: a loop that silently ran on the normal scheduler is the failure to avoid.
     let mut policy = 0;
@@ -50,21 +97,22 @@ pub fn set_fifo(priority: u32) -> Result<(), String> {
     // SAFETY: valid out-pointers.
     let rc = unsafe { libc::pthread_getschedparam(libc::pthread_self(), &mut policy, &mut got) };
     if rc != 0 || policy != libc::SCHED_FIFO || got.sched_priority != priority as i32 {
-        return Err(format!(
-            "SCHED_FIFO priority {priority} not in effect (policy {policy}, priority {})",
-            got.sched_priority
-        ));
+        return Err(RtError::FifoNotInEffect {
+            priority,
+            policy,
+            got: got.sched_priority,
+        });
     }
     Ok(())
 }
 
 /// Pins the calling thread to `cpus`.
-pub fn set_affinity(cpus: &[usize]) -> Result<(), String> {
+pub fn set_affinity(cpus: &[usize]) -> Result<(), RtError> {
     // SAFETY: cpu_set_t is plain data; CPU_ZERO/CPU_SET write within it.
     let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
     for &c in cpus {
         if c >= libc::CPU_SETSIZE as usize {
-            return Err(format!("CPU {c} is beyond CPU_SETSIZE"));
+            return Err(RtError::CpuBeyondSetSize { cpu: c });
         }
         // SAFETY: c < CPU_SETSIZE.
         unsafe { libc::CPU_SET(c, &mut set) };
@@ -74,7 +122,10 @@ pub fn set_affinity(cpus: &[usize]) -> Result<(), String> {
     if rc == 0 {
         Ok(())
     } else {
-        Err(os_err(&format!("CPU affinity {cpus:?}"), rc))
+        Err(RtError::Affinity {
+            cpus: cpus.to_vec(),
+            source: os_err(rc),
+        })
     }
 }
 

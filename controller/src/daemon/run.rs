@@ -25,7 +25,7 @@ use super::notify::{Notifier, watchdog_interval};
 use super::recorder::{
     Header, REC_HAS_ADVICE, REC_HAS_FRAME, Record, RecordWriter, RecordingClock, config_fingerprint,
 };
-use super::rt;
+use super::rt::{self, RtError};
 use super::step::{Controller, StepCounters};
 use super::traffic::TrafficGen;
 use super::triple::{Reader, Writer, triple};
@@ -33,6 +33,7 @@ use crate::config::Config;
 use hdrhistogram::Histogram;
 use heapless::spsc::{Consumer, Producer, Queue};
 use shm_types::alloc_count as alloc;
+use shm_types::ipc::IpcError;
 use shm_types::{
     ControlCommand, Health, LambdaAdvice, PROC_CONTROLLER, STATE_DEGRADED, STATE_RUNNING,
     STATE_STOPPING, TrafficFrame,
@@ -113,28 +114,77 @@ impl HistSummary {
     }
 }
 
+/// Why the daemon could not start or run.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("controller.require_realtime = true and real-time set-up failed")]
+    RealtimeRequired(#[source] RtError),
+    /// The loop thread's set-up failures (one or more, each with its cause, joined by
+    /// "; "): several errors, so they are kept as the text of [`RtSetup::failures`].
+    #[error("controller.require_realtime = true and real-time set-up failed: {failures}")]
+    RealtimeSetup { failures: String },
+    #[error(
+        "controller.recorder_path (or --record) = {path:?}: cannot create the flight recording"
+    )]
+    CreateRecording {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("writing recording header {path}")]
+    WriteRecordingHeader {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("spawning the {thread} thread")]
+    Spawn {
+        thread: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("opening the iceoryx2 {side} ports")]
+    Ports {
+        side: &'static str,
+        #[source]
+        source: IpcError,
+    },
+    #[error("a port thread did not start")]
+    PortThread(#[source] std::sync::mpsc::RecvTimeoutError),
+    #[error("the loop thread ended during set-up")]
+    LoopEndedDuringSetup,
+    #[error("the loop thread panicked")]
+    LoopPanicked,
+}
+
+/// A [`RunError::Spawn`] for `thread`.
+fn spawn_err(thread: &'static str) -> impl FnOnce(std::io::Error) -> RunError {
+    move |source| RunError::Spawn { thread, source }
+}
+
 /// Outcome of each real-time set-up step: None = not requested.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default)]
 pub struct RtSetup {
-    pub mlock: Option<Result<(), String>>,
-    pub fifo: Option<Result<(), String>>,
-    pub affinity: Option<Result<(), String>>,
+    pub mlock: Option<Result<(), RtError>>,
+    pub fifo: Option<Result<(), RtError>>,
+    pub affinity: Option<Result<(), RtError>>,
 }
 
 impl RtSetup {
-    /// The failures, joined (None: everything requested worked).
+    /// The failures, each with its cause, joined by "; " (None: everything requested
+    /// worked).
     pub fn failures(&self) -> Option<String> {
-        let f: Vec<&str> = [&self.mlock, &self.fifo, &self.affinity]
+        let f: Vec<String> = [&self.mlock, &self.fifo, &self.affinity]
             .into_iter()
             .filter_map(|r| match r {
-                Some(Err(e)) => Some(e.as_str()),
+                Some(Err(e)) => Some(rt::error_chain(e)),
                 _ => None,
             })
             .collect();
         (!f.is_empty()).then(|| f.join("; "))
     }
 
-    fn flag(r: &Option<Result<(), String>>) -> f64 {
+    fn flag(r: &Option<Result<(), RtError>>) -> f64 {
         match r {
             None => -1.0,
             Some(Ok(())) => 1.0,
@@ -212,21 +262,21 @@ fn new_queues() -> Box<Queues> {
 }
 
 /// Runs the daemon until `opts.stop`, `max_cycles` or `duration`.
-pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
+pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
     let cc = &cfg.controller;
     let period_ns = cc.period_us.saturating_mul(1000);
     let mut setup = RtSetup::default();
     if cc.lock_memory {
         let r = rt::lock_memory();
         if let Err(e) = &r {
-            tracing::error!("real-time set-up: {e}");
+            tracing::error!("real-time set-up: {}", rt::error_chain(e));
         }
         setup.mlock = Some(r);
     }
     if cc.require_realtime
         && let Some(Err(e)) = &setup.mlock
     {
-        return Err(format!("controller.require_realtime = true and {e}"));
+        return Err(RunError::RealtimeRequired(e.clone()));
     }
     let record_path = opts
         .record
@@ -236,17 +286,18 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
     let fingerprint = config_fingerprint(ctl.params(), ctl.limits());
     let recorder = match &record_path {
         Some(p) => {
-            let f = std::fs::File::create(p)
-                .map_err(|e| {
-                    format!(
-                        "controller.recorder_path (or --record) = {:?}: cannot create the flight recording: {e}",
-                        p.display().to_string()
-                    )
-                })?;
+            let f = std::fs::File::create(p).map_err(|source| RunError::CreateRecording {
+                path: p.display().to_string(),
+                source,
+            })?;
             let w = std::io::BufWriter::with_capacity(1 << 20, f);
             Some(
-                RecordWriter::new(w, &Header::new(fingerprint, period_ns, rt::now_ns()))
-                    .map_err(|e| format!("writing recording header {}: {e}", p.display()))?,
+                RecordWriter::new(w, &Header::new(fingerprint, period_ns, rt::now_ns())).map_err(
+                    |source| RunError::WriteRecordingHeader {
+                        path: p.display().to_string(),
+                        source,
+                    },
+                )?,
             )
         }
         None => None,
@@ -263,8 +314,8 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
     let shared = Shared::default();
     let shared = &shared;
 
-    std::thread::scope(|s| -> Result<RunSummary, String> {
-        let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+    std::thread::scope(|s| -> Result<RunSummary, RunError> {
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), RunError>>();
 
         // Input.
         let input_ready = ready_tx.clone();
@@ -302,7 +353,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
                     )
                 }
             })
-            .map_err(|e| format!("spawning the input thread: {e}"))?;
+            .map_err(spawn_err("input"))?;
 
         // Output.
         let output_ready = ready_tx.clone();
@@ -322,7 +373,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
                     output_ready,
                 )
             })
-            .map_err(|e| format!("spawning the output thread: {e}"))?;
+            .map_err(spawn_err("output"))?;
 
         // Recorder.
         let recording = recorder.is_some();
@@ -331,7 +382,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
                 std::thread::Builder::new()
                     .name("ctl-recorder".into())
                     .spawn_scoped(s, move || recorder_loop(w, rec_rx, shared))
-                    .map_err(|e| format!("spawning the recorder thread: {e}"))?,
+                    .map_err(spawn_err("recorder"))?,
             ),
             None => None,
         };
@@ -350,7 +401,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
                     std::thread::Builder::new()
                         .name("ctl-watchdog".into())
                         .spawn_scoped(s, move || watchdog(n, interval, shared))
-                        .map_err(|e| format!("spawning the watchdog thread: {e}"))?,
+                        .map_err(spawn_err("watchdog"))?,
                 )
             }
             None => None,
@@ -363,7 +414,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
             match ready_rx.recv_timeout(Duration::from_secs(10)) {
                 Ok(Ok(())) => {}
                 Ok(Err(e)) => port_err = Some(e),
-                Err(e) => port_err = Some(format!("a port thread did not start: {e}")),
+                Err(e) => port_err = Some(RunError::PortThread(e)),
             }
         }
         if let Some(e) = port_err {
@@ -395,12 +446,12 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
                     shared,
                 )
             })
-            .map_err(|e| format!("spawning the loop thread: {e}"))?;
+            .map_err(spawn_err("loop"))?;
         let result = match setup_rx.recv() {
             Ok(st) => match st.failures() {
-                Some(f) if cfg.controller.require_realtime => Err(format!(
-                    "controller.require_realtime = true and real-time set-up failed: {f}"
-                )),
+                Some(failures) if cfg.controller.require_realtime => {
+                    Err(RunError::RealtimeSetup { failures })
+                }
                 _ => {
                     if let Err(e) = notifier.notify("READY=1") {
                         tracing::warn!("sd_notify READY=1: {e}");
@@ -408,14 +459,12 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, String> {
                     Ok(())
                 }
             },
-            Err(_) => Err("the loop thread ended during set-up".to_string()),
+            Err(_) => Err(RunError::LoopEndedDuringSetup),
         };
         if result.is_err() {
             opts.stop.store(true, Ordering::Release);
         }
-        let summary = rt_thread
-            .join()
-            .map_err(|_| "the loop thread panicked".to_string())?;
+        let summary = rt_thread.join().map_err(|_| RunError::LoopPanicked)?;
         if opts.stop.load(Ordering::Acquire) {
             let _ = notifier.notify("STOPPING=1");
         }
@@ -469,14 +518,14 @@ fn rt_thread(
     if !cc.cpu_affinity.is_empty() {
         let r = rt::set_affinity(&cc.cpu_affinity);
         if let Err(e) = &r {
-            tracing::error!("real-time set-up: {e}");
+            tracing::error!("real-time set-up: {}", rt::error_chain(e));
         }
         setup.affinity = Some(r);
     }
     if cc.realtime_priority > 0 {
         let r = rt::set_fifo(cc.realtime_priority);
         if let Err(e) = &r {
-            tracing::error!("real-time set-up: {e}");
+            tracing::error!("real-time set-up: {}", rt::error_chain(e));
         }
         setup.fifo = Some(r);
     }
@@ -702,10 +751,10 @@ fn input_ipc(
     mut frame_w: Writer<TrafficFrame>,
     mut advice_w: Writer<LambdaAdvice>,
     shared: &Shared,
-    ready: std::sync::mpsc::Sender<Result<(), String>>,
+    ready: std::sync::mpsc::Sender<Result<(), RunError>>,
 ) {
     use shm_types::{ipc, service};
-    let ports = (|| -> Result<_, ipc::IpcError> {
+    let ports = (|| -> Result<_, IpcError> {
         let icfg = ipc::config(prefix, root)?;
         let node = ipc::node("corra-controller-input", &icfg)?;
         let f = ipc::subscriber::<TrafficFrame>(&node, service::TRAFFIC_FRAME)?;
@@ -717,8 +766,11 @@ fn input_ipc(
             let _ = ready.send(Ok(()));
             p
         }
-        Err(e) => {
-            let _ = ready.send(Err(e.to_string()));
+        Err(source) => {
+            let _ = ready.send(Err(RunError::Ports {
+                side: "input",
+                source,
+            }));
             return;
         }
     };
@@ -774,11 +826,11 @@ fn output(
     mut health_rx: Consumer<'_, Health>,
     mut fb: Writer<ControlCommand>,
     shared: &Shared,
-    ready: std::sync::mpsc::Sender<Result<(), String>>,
+    ready: std::sync::mpsc::Sender<Result<(), RunError>>,
 ) {
     use shm_types::{ipc, service};
     let ports = if publish {
-        let p = (|| -> Result<_, ipc::IpcError> {
+        let p = (|| -> Result<_, IpcError> {
             let icfg = ipc::config(prefix, root)?;
             let node = ipc::node("corra-controller-output", &icfg)?;
             let c = ipc::publisher::<ControlCommand>(&node, service::CONTROL_COMMAND)?;
@@ -787,8 +839,11 @@ fn output(
         })();
         match p {
             Ok(p) => Some(p),
-            Err(e) => {
-                let _ = ready.send(Err(e.to_string()));
+            Err(source) => {
+                let _ = ready.send(Err(RunError::Ports {
+                    side: "output",
+                    source,
+                }));
                 return;
             }
         }
