@@ -102,7 +102,10 @@ fn a_recorded_run_replays_identically_and_tampering_is_reported() {
     let mut other = cfg.clone();
     other.controller.minimum_risk_decel = 2.0;
     let e = replay_file(&other, &rec).unwrap_err();
-    assert!(e.contains("another controller configuration"), "{e}");
+    assert!(
+        e.to_string().contains("another controller configuration"),
+        "{e}"
+    );
 
     // A truncated file reports the partial record.
     let short = d.join("short.rec");

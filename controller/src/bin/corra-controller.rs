@@ -160,7 +160,7 @@ fn summary_line(s: &RunSummary) -> String {
 
 fn replay(cli: &Cli, file: &std::path::Path) -> Result<i32> {
     let cfg = load(&cli.config)?;
-    let r = replay_file(&cfg, file).map_err(|e| anyhow!("{e}"))?;
+    let r = replay_file(&cfg, file)?;
     println!(
         "replayed {} records: {} identical, {} differing",
         r.records, r.identical, r.differing

@@ -18,7 +18,7 @@ use bytemuck::{Pod, Zeroable};
 use shm_types::{ControlCommand, LambdaAdvice, SCHEMA_VERSION, TrafficFrame};
 use std::cell::Cell;
 use std::io::{Read, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Most solver clock reads one record keeps.
 pub const MAX_CLOCK_READS: usize = 128;
@@ -28,6 +28,9 @@ pub const FILE_MAGIC: &[u8; 8] = b"CORRAREC";
 pub const FILE_VERSION: u32 = 1;
 /// Bytes of the file header.
 pub const HEADER_LEN: usize = 64;
+/// Bytes of the header's fields (magic, four u32, three u64); the rest is zero.
+const HEADER_FIELDS_LEN: usize = 8 + 4 * 4 + 3 * 8;
+const _: () = assert!(HEADER_FIELDS_LEN <= HEADER_LEN);
 /// Magic of every record: ASCII "CREC" as a little-endian u32.
 pub const RECORD_MAGIC: u32 = u32::from_le_bytes(*b"CREC");
 
@@ -37,6 +40,63 @@ pub const REC_HAS_FRAME: u32 = 1 << 0;
 pub const REC_HAS_ADVICE: u32 = 1 << 1;
 /// Record flag: the solver read the clock more than `MAX_CLOCK_READS` times.
 pub const REC_CLOCK_OVERFLOW: u32 = 1 << 2;
+
+/// A record that cannot be parsed: what was found, and what was expected.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RecordError {
+    #[error("record of {len} bytes, expected {RECORD_LEN}")]
+    Length { len: usize },
+    #[error("record magic {magic:#010x}, expected {RECORD_MAGIC:#010x} (\"CREC\")")]
+    Magic { magic: u32 },
+    #[error("record n_clock {n_clock} exceeds {MAX_CLOCK_READS}")]
+    ClockReads { n_clock: u32 },
+}
+
+/// A file header that cannot be parsed: what was found, and what was expected.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum HeaderError {
+    #[error("file of {len} bytes is shorter than the {HEADER_LEN}-byte header")]
+    Short { len: usize },
+    #[error("not a corra recording (magic \"CORRAREC\" missing)")]
+    Magic,
+    #[error("recording format version {version}, expected {FILE_VERSION}")]
+    Version { version: u32 },
+    #[error("recording schema {schema}, expected {SCHEMA_VERSION}")]
+    Schema { schema: u32 },
+    #[error("recording record length {record_len}, expected {RECORD_LEN}")]
+    RecordLength { record_len: u32 },
+}
+
+/// Why a recording could not be replayed.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error("cannot open recording {}", path.display())]
+    Open {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("reading the {HEADER_LEN}-byte header")]
+    ReadHeader(#[source] std::io::Error),
+    #[error(transparent)]
+    Header(#[from] HeaderError),
+    #[error(
+        "the recording was made with another controller configuration (fingerprint {recorded:#018x}, this config {this:#018x}): pass the --config it was recorded with"
+    )]
+    Fingerprint { recorded: u64, this: u64 },
+    #[error("reading record {index}")]
+    ReadRecord {
+        index: u64,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("record {index}")]
+    Record {
+        index: u64,
+        #[source]
+        source: RecordError,
+    },
+}
 
 /// One cycle: the step's inputs and its output.
 #[repr(C)]
@@ -100,26 +160,17 @@ impl Record {
 
     /// Parses one record (any bit pattern of the right length and magic is a record:
     /// all fields are integers and floats).
-    pub fn from_bytes(b: &[u8]) -> Result<Box<Record>, String> {
+    pub fn from_bytes(b: &[u8]) -> Result<Box<Record>, RecordError> {
         if b.len() != RECORD_LEN {
-            return Err(format!(
-                "record of {} bytes, expected {RECORD_LEN}",
-                b.len()
-            ));
+            return Err(RecordError::Length { len: b.len() });
         }
         let mut r = Box::new(Record::zeroed());
         bytemuck::bytes_of_mut(&mut *r).copy_from_slice(b);
         if r.magic != RECORD_MAGIC {
-            return Err(format!(
-                "record magic {:#010x}, expected {RECORD_MAGIC:#010x} (\"CREC\")",
-                r.magic
-            ));
+            return Err(RecordError::Magic { magic: r.magic });
         }
         if r.n_clock as usize > MAX_CLOCK_READS {
-            return Err(format!(
-                "record n_clock {} exceeds {MAX_CLOCK_READS}",
-                r.n_clock
-            ));
+            return Err(RecordError::ClockReads { n_clock: r.n_clock });
         }
         Ok(r)
     }
@@ -180,34 +231,45 @@ impl Header {
             .iter()
             .chain(std::iter::once(&&self.start_ns.to_le_bytes()[..]))
         {
-            if let Some(dst) = b.get_mut(at..at + f.len()) {
+            let dst = b.get_mut(at..at + f.len());
+            // The fields fit by construction (HEADER_FIELDS_LEN <= HEADER_LEN, checked at
+            // compile time); a miss would be a bug in this list.
+            debug_assert!(
+                dst.is_some(),
+                "header field at byte {at} beyond {HEADER_LEN}"
+            );
+            if let Some(dst) = dst {
                 dst.copy_from_slice(f);
             }
             at += f.len();
         }
+        debug_assert_eq!(at, HEADER_FIELDS_LEN);
         b
     }
 
-    pub fn from_bytes(b: &[u8]) -> Result<Self, String> {
+    pub fn from_bytes(b: &[u8]) -> Result<Self, HeaderError> {
         if b.len() < HEADER_LEN {
-            return Err(format!(
-                "file of {} bytes is shorter than the {HEADER_LEN}-byte header",
-                b.len()
-            ));
+            return Err(HeaderError::Short { len: b.len() });
         }
         if b.get(..8) != Some(&FILE_MAGIC[..]) {
-            return Err("not a corra recording (magic \"CORRAREC\" missing)".into());
+            return Err(HeaderError::Magic);
         }
+        // `b` holds at least HEADER_LEN bytes (checked above) and every field ends within
+        // HEADER_FIELDS_LEN: the reads below always find their bytes.
         let u32_at = |o: usize| -> u32 {
             let mut a = [0u8; 4];
-            if let Some(s) = b.get(o..o + 4) {
+            let s = b.get(o..o + 4);
+            debug_assert!(s.is_some(), "header field at byte {o} beyond {}", b.len());
+            if let Some(s) = s {
                 a.copy_from_slice(s);
             }
             u32::from_le_bytes(a)
         };
         let u64_at = |o: usize| -> u64 {
             let mut a = [0u8; 8];
-            if let Some(s) = b.get(o..o + 8) {
+            let s = b.get(o..o + 8);
+            debug_assert!(s.is_some(), "header field at byte {o} beyond {}", b.len());
+            if let Some(s) = s {
                 a.copy_from_slice(s);
             }
             u64::from_le_bytes(a)
@@ -221,22 +283,15 @@ impl Header {
             start_ns: u64_at(40),
         };
         if h.version != FILE_VERSION {
-            return Err(format!(
-                "recording format version {}, expected {FILE_VERSION}",
-                h.version
-            ));
+            return Err(HeaderError::Version { version: h.version });
         }
         if h.schema != SCHEMA_VERSION {
-            return Err(format!(
-                "recording schema {}, expected {SCHEMA_VERSION}",
-                h.schema
-            ));
+            return Err(HeaderError::Schema { schema: h.schema });
         }
         if h.record_len as usize != RECORD_LEN {
-            return Err(format!(
-                "recording record length {}, expected {RECORD_LEN}",
-                h.record_len
-            ));
+            return Err(HeaderError::RecordLength {
+                record_len: h.record_len,
+            });
         }
         Ok(h)
     }
@@ -422,20 +477,20 @@ fn differing_fields(a: &ControlCommand, b: &ControlCommand) -> String {
 
 /// Runs a recording through a fresh [`Controller`] built from `cfg` and compares every
 /// command with the recorded one, byte for byte.
-pub fn replay_reader<R: Read>(cfg: &Config, mut input: R) -> Result<ReplayReport, String> {
+pub fn replay_reader<R: Read>(cfg: &Config, mut input: R) -> Result<ReplayReport, ReplayError> {
     let mut head = [0u8; HEADER_LEN];
     input
         .read_exact(&mut head)
-        .map_err(|e| format!("reading the {HEADER_LEN}-byte header: {e}"))?;
+        .map_err(ReplayError::ReadHeader)?;
     let header = Header::from_bytes(&head)?;
     let params = Params::from_config(cfg);
     let limits = Limits::from_config(cfg);
     let fp = config_fingerprint(&params, &limits);
     if header.fingerprint != fp {
-        return Err(format!(
-            "the recording was made with another controller configuration (fingerprint {:#018x}, this config {fp:#018x}): pass the --config it was recorded with",
-            header.fingerprint
-        ));
+        return Err(ReplayError::Fingerprint {
+            recorded: header.fingerprint,
+            this: fp,
+        });
     }
     let mut ctl = Controller::new(&params, &limits);
     let mut report = ReplayReport::default();
@@ -443,7 +498,10 @@ pub fn replay_reader<R: Read>(cfg: &Config, mut input: R) -> Result<ReplayReport
     let mut out = ControlCommand::default();
     let mut expect_cycle: Option<u64> = None;
     loop {
-        let got = read_full(&mut input, &mut buf).map_err(|e| format!("reading record: {e}"))?;
+        let got = read_full(&mut input, &mut buf).map_err(|source| ReplayError::ReadRecord {
+            index: report.records,
+            source,
+        })?;
         if got == 0 {
             break;
         }
@@ -451,8 +509,10 @@ pub fn replay_reader<R: Read>(cfg: &Config, mut input: R) -> Result<ReplayReport
             report.trailing_bytes = got;
             break;
         }
-        let rec =
-            Record::from_bytes(&buf).map_err(|e| format!("record {}: {e}", report.records))?;
+        let rec = Record::from_bytes(&buf).map_err(|source| ReplayError::Record {
+            index: report.records,
+            source,
+        })?;
         if let Some(c) = expect_cycle
             && rec.cycle != c
         {
@@ -460,6 +520,8 @@ pub fn replay_reader<R: Read>(cfg: &Config, mut input: R) -> Result<ReplayReport
         }
         expect_cycle = Some(rec.cycle.wrapping_add(1));
         report.records += 1;
+        // Record::from_bytes refused n_clock > MAX_CLOCK_READS: the slice always exists.
+        debug_assert!(rec.n_clock as usize <= MAX_CLOCK_READS);
         let n_clock = (rec.n_clock as usize).min(MAX_CLOCK_READS);
         let clock = ReplayClock::new(rec.clock.get(..n_clock).unwrap_or(&[]));
         let frame = (rec.flags & REC_HAS_FRAME != 0).then_some(&rec.frame);
@@ -505,9 +567,11 @@ fn read_full<R: Read>(r: &mut R, buf: &mut [u8]) -> std::io::Result<usize> {
 }
 
 /// [`replay_reader`] on a file.
-pub fn replay_file(cfg: &Config, path: &Path) -> Result<ReplayReport, String> {
-    let f = std::fs::File::open(path)
-        .map_err(|e| format!("cannot open recording {}: {e}", path.display()))?;
+pub fn replay_file(cfg: &Config, path: &Path) -> Result<ReplayReport, ReplayError> {
+    let f = std::fs::File::open(path).map_err(|source| ReplayError::Open {
+        path: path.to_path_buf(),
+        source,
+    })?;
     replay_reader(cfg, std::io::BufReader::with_capacity(1 << 20, f))
 }
 
@@ -522,18 +586,109 @@ mod tests {
         assert_eq!(Header::from_bytes(&h.to_bytes()).unwrap(), h);
         let mut b = h.to_bytes();
         b[0] = b'X';
-        assert!(Header::from_bytes(&b).unwrap_err().contains("magic"));
+        let e = Header::from_bytes(&b).unwrap_err();
+        assert_eq!(e, HeaderError::Magic);
+        assert!(e.to_string().contains("magic"), "{e}");
         let mut b = h.to_bytes();
         b[12] ^= 1;
-        assert!(
-            Header::from_bytes(&b)
-                .unwrap_err()
-                .contains("record length")
+        let e = Header::from_bytes(&b).unwrap_err();
+        assert_eq!(
+            e,
+            HeaderError::RecordLength {
+                record_len: RECORD_LEN as u32 ^ 1
+            }
         );
+        assert!(e.to_string().contains("record length"), "{e}");
+        let e = Header::from_bytes(&b[..10]).unwrap_err();
+        assert_eq!(e, HeaderError::Short { len: 10 });
+        assert!(e.to_string().contains("shorter"), "{e}");
+    }
+
+    /// The error and its sources, as `{:#}` prints them through anyhow.
+    fn chain(e: &ReplayError) -> String {
+        super::super::rt::error_chain(e)
+    }
+
+    #[test]
+    fn replay_refuses_foreign_and_truncated_files_naming_what_was_expected() {
+        let cfg = Config::default();
+        let p = Params::from_config(&cfg);
+        let l = Limits::from_config(&cfg);
+        let header = Header::new(config_fingerprint(&p, &l), 1, 0).to_bytes();
+
+        // A file of another format: the header's magic is named.
+        let mut foreign = header;
+        foreign[..8].copy_from_slice(b"PNG\r\n\x1a\n\0");
+        let e = replay_reader(&cfg, &foreign[..]).unwrap_err();
         assert!(
-            Header::from_bytes(&b[..10])
-                .unwrap_err()
-                .contains("shorter")
+            matches!(e, ReplayError::Header(HeaderError::Magic)),
+            "{e:?}"
+        );
+        assert!(chain(&e).contains("\"CORRAREC\""), "{}", chain(&e));
+
+        // A file cut inside the header: the read error is the source, the header's
+        // length is named.
+        let e = replay_reader(&cfg, &header[..10]).unwrap_err();
+        let ReplayError::ReadHeader(io) = &e else {
+            panic!("expected ReadHeader, got {e:?}")
+        };
+        assert_eq!(io.kind(), std::io::ErrorKind::UnexpectedEof);
+        let text = chain(&e);
+        assert!(
+            text.starts_with(&format!("reading the {HEADER_LEN}-byte header: ")),
+            "{text}"
+        );
+
+        // A whole record with a foreign magic: its index and the expected magic.
+        let mut bytes = header.to_vec();
+        let rec = Record {
+            magic: u32::from_le_bytes(*b"XREC"),
+            ..Record::default()
+        };
+        bytes.extend_from_slice(rec.as_bytes());
+        let e = replay_reader(&cfg, &bytes[..]).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                ReplayError::Record {
+                    index: 0,
+                    source: RecordError::Magic { .. }
+                }
+            ),
+            "{e:?}"
+        );
+        let text = chain(&e);
+        assert!(
+            text.starts_with("record 0: record magic ") && text.contains("(\"CREC\")"),
+            "{text}"
+        );
+
+        // A record claiming more clock reads than a record holds.
+        let mut bytes = header.to_vec();
+        let rec = Record {
+            n_clock: MAX_CLOCK_READS as u32 + 1,
+            ..Record::default()
+        };
+        bytes.extend_from_slice(rec.as_bytes());
+        let e = replay_reader(&cfg, &bytes[..]).unwrap_err();
+        assert!(
+            chain(&e).contains(&format!("exceeds {MAX_CLOCK_READS}")),
+            "{}",
+            chain(&e)
+        );
+
+        // A missing file: the path and the OS error.
+        let missing =
+            std::env::temp_dir().join(format!("corra-missing-{}.rec", std::process::id()));
+        let e = replay_file(&cfg, &missing).unwrap_err();
+        let ReplayError::Open { source, .. } = &e else {
+            panic!("expected Open, got {e:?}")
+        };
+        assert_eq!(source.kind(), std::io::ErrorKind::NotFound);
+        assert!(
+            chain(&e).starts_with(&format!("cannot open recording {}: ", missing.display())),
+            "{}",
+            chain(&e)
         );
     }
 
