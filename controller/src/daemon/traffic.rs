@@ -38,13 +38,12 @@ impl TrafficGen {
             advice_seq: 0,
             rng: Rng::xorshift64(seed | 1),
         };
-        for i in 0..g.n {
+        // `n <= MAX_OBSTACLES`: the first n slots, no index to miss.
+        for (i, o) in g.obstacles.iter_mut().enumerate().take(g.n) {
             let lane = (i as u32) % p.n_lanes.max(1);
             let x = 8.0 * lw * (i as f64 + 2.0);
             let v = ego_speed * (0.3 + 0.1 * (i % 4) as f64);
-            if let Some(o) = g.obstacles.get_mut(i) {
-                *o = (i as u32 + 1, x, p.lane_centre(lane), v);
-            }
+            *o = (i as u32 + 1, x, p.lane_centre(lane), v);
         }
         g
     }
@@ -67,19 +66,17 @@ impl TrafficGen {
         let lw = self.p.lane_width;
         let horizon_len = self.p.vdx * self.p.dt * self.p.n as f64;
         let ego_x = self.ego[0];
-        for i in 0..self.n {
+        for o in self.obstacles.iter_mut().take(self.n) {
             let r = self.rng.uniform();
             let lane = (r * self.p.n_lanes as f64) as u32;
             let yc = self
                 .p
                 .lane_centre(lane.min(self.p.n_lanes.saturating_sub(1)));
-            if let Some(o) = self.obstacles.get_mut(i) {
-                o.1 += o.3 * dt;
-                if o.1 < ego_x - 4.0 * lw {
-                    // Passed: reappear ahead, beyond the horizon, on a random lane.
-                    o.1 = ego_x + horizon_len.max(20.0 * lw) + 4.0 * lw * r;
-                    o.2 = yc;
-                }
+            o.1 += o.3 * dt;
+            if o.1 < ego_x - 4.0 * lw {
+                // Passed: reappear ahead, beyond the horizon, on a random lane.
+                o.1 = ego_x + horizon_len.max(20.0 * lw) + 4.0 * lw * r;
+                o.2 = yc;
             }
         }
     }
