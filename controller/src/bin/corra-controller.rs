@@ -125,12 +125,15 @@ fn daemon(cli: &Cli) -> Result<()> {
         cfg.ipc.prefix,
         cfg.ipc.root_path
     );
-    let s = run(&cfg, &opts).map_err(|e| anyhow!("{e}"))?;
+    let s = run(&cfg, &opts)?;
     tracing::info!("stopped: {}", summary_line(&s));
     // The last process of the domain removes iceoryx2's global management segment.
     match shm_types::ipc::release_on_clean_exit(&cfg.ipc.prefix, &cfg.ipc.root_path) {
         Ok(removed) => tracing::debug!("iceoryx2 global management segment removed: {removed}"),
-        Err(e) => tracing::warn!("iceoryx2 global management segment: {e}"),
+        Err(e) => tracing::warn!(
+            "iceoryx2 global management segment: {:#}",
+            anyhow::Error::from(e)
+        ),
     }
     Ok(())
 }
@@ -157,7 +160,7 @@ fn summary_line(s: &RunSummary) -> String {
 
 fn replay(cli: &Cli, file: &std::path::Path) -> Result<i32> {
     let cfg = load(&cli.config)?;
-    let r = replay_file(&cfg, file).map_err(|e| anyhow!("{e}"))?;
+    let r = replay_file(&cfg, file)?;
     println!(
         "replayed {} records: {} identical, {} differing",
         r.records, r.identical, r.differing
@@ -267,7 +270,7 @@ fn rt_bench(
     } else {
         None
     };
-    let s = run(&cfg, &opts).map_err(|e| anyhow!("{e}"))?;
+    let s = run(&cfg, &opts)?;
     if let Some(f) = s.setup.failures() {
         println!("REAL-TIME SET-UP FAILED: {f}");
     }
