@@ -671,12 +671,12 @@ impl Config {
         }
         // iceoryx2 0.10 builds paths of the root path, the prefix and up to 131 bytes of
         // its own, at most 255 bytes: it panics when a connection's path is longer.
-        let limit = shm_types::ipc::MAX_ROOT_AND_PREFIX_LEN;
-        let root_len = shm_types::ipc::root_path_len(&self.ipc.root_path);
+        let limit = shm_types::path_limits::MAX_ROOT_AND_PREFIX_LEN;
+        let root_len = shm_types::path_limits::root_path_len(&self.ipc.root_path);
         let why = format!(
             "iceoryx2 0.10's paths are at most {} bytes and a connection's path adds {} bytes to the root path and the prefix, so both together are at most {limit} bytes",
-            shm_types::ipc::MAX_PATH_LEN,
-            shm_types::ipc::MAX_PATH_LEN - limit
+            shm_types::path_limits::MAX_PATH_LEN,
+            shm_types::path_limits::MAX_PATH_LEN - limit
         );
         if root_len >= limit {
             return Err(invalid(

@@ -215,7 +215,7 @@ fn ipc_prefix_and_root_path_lengths_are_iceoryx2s_limits() {
     let ipc = |prefix: &str, root: &str| {
         format!("[ipc]\nprefix = \"{prefix}\"\nroot_path = \"{root}\"\n")
     };
-    let limit = shm_types::ipc::MAX_ROOT_AND_PREFIX_LEN;
+    let limit = shm_types::path_limits::MAX_ROOT_AND_PREFIX_LEN;
     assert_eq!(limit, 124);
     let root = "/tmp/x/"; // 7 bytes
     Config::from_toml_str(&ipc(&"p".repeat(limit - 7), root), "t").expect("at the limit");
