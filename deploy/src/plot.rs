@@ -7,9 +7,7 @@ use crate::report::{self, Geometry, Recording};
 use anyhow::{Context, Result, bail};
 use controller::Params;
 use controller::config::Config;
-use controller::daemon::recorder::{
-    HEADER_LEN, Header, REC_HAS_ADVICE, REC_HAS_FRAME, RECORD_LEN, Record,
-};
+use shm_types::record::{HEADER_LEN, Header, REC_HAS_ADVICE, REC_HAS_FRAME, RECORD_LEN, Record};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 

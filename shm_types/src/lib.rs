@@ -28,6 +28,7 @@ pub mod alloc_count;
 #[cfg(feature = "ipc")]
 pub mod ipc;
 pub mod path_limits;
+pub mod record;
 pub mod rng;
 
 use bytemuck::{Pod, Zeroable};

@@ -642,15 +642,9 @@ impl Baseline {
             &mut self.warm[..],
             n,
         );
-        if !ego.iter().all(|v| v.is_finite()) {
+        if let Some(brake) = crate::mpc::unusable_state(&p, ego) {
             self.plan.n = 0;
-            let info = SolveInfo {
-                status: SolveStatus::Infeasible { stage: 0, axis: 0 },
-                iterations: 0,
-                cost: f64::NAN,
-                solve_ns: 0,
-            };
-            return ([p.ux_min, 0.0], info);
+            return brake;
         }
         let info = self.solve(ego, clock);
         let u0 = self.plan.controls.first().copied().unwrap_or([0.0; 2]);

@@ -76,6 +76,27 @@ pub fn shifted_warm_start(
     true
 }
 
+/// The step for an ego state with a non-finite component, shared by [`Mpc::step`] and
+/// [`crate::baseline::Baseline::step`]: no plan, a full brake with no lateral action,
+/// reported infeasible at stage 0. None when `ego` is usable.
+pub fn unusable_state(p: &Params, ego: &State) -> Option<(Control, SolveInfo)> {
+    (!ego.iter().all(|v| v.is_finite())).then(|| {
+        let info = SolveInfo {
+            status: SolveStatus::Infeasible { stage: 0, axis: 0 },
+            iterations: 0,
+            cost: f64::NAN,
+            solve_ns: 0,
+        };
+        ([p.ux_min, 0.0], info)
+    })
+}
+
+/// What is left of `p`'s time budget for a step that started at `t_step` (ns).
+fn budget_left(p: &Params, clock: &dyn Clock, t_step: u64) -> u64 {
+    p.time_budget_ns
+        .saturating_sub(clock.now_ns().saturating_sub(t_step))
+}
+
 /// Stages the cold start looks ahead for the corridor it steers into (3 s at T = 0.25).
 const START_LOOKAHEAD: usize = 12;
 /// The cold start's lateral law `uy = KP (y* - y) - KD vy` (critically damped, 1 rad/s)
@@ -333,16 +354,9 @@ impl Mpc {
                 &mut self.init[..],
                 n,
             );
-        if !ego.iter().all(|v| v.is_finite()) {
-            // Unusable state: no plan; a full brake with no lateral action.
+        if let Some(brake) = unusable_state(&p, ego) {
             self.plan.n = 0;
-            let info = SolveInfo {
-                status: SolveStatus::Infeasible { stage: 0, axis: 0 },
-                iterations: 0,
-                cost: f64::NAN,
-                solve_ns: 0,
-            };
-            return ([p.ux_min, 0.0], info);
+            return brake;
         }
         if !warm {
             self.ddp.next_solve_cold();
@@ -373,11 +387,8 @@ impl Mpc {
             // The warm start crossed and the solve found no way out: solve this step cold
             // (zero controls, the phase-1 start when those cross, the polish), within what
             // is left of the time budget.
-            let left = p
-                .time_budget_ns
-                .saturating_sub(clock.now_ns().saturating_sub(t_step));
             self.plan.n = 0;
-            self.params.time_budget_ns = left;
+            self.params.time_budget_ns = budget_left(&p, clock, t_step);
             let (u, again) = self.step(ego, obstacles, lambdas, 0.0, clock);
             self.params.time_budget_ns = p.time_budget_ns;
             let info = SolveInfo {
@@ -392,9 +403,7 @@ impl Mpc {
             if self.try_phase1(&p, ego, n, shift) {
                 // The second solve gets what is left of the time budget.
                 let mut p2 = p;
-                p2.time_budget_ns = p
-                    .time_budget_ns
-                    .saturating_sub(clock.now_ns().saturating_sub(t_step));
+                p2.time_budget_ns = budget_left(&p, clock, t_step);
                 let again = self.ddp.solve(
                     &p2,
                     &self.corridor,
@@ -446,8 +455,7 @@ impl Mpc {
         t_step: u64,
         info: &mut SolveInfo,
     ) {
-        let used = clock.now_ns().saturating_sub(t_step);
-        let left = p.time_budget_ns.saturating_sub(used);
+        let left = budget_left(p, clock, t_step);
         let start = self.scratch.controls.get(..n).unwrap_or(&[]);
         let r = self.ip.solve(
             p,
