@@ -16,7 +16,7 @@
 //! inputs in the same order give the same command, byte for byte.
 
 use crate::lambda::{LambdaIssue, check_lambda, free_space, rules_lambda};
-use crate::mpc::{Clock, Mpc, SolveStatus};
+use crate::mpc::{Clock, Mpc, SolveInfo, SolveStatus};
 use crate::problem::{Control, Obstacle, Params, State};
 #[cfg(feature = "config")]
 use corra_config::Config;
@@ -99,7 +99,8 @@ pub struct StepCounters {
     /// Cycles where the LLM's lambda passed the check but the solver found the corridor
     /// infeasible and the rules' lambda was solved instead.
     pub llm_resolved_by_rules: u64,
-    /// Obstacle entries dropped (occluded too long or non-finite), summed over cycles.
+    /// Obstacle entries dropped (occluded too long, non-finite, or declared by a frame
+    /// beyond the `MAX_OBSTACLES` it holds), summed over cycles.
     pub obstacles_dropped: u64,
     /// Cycles where the controller's own vector kept the previous choice for some
     /// obstacle instead of the rules' new one (hysteresis).
@@ -247,6 +248,26 @@ impl Controller {
         clock: &dyn Clock,
         out: &mut ControlCommand,
     ) {
+        self.start_command(advice, now_ns, out);
+        let Some((frame, frame_age, ego)) = self.check_frame(frame, now_ns, out) else {
+            return;
+        };
+        let n = self.take_obstacles(frame, frame_age, &ego, now_ns, out);
+        let choice = self.choose_lambda(&ego, n, advice, now_ns, out);
+        let solved = self.solve(&ego, n, choice, now_ns, clock, out);
+        if self.fall_back_without_plan(&ego, &solved, now_ns, out) {
+            return;
+        }
+        self.write_plan(&ego, &solved, now_ns, out);
+    }
+
+    /// Resets `out` and stamps it with the cycle's sequence number, time, step and advice age.
+    fn start_command(
+        &mut self,
+        advice: Option<&LambdaAdvice>,
+        now_ns: u64,
+        out: &mut ControlCommand,
+    ) {
         *out = ControlCommand::default();
         self.seq += 1;
         self.counters.cycles += 1;
@@ -257,13 +278,23 @@ impl Controller {
             out.advice_seq = a.seq;
             out.advice_age_ns = now_ns.saturating_sub(a.heartbeat_ns);
         }
+    }
 
+    /// Checks the frame's presence, age and ego estimate: returns the frame, its age and
+    /// the ego predicted to `now_ns`, or writes the waiting or minimum-risk command and
+    /// returns None.
+    fn check_frame<'f>(
+        &mut self,
+        frame: Option<&'f TrafficFrame>,
+        now_ns: u64,
+        out: &mut ControlCommand,
+    ) -> Option<(&'f TrafficFrame, u64, State)> {
         let Some(frame) = frame else {
             self.counters.waiting += 1;
             out.mode = MODE_WAITING;
             out.reason = CMD_REASON_NO_FRAME;
             out.solve_status = SOLVE_NOT_RUN;
-            return;
+            return None;
         };
         out.frame_seq = frame.seq;
         let frame_age = now_ns.saturating_sub(frame.stamp_ns);
@@ -272,50 +303,66 @@ impl Controller {
         if frame_age > self.limits.frame_stale_ns {
             self.counters.stale_frame += 1;
             self.minimum_risk(now_ns, None, CMD_REASON_STALE_FRAME, out);
-            return;
+            return None;
         }
         // A warming-up ego estimate is not used: its velocity comes from too few samples
         // (vicon-ingest restarts its estimator with vx = 0 after an outlier).
         if !frame.ego.is_valid() || frame.ego.flags & OBJ_WARMING_UP != 0 || !finite(&frame.ego) {
             self.counters.invalid_ego += 1;
             self.minimum_risk(now_ns, None, CMD_REASON_INVALID_EGO, out);
-            return;
+            return None;
         }
-        let age_s = ns_to_s(frame_age);
-        let ego = predict(&frame.ego, age_s);
+        Some((frame, frame_age, predict(&frame.ego, ns_to_s(frame_age))))
+    }
+
+    /// Collects the frame's obstacles and their lag-compensated copies for the solver
+    /// ([`lag_compensate`]); returns how many.
+    fn take_obstacles(
+        &mut self,
+        frame: &TrafficFrame,
+        frame_age: u64,
+        ego: &State,
+        now_ns: u64,
+        out: &mut ControlCommand,
+    ) -> usize {
         let n = self.collect_obstacles(frame, frame_age);
         self.n_obstacles = n;
         self.obstacles_ns = now_ns;
         out.n_obstacles = n as u32;
+        lag_compensate(
+            &self.params,
+            ego,
+            head(&self.obstacles, n),
+            head_mut(&mut self.solver_obs, n),
+        );
+        n
+    }
 
-        let Self {
-            params,
-            obstacles,
-            solver_obs,
-            rules,
-            llm,
-            held_rules,
-            held,
-            n_held,
-            ids_seen,
-            ..
-        } = self;
-        let obs = obstacles.get(..n).unwrap_or(&[]);
-        let sobs = solver_obs.get_mut(..n).unwrap_or(&mut []);
-        lag_compensate(params, &ego, obs, sobs);
-        let sobs: &[Obstacle] = sobs;
-        let rules = rules.get_mut(..n).unwrap_or(&mut []);
-        rules_lambda(params, &ego, obs, rules);
-        let llm = llm.get_mut(..n).unwrap_or(&mut []);
+    /// Chooses the cycle's lambda vector: the LLM's when its advice passes the checks, else
+    /// the rules' with hysteresis on the previous cycle's choice ([`hold_previous`]); writes
+    /// it into `out.lambda` and returns which one it is.
+    fn choose_lambda(
+        &mut self,
+        ego: &State,
+        n: usize,
+        advice: Option<&LambdaAdvice>,
+        now_ns: u64,
+        out: &mut ControlCommand,
+    ) -> Choice {
+        let p = &self.params;
+        let obs = head(&self.obstacles, n);
+        let rules = head_mut(&mut self.rules, n);
+        rules_lambda(p, ego, obs, rules);
+        let llm = head_mut(&mut self.llm, n);
         let reason = llm_reason(
-            params,
+            p,
             &self.limits,
-            &ego,
+            ego,
             obs,
             advice,
             now_ns,
             llm,
-            ids_seen,
+            &mut self.ids_seen,
         );
         let use_llm = reason == LREASON_USED;
         match reason {
@@ -323,51 +370,66 @@ impl Controller {
             LREASON_NO_ADVICE => self.counters.no_advice += 1,
             _ => self.counters.lambda_fallback += 1,
         }
-        // The controller's own vector: the rules, with hysteresis on the previous cycle's
-        // choice (see `hold_previous`).
-        let held_rules = held_rules.get_mut(..n).unwrap_or(&mut []);
+        let held_rules = head_mut(&mut self.held_rules, n);
         let holding = hold_previous(
-            params,
-            &ego,
+            p,
+            ego,
             obs,
             rules,
-            held.get(..*n_held).unwrap_or(&[]),
+            head(&self.held, self.n_held),
             held_rules,
         );
         if holding {
             self.counters.lambda_held += 1;
         }
-        let own: &[i8] = if holding { held_rules } else { rules };
-        let chosen: &[i8] = if use_llm { llm } else { own };
-        write_lambda(
-            out,
-            obs,
-            chosen,
-            if use_llm {
-                LAMBDA_SRC_LLM
-            } else {
-                LAMBDA_SRC_RULES
-            },
-            reason,
-        );
+        let (choice, chosen, source): (Choice, &[i8], u32) = if use_llm {
+            (Choice::Llm, llm, LAMBDA_SRC_LLM)
+        } else if holding {
+            (Choice::Held, held_rules, LAMBDA_SRC_RULES)
+        } else {
+            (Choice::Rules, rules, LAMBDA_SRC_RULES)
+        };
+        write_lambda(out, obs, chosen, source, reason);
+        choice
+    }
 
+    /// Runs the MPC on the chosen vector and, when that one is infeasible and is not the
+    /// rules' own, a cold solve on the rules' vector; remembers the solved vector per
+    /// obstacle id for the hysteresis.
+    fn solve(
+        &mut self,
+        ego: &State,
+        n: usize,
+        choice: Choice,
+        now_ns: u64,
+        clock: &dyn Clock,
+        out: &mut ControlCommand,
+    ) -> Solved {
+        let obs = head(&self.obstacles, n);
+        let sobs = head(&self.solver_obs, n);
+        let rules = head(&self.rules, n);
+        let chosen = match choice {
+            Choice::Llm => head(&self.llm, n),
+            Choice::Held => head(&self.held_rules, n),
+            Choice::Rules => rules,
+        };
         let elapsed = match self.prev_solve_ns {
             Some(t) => ns_to_s(now_ns.saturating_sub(t)),
             None => 0.0,
         };
-        let (mut u, mut info) = self.mpc.step(&ego, sobs, chosen, elapsed, clock);
+        let (mut u, mut info) = self.mpc.step(ego, sobs, chosen, elapsed, clock);
         let mut solve_ns = info.solve_ns;
         let mut iterations = info.iterations;
         let mut final_lambda: &[i8] = chosen;
-        if matches!(info.status, SolveStatus::Infeasible { .. }) && chosen != &*rules {
+        if matches!(info.status, SolveStatus::Infeasible { .. }) && chosen != rules {
             // The LLM's (or the held) vector passed the check but the solver still found
             // no corridor: the rules' own vector gets its own (cold) solve.
-            if use_llm {
+            if matches!(choice, Choice::Llm) {
                 self.counters.llm_resolved_by_rules += 1;
             }
             write_lambda(out, obs, rules, LAMBDA_SRC_RULES, LREASON_INFEASIBLE);
             self.mpc.reset();
-            (u, info) = self.mpc.step(&ego, sobs, rules, 0.0, clock);
+            (u, info) = self.mpc.step(ego, sobs, rules, 0.0, clock);
             solve_ns = solve_ns.saturating_add(info.solve_ns);
             iterations = iterations.saturating_add(info.iterations);
             final_lambda = rules;
@@ -382,28 +444,47 @@ impl Controller {
         out.solve_ns = solve_ns;
         out.iterations = iterations;
         out.cost = info.cost;
+        info.solve_ns = solve_ns;
+        info.iterations = iterations;
+        Solved { u, info }
+    }
 
+    /// Enters the minimum-risk manoeuvre when the solve gave no usable plan (a non-finite
+    /// control or an infeasible corridor); returns whether it did.
+    fn fall_back_without_plan(
+        &mut self,
+        ego: &State,
+        solved: &Solved,
+        now_ns: u64,
+        out: &mut ControlCommand,
+    ) -> bool {
+        let Solved { u, info } = *solved;
         if !(u[0].is_finite() && u[1].is_finite()) {
             // Never hand a non-finite control on: treat it as "no usable plan".
             self.counters.infeasible += 1;
             self.mpc.reset();
-            self.minimum_risk(now_ns, Some(ego), CMD_REASON_INFEASIBLE, out);
+            self.minimum_risk(now_ns, Some(*ego), CMD_REASON_INFEASIBLE, out);
             out.solve_status = info.status.code();
-            out.solve_ns = solve_ns;
-            out.iterations = iterations;
-            return;
+            out.solve_ns = info.solve_ns;
+            out.iterations = info.iterations;
+            return true;
         }
         if let SolveStatus::Infeasible { stage, .. } = info.status {
             self.counters.infeasible += 1;
-            self.minimum_risk(now_ns, Some(ego), CMD_REASON_INFEASIBLE, out);
+            self.minimum_risk(now_ns, Some(*ego), CMD_REASON_INFEASIBLE, out);
             out.solve_status = SOLVE_INFEASIBLE;
             out.infeasible_stage = stage as u32;
-            out.solve_ns = solve_ns;
-            out.iterations = iterations;
+            out.solve_ns = info.solve_ns;
+            out.iterations = info.iterations;
             out.cost = info.cost;
-            return;
+            return true;
         }
+        false
+    }
 
+    /// Writes the normal-mode command: the solved control and the MPC's plan.
+    fn write_plan(&mut self, ego: &State, solved: &Solved, now_ns: u64, out: &mut ControlCommand) {
+        let Solved { u, info } = *solved;
         self.counters.normal += 1;
         self.mrm_aim = None;
         self.prev_solve_ns = Some(now_ns);
@@ -431,13 +512,18 @@ impl Controller {
         {
             *dst = *src;
         }
-        self.est = Some((ego, now_ns, u));
+        self.est = Some((*ego, now_ns, u));
     }
 
-    /// Fills `self.obstacles` from the frame; returns how many.
+    /// Fills `self.obstacles` from the frame; returns how many. Entries a frame declares
+    /// beyond the `MAX_OBSTACLES` it can hold (its count comes from shared memory) are
+    /// counted as dropped.
     fn collect_obstacles(&mut self, frame: &TrafficFrame, frame_age: u64) -> usize {
+        let declared = frame.n_obstacles as usize;
+        let held = frame.obstacles();
+        self.counters.obstacles_dropped += declared.saturating_sub(held.len()) as u64;
         let mut n = 0;
-        for o in frame.obstacles() {
+        for o in held {
             let age = o.age_ns.saturating_add(frame_age);
             let keep = finite(o) && (o.is_valid() || age <= self.limits.occluded_keep_ns);
             if !keep {
@@ -460,6 +546,11 @@ impl Controller {
                     ax: if o.ax.is_finite() { o.ax } else { 0.0 },
                 };
                 n += 1;
+            } else {
+                // Unreachable: a frame holds at most `MAX_OBSTACLES` entries, as many as
+                // `self.obstacles`.
+                debug_assert!(false, "frame holds more obstacles than MAX_OBSTACLES");
+                self.counters.obstacles_dropped += 1;
             }
         }
         n
@@ -496,7 +587,7 @@ impl Controller {
         };
         let p = &self.params;
         // The last fresh frame's obstacles, and how far ahead of their time `now` is.
-        let traffic = self.obstacles.get(..self.n_obstacles).unwrap_or(&[]);
+        let traffic = head(&self.obstacles, self.n_obstacles);
         let age = ns_to_s(now_ns.saturating_sub(self.obstacles_ns));
         // The held target stays while it is clear, and also while no other one is clearer
         // (no chatter between equally blocked targets).
@@ -536,6 +627,39 @@ impl Controller {
         }
         self.est = Some((s, now_ns, u));
     }
+}
+
+/// Which lambda vector a cycle hands the solver first.
+#[derive(Debug, Clone, Copy)]
+enum Choice {
+    /// The LLM's advice (`Controller::llm`).
+    Llm,
+    /// The rules' vector with the previous cycle's values kept (`Controller::held_rules`).
+    Held,
+    /// The rules' vector of this cycle (`Controller::rules`).
+    Rules,
+}
+
+/// A cycle's solve: the control and the last solve's report, with `solve_ns` and
+/// `iterations` summed over the cycle's solves.
+#[derive(Debug, Clone, Copy)]
+struct Solved {
+    u: Control,
+    info: SolveInfo,
+}
+
+/// The first `n` entries of `a`. Every caller's `n` counts entries written into `a`
+/// itself, so `n <= a.len()` is an invariant: asserted in debug builds, clamped otherwise.
+fn head<T>(a: &[T], n: usize) -> &[T] {
+    debug_assert!(n <= a.len(), "count {n} beyond the array's {}", a.len());
+    a.split_at(n.min(a.len())).0
+}
+
+/// [`head`], mutable.
+fn head_mut<T>(a: &mut [T], n: usize) -> &mut [T] {
+    debug_assert!(n <= a.len(), "count {n} beyond the array's {}", a.len());
+    let len = a.len();
+    a.split_at_mut(n.min(len)).0
 }
 
 /// One-step lag compensation of the corridor (copies `obs` into `out`, shifted).
