@@ -28,6 +28,7 @@ use super::recorder::{
 use super::rt::{self, RtError};
 use super::traffic::TrafficGen;
 use super::triple::{Reader, Writer, triple};
+use crate::Params;
 use crate::config::Config;
 use crate::supervisor::{Controller, StepCounters};
 use hdrhistogram::Histogram;
@@ -41,6 +42,8 @@ use shm_types::{
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, Sender};
+use std::thread::{Scope, ScopedJoinHandle};
 use std::time::Duration;
 
 /// Where the loop's inputs come from.
@@ -263,45 +266,10 @@ fn new_queues() -> Box<Queues> {
 
 /// Runs the daemon until `opts.stop`, `max_cycles` or `duration`.
 pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
-    let cc = &cfg.controller;
-    let period_ns = cc.period_us.saturating_mul(1000);
-    let mut setup = RtSetup::default();
-    if cc.lock_memory {
-        let r = rt::lock_memory();
-        if let Err(e) = &r {
-            tracing::error!("real-time set-up: {}", rt::error_chain(e));
-        }
-        setup.mlock = Some(r);
-    }
-    if cc.require_realtime
-        && let Some(Err(e)) = &setup.mlock
-    {
-        return Err(RunError::RealtimeRequired(e.clone()));
-    }
-    let record_path = opts
-        .record
-        .clone()
-        .or_else(|| (!cc.recorder_path.is_empty()).then(|| PathBuf::from(&cc.recorder_path)));
+    let period_ns = cfg.controller.period_us.saturating_mul(1000);
+    let setup = lock_memory(cfg)?;
     let mut ctl = Controller::from_config(cfg);
-    let fingerprint = config_fingerprint(ctl.params(), ctl.limits());
-    let recorder = match &record_path {
-        Some(p) => {
-            let f = std::fs::File::create(p).map_err(|source| RunError::CreateRecording {
-                path: p.display().to_string(),
-                source,
-            })?;
-            let w = std::io::BufWriter::with_capacity(1 << 20, f);
-            Some(
-                RecordWriter::new(w, &Header::new(fingerprint, period_ns, rt::now_ns())).map_err(
-                    |source| RunError::WriteRecordingHeader {
-                        path: p.display().to_string(),
-                        source,
-                    },
-                )?,
-            )
-        }
-        None => None,
-    };
+    let recorder = open_recording(cfg, opts, &ctl, period_ns)?;
 
     let mut queues = new_queues();
     let Queues { cmd, health, rec } = &mut *queues;
@@ -316,111 +284,39 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
 
     std::thread::scope(|s| -> Result<RunSummary, RunError> {
         let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), RunError>>();
-
-        // Input.
-        let input_ready = ready_tx.clone();
-        let input = opts.input;
-        let ipc_prefix = cfg.ipc.prefix.clone();
-        let ipc_root = cfg.ipc.root_path.clone();
         let gen_params = *ctl.params();
-        let input_thread = std::thread::Builder::new()
-            .name("ctl-input".into())
-            .spawn_scoped(s, move || match input {
-                InputKind::Ipc => input_ipc(
-                    &ipc_prefix,
-                    &ipc_root,
-                    frame_w,
-                    advice_w,
-                    shared,
-                    input_ready,
-                ),
-                InputKind::Generated {
-                    n_obstacles,
-                    seed,
-                    frame_period_us,
-                    advice_period_ms,
-                } => {
-                    let _ = input_ready.send(Ok(()));
-                    let gen_ = TrafficGen::new(&gen_params, n_obstacles, seed);
-                    input_generated(
-                        gen_,
-                        frame_period_us,
-                        advice_period_ms,
-                        frame_w,
-                        advice_w,
-                        fb_r,
-                        shared,
-                    )
-                }
-            })
-            .map_err(spawn_err("input"))?;
-
-        // Output.
-        let output_ready = ready_tx.clone();
-        let publish = opts.publish;
-        let (p2, r2) = (cfg.ipc.prefix.clone(), cfg.ipc.root_path.clone());
-        let output_thread = std::thread::Builder::new()
-            .name("ctl-output".into())
-            .spawn_scoped(s, move || {
-                output(
-                    publish,
-                    &p2,
-                    &r2,
-                    cmd_rx,
-                    health_rx,
-                    fb_w,
-                    shared,
-                    output_ready,
-                )
-            })
-            .map_err(spawn_err("output"))?;
-
-        // Recorder.
+        let input = spawn_input(
+            s,
+            cfg,
+            opts,
+            gen_params,
+            (frame_w, advice_w, fb_r),
+            shared,
+            ready_tx.clone(),
+        )?;
+        let output = spawn_output(
+            s,
+            cfg,
+            opts,
+            (cmd_rx, health_rx, fb_w),
+            shared,
+            ready_tx.clone(),
+        )?;
         let recording = recorder.is_some();
-        let rec_thread = match recorder {
-            Some(w) => Some(
-                std::thread::Builder::new()
-                    .name("ctl-recorder".into())
-                    .spawn_scoped(s, move || recorder_loop(w, rec_rx, shared))
-                    .map_err(spawn_err("recorder"))?,
-            ),
+        let recorder = match recorder {
+            Some(w) => Some(spawn_recorder(s, w, rec_rx, shared)?),
             None => None,
         };
-
-        // Watchdog.
         let notifier = opts.notifier.clone();
-        let wd = if notifier.enabled() {
-            watchdog_interval()
-        } else {
-            None
-        };
-        let wd_thread = match wd {
-            Some(interval) => {
-                let n = notifier.clone();
-                Some(
-                    std::thread::Builder::new()
-                        .name("ctl-watchdog".into())
-                        .spawn_scoped(s, move || watchdog(n, interval, shared))
-                        .map_err(spawn_err("watchdog"))?,
-                )
-            }
-            None => None,
-        };
+        let watchdog = spawn_watchdog(s, &notifier, shared)?;
         drop(ready_tx);
-
-        // Wait for the ports (input and output) before starting the loop.
-        let mut port_err = None;
-        for _ in 0..2 {
-            match ready_rx.recv_timeout(Duration::from_secs(10)) {
-                Ok(Ok(())) => {}
-                Ok(Err(e)) => port_err = Some(e),
-                Err(e) => port_err = Some(RunError::PortThread(e)),
-            }
-        }
-        if let Some(e) = port_err {
-            shared.done.store(true, Ordering::Release);
-            return Err(e);
-        }
+        let workers = Workers {
+            input,
+            output,
+            recorder,
+            watchdog,
+        };
+        wait_for_ports(&ready_rx, shared)?;
 
         // The loop thread.
         let (setup_tx, setup_rx) = std::sync::mpsc::channel::<RtSetup>();
@@ -447,44 +343,249 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
                 )
             })
             .map_err(spawn_err("loop"))?;
-        let result = match setup_rx.recv() {
-            Ok(st) => match st.failures() {
-                Some(failures) if cfg.controller.require_realtime => {
-                    Err(RunError::RealtimeSetup { failures })
-                }
-                _ => {
-                    if let Err(e) = notifier.notify("READY=1") {
-                        tracing::warn!("sd_notify READY=1: {e}");
-                    }
-                    Ok(())
-                }
-            },
-            Err(_) => Err(RunError::LoopEndedDuringSetup),
-        };
+        let result = await_loop_setup(&setup_rx, cfg, &notifier);
         if result.is_err() {
             opts.stop.store(true, Ordering::Release);
         }
         let summary = rt_thread.join().map_err(|_| RunError::LoopPanicked)?;
-        if opts.stop.load(Ordering::Acquire) {
-            let _ = notifier.notify("STOPPING=1");
-        }
-        shared.done.store(true, Ordering::Release);
-        let _ = input_thread.join();
-        let _ = output_thread.join();
-        if let Some(t) = rec_thread {
-            let _ = t.join();
-        }
-        if let Some(t) = wd_thread {
-            let _ = t.join();
-        }
+        shut_down(workers, &notifier, opts, shared);
         result?;
-        let mut summary = summary;
-        summary.commands_published = shared.commands_published.load(Ordering::Acquire);
-        summary.health_published = shared.health_published.load(Ordering::Acquire);
-        summary.records_written = shared.records_written.load(Ordering::Acquire);
-        summary.records_dropped = shared.records_dropped.load(Ordering::Acquire);
-        Ok(summary)
+        Ok(complete_summary(summary, shared))
     })
+}
+
+/// Locks the process's memory when `controller.lock_memory` asks for it; an error only
+/// when that fails and `controller.require_realtime` is set.
+fn lock_memory(cfg: &Config) -> Result<RtSetup, RunError> {
+    let cc = &cfg.controller;
+    let mut setup = RtSetup::default();
+    if cc.lock_memory {
+        let r = rt::lock_memory();
+        if let Err(e) = &r {
+            tracing::error!("real-time set-up: {}", rt::error_chain(e));
+        }
+        setup.mlock = Some(r);
+    }
+    if cc.require_realtime
+        && let Some(Err(e)) = &setup.mlock
+    {
+        return Err(RunError::RealtimeRequired(e.clone()));
+    }
+    Ok(setup)
+}
+
+/// Creates the flight recording (`opts.record`, else `controller.recorder_path` if set)
+/// and writes its header; None when there is none.
+fn open_recording(
+    cfg: &Config,
+    opts: &RunOptions,
+    ctl: &Controller,
+    period_ns: u64,
+) -> Result<Option<RecordWriter<std::io::BufWriter<std::fs::File>>>, RunError> {
+    let cc = &cfg.controller;
+    let record_path = opts
+        .record
+        .clone()
+        .or_else(|| (!cc.recorder_path.is_empty()).then(|| PathBuf::from(&cc.recorder_path)));
+    let fingerprint = config_fingerprint(ctl.params(), ctl.limits());
+    let Some(p) = &record_path else {
+        return Ok(None);
+    };
+    let f = std::fs::File::create(p).map_err(|source| RunError::CreateRecording {
+        path: p.display().to_string(),
+        source,
+    })?;
+    let w = std::io::BufWriter::with_capacity(1 << 20, f);
+    RecordWriter::new(w, &Header::new(fingerprint, period_ns, rt::now_ns()))
+        .map(Some)
+        .map_err(|source| RunError::WriteRecordingHeader {
+            path: p.display().to_string(),
+            source,
+        })
+}
+
+/// The threads other than the loop, joined by [`shut_down`].
+struct Workers<'scope> {
+    input: ScopedJoinHandle<'scope, ()>,
+    output: ScopedJoinHandle<'scope, ()>,
+    recorder: Option<ScopedJoinHandle<'scope, ()>>,
+    watchdog: Option<ScopedJoinHandle<'scope, ()>>,
+}
+
+/// Starts the input thread (the iceoryx2 subscribers or the traffic generator); it
+/// reports on `ready` once its ports are open.
+fn spawn_input<'scope>(
+    s: &'scope Scope<'scope, '_>,
+    cfg: &Config,
+    opts: &RunOptions,
+    gen_params: Params,
+    (frame_w, advice_w, fb_r): (
+        Writer<TrafficFrame>,
+        Writer<LambdaAdvice>,
+        Reader<ControlCommand>,
+    ),
+    shared: &'scope Shared,
+    ready: Sender<Result<(), RunError>>,
+) -> Result<ScopedJoinHandle<'scope, ()>, RunError> {
+    let input = opts.input;
+    let ipc_prefix = cfg.ipc.prefix.clone();
+    let ipc_root = cfg.ipc.root_path.clone();
+    std::thread::Builder::new()
+        .name("ctl-input".into())
+        .spawn_scoped(s, move || match input {
+            InputKind::Ipc => input_ipc(&ipc_prefix, &ipc_root, frame_w, advice_w, shared, ready),
+            InputKind::Generated {
+                n_obstacles,
+                seed,
+                frame_period_us,
+                advice_period_ms,
+            } => {
+                let _ = ready.send(Ok(()));
+                let gen_ = TrafficGen::new(&gen_params, n_obstacles, seed);
+                input_generated(
+                    gen_,
+                    frame_period_us,
+                    advice_period_ms,
+                    frame_w,
+                    advice_w,
+                    fb_r,
+                    shared,
+                )
+            }
+        })
+        .map_err(spawn_err("input"))
+}
+
+/// Starts the output thread (publishes the commands and health records); it reports on
+/// `ready` once its ports are open.
+fn spawn_output<'scope>(
+    s: &'scope Scope<'scope, '_>,
+    cfg: &Config,
+    opts: &RunOptions,
+    (cmd_rx, health_rx, fb_w): (
+        Consumer<'scope, ControlCommand>,
+        Consumer<'scope, Health>,
+        Writer<ControlCommand>,
+    ),
+    shared: &'scope Shared,
+    ready: Sender<Result<(), RunError>>,
+) -> Result<ScopedJoinHandle<'scope, ()>, RunError> {
+    let publish = opts.publish;
+    let (p2, r2) = (cfg.ipc.prefix.clone(), cfg.ipc.root_path.clone());
+    std::thread::Builder::new()
+        .name("ctl-output".into())
+        .spawn_scoped(s, move || {
+            output(publish, &p2, &r2, cmd_rx, health_rx, fb_w, shared, ready)
+        })
+        .map_err(spawn_err("output"))
+}
+
+/// Starts the recorder thread, which writes the flight records to `w`.
+fn spawn_recorder<'scope>(
+    s: &'scope Scope<'scope, '_>,
+    w: RecordWriter<std::io::BufWriter<std::fs::File>>,
+    rec_rx: Consumer<'scope, Record>,
+    shared: &'scope Shared,
+) -> Result<ScopedJoinHandle<'scope, ()>, RunError> {
+    std::thread::Builder::new()
+        .name("ctl-recorder".into())
+        .spawn_scoped(s, move || recorder_loop(w, rec_rx, shared))
+        .map_err(spawn_err("recorder"))
+}
+
+/// Starts the watchdog thread when the service manager asks for one (None: it does not).
+fn spawn_watchdog<'scope>(
+    s: &'scope Scope<'scope, '_>,
+    notifier: &Notifier,
+    shared: &'scope Shared,
+) -> Result<Option<ScopedJoinHandle<'scope, ()>>, RunError> {
+    let wd = if notifier.enabled() {
+        watchdog_interval()
+    } else {
+        None
+    };
+    match wd {
+        Some(interval) => {
+            let n = notifier.clone();
+            std::thread::Builder::new()
+                .name("ctl-watchdog".into())
+                .spawn_scoped(s, move || watchdog(n, interval, shared))
+                .map(Some)
+                .map_err(spawn_err("watchdog"))
+        }
+        None => Ok(None),
+    }
+}
+
+/// Waits for the input and output threads' ports before the loop starts; on a failure
+/// tells the other threads to end and returns it (the last one when both fail).
+fn wait_for_ports(
+    ready_rx: &Receiver<Result<(), RunError>>,
+    shared: &Shared,
+) -> Result<(), RunError> {
+    let mut port_err = None;
+    for _ in 0..2 {
+        match ready_rx.recv_timeout(Duration::from_secs(10)) {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => port_err = Some(e),
+            Err(e) => port_err = Some(RunError::PortThread(e)),
+        }
+    }
+    if let Some(e) = port_err {
+        shared.done.store(true, Ordering::Release);
+        return Err(e);
+    }
+    Ok(())
+}
+
+/// Waits for the loop thread's real-time set-up: an error when it failed and
+/// `controller.require_realtime` is set, or when the loop ended first; else tells the
+/// service manager READY=1.
+fn await_loop_setup(
+    setup_rx: &Receiver<RtSetup>,
+    cfg: &Config,
+    notifier: &Notifier,
+) -> Result<(), RunError> {
+    match setup_rx.recv() {
+        Ok(st) => match st.failures() {
+            Some(failures) if cfg.controller.require_realtime => {
+                Err(RunError::RealtimeSetup { failures })
+            }
+            _ => {
+                if let Err(e) = notifier.notify("READY=1") {
+                    tracing::warn!("sd_notify READY=1: {e}");
+                }
+                Ok(())
+            }
+        },
+        Err(_) => Err(RunError::LoopEndedDuringSetup),
+    }
+}
+
+/// After the loop has ended: tells the service manager STOPPING=1 on a requested stop,
+/// tells the other threads to end and joins them.
+fn shut_down(workers: Workers<'_>, notifier: &Notifier, opts: &RunOptions, shared: &Shared) {
+    if opts.stop.load(Ordering::Acquire) {
+        let _ = notifier.notify("STOPPING=1");
+    }
+    shared.done.store(true, Ordering::Release);
+    let _ = workers.input.join();
+    let _ = workers.output.join();
+    if let Some(t) = workers.recorder {
+        let _ = t.join();
+    }
+    if let Some(t) = workers.watchdog {
+        let _ = t.join();
+    }
+}
+
+/// The loop's summary with the other threads' figures.
+fn complete_summary(mut summary: RunSummary, shared: &Shared) -> RunSummary {
+    summary.commands_published = shared.commands_published.load(Ordering::Acquire);
+    summary.health_published = shared.health_published.load(Ordering::Acquire);
+    summary.records_written = shared.records_written.load(Ordering::Acquire);
+    summary.records_dropped = shared.records_dropped.load(Ordering::Acquire);
+    summary
 }
 
 fn new_hist() -> Histogram<u64> {
