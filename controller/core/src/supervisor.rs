@@ -969,3 +969,46 @@ fn llm_reason(
         | Err(LambdaIssue::WrongLength) => LREASON_UNSAFE,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mpc::NoClock;
+    use shm_types::OBJ_VALID;
+
+    /// A frame whose count (from shared memory) exceeds `MAX_OBSTACLES` is read up to
+    /// `MAX_OBSTACLES` entries and the excess is counted as dropped.
+    #[test]
+    fn declared_obstacles_beyond_capacity_are_counted() {
+        let p = Params::default();
+        let limits = Limits {
+            frame_stale_ns: 100_000_000,
+            advice_stale_ns: 500_000_000,
+            occluded_keep_ns: 2_000_000_000,
+            mrm_decel: 3.0,
+            mrm_wn: MRM_LATERAL_WN,
+        };
+        let mut ctl = Controller::new(&p, &limits);
+        // Every held entry is occluded for too long, so each is dropped too.
+        let lost = ObjectState {
+            age_ns: u64::MAX,
+            ..ObjectState::default()
+        };
+        let frame = TrafficFrame {
+            stamp_ns: 1_000,
+            n_obstacles: (MAX_OBSTACLES + 4) as u32,
+            ego: ObjectState {
+                flags: OBJ_VALID,
+                y: p.lane_centre(0),
+                vx: 10.0,
+                ..ObjectState::default()
+            },
+            obstacles: [lost; MAX_OBSTACLES],
+            ..TrafficFrame::default()
+        };
+        let mut out = ControlCommand::default();
+        ctl.step(Some(&frame), None, 1_000, &NoClock, &mut out);
+        assert_eq!(out.n_obstacles, 0);
+        assert_eq!(ctl.counters().obstacles_dropped, (MAX_OBSTACLES + 4) as u64);
+    }
+}
