@@ -318,31 +318,16 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
         };
         wait_for_ports(&ready_rx, shared)?;
 
-        // The loop thread.
-        let (setup_tx, setup_rx) = std::sync::mpsc::channel::<RtSetup>();
-        let cfg2 = cfg.clone();
-        let opts2 = opts.clone();
-        let ctl_ref = &mut ctl;
-        let setup_in = setup.clone();
-        let rt_thread = std::thread::Builder::new()
-            .name("ctl-rt".into())
-            .stack_size(8 << 20)
-            .spawn_scoped(s, move || {
-                rt_thread(
-                    &cfg2,
-                    &opts2,
-                    ctl_ref,
-                    setup_in,
-                    setup_tx,
-                    frame_r,
-                    advice_r,
-                    cmd_tx,
-                    health_tx,
-                    recording.then_some(rec_tx),
-                    shared,
-                )
-            })
-            .map_err(spawn_err("loop"))?;
+        let (rt_thread, setup_rx) = spawn_loop(
+            s,
+            cfg,
+            opts,
+            &mut ctl,
+            &setup,
+            (frame_r, advice_r),
+            (cmd_tx, health_tx, recording.then_some(rec_tx)),
+            shared,
+        )?;
         let result = await_loop_setup(&setup_rx, cfg, &notifier);
         if result.is_err() {
             opts.stop.store(true, Ordering::Release);
@@ -536,6 +521,40 @@ fn wait_for_ports(
         return Err(e);
     }
     Ok(())
+}
+
+/// Starts the loop thread; it sends the outcome of its real-time set-up on the returned
+/// receiver before its first cycle.
+#[allow(clippy::too_many_arguments)]
+fn spawn_loop<'scope>(
+    s: &'scope Scope<'scope, '_>,
+    cfg: &Config,
+    opts: &RunOptions,
+    ctl: &'scope mut Controller,
+    setup: &RtSetup,
+    (frame_r, advice_r): (Reader<TrafficFrame>, Reader<LambdaAdvice>),
+    (cmd_tx, health_tx, rec_tx): (
+        Producer<'scope, ControlCommand>,
+        Producer<'scope, Health>,
+        Option<Producer<'scope, Record>>,
+    ),
+    shared: &'scope Shared,
+) -> Result<(ScopedJoinHandle<'scope, RunSummary>, Receiver<RtSetup>), RunError> {
+    let (setup_tx, setup_rx) = std::sync::mpsc::channel::<RtSetup>();
+    let cfg2 = cfg.clone();
+    let opts2 = opts.clone();
+    let setup_in = setup.clone();
+    let rt_thread = std::thread::Builder::new()
+        .name("ctl-rt".into())
+        .stack_size(8 << 20)
+        .spawn_scoped(s, move || {
+            rt_thread(
+                &cfg2, &opts2, ctl, setup_in, setup_tx, frame_r, advice_r, cmd_tx, health_tx,
+                rec_tx, shared,
+            )
+        })
+        .map_err(spawn_err("loop"))?;
+    Ok((rt_thread, setup_rx))
 }
 
 /// Waits for the loop thread's real-time set-up: an error when it failed and
