@@ -1,18 +1,251 @@
-//! A tiny OpenAI-compatible Chat Completions server on 127.0.0.1 for the system tests.
+//! A tiny OpenAI-compatible Chat Completions server on 127.0.0.1 (a free port) for tests,
+//! in two modes that share the HTTP reading and writing:
 //!
-//! It reads the scene from the bridge's prompt (the `Ego vehicle:` and `- id N:` lines of
-//! `prompts/lambda.txt`), computes the controller library's rules vector for it
-//! (`controller::lambda::rules_lambda`) and answers, depending on its [`Mode`], with that
-//! vector, with its opposite, or not at all (accepts the request and never answers).
+//! - [`serve`]: a scripted sequence of [`Act`]s, one per connection (reply with a status,
+//!   headers and body; hang; drip newlines), recording every request it saw ([`Seen`]).
+//! - [`FakeLlm`]: reads the scene from the bridge's prompt (the `Ego vehicle:` and
+//!   `- id N:` lines of `prompts/lambda.txt`), computes corra_core's rules vector for it
+//!   (`corra_core::lambda::rules_lambda`) and answers, depending on its [`Mode`], with that
+//!   vector, with its opposite, or not at all (accepts the request and never answers).
 
 use serde_json::{Value, json};
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{BufRead, BufReader, Write};
 use std::net::{TcpListener, TcpStream};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::time::Duration;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
-/// What the server answers.
+/// One HTTP request: the request line and headers, and the `Content-Length` body.
+#[derive(Debug, Clone)]
+pub struct Request {
+    pub head: String,
+    pub body: Vec<u8>,
+}
+
+/// Reads one HTTP request; `None` at end of stream, on a read error or timeout.
+fn read_request(r: &mut impl BufRead) -> Option<Request> {
+    let mut head = String::new();
+    let mut len = 0usize;
+    loop {
+        let mut line = String::new();
+        if r.read_line(&mut line).ok()? == 0 {
+            return None;
+        }
+        if line == "\r\n" || line == "\n" {
+            head.push_str(&line);
+            break;
+        }
+        if let Some((k, v)) = line.split_once(':')
+            && k.trim().eq_ignore_ascii_case("content-length")
+        {
+            len = v.trim().parse().ok()?;
+        }
+        head.push_str(&line);
+    }
+    let mut body = vec![0u8; len];
+    r.read_exact(&mut body).ok()?;
+    Some(Request { head, body })
+}
+
+/// The reason phrase of an HTTP status code.
+fn reason(status: u16) -> &'static str {
+    match status {
+        200 => "OK",
+        400 => "Bad Request",
+        401 => "Unauthorized",
+        403 => "Forbidden",
+        404 => "Not Found",
+        429 => "Too Many Requests",
+        500 => "Internal Server Error",
+        502 => "Bad Gateway",
+        503 => "Service Unavailable",
+        _ => "Status",
+    }
+}
+
+/// Writes a response head: status line, JSON content type, `headers`, blank line.
+fn write_head(
+    w: &mut impl Write,
+    status: u16,
+    headers: &[(String, String)],
+) -> std::io::Result<()> {
+    let mut out = format!(
+        "HTTP/1.1 {status} {}\r\nContent-Type: application/json\r\n",
+        reason(status)
+    );
+    for (k, v) in headers {
+        out.push_str(&format!("{k}: {v}\r\n"));
+    }
+    out.push_str("\r\n");
+    w.write_all(out.as_bytes())
+}
+
+/// Writes a whole response with its `Content-Length`; `close` adds `Connection: close`.
+fn write_response(
+    w: &mut impl Write,
+    status: u16,
+    headers: &[(String, String)],
+    body: &[u8],
+    close: bool,
+) -> std::io::Result<()> {
+    let mut all = vec![("Content-Length".to_string(), body.len().to_string())];
+    if close {
+        all.push(("Connection".to_string(), "close".to_string()));
+    }
+    all.extend_from_slice(headers);
+    write_head(w, status, &all)?;
+    w.write_all(body)?;
+    w.flush()
+}
+
+/// A loopback listener whose accept loop hands each connection, with its index, to a
+/// handler thread; stops accepting on drop.
+struct Listener {
+    port: u16,
+    stop: Arc<AtomicBool>,
+    accept: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Listener {
+    fn start(
+        handle: impl Fn(usize, TcpStream, &Arc<AtomicBool>) + Clone + Send + 'static,
+    ) -> std::io::Result<Self> {
+        let listener = TcpListener::bind("127.0.0.1:0")?;
+        let port = listener.local_addr()?.port();
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = stop.clone();
+        let accept = std::thread::spawn(move || {
+            for (i, conn) in listener.incoming().enumerate() {
+                if s.load(Ordering::Relaxed) {
+                    break;
+                }
+                let Ok(conn) = conn else { continue };
+                let (handle, s) = (handle.clone(), s.clone());
+                std::thread::spawn(move || handle(i, conn, &s));
+            }
+        });
+        Ok(Self {
+            port,
+            stop,
+            accept: Some(accept),
+        })
+    }
+
+    /// `http://127.0.0.1:PORT/v1`, a provider's `base_url`.
+    fn base_url(&self) -> String {
+        format!("http://127.0.0.1:{}/v1", self.port)
+    }
+}
+
+impl Drop for Listener {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        // Wake the accept loop.
+        let _ = TcpStream::connect(("127.0.0.1", self.port));
+        if let Some(h) = self.accept.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// What the scripted server does with one connection.
+#[derive(Debug, Clone)]
+pub enum Act {
+    /// Answer with a status, extra headers and a body, then close.
+    Reply(u16, Vec<(String, String)>, Vec<u8>),
+    /// Accept, read the request, never answer (hold the socket up to 30 s).
+    Hang,
+    /// Send 200 headers with no length, then a newline every 50 ms for up to 30 s.
+    Drip,
+}
+
+/// A reply with this status and JSON body.
+pub fn json_reply(status: u16, body: &Value) -> Act {
+    Act::Reply(status, vec![], body.to_string().into_bytes())
+}
+
+/// A chat completion with this content and finish reason.
+pub fn completion(content: Value, finish: &str) -> Value {
+    json!({
+        "id": "chatcmpl-1", "object": "chat.completion", "created": 1, "model": "recorded",
+        "choices": [{"index": 0, "finish_reason": finish,
+                     "message": {"role": "assistant", "content": content}}],
+        "usage": {"prompt_tokens": 321, "completion_tokens": 45, "total_tokens": 366}
+    })
+}
+
+/// One request the scripted server received.
+#[derive(Debug, Clone)]
+pub struct Seen {
+    pub head: String,
+    pub body: String,
+    pub at: Instant,
+}
+
+/// A running scripted server; stops accepting on drop.
+pub struct Server {
+    pub base_url: String,
+    pub seen: Arc<Mutex<Vec<Seen>>>,
+    _listener: Listener,
+}
+
+/// Serves `script` one entry per connection (the last entry repeats).
+pub fn serve(script: Vec<Act>) -> Server {
+    assert!(!script.is_empty(), "a script needs at least one act");
+    let seen = Arc::new(Mutex::new(Vec::new()));
+    let (script, seen2) = (Arc::new(script), seen.clone());
+    let listener = Listener::start(move |i, stream, _| {
+        let act = script[i.min(script.len() - 1)].clone();
+        act_on(stream, act, &seen2);
+    })
+    .expect("bind the scripted server");
+    Server {
+        base_url: listener.base_url(),
+        seen,
+        _listener: listener,
+    }
+}
+
+fn act_on(stream: TcpStream, act: Act, seen: &Mutex<Vec<Seen>>) {
+    if stream
+        .set_read_timeout(Some(Duration::from_secs(5)))
+        .is_err()
+    {
+        return;
+    }
+    let Ok(mut s) = stream.try_clone() else {
+        return;
+    };
+    let Some(req) = read_request(&mut BufReader::new(stream)) else {
+        return;
+    };
+    seen.lock().expect("seen lock").push(Seen {
+        head: req.head,
+        body: String::from_utf8_lossy(&req.body).to_string(),
+        at: Instant::now(),
+    });
+    match act {
+        Act::Reply(status, headers, body) => {
+            let _ = write_response(&mut s, status, &headers, &body, true);
+        }
+        Act::Hang => std::thread::sleep(Duration::from_secs(30)),
+        Act::Drip => {
+            let close = [("Connection".to_string(), "close".to_string())];
+            if write_head(&mut s, 200, &close).is_err() {
+                return;
+            }
+            let end = Instant::now() + Duration::from_secs(30);
+            while Instant::now() < end {
+                if s.write_all(b"\n").is_err() || s.flush().is_err() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+    }
+}
+
+/// What the rules-vector server answers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
     /// The rules' vector for the prompt's scene.
@@ -23,20 +256,18 @@ pub enum Mode {
     Hang,
 }
 
-/// A running fake LLM server; stops on drop.
+/// A running rules-vector server; stops on drop.
 pub struct FakeLlm {
-    port: u16,
-    stop: Arc<AtomicBool>,
     requests: Arc<AtomicU64>,
     answers: Arc<AtomicU64>,
-    accept: Option<std::thread::JoinHandle<()>>,
+    listener: Listener,
 }
 
 /// One scene parsed from a prompt.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PromptScene {
-    pub ego: controller::State,
-    pub obstacles: Vec<controller::Obstacle>,
+    pub ego: corra_core::State,
+    pub obstacles: Vec<corra_core::Obstacle>,
 }
 
 /// Parses `x = 1.00, y = 2.00, vx = ..., vy = ..., ax = ..., ay = ...`.
@@ -66,7 +297,7 @@ pub fn parse_prompt(prompt: &str) -> Option<PromptScene> {
         } else if let Some(rest) = line.strip_prefix("- id ") {
             let (id, rest) = rest.split_once(':')?;
             let v = parse_vehicle(rest)?;
-            obstacles.push(controller::Obstacle {
+            obstacles.push(corra_core::Obstacle {
                 id: id.trim().parse().ok()?,
                 x: v[0],
                 y: v[1],
@@ -85,11 +316,11 @@ pub fn parse_prompt(prompt: &str) -> Option<PromptScene> {
 /// The `(id, lambda)` answer of `mode` for `scene` (None for `Hang`).
 pub fn answer_for(
     mode: Mode,
-    p: &controller::Params,
+    p: &corra_core::Params,
     scene: &PromptScene,
 ) -> Option<Vec<(u32, i32)>> {
     let mut rules = vec![0i8; scene.obstacles.len()];
-    controller::lambda::rules_lambda(p, &scene.ego, &scene.obstacles, &mut rules);
+    corra_core::lambda::rules_lambda(p, &scene.ego, &scene.obstacles, &mut rules);
     let sign = match mode {
         Mode::Rules => 1,
         Mode::Opposite => -1,
@@ -108,35 +339,22 @@ pub fn answer_for(
 impl FakeLlm {
     /// Starts the server on a free loopback port. `params` are the problem parameters of
     /// the sandbox config (the rules need the road and vehicle sizes).
-    pub fn start(mode: Mode, params: controller::Params) -> std::io::Result<Self> {
-        let listener = TcpListener::bind("127.0.0.1:0")?;
-        let port = listener.local_addr()?.port();
-        let stop = Arc::new(AtomicBool::new(false));
+    pub fn start(mode: Mode, params: corra_core::Params) -> std::io::Result<Self> {
         let requests = Arc::new(AtomicU64::new(0));
         let answers = Arc::new(AtomicU64::new(0));
-        let (s, r, a) = (stop.clone(), requests.clone(), answers.clone());
-        let accept = std::thread::spawn(move || {
-            for conn in listener.incoming() {
-                if s.load(Ordering::Relaxed) {
-                    break;
-                }
-                let Ok(conn) = conn else { continue };
-                let (s, r, a, p) = (s.clone(), r.clone(), a.clone(), params);
-                std::thread::spawn(move || serve(conn, mode, &p, &s, &r, &a));
-            }
-        });
+        let (r, a) = (requests.clone(), answers.clone());
+        let listener =
+            Listener::start(move |_, conn, stop| answer_on(conn, mode, &params, stop, &r, &a))?;
         Ok(Self {
-            port,
-            stop,
             requests,
             answers,
-            accept: Some(accept),
+            listener,
         })
     }
 
     /// `http://127.0.0.1:PORT/v1`, the provider's `base_url`.
     pub fn base_url(&self) -> String {
-        format!("http://127.0.0.1:{}/v1", self.port)
+        self.listener.base_url()
     }
 
     /// Requests received so far.
@@ -160,45 +378,12 @@ impl FakeLlm {
     }
 }
 
-impl Drop for FakeLlm {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        // Wake the accept loop.
-        let _ = TcpStream::connect(("127.0.0.1", self.port));
-        if let Some(h) = self.accept.take() {
-            let _ = h.join();
-        }
-    }
-}
-
-/// Reads one HTTP request (head and `Content-Length` body); `None` at end of stream.
-fn read_request(r: &mut BufReader<TcpStream>) -> Option<(String, Vec<u8>)> {
-    let mut head = String::new();
-    let mut len = 0usize;
-    loop {
-        let mut line = String::new();
-        if r.read_line(&mut line).ok()? == 0 {
-            return None;
-        }
-        if line == "\r\n" || line == "\n" {
-            break;
-        }
-        if let Some((k, v)) = line.split_once(':')
-            && k.trim().eq_ignore_ascii_case("content-length")
-        {
-            len = v.trim().parse().ok()?;
-        }
-        head.push_str(&line);
-    }
-    let mut body = vec![0u8; len];
-    r.read_exact(&mut body).ok()?;
-    Some((head, body))
-}
-
-fn serve(
+/// Answers the requests of one connection (kept alive) until the client closes or the
+/// server stops.
+fn answer_on(
     conn: TcpStream,
     mode: Mode,
-    p: &controller::Params,
+    p: &corra_core::Params,
     stop: &AtomicBool,
     requests: &AtomicU64,
     answers: &AtomicU64,
@@ -209,7 +394,7 @@ fn serve(
     let mut r = BufReader::new(conn);
     while !stop.load(Ordering::Relaxed) {
         // Blocks until the next request; the client closing (or being killed) ends it.
-        let Some((_head, body)) = read_request(&mut r) else {
+        let Some(req) = read_request(&mut r) else {
             return;
         };
         requests.fetch_add(1, Ordering::Relaxed);
@@ -219,16 +404,11 @@ fn serve(
             }
             return;
         }
-        let (status, reply) = match reply_for(mode, p, &body) {
-            Ok(v) => ("200 OK", v),
-            Err(e) => ("400 Bad Request", json!({"error": {"message": e}})),
+        let (status, reply) = match reply_for(mode, p, &req.body) {
+            Ok(v) => (200, v),
+            Err(e) => (400, json!({"error": {"message": e}})),
         };
-        let text = reply.to_string();
-        let msg = format!(
-            "HTTP/1.1 {status}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{text}",
-            text.len()
-        );
-        if out.write_all(msg.as_bytes()).is_err() {
+        if write_response(&mut out, status, &[], reply.to_string().as_bytes(), false).is_err() {
             return;
         }
         answers.fetch_add(1, Ordering::Relaxed);
@@ -236,7 +416,7 @@ fn serve(
 }
 
 /// The chat completion answering a request body.
-fn reply_for(mode: Mode, p: &controller::Params, body: &[u8]) -> Result<Value, String> {
+fn reply_for(mode: Mode, p: &corra_core::Params, body: &[u8]) -> Result<Value, String> {
     let req: Value = serde_json::from_slice(body).map_err(|e| format!("bad json: {e}"))?;
     let prompt: String = req["messages"]
         .as_array()
@@ -268,6 +448,7 @@ fn reply_for(mode: Mode, p: &controller::Params, body: &[u8]) -> Result<Value, S
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::io::Read;
 
     #[test]
     fn parses_the_bridge_prompt_lines() {
@@ -287,12 +468,12 @@ mod tests {
 
     #[test]
     fn opposite_is_the_negated_rules_vector_and_matches_the_static_rule_on_two_lanes() {
-        let p = controller::Params::default();
+        let p = corra_core::Params::default();
         let half = (p.y_lo() + p.y_hi()) / 2.0;
         let scene = PromptScene {
             ego: [0.0, p.lane_centre(0), 20.0, 0.0],
             obstacles: vec![
-                controller::Obstacle {
+                corra_core::Obstacle {
                     id: 1,
                     x: 60.0,
                     y: p.lane_centre(0),
@@ -300,7 +481,7 @@ mod tests {
                     vy: 0.0,
                     ax: 0.0,
                 },
-                controller::Obstacle {
+                corra_core::Obstacle {
                     id: 2,
                     x: 90.0,
                     y: p.y_hi() - 0.5,
@@ -328,9 +509,9 @@ mod tests {
 
     #[test]
     fn server_answers_a_chat_completion_with_the_rules_vector() {
-        let p = controller::Params::default();
+        let p = corra_core::Params::default();
         let srv = FakeLlm::start(Mode::Rules, p).unwrap();
-        let mut s = TcpStream::connect(("127.0.0.1", srv.port)).unwrap();
+        let mut s = TcpStream::connect(("127.0.0.1", srv.listener.port)).unwrap();
         let body = json!({"model": "fake", "messages": [{"role": "user", "content":
             "Ego vehicle: x = 0.00, y = 2.00, vx = 20.00, vy = 0.00, ax = 0.00, ay = 0.00\n- id 4: x = 50.00, y = 2.00, vx = 10.00, vy = 0.00, ax = 0.00, ay = 0.00"}]})
         .to_string();
