@@ -10,8 +10,8 @@ use shm_types::{
     REASON_LLM_TIMEOUT, REASON_NO_LLM_CONFIGURED, REASON_OK, ascii_str,
 };
 use std::time::{Duration, Instant};
-use support::sandbox::{Sandbox, World, scene_a};
-use support::{Act, completion, json_reply, serve};
+use support::{BRIDGE, Sandbox, World, scene_a};
+use system_tests::fake_llm::{Act, completion, json_reply, serve};
 
 fn pairs(a: &shm_types::LambdaAdvice) -> Vec<(u32, i32)> {
     a.entries()
@@ -32,12 +32,12 @@ fn rules_a() -> Vec<(u32, i32)> {
 
 #[test]
 fn rules_provider_publishes_rules_advice_with_heartbeats_and_stops_on_sigterm() {
-    let mut sb = Sandbox::new(
+    let mut sb = Sandbox::with_overrides(
         "rules",
         "[llm]\nprovider = \"rules\"\nheartbeat_hz = 20.0\nmin_period_ms = 100\n",
     );
     let world = World::new(&sb);
-    sb.spawn_bridge(&[], &[]);
+    sb.spawn_bin("llm-bridge", BRIDGE, &[], &[]);
     let t = Instant::now();
     let mut seq = 0;
     // Frames go out whether advice comes or not: there is none before the first decision.
@@ -51,7 +51,7 @@ fn rules_provider_publishes_rules_advice_with_heartbeats_and_stops_on_sigterm() 
         },
         |a| a.decision_seq >= 1,
     );
-    let a = got.unwrap_or_else(|| panic!("no rules advice; log:\n{}", sb.log()));
+    let a = got.unwrap_or_else(|| panic!("no rules advice; log:\n{}", sb.log("llm-bridge")));
     assert_eq!(a.source, ADVICE_RULES);
     assert_eq!(a.reason, REASON_NO_LLM_CONFIGURED);
     assert_eq!(pairs(&a), rules_a());
@@ -82,8 +82,13 @@ fn rules_provider_publishes_rules_advice_with_heartbeats_and_stops_on_sigterm() 
     assert_eq!(h.get("queries"), Some(0.0));
     assert!(h.get("latency_p99_ms").is_some() && h.get("rej_timeout").is_some());
 
-    let (code, took) = sb.terminate(Duration::from_secs(3));
-    assert_eq!(code, Some(0), "exit after SIGTERM; log:\n{}", sb.log());
+    let (code, took) = sb.terminate("llm-bridge", Duration::from_secs(3));
+    assert_eq!(
+        code,
+        Some(0),
+        "exit after SIGTERM; log:\n{}",
+        sb.log("llm-bridge")
+    );
     assert!(took < Duration::from_secs(1), "{took:?}");
 }
 
@@ -111,7 +116,7 @@ fn llm_advice_fallbacks_and_the_decision_log() {
         "stop",
     );
     let server = serve(vec![json_reply(200, &good), json_reply(200, &bad)]);
-    let mut sb = Sandbox::new("llm", "");
+    let mut sb = Sandbox::with_overrides("llm", "");
     let log_path = sb.dir.join("decisions.jsonl");
     std::fs::write(
         &sb.config_path,
@@ -123,7 +128,12 @@ fn llm_advice_fallbacks_and_the_decision_log() {
     )
     .unwrap();
     let world = World::new(&sb);
-    sb.spawn_bridge(&[], &[("CORRA_TEST_KEY", "sk-process-test")]);
+    sb.spawn_bin(
+        "llm-bridge",
+        BRIDGE,
+        &[],
+        &[("CORRA_TEST_KEY", "sk-process-test")],
+    );
     world.frames.send_copy(scene_a(1)).unwrap();
     let t = Instant::now();
     let mut next_seq = 2;
@@ -139,7 +149,7 @@ fn llm_advice_fallbacks_and_the_decision_log() {
         || resend(&world),
         |a| a.source == ADVICE_LLM,
     );
-    let a = a.unwrap_or_else(|| panic!("no LLM advice; log:\n{}", sb.log()));
+    let a = a.unwrap_or_else(|| panic!("no LLM advice; log:\n{}", sb.log("llm-bridge")));
     assert_eq!(a.reason, REASON_OK);
     assert_eq!(
         pairs(&a),
@@ -153,7 +163,7 @@ fn llm_advice_fallbacks_and_the_decision_log() {
         || resend(&world),
         |a| a.source == ADVICE_FALLBACK,
     );
-    let f = f.unwrap_or_else(|| panic!("no fallback; log:\n{}", sb.log()));
+    let f = f.unwrap_or_else(|| panic!("no fallback; log:\n{}", sb.log("llm-bridge")));
     assert_eq!(f.reason, REASON_LLM_INVALID_ANSWER);
     assert!(
         ascii_str(&f.detail).starts_with("bad_value"),
@@ -183,7 +193,7 @@ fn llm_advice_fallbacks_and_the_decision_log() {
         "the last decision fell back"
     );
 
-    let (code, _) = sb.terminate(Duration::from_secs(3));
+    let (code, _) = sb.terminate("llm-bridge", Duration::from_secs(3));
     assert_eq!(code, Some(0));
     let text = std::fs::read_to_string(&log_path).unwrap();
     let recs: Vec<Value> = text
@@ -203,7 +213,7 @@ fn llm_advice_fallbacks_and_the_decision_log() {
         recs.iter()
             .any(|r| r["verdict"] == "bad_value" && r["source"] == "fallback")
     );
-    assert!(!text.contains("sk-process-test") && !sb.log().contains("sk-process-test"));
+    assert!(!text.contains("sk-process-test") && !sb.log("llm-bridge").contains("sk-process-test"));
     // The key went in the Authorization header.
     let seen = server.seen.lock().unwrap();
     assert!(seen[0].head.contains("Bearer sk-process-test"));
@@ -232,7 +242,7 @@ fn good_answer() -> Act {
 fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
     // One answer, then every query hangs.
     let server = serve(vec![good_answer(), Act::Hang]);
-    let mut sb = Sandbox::new("hang", "");
+    let mut sb = Sandbox::with_overrides("hang", "");
     std::fs::write(
         &sb.config_path,
         format!(
@@ -243,7 +253,7 @@ fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
     )
     .unwrap();
     let world = World::new(&sb);
-    sb.spawn_bridge(&[], &[("CORRA_TEST_KEY", "k")]);
+    sb.spawn_bin("llm-bridge", BRIDGE, &[], &[("CORRA_TEST_KEY", "k")]);
     // The frame is republished (same seq) until the bridge's subscriber has connected.
     let (first, _) = world.advice_until_ticking(
         Duration::from_secs(10),
@@ -252,7 +262,8 @@ fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
         },
         |a| a.decision_seq >= 1,
     );
-    let first = first.unwrap_or_else(|| panic!("no first decision; log:\n{}", sb.log()));
+    let first =
+        first.unwrap_or_else(|| panic!("no first decision; log:\n{}", sb.log("llm-bridge")));
     assert_eq!(first.source, ADVICE_LLM);
 
     // A new frame: the second query hangs (deadline 2 s); the heartbeat of the first
@@ -265,7 +276,7 @@ fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
     assert!(
         n >= 15,
         "only {n} heartbeats in 1.5 s while the LLM hangs; log:\n{}",
-        sb.log()
+        sb.log("llm-bridge")
     );
     assert!(
         seen.iter()
@@ -284,15 +295,15 @@ fn heartbeats_go_on_while_the_llm_hangs_and_sigterm_does_not_wait_for_it() {
         world.frames.send_copy(scene_a(2)).unwrap();
         a.decision_seq > first.decision_seq
     });
-    let f = f.unwrap_or_else(|| panic!("no timeout fallback; log:\n{}", sb.log()));
+    let f = f.unwrap_or_else(|| panic!("no timeout fallback; log:\n{}", sb.log("llm-bridge")));
     assert_eq!((f.source, f.reason), (ADVICE_FALLBACK, REASON_LLM_TIMEOUT));
     assert_eq!(pairs(&f), rules_a());
 
     // A third query is in flight (new frame); SIGTERM ends the process at once.
     world.frames.send_copy(scene_a(3)).unwrap();
     std::thread::sleep(Duration::from_millis(300));
-    let (code, took) = sb.terminate(Duration::from_secs(3));
-    assert_eq!(code, Some(0), "log:\n{}", sb.log());
+    let (code, took) = sb.terminate("llm-bridge", Duration::from_secs(3));
+    assert_eq!(code, Some(0), "log:\n{}", sb.log("llm-bridge"));
     assert!(
         took < Duration::from_millis(800),
         "took {took:?} with a query in flight"
@@ -304,7 +315,7 @@ fn no_advice_is_published_before_the_first_decision() {
     // A restarted bridge must not replace the advice of the bridge before it (still fresh
     // in the controller) with a placeholder while its first query runs.
     let server = serve(vec![Act::Hang]);
-    let mut sb = Sandbox::new("first", "");
+    let mut sb = Sandbox::with_overrides("first", "");
     std::fs::write(
         &sb.config_path,
         format!(
@@ -315,14 +326,19 @@ fn no_advice_is_published_before_the_first_decision() {
     )
     .unwrap();
     let world = World::new(&sb);
-    sb.spawn_bridge(&[], &[("CORRA_TEST_KEY", "k")]);
+    sb.spawn_bin("llm-bridge", BRIDGE, &[], &[("CORRA_TEST_KEY", "k")]);
     // The bridge is up, sees frames and has asked the LLM...
     let h = world
         .health_until(Duration::from_secs(5), |h| {
             world.frames.send_copy(scene_a(1)).unwrap();
             h.get("frames_seen") >= Some(1.0) && !server.seen.lock().unwrap().is_empty()
         })
-        .unwrap_or_else(|| panic!("bridge not up or not asking; log:\n{}", sb.log()));
+        .unwrap_or_else(|| {
+            panic!(
+                "bridge not up or not asking; log:\n{}",
+                sb.log("llm-bridge")
+            )
+        });
     assert_eq!(
         h.get("decision_seq"),
         Some(0.0),
@@ -355,10 +371,15 @@ fn no_advice_is_published_before_the_first_decision() {
         },
         |_| true,
     );
-    let f = f.unwrap_or_else(|| panic!("no advice after the deadline; log:\n{}", sb.log()));
+    let f = f.unwrap_or_else(|| {
+        panic!(
+            "no advice after the deadline; log:\n{}",
+            sb.log("llm-bridge")
+        )
+    });
     assert_eq!(f.decision_seq, 1);
     assert_eq!((f.source, f.reason), (ADVICE_FALLBACK, REASON_LLM_TIMEOUT));
-    let (code, _) = sb.terminate(Duration::from_secs(3));
+    let (code, _) = sb.terminate("llm-bridge", Duration::from_secs(3));
     assert_eq!(code, Some(0));
 }
 
@@ -392,7 +413,7 @@ fn the_key_reaches_neither_the_decision_log_nor_the_bridge_log() {
         "stop",
     );
     let server = serve(vec![unauthorized, json_reply(200, &echo)]);
-    let mut sb = Sandbox::new("secret", "");
+    let mut sb = Sandbox::with_overrides("secret", "");
     let log_path = sb.dir.join("decisions.jsonl");
     std::fs::write(
         &sb.config_path,
@@ -405,7 +426,12 @@ fn the_key_reaches_neither_the_decision_log_nor_the_bridge_log() {
     )
     .unwrap();
     let world = World::new(&sb);
-    sb.spawn_bridge(&[], &[("CORRA_TEST_KEY", FAKE_KEY), ("RUST_LOG", "debug")]);
+    sb.spawn_bin(
+        "llm-bridge",
+        BRIDGE,
+        &[],
+        &[("CORRA_TEST_KEY", FAKE_KEY), ("RUST_LOG", "debug")],
+    );
     let t = Instant::now();
     let mut next_seq = 1;
     let (a, _) = world.advice_until_ticking(
@@ -418,8 +444,8 @@ fn the_key_reaches_neither_the_decision_log_nor_the_bridge_log() {
         },
         |a| a.source == ADVICE_LLM,
     );
-    a.unwrap_or_else(|| panic!("no LLM advice; log:\n{}", sb.log()));
-    let (code, _) = sb.terminate(Duration::from_secs(3));
+    a.unwrap_or_else(|| panic!("no LLM advice; log:\n{}", sb.log("llm-bridge")));
+    let (code, _) = sb.terminate("llm-bridge", Duration::from_secs(3));
     assert_eq!(code, Some(0));
     assert!(
         server.seen.lock().unwrap()[0]
@@ -448,7 +474,7 @@ fn the_key_reaches_neither_the_decision_log_nor_the_bridge_log() {
         assert!(v.contains("<redacted>"), "{field}: {v}");
     }
     assert!(key_pieces(&text).is_empty(), "decision log: {text}");
-    let log = sb.log();
+    let log = sb.log("llm-bridge");
     assert!(
         log.contains("<redacted>"),
         "the bridge logged the 401: {log}"
@@ -459,20 +485,14 @@ fn the_key_reaches_neither_the_decision_log_nor_the_bridge_log() {
 #[test]
 fn bad_start_up_input_is_refused_with_what_was_expected() {
     let run = |sb: &mut Sandbox, args: &[&str]| {
-        sb.spawn_bridge(args, &[]);
-        let c = sb.child.as_mut().unwrap();
-        let t = Instant::now();
-        let code = loop {
-            if let Some(s) = c.try_wait().unwrap() {
-                break s.code();
-            }
-            assert!(t.elapsed() < Duration::from_secs(5), "still running");
-            std::thread::sleep(Duration::from_millis(20));
-        };
-        sb.child = None;
-        (code, sb.log())
+        sb.spawn_bin("llm-bridge", BRIDGE, args, &[]);
+        let code = sb
+            .wait_exit("llm-bridge", Duration::from_secs(5))
+            .expect("still running")
+            .code();
+        (code, sb.log("llm-bridge"))
     };
-    let mut sb = Sandbox::new("badprov", "");
+    let mut sb = Sandbox::with_overrides("badprov", "");
     let (code, log) = run(&mut sb, &["--provider", "nope"]);
     assert_ne!(code, Some(0));
     assert!(
@@ -480,7 +500,7 @@ fn bad_start_up_input_is_refused_with_what_was_expected() {
         "{log}"
     );
 
-    let mut sb = Sandbox::new("badtpl", "");
+    let mut sb = Sandbox::with_overrides("badtpl", "");
     let tpl = sb.dir.join("prompt.txt");
     std::fs::write(&tpl, "lanes: {lanes}\n").unwrap();
     let text = std::fs::read_to_string(&sb.config_path).unwrap();
@@ -517,33 +537,33 @@ fn nodes(sb: &Sandbox) -> usize {
 
 #[test]
 fn the_last_process_to_exit_cleanly_removes_the_global_management_segment() {
-    let mut sb = Sandbox::new("gmgmt", "[llm]\nprovider = \"rules\"\n");
+    let mut sb = Sandbox::with_overrides("gmgmt", "[llm]\nprovider = \"rules\"\n");
     let world = World::new(&sb);
-    sb.spawn_bridge(&[], &[]);
+    sb.spawn_bin("llm-bridge", BRIDGE, &[], &[]);
     world
         .health_until(Duration::from_secs(5), |h| h.process == PROC_LLM_BRIDGE)
-        .unwrap_or_else(|| panic!("bridge not up; log:\n{}", sb.log()));
+        .unwrap_or_else(|| panic!("bridge not up; log:\n{}", sb.log("llm-bridge")));
     let global = |files: &[String]| files.iter().any(|f| f.ends_with(".global_mgmt"));
     assert!(global(&shm_files(&sb)), "{:?}", shm_files(&sb));
     // Not the last: the test's node still uses the domain, the segment stays.
-    let (code, _) = sb.terminate(Duration::from_secs(3));
+    let (code, _) = sb.terminate("llm-bridge", Duration::from_secs(3));
     assert_eq!(code, Some(0));
     assert!(global(&shm_files(&sb)), "{:?}", shm_files(&sb));
     drop(world);
     // The last: nothing of the prefix is left in /dev/shm.
-    sb.spawn_bridge(&[], &[]);
+    sb.spawn_bin("llm-bridge", BRIDGE, &[], &[]);
     let t = Instant::now();
     while nodes(&sb) == 0 {
         assert!(
             t.elapsed() < Duration::from_secs(5),
             "no bridge node; log:\n{}",
-            sb.log()
+            sb.log("llm-bridge")
         );
         std::thread::sleep(Duration::from_millis(20));
     }
     std::thread::sleep(Duration::from_millis(300));
-    let (code, _) = sb.terminate(Duration::from_secs(3));
-    assert_eq!(code, Some(0), "log:\n{}", sb.log());
+    let (code, _) = sb.terminate("llm-bridge", Duration::from_secs(3));
+    assert_eq!(code, Some(0), "log:\n{}", sb.log("llm-bridge"));
     assert_eq!(nodes(&sb), 0);
     assert!(
         shm_files(&sb).is_empty(),

@@ -21,7 +21,7 @@ use llm_bridge::secret::Secret;
 use llm_bridge::validate::RejectKind;
 use shm_types::{ADVICE_FALLBACK, ADVICE_LLM, REASON_LLM_INVALID_ANSWER, ascii_str};
 use std::time::Duration;
-use support::sandbox::{Sandbox, World, scene_a};
+use support::{BRIDGE, Sandbox, World, scene_a};
 
 const KEY: &str = "corra-local-test-key";
 
@@ -111,7 +111,7 @@ fn real_small_model_end_to_end() {
     );
 
     // 2. The real binary: a frame in, advice (or a fallback) out.
-    let mut sb = Sandbox::new(
+    let mut sb = Sandbox::with_overrides(
         "local",
         &format!(
             "[llm]\nprovider = \"local\"\nheartbeat_hz = 10.0\nmin_period_ms = 500\ndeadline_ms = 90000\n\
@@ -123,7 +123,7 @@ fn real_small_model_end_to_end() {
         ),
     );
     let world = World::new(&sb);
-    sb.spawn_bridge(&[], &[]);
+    sb.spawn_bin("llm-bridge", BRIDGE, &[], &[]);
     let (a, _) = world.advice_until_ticking(
         Duration::from_secs(120),
         || {
@@ -131,7 +131,7 @@ fn real_small_model_end_to_end() {
         },
         |a| a.decision_seq >= 1,
     );
-    let a = a.unwrap_or_else(|| panic!("no advice within 120 s; log:\n{}", sb.log()));
+    let a = a.unwrap_or_else(|| panic!("no advice within 120 s; log:\n{}", sb.log("llm-bridge")));
     eprintln!(
         "llm-bridge advice: source {} reason {} detail {:?} lambdas {:?}",
         a.source,
@@ -145,10 +145,15 @@ fn real_small_model_end_to_end() {
     assert!(a.entries().iter().all(|e| e.lambda == 1 || e.lambda == -1));
     match a.source {
         ADVICE_LLM => assert_eq!(ascii_str(&a.detail), "smollm2"),
-        ADVICE_FALLBACK => assert_eq!(a.reason, REASON_LLM_INVALID_ANSWER, "{}", sb.log()),
+        ADVICE_FALLBACK => assert_eq!(
+            a.reason,
+            REASON_LLM_INVALID_ANSWER,
+            "{}",
+            sb.log("llm-bridge")
+        ),
         s => panic!("unexpected advice source {s}"),
     }
-    let (code, _) = sb.terminate(Duration::from_secs(5));
+    let (code, _) = sb.terminate("llm-bridge", Duration::from_secs(5));
     assert_eq!(code, Some(0));
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,15 +1,13 @@
 //! Every provider flavour against a scripted local HTTP server: each recorded-style answer
 //! and each failure ends in the right verdict within its deadline.
 
-mod support;
-
 use corra_config::{OutputMode, ProviderConfig};
 use llm_bridge::client::{CallLimits, CallOutcome, Provider, ask};
 use llm_bridge::secret::Secret;
 use llm_bridge::validate::RejectKind;
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
-use support::{Act, completion, json_reply, serve};
+use system_tests::fake_llm::{Act, Server, completion, json_reply, serve};
 
 const IDS: [u32; 3] = [1, 2, 3];
 const KEY: &str = "sk-test-0123456789";
@@ -60,7 +58,7 @@ fn limits(deadline_ms: u64) -> CallLimits {
     }
 }
 
-fn run(flav: &str, script: Vec<Act>, deadline_ms: u64) -> (CallOutcome, Duration, support::Server) {
+fn run(flav: &str, script: Vec<Act>, deadline_ms: u64) -> (CallOutcome, Duration, Server) {
     let server = serve(script);
     let (cfg, key) = flavour(flav, &server.base_url);
     let provider = Provider::new(flav, cfg, Ok(key));

@@ -1,4 +1,5 @@
-//! A tiny scripted HTTP/1.1 server on 127.0.0.1 (port 0) for provider tests.
+//! The llm_bridge tests' side of the shared memory (frames out, advice and health in) and
+//! the contract's scene A; the sandbox and the scripted fake server are system_tests'.
 
 #![allow(dead_code)]
 #![allow(
@@ -9,143 +10,114 @@
     reason = "test helpers: a failed setup step fails the test"
 )]
 
-use std::io::{Read, Write};
-use std::net::{TcpListener, TcpStream};
-use std::sync::{Arc, Mutex};
+use shm_types::ipc::{self, Pub, Sub};
+use shm_types::{Health, LambdaAdvice, OBJ_VALID, ObjectState, TrafficFrame, service};
 use std::time::{Duration, Instant};
+pub use system_tests::Sandbox;
 
-/// What the server does with one connection.
-#[derive(Debug, Clone)]
-pub enum Act {
-    /// Answer with a status, extra headers and a body, then close.
-    Reply(u16, Vec<(String, String)>, Vec<u8>),
-    /// Accept, read the request, never answer (hold the socket up to 30 s).
-    Hang,
-    /// Send 200 headers with no length, then a newline every 50 ms for up to 30 s.
-    Drip,
+/// Path of the `llm-bridge` binary this crate built.
+pub const BRIDGE: &str = env!("CARGO_BIN_EXE_llm-bridge");
+
+/// The test's side of the shared memory: publishes frames, reads advice and health.
+pub struct World {
+    _node: iceoryx2::node::Node<ipc::Svc>,
+    pub frames: Pub<TrafficFrame>,
+    pub advice: Sub<LambdaAdvice>,
+    pub health: Sub<Health>,
 }
 
-pub fn json_reply(status: u16, body: &serde_json::Value) -> Act {
-    Act::Reply(status, vec![], body.to_string().into_bytes())
-}
-
-/// One received request.
-#[derive(Debug, Clone)]
-pub struct Seen {
-    pub head: String,
-    pub body: String,
-    pub at: Instant,
-}
-
-pub struct Server {
-    pub base_url: String,
-    pub seen: Arc<Mutex<Vec<Seen>>>,
-}
-
-/// Serves `script` one entry per connection (the last entry repeats).
-pub fn serve(script: Vec<Act>) -> Server {
-    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
-    let port = listener.local_addr().unwrap().port();
-    let seen = Arc::new(Mutex::new(Vec::new()));
-    let seen2 = seen.clone();
-    std::thread::spawn(move || {
-        let mut i = 0usize;
-        for conn in listener.incoming() {
-            let Ok(stream) = conn else { continue };
-            let act = script[i.min(script.len() - 1)].clone();
-            i += 1;
-            let seen = seen2.clone();
-            std::thread::spawn(move || handle(stream, act, seen));
+impl World {
+    pub fn new(sb: &Sandbox) -> Self {
+        let node = ipc::node("llm-bridge-test", &sb.ipc_config()).unwrap();
+        let frames = ipc::publisher::<TrafficFrame>(&node, service::TRAFFIC_FRAME).unwrap();
+        let advice = ipc::subscriber::<LambdaAdvice>(&node, service::LAMBDA_ADVICE).unwrap();
+        let health = ipc::subscriber::<Health>(&node, service::HEALTH).unwrap();
+        Self {
+            _node: node,
+            frames,
+            advice,
+            health,
         }
-    });
-    Server {
-        base_url: format!("http://127.0.0.1:{port}/v1"),
-        seen,
     }
-}
 
-fn read_request(s: &mut TcpStream) -> Option<(String, String)> {
-    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    let mut buf = Vec::new();
-    let mut chunk = [0u8; 4096];
-    let head_end = loop {
-        if let Some(p) = buf.windows(4).position(|w| w == b"\r\n\r\n") {
-            break p + 4;
-        }
-        let n = s.read(&mut chunk).ok()?;
-        if n == 0 {
-            return None;
-        }
-        buf.extend_from_slice(&chunk[..n]);
-    };
-    let head = String::from_utf8_lossy(&buf[..head_end]).to_string();
-    let len = head
-        .lines()
-        .find_map(|l| {
-            let (k, v) = l.split_once(':')?;
-            k.eq_ignore_ascii_case("content-length")
-                .then(|| v.trim().parse::<usize>().ok())
-                .flatten()
-        })
-        .unwrap_or(0);
-    while buf.len() < head_end + len {
-        let n = s.read(&mut chunk).ok()?;
-        if n == 0 {
-            break;
-        }
-        buf.extend_from_slice(&chunk[..n]);
+    /// Waits up to `timeout` for advice satisfying `pred`; returns every sample seen.
+    pub fn advice_until(
+        &self,
+        timeout: Duration,
+        pred: impl FnMut(&LambdaAdvice) -> bool,
+    ) -> (Option<LambdaAdvice>, Vec<(Instant, LambdaAdvice)>) {
+        self.advice_until_ticking(timeout, || {}, pred)
     }
-    let body = String::from_utf8_lossy(&buf[head_end..]).to_string();
-    Some((head, body))
-}
 
-fn handle(mut s: TcpStream, act: Act, seen: Arc<Mutex<Vec<Seen>>>) {
-    let Some((head, body)) = read_request(&mut s) else {
-        return;
-    };
-    seen.lock().unwrap().push(Seen {
-        head,
-        body,
-        at: Instant::now(),
-    });
-    match act {
-        Act::Reply(status, headers, body) => {
-            let mut out = format!(
-                "HTTP/1.1 {status} X\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n",
-                body.len()
-            );
-            for (k, v) in headers {
-                out.push_str(&format!("{k}: {v}\r\n"));
-            }
-            out.push_str("\r\n");
-            let _ = s.write_all(out.as_bytes());
-            let _ = s.write_all(&body);
-            let _ = s.flush();
-        }
-        Act::Hang => std::thread::sleep(Duration::from_secs(30)),
-        Act::Drip => {
-            let _ = s.write_all(
-                b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nConnection: close\r\n\r\n",
-            );
-            let end = Instant::now() + Duration::from_secs(30);
-            while Instant::now() < end {
-                if s.write_all(b"\n").is_err() || s.flush().is_err() {
-                    break;
+    /// [`World::advice_until`], calling `tick` every 5 ms whether advice came or not (to
+    /// publish frames: the bridge publishes no advice before its first decision).
+    pub fn advice_until_ticking(
+        &self,
+        timeout: Duration,
+        mut tick: impl FnMut(),
+        mut pred: impl FnMut(&LambdaAdvice) -> bool,
+    ) -> (Option<LambdaAdvice>, Vec<(Instant, LambdaAdvice)>) {
+        let t = Instant::now();
+        let mut seen = Vec::new();
+        while t.elapsed() < timeout {
+            tick();
+            if let Some(a) = ipc::take_latest(&self.advice) {
+                seen.push((Instant::now(), a));
+                if pred(&a) {
+                    return (Some(a), seen);
                 }
-                std::thread::sleep(Duration::from_millis(50));
             }
+            std::thread::sleep(Duration::from_millis(5));
         }
+        (None, seen)
+    }
+
+    /// Waits up to `timeout` for a health record satisfying `pred`.
+    pub fn health_until(
+        &self,
+        timeout: Duration,
+        pred: impl Fn(&Health) -> bool,
+    ) -> Option<Health> {
+        let t = Instant::now();
+        while t.elapsed() < timeout {
+            if let Some(h) = ipc::take_latest(&self.health)
+                && pred(&h)
+            {
+                return Some(h);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        None
     }
 }
 
-/// A chat completion with this content and finish reason.
-pub fn completion(content: serde_json::Value, finish: &str) -> serde_json::Value {
-    serde_json::json!({
-        "id": "chatcmpl-1", "object": "chat.completion", "created": 1, "model": "recorded",
-        "choices": [{"index": 0, "finish_reason": finish,
-                     "message": {"role": "assistant", "content": content}}],
-        "usage": {"prompt_tokens": 321, "completion_tokens": 45, "total_tokens": 366}
-    })
+/// The contract's scene A: ego bottom lane at 20 m/s; obstacles 1 (45, 10), 2 (55, 6),
+/// 3 (120, 2) at 10 m/s. The rules give (+1, +1, -1).
+pub fn scene_a(seq: u64) -> TrafficFrame {
+    let o = |id, x, y| ObjectState {
+        id,
+        x,
+        y,
+        vx: 10.0,
+        flags: OBJ_VALID,
+        ..Default::default()
+    };
+    let mut f = TrafficFrame {
+        seq,
+        vicon_frame: 1000 + seq,
+        stamp_ns: ipc::monotonic_ns(),
+        n_obstacles: 3,
+        ego: ObjectState {
+            x: 0.0,
+            y: 2.0,
+            vx: 20.0,
+            flags: OBJ_VALID,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    f.obstacles[0] = o(1, 45.0, 10.0);
+    f.obstacles[1] = o(2, 55.0, 6.0);
+    f.obstacles[2] = o(3, 120.0, 2.0);
+    f
 }
-
-pub mod sandbox;
