@@ -12,6 +12,7 @@ use shm_types::{ControlCommand, LambdaAdvice, MODE_NORMAL, TrafficFrame, ipc, se
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
+use system_tests::Sandbox;
 
 #[global_allocator]
 static GLOBAL: CountingAlloc = CountingAlloc;
@@ -32,12 +33,12 @@ fn the_counter_sees_allocations_on_a_marked_thread() {
     .unwrap();
 }
 
-fn sandbox_config() -> (Config, String) {
-    let pid = std::process::id();
-    let root = format!("/tmp/corra-daemon-alloc-{pid}/");
+/// The loop's config in a sandbox: a 1 ms period, a short horizon and solver budget.
+fn sandbox_config() -> (Config, Sandbox) {
+    let sb = Sandbox::with_overrides("dalloc", "");
     let mut c = Config::default();
-    c.ipc.prefix = format!("corra_dalloc_{pid}_");
-    c.ipc.root_path = root.clone();
+    c.ipc.prefix = sb.prefix.clone();
+    c.ipc.root_path = sb.root_path();
     c.controller.period_us = 1000;
     c.controller.lock_memory = false;
     c.controller.frame_stale_ms = 100;
@@ -45,12 +46,12 @@ fn sandbox_config() -> (Config, String) {
     c.solver.max_iterations = 10;
     c.solver.time_budget_us = 600;
     c.validate().unwrap();
-    (c, root)
+    (c, sb)
 }
 
 #[test]
 fn real_loop_is_allocation_free_after_warm_up() {
-    let (cfg, root) = sandbox_config();
+    let (cfg, _sb) = sandbox_config();
     let p = Params::from_config(&cfg);
     let done = Arc::new(AtomicBool::new(false));
     let normal_seen = Arc::new(AtomicU64::new(0));
@@ -123,12 +124,6 @@ fn real_loop_is_allocation_free_after_warm_up() {
     let s = run(&cfg, &opts).unwrap();
     done.store(true, Ordering::Release);
     traffic.join().unwrap();
-    let _ = std::fs::remove_dir_all(&root);
-    for e in std::fs::read_dir("/dev/shm").unwrap().flatten() {
-        if e.file_name().to_string_lossy().starts_with(&cfg.ipc.prefix) {
-            let _ = std::fs::remove_file(e.path());
-        }
-    }
 
     eprintln!(
         "cycles {} frames {} advices {} normal {} min-risk {} published {} normal seen by test {} publishers {} wake p99 {} us compute p99 {} us skipped {}",

@@ -13,47 +13,17 @@ use shm_types::{
 use std::os::unix::net::UnixDatagram;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+use system_tests::Sandbox;
 
-struct Sandbox {
-    dir: std::path::PathBuf,
-    prefix: String,
-    root: String,
-}
-
-impl Sandbox {
-    fn new(name: &str) -> Self {
-        let pid = std::process::id();
-        let dir = std::env::temp_dir().join(format!("corra-dproc-{pid}-{name}"));
-        std::fs::create_dir_all(&dir).unwrap();
-        Self {
-            prefix: format!("corra_dproc_{pid}_{name}_"),
-            root: format!("{}/ipc/", dir.display()),
-            dir,
-        }
-    }
-
-    fn config(&self, extra: &str) -> (std::path::PathBuf, Config) {
-        let text = format!(
-            "[ipc]\nprefix = \"{}\"\nroot_path = \"{}\"\n\n[horizon]\nsteps = 16\n\n[controller]\nlock_memory = false\n{extra}\n",
-            self.prefix, self.root
-        );
-        let path = self.dir.join("c.toml");
-        std::fs::write(&path, &text).unwrap();
-        (path.clone(), Config::from_toml_str(&text, "test").unwrap())
-    }
-}
-
-impl Drop for Sandbox {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.dir);
-        if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-            for e in rd.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&self.prefix) {
-                    let _ = std::fs::remove_file(e.path());
-                }
-            }
-        }
-    }
+/// A sandbox whose config is 16 horizon steps, no memory locking and `extra` (more
+/// `[controller]` keys), with the config loaded.
+fn sandbox(tag: &str, extra: &str) -> (Sandbox, Config) {
+    let sb = Sandbox::with_overrides(
+        tag,
+        &format!("[horizon]\nsteps = 16\n\n[controller]\nlock_memory = false\n{extra}\n"),
+    );
+    let cfg = Config::load(&sb.config_path).unwrap();
+    (sb, cfg)
 }
 
 fn recv_until(rx: &UnixDatagram, want: &str, timeout: Duration) -> Vec<String> {
@@ -77,14 +47,14 @@ fn recv_until(rx: &UnixDatagram, want: &str, timeout: Duration) -> Vec<String> {
 
 #[test]
 fn daemon_notifies_systemd_publishes_and_stops_cleanly_on_sigterm() {
-    let sb = Sandbox::new("run");
-    let (cfg_path, cfg) = sb.config("");
+    let (sb, cfg) = sandbox("run", "");
+    let cfg_path = &sb.config_path;
     let sock = sb.dir.join("notify.sock");
     let rx = UnixDatagram::bind(&sock).unwrap();
     let rec = sb.dir.join("flight.rec");
     let mut child = Command::new(env!("CARGO_BIN_EXE_corra-controller"))
         .arg("--config")
-        .arg(&cfg_path)
+        .arg(cfg_path)
         .arg("--record")
         .arg(&rec)
         .env("NOTIFY_SOCKET", &sock)
@@ -198,7 +168,7 @@ fn daemon_notifies_systemd_publishes_and_stops_cleanly_on_sigterm() {
         .arg("replay")
         .arg(&rec)
         .arg("--config")
-        .arg(&cfg_path)
+        .arg(cfg_path)
         .output()
         .unwrap();
     assert_eq!(
@@ -211,12 +181,12 @@ fn daemon_notifies_systemd_publishes_and_stops_cleanly_on_sigterm() {
 
 #[test]
 fn require_realtime_refuses_to_start_when_set_up_fails() {
-    let sb = Sandbox::new("rt");
     // CPU 1023 does not exist here: the affinity call fails.
-    let (cfg_path, _) = sb.config("require_realtime = true\ncpu_affinity = [1023]");
+    let (sb, _) = sandbox("rt", "require_realtime = true\ncpu_affinity = [1023]");
+    let cfg_path = &sb.config_path;
     let out = Command::new(env!("CARGO_BIN_EXE_corra-controller"))
         .arg("--config")
-        .arg(&cfg_path)
+        .arg(cfg_path)
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
@@ -233,7 +203,7 @@ fn bad_command_lines_and_configs_are_clear_errors() {
     let out = Command::new(bin).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--config FILE is required"));
-    let sb = Sandbox::new("bad");
+    let sb = Sandbox::with_overrides("bad", "");
     let path = sb.dir.join("bad.toml");
     std::fs::write(&path, "[controller]\nperiod_us = 5\n").unwrap();
     let out = Command::new(bin)
@@ -253,14 +223,14 @@ fn bad_command_lines_and_configs_are_clear_errors() {
 
 #[test]
 fn failed_real_time_set_up_is_loud_in_log_and_health() {
-    let sb = Sandbox::new("degraded");
-    let (cfg_path, cfg) = sb.config("cpu_affinity = [1023]");
+    let (sb, cfg) = sandbox("degraded", "cpu_affinity = [1023]");
+    let cfg_path = &sb.config_path;
     let icfg = ipc::config(&cfg.ipc.prefix, &cfg.ipc.root_path).unwrap();
     let node = ipc::node("daemon-proc-degraded", &icfg).unwrap();
     let hsub = ipc::subscriber::<Health>(&node, service::HEALTH).unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_corra-controller"))
         .arg("--config")
-        .arg(&cfg_path)
+        .arg(cfg_path)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
