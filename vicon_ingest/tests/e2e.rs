@@ -14,62 +14,11 @@ use shm_types::{
     service,
 };
 use std::net::UdpSocket;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
+use system_tests::Sandbox;
 use vicon_ingest::datagram::{Encoder, RawObject, name_from_str};
-
-/// A temp dir with a unique iceoryx2 prefix and root path, removed on drop.
-struct Sandbox {
-    dir: PathBuf,
-    prefix: String,
-}
-
-impl Sandbox {
-    fn new(tag: &str) -> Self {
-        let prefix = format!("corra_it_{}_{tag}_", std::process::id());
-        let dir = std::env::temp_dir().join(format!("vicon_ingest_{}_{tag}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        Self { dir, prefix }
-    }
-
-    fn root(&self) -> String {
-        format!("{}/ipc/", self.dir.display())
-    }
-
-    fn write(&self, name: &str, text: &str) -> PathBuf {
-        let p = self.dir.join(name);
-        std::fs::write(&p, text).unwrap();
-        p
-    }
-
-    fn ipc_toml(&self) -> String {
-        format!(
-            "[ipc]\nprefix = \"{}\"\nroot_path = \"{}\"\n",
-            self.prefix,
-            self.root()
-        )
-    }
-
-    fn node(&self) -> iceoryx2::prelude::Node<ipc::Svc> {
-        let cfg = ipc::config(&self.prefix, &self.root()).unwrap();
-        ipc::node("e2e_test", &cfg).unwrap()
-    }
-}
-
-impl Drop for Sandbox {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.dir);
-        if let Ok(entries) = std::fs::read_dir("/dev/shm") {
-            for e in entries.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&self.prefix) {
-                    let _ = std::fs::remove_file(e.path());
-                }
-            }
-        }
-    }
-}
 
 struct Proc(Child);
 
@@ -151,7 +100,7 @@ speed = 9.0
 
 #[test]
 fn sim_mode_publishes_frames_that_match_the_scenario_and_follows_commands() {
-    let sb = Sandbox::new("sim");
+    let sb = Sandbox::with_overrides("sim", "");
     let scn = sb.write("scn.toml", SCENARIO);
     let cfg = sb.write(
         "corra.toml",
@@ -161,7 +110,7 @@ fn sim_mode_publishes_frames_that_match_the_scenario_and_follows_commands() {
             scn.display()
         ),
     );
-    let node = sb.node();
+    let node = sb.node("e2e_test");
     let frames = ipc::subscriber::<TrafficFrame>(&node, service::TRAFFIC_FRAME).unwrap();
     let truth = ipc::subscriber::<TrafficFrame>(&node, vicon_ingest::SIM_TRUTH_SERVICE).unwrap();
     let health = ipc::subscriber::<Health>(&node, service::HEALTH).unwrap();
@@ -313,7 +262,7 @@ fn wait_health(sub: &ipc::Sub<Health>, until: impl Fn(&Health) -> bool) -> Healt
 
 #[test]
 fn udp_mode_counts_bad_input_by_reason_records_and_replays() {
-    let sb = Sandbox::new("udp");
+    let sb = Sandbox::with_overrides("udp", "");
     let port = free_port();
     let cfg = sb.write(
         "corra.toml",
@@ -323,7 +272,7 @@ fn udp_mode_counts_bad_input_by_reason_records_and_replays() {
         ),
     );
     let log = sb.dir.join("rec.vdl");
-    let node = sb.node();
+    let node = sb.node("e2e_test");
     let frames = ipc::subscriber::<TrafficFrame>(&node, service::TRAFFIC_FRAME).unwrap();
     let health = ipc::subscriber::<Health>(&node, service::HEALTH).unwrap();
     let proc = Proc::start(&[
@@ -487,7 +436,7 @@ fn udp_mode_counts_bad_input_by_reason_records_and_replays() {
 fn sim_mode_runs_across_the_u32_frame_number_wrap_without_a_gap_or_a_restart() {
     // The simulator starts 100 frames (1 s) before the Tracker counter wraps.
     let first = u32::MAX - 99;
-    let sb = Sandbox::new("wrap");
+    let sb = Sandbox::with_overrides("wrap", "");
     let text = SCENARIO.replace(
         "duration_s = 30.0",
         &format!("duration_s = 2.5\nfirst_frame = {first}"),
@@ -501,7 +450,7 @@ fn sim_mode_runs_across_the_u32_frame_number_wrap_without_a_gap_or_a_restart() {
             scn.display()
         ),
     );
-    let node = sb.node();
+    let node = sb.node("e2e_test");
     let frames = ipc::subscriber::<TrafficFrame>(&node, service::TRAFFIC_FRAME).unwrap();
     let health = ipc::subscriber::<Health>(&node, service::HEALTH).unwrap();
     let proc = Proc::start(&["--config", cfg.to_str().unwrap()]);
