@@ -6,67 +6,26 @@ use shm_types::{
     ControlCommand, Health, MODE_NORMAL, PROC_CONTROLLER, PROC_LLM_BRIDGE, PROC_VICON_INGEST,
     STATE_DEGRADED, STATE_RUNNING, TrafficFrame, service,
 };
-use std::path::PathBuf;
 use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
+use system_tests::Sandbox;
 
-struct Sandbox {
-    dir: PathBuf,
-    prefix: String,
-    root: String,
-    config: PathBuf,
-}
-
-impl Sandbox {
-    fn new(tag: &str) -> Self {
-        let dir = std::env::temp_dir().join(format!("corra-top-{tag}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).expect("dir");
-        let prefix = format!("corra_toptest_{tag}_{}_", std::process::id());
-        let root = format!("{}/", dir.join("iox").display());
-        let config = dir.join("corra.toml");
-        std::fs::write(
-            &config,
-            format!("[ipc]\nprefix = \"{prefix}\"\nroot_path = \"{root}\"\n"),
-        )
-        .expect("config");
-        Self {
-            dir,
-            prefix,
-            root,
-            config,
-        }
-    }
-
-    fn top(&self, extra: &[&str]) -> (i32, String, String) {
-        let out = Command::new(env!("CARGO_BIN_EXE_corra"))
-            .arg("top")
-            .arg("--config")
-            .arg(&self.config)
-            .args(extra)
-            .output()
-            .expect("corra runs");
-        (
-            out.status.code().unwrap_or(-1),
-            String::from_utf8_lossy(&out.stdout).to_string(),
-            String::from_utf8_lossy(&out.stderr).to_string(),
-        )
-    }
-}
-
-impl Drop for Sandbox {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.dir);
-        if let Ok(d) = std::fs::read_dir("/dev/shm") {
-            for e in d.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&self.prefix) {
-                    let _ = std::fs::remove_file(e.path());
-                }
-            }
-        }
-    }
+/// Runs `corra top --config <sandbox config>` with `extra`; exit code, stdout, stderr.
+fn top(sb: &Sandbox, extra: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_corra"))
+        .arg("top")
+        .arg("--config")
+        .arg(&sb.config_path)
+        .args(extra)
+        .output()
+        .expect("corra runs");
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).to_string(),
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
 }
 
 /// Publishes health for `procs` (process code, state, metric value) plus frames and
@@ -76,7 +35,7 @@ fn publish(
     procs: Vec<(u32, u32, f64)>,
     stop: Arc<AtomicBool>,
 ) -> std::thread::JoinHandle<()> {
-    let cfg = ipc::config(&sb.prefix, &sb.root).expect("ipc config");
+    let cfg = sb.ipc_config();
     std::thread::spawn(move || {
         let node = ipc::node("top-test-publisher", &cfg).expect("node");
         let health: Vec<_> = procs
@@ -126,7 +85,7 @@ fn publish(
 
 #[test]
 fn once_json_shows_every_process_and_the_newest_command() {
-    let sb = Sandbox::new("all");
+    let sb = Sandbox::with_overrides("all", "");
     let stop = Arc::new(AtomicBool::new(false));
     let t = publish(
         &sb,
@@ -138,7 +97,7 @@ fn once_json_shows_every_process_and_the_newest_command() {
         Arc::clone(&stop),
     );
     std::thread::sleep(Duration::from_millis(300));
-    let (code, out, err) = sb.top(&["--once", "--json"]);
+    let (code, out, err) = top(&sb, &["--once", "--json"]);
     stop.store(true, Ordering::Relaxed);
     t.join().expect("publisher");
     assert_eq!(code, 0, "stdout:\n{out}\nstderr:\n{err}");
@@ -172,7 +131,7 @@ fn once_json_shows_every_process_and_the_newest_command() {
         Arc::clone(&stop),
     );
     std::thread::sleep(Duration::from_millis(300));
-    let (code, out, err) = sb.top(&["--once", "--listen-ms", "600"]);
+    let (code, out, err) = top(&sb, &["--once", "--listen-ms", "600"]);
     stop.store(true, Ordering::Relaxed);
     t.join().expect("publisher");
     // Only the controller publishes now: the others are reported and the exit status is 2.
@@ -189,16 +148,16 @@ fn once_json_shows_every_process_and_the_newest_command() {
 
 #[test]
 fn missing_processes_and_bad_configs_are_reported() {
-    let sb = Sandbox::new("none");
-    let (code, out, _) = sb.top(&["--once", "--json", "--listen-ms", "300"]);
+    let sb = Sandbox::with_overrides("none", "");
+    let (code, out, _) = top(&sb, &["--once", "--json", "--listen-ms", "300"]);
     assert_eq!(code, 2);
     let v: serde_json::Value = serde_json::from_str(&out).expect("JSON");
     assert_eq!(v["all_fresh"], false);
     assert_eq!(v["missing"].as_array().map(Vec::len), Some(3));
     assert!(v["command"].is_null());
 
-    std::fs::write(&sb.config, "[ipc]\nprefix = \"a b\"\n").expect("config");
-    let (code, _, err) = sb.top(&["--once"]);
+    std::fs::write(&sb.config_path, "[ipc]\nprefix = \"a b\"\n").expect("config");
+    let (code, _, err) = top(&sb, &["--once"]);
     assert_ne!(code, 0);
     assert!(err.contains("ipc.prefix"), "{err}");
 }
