@@ -1,7 +1,10 @@
-//! Harness for corra's system tests: each test gets a sandbox with its own iceoryx2 prefix
-//! and root path (so tests run in parallel and leave nothing behind), a config file written
-//! from a shipped config plus overrides, and helpers to start the real binaries and watch
-//! the shared-memory services.
+//! Harness for corra's system tests, and the test support of the other crates' tests (a
+//! dev-dependency of controller, vicon_ingest, llm_bridge and deploy): each test gets a
+//! [`Sandbox`] with its own iceoryx2 prefix and root path (so tests run in parallel and
+//! leave nothing behind), a config file written from a shipped config plus overrides, and
+//! helpers to start the real binaries and watch the shared-memory services; [`fake_llm`]
+//! is the fake OpenAI-compatible server. The library depends on corra_core, not on the
+//! daemon crates, so their tests link one copy of each crate.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
