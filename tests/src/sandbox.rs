@@ -94,7 +94,7 @@ impl Sandbox {
     /// Starts the workspace binary `name` (see [`bin_path`]) with `args` plus
     /// `--config <sandbox config>`; its output goes to [`Sandbox::log_path`].
     pub fn spawn(&mut self, name: &str, args: &[&str]) -> u32 {
-        self.spawn_bin(name, &bin_path(name), args, &[])
+        self.spawn_bin(name, bin_path(name), args, &[])
     }
 
     /// Starts the binary at `bin` under the name `name`, with `args` plus `--config
