@@ -346,7 +346,7 @@ pub fn generate(base: &Config, seed: u64, index: usize, duration: f64) -> Result
         placed.push((x, lane));
         x += pick(&mut rng, gap_lo, gap_hi);
     }
-    let scenario = Scenario::from_toml_str(&t, &name).map_err(|e| anyhow!("{e}"))?;
+    let scenario = Scenario::from_toml_str(&t, &name)?;
     let mut cfg = base.clone();
     cfg.road.n_lanes = lanes;
     cfg.vicon.obstacles.clear();
@@ -706,7 +706,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
         return Ok(());
     }
     let base = match &a.config {
-        Some(path) => Config::load(path).map_err(|e| anyhow!("{e}"))?,
+        Some(path) => Config::load(path)?,
         None => Config::default(),
     };
     let st = settings(a, &base)?;
@@ -1524,7 +1524,7 @@ pub struct LambdaOutcome {
 /// closed loop with it held.
 fn lambda_outcome(s: &Scene, asker: Option<&llm::Asker>, st: &Settings) -> Result<LambdaOutcome> {
     let p = Params::from_config(&s.cfg);
-    let sim = Simulator::new(&s.scenario, &s.cfg).map_err(|e| anyhow!("{e}"))?;
+    let sim = Simulator::new(&s.scenario, &s.cfg)?;
     let frame = *sim.truth();
     let (ego, obs) = observe(&frame);
     let mut rl = vec![0i8; obs.len()];

@@ -342,7 +342,7 @@ fn open_source(
                 UdpSource::bind("127.0.0.1:0".parse()?).context("binding the loopback socket")?;
             let target = s.local_addr()?;
             let scenario = scenario.ok_or_else(|| anyhow!("no scenario"))?;
-            let simulator = Simulator::new(scenario, cfg).map_err(|e| anyhow!("{e}"))?;
+            let simulator = Simulator::new(scenario, cfg)?;
             eprintln!(
                 "vicon-ingest: simulating scenario {:?} ({} obstacles, {} s) over loopback {target}",
                 scenario.name,
@@ -648,7 +648,7 @@ fn print_summary(st: &Stats, parse: &Latency, publish: &Latency) {
 /// estimate, and publish on a private iceoryx2 prefix. Prints p50/p99/max and allocations
 /// per frame.
 fn bench(args: &Args) -> Result<()> {
-    let mut cfg = Config::load(&args.config).map_err(|e| anyhow!("{e}"))?;
+    let mut cfg = Config::load(&args.config)?;
     let pid = std::process::id();
     let root = format!("/tmp/corra_ingest_bench_{pid}/");
     cfg.ipc.prefix = format!("corra_bench_{pid}_");
@@ -689,7 +689,7 @@ fn bench(args: &Args) -> Result<()> {
         command: Default::default(),
     };
     sim_roles(&mut cfg, &scenario);
-    let mut sim = Simulator::new(&scenario, &cfg).map_err(|e| anyhow!("{e}"))?;
+    let mut sim = Simulator::new(&scenario, &cfg)?;
     let n = args.bench_frames.max(100);
     let mut datagrams: Vec<Vec<u8>> = Vec::with_capacity(n);
     for _ in 0..n {
