@@ -322,6 +322,28 @@ pub struct LambdaUsed {
     pub reason: u32,
 }
 
+/// A car's command: what a vehicle's motor and steering controllers take, computed from
+/// the plan by the tracking law (`corra_core::vehicle`). Signs in the road frame: positive
+/// steering turns towards +y (left in the direction of travel).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable)]
+#[cfg_attr(
+    feature = "ipc",
+    derive(ZeroCopySend),
+    type_name("corra.CarCommand.v1")
+)]
+pub struct CarCommand {
+    /// Longitudinal acceleration to apply now, m/s^2.
+    pub accel: f64,
+    /// Front-wheel steering angle to apply now, rad.
+    pub steer: f64,
+    /// Speed the car should have one plan step from now, m/s.
+    pub speed: f64,
+    /// 1: computed this cycle from a plan; 0: no valid command (the car must stop).
+    pub valid: u32,
+    pub _pad: u32,
+}
+
 /// The controller's output every period: the control to apply now and the whole plan.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]

@@ -61,6 +61,8 @@ fn lambda_advice_layout() {
 fn control_command_layout() {
     assert_eq!(size_of::<LambdaUsed>(), 16);
     assert_no_padding!(LambdaUsed, obstacle_id: u32, lambda: i32, source: u32, reason: u32);
+    assert_eq!(size_of::<CarCommand>(), 32);
+    assert_no_padding!(CarCommand, accel: f64, steer: f64, speed: f64, valid: u32, _pad: u32);
     assert_eq!(align_of::<ControlCommand>(), 8);
     assert_no_padding!(ControlCommand,
         schema: u32, mode: u32, seq: u64, stamp_ns: u64, frame_seq: u64, advice_seq: u64,
