@@ -62,12 +62,13 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
         "defaults: polish on, phase-1 warm off"
     );
     let swapped = Config::from_toml_str(
-        "[solver]\ninterior_point_polish = false\nphase1_warm = true\ncold_retry = true\n",
+        "[solver]\ninterior_point_polish = false\nphase1_warm = true\ncold_retry = true\ncorridor_rescue = true\n",
         "swapped.toml",
     )
     .expect("valid");
     let m2 = controller::mpc::Mpc::new(&controller::Params::from_config(&swapped));
-    assert!(!m2.polish && m2.phase1_warm && m2.cold_retry);
+    assert!(!m2.polish && m2.phase1_warm && m2.cold_retry && m2.corridor_rescue);
+    assert!(!mpc.corridor_rescue, "default: no corridor rescue");
     assert!(!mpc.cold_retry, "default: no cold retry");
     let msg = err_of("[solver]\ninterior_point_polish = \"yes\"\n").to_string();
     assert!(msg.contains("interior_point_polish"), "{msg}");
@@ -113,4 +114,31 @@ fn solver_tunables_reach_the_ddp_and_bad_ones_are_refused_naming_the_key() {
     assert!(msg.contains("solver.line_search_resume"), "{msg}");
     let msg = err_of("[solver]\nfollow_bounds = 1\n").to_string();
     assert!(msg.contains("follow_bounds"), "{msg}");
+}
+
+#[test]
+fn interior_point_keys_reach_the_polish_and_bad_ones_are_refused_naming_the_key() {
+    let c = Config::from_toml_str(
+        "[solver]\ninterior_point_mu0 = 0.5\ninterior_point_tolerance = 1e-6\n\
+         interior_point_interior = 0.01\n",
+        "ip.toml",
+    )
+    .expect("the interior-point keys of that config are valid");
+    let ip = controller::Params::from_config(&c).solver.ip;
+    assert_eq!((ip.mu0, ip.tol, ip.interior), (0.5, 1e-6, 0.01));
+    let d = controller::solver::IpSettings::default();
+    assert_eq!(
+        (ip.max_iterations, ip.feasible, ip.y_min),
+        (d.max_iterations, d.feasible, d.y_min),
+        "the keys set only their own fields"
+    );
+    let msg = err_of("[solver]\ninterior_point_interior = 0.7\n").to_string();
+    assert!(
+        msg.contains("solver.interior_point_interior") && msg.contains("[0.000000000001, 0.5]"),
+        "{msg}"
+    );
+    // The barrier must start at or above the tolerance it ends at.
+    let msg = err_of("[solver]\ninterior_point_tolerance = 1e-3\ninterior_point_mu0 = 1e-4\n")
+        .to_string();
+    assert!(msg.contains("solver.interior_point_mu0"), "{msg}");
 }

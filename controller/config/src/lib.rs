@@ -366,6 +366,16 @@ pub struct SolverConfig {
     /// A warm MPC step that ends with crossed bounds is solved again as a cold step
     /// (`Mpc::cold_retry`).
     pub cold_retry: bool,
+    /// A warm MPC step that ends with crossed bounds is solved again from
+    /// `mpc::corridor_start` when that start crosses no bound (`Mpc::corridor_rescue`).
+    pub corridor_rescue: bool,
+    /// The interior-point polish's initial barrier parameter (`IpSettings::mu0`).
+    pub interior_point_mu0: f64,
+    /// Its KKT tolerance and final barrier parameter (`IpSettings::tol`).
+    pub interior_point_tolerance: f64,
+    /// Where its start is clamped inside each bound, as a share of the bound's width
+    /// (`IpSettings::interior`).
+    pub interior_point_interior: f64,
     /// Cold MPC steps start from `mpc::corridor_start` instead of zero controls
     /// (`Mpc::cold_start`, default false; the measured reason is given there).
     pub cold_start_from_corridor: bool,
@@ -398,6 +408,10 @@ impl Default for SolverConfig {
             interior_point_polish: true,
             phase1_warm: false,
             cold_retry: false,
+            corridor_rescue: false,
+            interior_point_mu0: 0.1,
+            interior_point_tolerance: 1e-8,
+            interior_point_interior: 1e-3,
             cold_start_from_corridor: false,
             warm_start_from_policy: false,
         }
@@ -622,6 +636,26 @@ impl Config {
         in_range("solver.line_search_start", s.line_search_start, 0.0, 1e3)?;
         in_range("solver.line_search_resume", s.line_search_resume, 0.0, 1e3)?;
         in_range("solver.curvature_step", s.curvature_step, 0.0, 1e6)?;
+        // The barrier starts above the tolerance it ends at; the start lies strictly
+        // inside each bound, at most half its width in.
+        in_range(
+            "solver.interior_point_tolerance",
+            s.interior_point_tolerance,
+            1e-14,
+            1e-2,
+        )?;
+        in_range(
+            "solver.interior_point_mu0",
+            s.interior_point_mu0,
+            s.interior_point_tolerance,
+            1e3,
+        )?;
+        in_range(
+            "solver.interior_point_interior",
+            s.interior_point_interior,
+            1e-12,
+            0.5,
+        )?;
 
         let ct = &self.controller;
         int_range("controller.period_us", ct.period_us, 100, 1_000_000)?;
