@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Read corra's shared-memory streams from Python.
 
-ctypes mirrors of the `#[repr(C)]` payloads of `shm_types` (schema 1) and a small client
+ctypes mirrors of the `#[repr(C)]` payloads of `shm_types` (schema 1; `ControlCommand`
+schema 2, with the car's command `car`) and a small client
 on iceoryx2's Python binding (PyPI `iceoryx2==0.10.0`, the same iceoryx2 release as the
 Rust processes). It opens the services exactly as the Rust processes do (latest-value
 QoS: history 1, buffer 1, safe overflow), so it can run beside a live corra, e.g. as a
@@ -22,7 +23,8 @@ As a library:
     for health in client.health():     # every new Health record
         ...
 
-The mirrors carry the Rust type names (`corra.TrafficFrame.v1`, ...): iceoryx2 refuses a
+The mirrors carry the Rust type names (`corra.TrafficFrame.v1`, `corra.ControlCommand.v2`,
+...): iceoryx2 refuses a
 service whose type name or size differs, so a mirror of another schema cannot misread.
 """
 
@@ -31,7 +33,8 @@ import json
 import sys
 import time
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 1            # TrafficFrame, LambdaAdvice, Health
+CONTROL_COMMAND_SCHEMA = 2    # ControlCommand (shm_types::CONTROL_COMMAND_SCHEMA)
 MAX_OBSTACLES = 16
 MAX_HORIZON = 64
 MAX_METRICS = 48
@@ -110,8 +113,13 @@ class LambdaUsed(_Payload):
     _fields_ = [("obstacle_id", u32), ("lambda_", i32), ("source", u32), ("reason", u32)]
 
 
+class CarCommand(_Payload):
+    TYPE_NAME = "corra.CarCommand.v1"
+    _fields_ = [("accel", f64), ("steer", f64), ("speed", f64), ("valid", u32), ("_pad", u32)]
+
+
 class ControlCommand(_Payload):
-    TYPE_NAME = "corra.ControlCommand.v1"
+    TYPE_NAME = "corra.ControlCommand.v2"
     _fields_ = [("schema", u32), ("mode", u32), ("seq", u64), ("stamp_ns", u64),
                 ("frame_seq", u64), ("advice_seq", u64), ("frame_age_ns", u64),
                 ("advice_age_ns", u64), ("solve_ns", u64), ("ux", f64), ("uy", f64),
@@ -119,7 +127,7 @@ class ControlCommand(_Payload):
                 ("horizon", u32), ("reason", u32), ("infeasible_stage", u32),
                 ("n_obstacles", u32), ("lambda_", LambdaUsed * MAX_OBSTACLES),
                 ("plan_states", (f64 * 4) * (MAX_HORIZON + 1)),
-                ("plan_controls", (f64 * 2) * MAX_HORIZON)]
+                ("plan_controls", (f64 * 2) * MAX_HORIZON), ("car", CarCommand)]
 
 
 class Metric(_Payload):
@@ -142,18 +150,19 @@ class Health(_Payload):
         return None
 
 
-MIRRORS = [ObjectState, TrafficFrame, LambdaEntry, LambdaAdvice, LambdaUsed, ControlCommand,
-           Metric, Health]
+MIRRORS = [ObjectState, TrafficFrame, LambdaEntry, LambdaAdvice, LambdaUsed, CarCommand,
+           ControlCommand, Metric, Health]
 # Rust field names where Python needs another (`lambda` is a Python keyword).
 RUST_NAMES = {"lambda_": "lambda"}
 
 
 def layout_lines():
-    """`Type size N` and `Type.field offset` lines for every mirror."""
+    """`Type size N`, `Type version N` and `Type.field offset` lines for every mirror."""
     lines = []
     for t in MIRRORS:
         name = t.TYPE_NAME.split(".")[1]
         lines.append(f"{name} size {ctypes.sizeof(t)}")
+        lines.append(f"{name} version {t.TYPE_NAME.rsplit('.v', 1)[1]}")
         for field, _ in t._fields_:
             lines.append(f"{name}.{RUST_NAMES.get(field, field)} {getattr(t, field).offset}")
     return lines
@@ -255,8 +264,9 @@ def main(argv):
         if c is not None and c.seq != last["command"]:
             last["command"] = c.seq
             print(json.dumps({"stream": "command", "seq": c.seq, "stamp_ns": c.stamp_ns,
-                              "mode": c.mode, "ux": c.ux, "uy": c.uy, "frame_seq": c.frame_seq,
-                              "solve_status": c.solve_status, "iterations": c.iterations}),
+                              "schema": c.schema, "mode": c.mode, "ux": c.ux, "uy": c.uy,
+                              "frame_seq": c.frame_seq, "solve_status": c.solve_status,
+                              "iterations": c.iterations, "car": c.car.to_dict()}),
                   flush=True)
         for h in client.health():
             print(json.dumps({"stream": "health", "process": h.process, "seq": h.seq,

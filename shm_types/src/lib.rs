@@ -35,8 +35,15 @@ use bytemuck::{Pod, Zeroable};
 #[cfg(feature = "ipc")]
 use iceoryx2::prelude::ZeroCopySend;
 
-/// Version of the shared-memory schema. Bump on any change of a payload layout.
+/// Version of the shared-memory schema of the frame, advice and health payloads (their
+/// `schema` field and the `.vN` of their type names). Bump on any change of their layouts.
 pub const SCHEMA_VERSION: u32 = 1;
+
+/// Version of the [`ControlCommand`] layout (its `schema` field and the `.vN` of its type
+/// name). A version of its own: version 2 added [`ControlCommand::car`]; readers of frames,
+/// advice and health records keep working unchanged, and every reader of commands built
+/// against version 1 is refused by iceoryx2 instead of misreading.
+pub const CONTROL_COMMAND_SCHEMA: u32 = 2;
 
 /// Most obstacles a traffic frame, an advice or a command can carry. The paper's cases use
 /// up to 9; a 1024-byte Vicon datagram holds 13 objects (ego + 12). 16 leaves headroom while
@@ -350,7 +357,7 @@ pub struct CarCommand {
 #[cfg_attr(
     feature = "ipc",
     derive(ZeroCopySend),
-    type_name("corra.ControlCommand.v1")
+    type_name("corra.ControlCommand.v2")
 )]
 pub struct ControlCommand {
     pub schema: u32,
@@ -391,12 +398,15 @@ pub struct ControlCommand {
     pub plan_states: [[f64; 4]; MAX_HORIZON + 1],
     /// Planned controls [ux, uy], `horizon` rows used.
     pub plan_controls: [[f64; 2]; MAX_HORIZON],
+    /// The car's command for this cycle (schema 2). `valid = 0` until the tracking law
+    /// computes it for a configured vehicle; a receiver then stops the car.
+    pub car: CarCommand,
 }
 
 impl Default for ControlCommand {
     fn default() -> Self {
         Self {
-            schema: SCHEMA_VERSION,
+            schema: CONTROL_COMMAND_SCHEMA,
             mode: MODE_WAITING,
             seq: 0,
             stamp_ns: 0,
@@ -418,6 +428,7 @@ impl Default for ControlCommand {
             lambda: [LambdaUsed::default(); MAX_OBSTACLES],
             plan_states: [[0.0; 4]; MAX_HORIZON + 1],
             plan_controls: [[0.0; 2]; MAX_HORIZON],
+            car: CarCommand::default(),
         }
     }
 }

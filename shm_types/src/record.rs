@@ -11,9 +11,10 @@ use bytemuck::{Pod, Zeroable};
 /// Most solver clock reads one record keeps.
 pub const MAX_CLOCK_READS: usize = 128;
 
-/// File magic (8 bytes) and format version.
+/// File magic (8 bytes) and format version. Version 2: the record's command is
+/// `ControlCommand` schema 2 (with the car's command); version 1 files are refused.
 pub const FILE_MAGIC: &[u8; 8] = b"CORRAREC";
-pub const FILE_VERSION: u32 = 1;
+pub const FILE_VERSION: u32 = 2;
 /// Bytes of the file header.
 pub const HEADER_LEN: usize = 64;
 /// Bytes of the header's fields (magic, four u32, three u64); the rest is zero.
@@ -47,7 +48,9 @@ pub enum HeaderError {
     Short { len: usize },
     #[error("not a corra recording (magic \"CORRAREC\" missing)")]
     Magic,
-    #[error("recording format version {version}, expected {FILE_VERSION}")]
+    #[error(
+        "recording format version {version}, expected {FILE_VERSION} (the record layout changed: replay or plot it with the corra build that recorded it)"
+    )]
     Version { version: u32 },
     #[error("recording schema {schema}, expected {SCHEMA_VERSION}")]
     Schema { schema: u32 },
@@ -89,7 +92,7 @@ const _: () = assert!(
             + std::mem::size_of::<LambdaAdvice>()
             + std::mem::size_of::<ControlCommand>()
 );
-const _: () = assert!(std::mem::size_of::<ControlCommand>() == 3480);
+const _: () = assert!(std::mem::size_of::<ControlCommand>() == 3512);
 const _: () = assert!(std::mem::size_of::<TrafficFrame>() == 1264);
 const _: () = assert!(std::mem::size_of::<LambdaAdvice>() == 240);
 
@@ -240,5 +243,34 @@ impl Header {
             });
         }
         Ok(h)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_version_1_recording_is_refused_naming_found_and_expected() {
+        let mut b = Header::new(1, 10_000_000, 0).to_bytes();
+        b[8..12].copy_from_slice(&1u32.to_le_bytes());
+        let e = Header::from_bytes(&b).unwrap_err();
+        assert_eq!(e, HeaderError::Version { version: 1 });
+        let text = e.to_string();
+        assert!(
+            text.starts_with("recording format version 1, expected 2 "),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn the_record_carries_the_schema_2_command() {
+        let mut r = Record::default();
+        r.command.car.valid = 1;
+        r.command.car.accel = -1.25;
+        let back = Record::from_bytes(r.as_bytes()).unwrap();
+        assert_eq!(back.command.car, r.command.car);
+        assert_eq!(back.command.schema, crate::CONTROL_COMMAND_SCHEMA);
+        assert_eq!(RECORD_LEN, 6072);
     }
 }

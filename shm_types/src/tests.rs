@@ -69,11 +69,15 @@ fn control_command_layout() {
         frame_age_ns: u64, advice_age_ns: u64, solve_ns: u64, ux: f64, uy: f64, cost: f64,
         dt: f64, solve_status: u32, iterations: u32, horizon: u32, reason: u32,
         infeasible_stage: u32, n_obstacles: u32, lambda: [LambdaUsed; MAX_OBSTACLES],
-        plan_states: [[f64; 4]; MAX_HORIZON + 1], plan_controls: [[f64; 2]; MAX_HORIZON]);
+        plan_states: [[f64; 4]; MAX_HORIZON + 1], plan_controls: [[f64; 2]; MAX_HORIZON],
+        car: CarCommand);
     assert_eq!(
         size_of::<ControlCommand>(),
-        120 + 16 * MAX_OBSTACLES + 32 * (MAX_HORIZON + 1) + 16 * MAX_HORIZON
+        120 + 16 * MAX_OBSTACLES + 32 * (MAX_HORIZON + 1) + 16 * MAX_HORIZON + 32
     );
+    assert_eq!(offset_of!(ControlCommand, car), 3480);
+    assert_eq!(ControlCommand::default().schema, CONTROL_COMMAND_SCHEMA);
+    assert_eq!(ControlCommand::default().car, CarCommand::default());
 }
 
 #[test]
@@ -104,15 +108,24 @@ fn type_names_carry_the_schema_version() {
         [
             "corra.TrafficFrame.v1",
             "corra.LambdaAdvice.v1",
-            "corra.ControlCommand.v1",
+            "corra.ControlCommand.v2",
             "corra.Health.v1"
         ]
     );
-    assert!(
-        names
-            .iter()
-            .all(|n| n.ends_with(&format!(".v{SCHEMA_VERSION}")))
-    );
+    // Each name carries its type's schema: the command has its own version, the others
+    // share SCHEMA_VERSION.
+    let versions = [
+        SCHEMA_VERSION,
+        SCHEMA_VERSION,
+        CONTROL_COMMAND_SCHEMA,
+        SCHEMA_VERSION,
+    ];
+    for (n, v) in names.iter().zip(versions) {
+        assert!(n.ends_with(&format!(".v{v}")), "{n} does not carry .v{v}");
+    }
+    assert_eq!(TrafficFrame::default().schema, SCHEMA_VERSION);
+    assert_eq!(LambdaAdvice::default().schema, SCHEMA_VERSION);
+    assert_eq!(Health::default().schema, SCHEMA_VERSION);
 }
 
 #[test]
@@ -245,6 +258,13 @@ fn control_command_round_trips_through_iceoryx2() {
     c.horizon = 48;
     c.plan_states[48] = [1.0, 2.0, 3.0, 4.0];
     c.plan_controls[47] = [-1.0, 0.5];
+    c.car = CarCommand {
+        accel: -0.5,
+        steer: 0.01,
+        speed: 9.5,
+        valid: 1,
+        _pad: 0,
+    };
     c.lambda[0] = LambdaUsed {
         obstacle_id: 1,
         lambda: 1,

@@ -2,21 +2,32 @@
 //! Rust types: every size and every field offset, so the two cannot drift. Runs the
 //! module's `--layout` with the system `python3` (ctypes only, no iceoryx2).
 
+use iceoryx2::prelude::ZeroCopySend;
 use shm_types::{
-    ControlCommand, Health, LambdaAdvice, LambdaEntry, LambdaUsed, Metric, ObjectState,
-    TrafficFrame,
+    CarCommand, ControlCommand, Health, LambdaAdvice, LambdaEntry, LambdaUsed, Metric,
+    ObjectState, TrafficFrame,
 };
 use std::collections::BTreeMap;
 use std::mem::{offset_of, size_of};
 use std::path::Path;
 use std::process::Command;
 
-/// `Type size N` and `Type.field offset` of the Rust types, as the module prints them.
+/// The schema version at the end of a type's iceoryx2 name (`corra.ControlCommand.v2`: 2).
+fn version_of<T: ZeroCopySend>() -> usize {
+    // SAFETY: type_name only returns the pinned static string.
+    let name = unsafe { <T as ZeroCopySend>::type_name() };
+    let (_, v) = name.rsplit_once(".v").expect("a versioned type name");
+    v.parse().expect("a version number")
+}
+
+/// `Type size N`, `Type version N` and `Type.field offset` of the Rust types, as the
+/// module prints them.
 fn rust_layout() -> BTreeMap<String, usize> {
     let mut m = BTreeMap::new();
     macro_rules! layout {
         ($t:ident { $($f:ident),* $(,)? }) => {
             m.insert(format!("{} size", stringify!($t)), size_of::<$t>());
+            m.insert(format!("{} version", stringify!($t)), version_of::<$t>());
             $( m.insert(format!("{}.{}", stringify!($t), stringify!($f)), offset_of!($t, $f)); )*
         };
     }
@@ -67,6 +78,13 @@ fn rust_layout() -> BTreeMap<String, usize> {
         source,
         reason
     });
+    layout!(CarCommand {
+        accel,
+        steer,
+        speed,
+        valid,
+        _pad
+    });
     layout!(ControlCommand {
         schema,
         mode,
@@ -90,6 +108,7 @@ fn rust_layout() -> BTreeMap<String, usize> {
         lambda,
         plan_states,
         plan_controls,
+        car,
     });
     layout!(Metric { name, value });
     layout!(Health {
@@ -128,7 +147,7 @@ fn python_mirrors_have_the_rust_sizes_and_offsets() {
     }
     let rust = rust_layout();
     // Every Rust field is mirrored and every mirrored field exists in Rust, at the same
-    // offset; every type has the same size.
+    // offset; every type has the same size and type-name version.
     for (k, v) in &rust {
         assert_eq!(py.get(k), Some(v), "{k}: Python {:?}, Rust {v}", py.get(k));
     }

@@ -120,6 +120,19 @@ fn python_client_reads_the_live_streams_as_the_flight_recording_has_them() {
             same(rc.ux, &c["ux"]) && same(rc.uy, &c["uy"]),
             "command {seq}: {c}"
         );
+        assert_eq!(
+            c["schema"].as_u64(),
+            Some(u64::from(shm_types::CONTROL_COMMAND_SCHEMA)),
+            "command {seq}"
+        );
+        let car = &c["car"];
+        assert_eq!(car["valid"].as_u64(), Some(u64::from(rc.car.valid)));
+        assert!(
+            same(rc.car.accel, &car["accel"])
+                && same(rc.car.steer, &car["steer"])
+                && same(rc.car.speed, &car["speed"]),
+            "command {seq}: {c}"
+        );
         matched += 1;
     }
     let mut frames_matched = 0;

@@ -23,7 +23,7 @@ use corra_config::Config;
 use shm_types::OBJ_WARMING_UP;
 use shm_types::{
     ADVICE_LLM, CMD_REASON_INFEASIBLE, CMD_REASON_INVALID_EGO, CMD_REASON_NO_FRAME, CMD_REASON_OK,
-    CMD_REASON_STALE_FRAME, ControlCommand, LAMBDA_SRC_LLM, LAMBDA_SRC_RULES, LREASON_ID_MISMATCH,
+    CMD_REASON_STALE_FRAME, CarCommand, ControlCommand, LAMBDA_SRC_LLM, LAMBDA_SRC_RULES, LREASON_ID_MISMATCH,
     LREASON_INFEASIBLE, LREASON_NO_ADVICE, LREASON_NOT_LLM, LREASON_STALE, LREASON_UNSAFE,
     LREASON_USED, LambdaAdvice, LambdaUsed, MAX_HORIZON, MAX_OBSTACLES, MODE_MINIMUM_RISK,
     MODE_NORMAL, MODE_WAITING, ObjectState, SOLVE_INFEASIBLE, SOLVE_NOT_RUN, TrafficFrame,
@@ -269,6 +269,16 @@ impl Controller {
         out: &mut ControlCommand,
     ) {
         *out = ControlCommand::default();
+        // The car's command, set in this one place: none (valid = 0 and zeros, so a
+        // receiver stops the car). The tracking law fills it from the plan when a vehicle
+        // is configured.
+        out.car = CarCommand {
+            accel: 0.0,
+            steer: 0.0,
+            speed: 0.0,
+            valid: 0,
+            _pad: 0,
+        };
         self.seq += 1;
         self.counters.cycles += 1;
         out.seq = self.seq;
