@@ -14,6 +14,9 @@
 //! exactly between creator and opener) and of node creation with iceoryx2's own signal
 //! handling disabled, so that all three processes open the services the same way.
 //!
+//! [`car_wire`] is the UDP datagram that carries the car's command
+//! ([`ControlCommand::car`]) to a vehicle, and the receiver rule a car applies to it.
+//!
 //! [`alloc_count`] is the counting global allocator that the binaries and the allocation
 //! tests install (shm_types is the one crate that every process and test links, and it
 //! does not link the solver). [`rng`] is the seeded generator of the benchmarks' scenes,
@@ -25,6 +28,7 @@
 )]
 
 pub mod alloc_count;
+pub mod car_wire;
 #[cfg(feature = "ipc")]
 pub mod ipc;
 pub mod path_limits;
