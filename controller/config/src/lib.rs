@@ -7,9 +7,11 @@
 //! `configs/scaled_city.toml`.
 
 mod llm;
+mod output;
 mod vicon;
 
 pub use llm::{LlmConfig, OutputMode, ProviderConfig};
+pub use output::OutputConfig;
 pub use vicon::{Estimator, ObstacleName, SourceKind, ViconConfig, ViconTransform};
 
 use serde::Deserialize;
@@ -130,6 +132,7 @@ pub struct Config {
     pub ipc: IpcConfig,
     pub vicon: ViconConfig,
     pub llm: LlmConfig,
+    pub output: OutputConfig,
 }
 
 /// The road: straight, `n_lanes` lanes of `lane_width`, y measured from the right edge.
@@ -699,6 +702,7 @@ impl Config {
 
         self.vicon.validate()?;
         self.llm.validate()?;
+        self.output.validate()?;
         Ok(())
     }
 

@@ -307,3 +307,46 @@ fn an_unusable_root_path_is_refused_naming_the_key() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn output_udp_is_off_by_default_and_checked_naming_the_key() {
+    let c = Config::from_toml_str("", "empty").expect("defaults are valid");
+    assert!(!c.output.udp_enabled());
+    assert_eq!(c.output.bind, "0.0.0.0:0");
+    let c = Config::from_toml_str("[output]\nudp = \"\"\n", "off").expect("empty is off");
+    assert!(!c.output.udp_enabled());
+    for ok in ["127.0.0.1:5005", "car.local:5005", "[::1]:5005", "[fe80::1]:65535"] {
+        let c = Config::from_toml_str(&format!("[output]\nudp = \"{ok}\"\n"), "ok")
+            .unwrap_or_else(|e| panic!("{ok}: {e}"));
+        assert!(c.output.udp_enabled());
+        assert_eq!(c.output.udp, ok);
+    }
+    assert_eq!(
+        err_of("[output]\nudp = \"foo\"\n").to_string(),
+        "config key `output.udp` = \"foo\": expected host:port, such as \"192.168.1.20:5005\" \
+         or \"[fe80::1]:5005\", or empty for off (no port)"
+    );
+    for (bad, why) in [
+        (":5005", "no host"),
+        ("host:0", "port \"0\" is not in 1..=65535"),
+        ("host:70000", "port \"70000\" is not in 1..=65535"),
+        ("host:", "port \"\" is not in 1..=65535"),
+        ("::1:5005", "an IPv6 host must be in brackets"),
+        ("[::1:5005", "an IPv6 host without its closing ']'"),
+        ("[nope]:5005", "\"nope\" is not an IPv6 address"),
+        ("car local:5005", "whitespace or control characters"),
+    ] {
+        let msg = err_of(&format!("[output]\nudp = \"{bad}\"\n")).to_string();
+        assert!(
+            msg.starts_with(&format!("config key `output.udp` = {bad:?}: expected host:port"))
+                && msg.ends_with(&format!("({why})")),
+            "{bad}: {msg}"
+        );
+    }
+    let msg = err_of("[output]\nudp = \"127.0.0.1:5005\"\nbind = \"any\"\n").to_string();
+    assert_eq!(
+        msg,
+        "config key `output.bind` = \"any\": expected an IP socket address such as \"0.0.0.0:0\""
+    );
+    assert!(err_of("[output]\nudpp = \"x:1\"\n").to_string().contains("udpp"));
+}
