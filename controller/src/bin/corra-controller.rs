@@ -140,7 +140,7 @@ fn daemon(cli: &Cli) -> Result<()> {
 
 fn summary_line(s: &RunSummary) -> String {
     format!(
-        "{} cycles, wake p50/p99/max {:.1}/{:.1}/{:.1} us, compute p50/p99/max {:.1}/{:.1}/{:.1} us, {} deadline misses, {} skipped periods, {} rt allocations after warm-up, {} rt minor faults, {} records written ({} dropped), {} commands published",
+        "{} cycles, wake p50/p99/max {:.1}/{:.1}/{:.1} us, compute p50/p99/max {:.1}/{:.1}/{:.1} us, {} deadline misses, {} skipped periods, {} rt allocations after warm-up, {} rt minor faults, {} records written ({} dropped), {} commands published, {} car command datagrams sent ({} failed, {} skipped)",
         s.cycles,
         s.wake.p50 as f64 / 1e3,
         s.wake.p99 as f64 / 1e3,
@@ -154,7 +154,10 @@ fn summary_line(s: &RunSummary) -> String {
         s.rt_minflt,
         s.records_written,
         s.records_dropped,
-        s.commands_published
+        s.commands_published,
+        s.udp_sent,
+        s.udp_failed,
+        s.udp_skipped
     )
 }
 

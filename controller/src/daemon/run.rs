@@ -19,6 +19,10 @@
 //! - **output**: pops the queues and publishes with `send_copy` (which allocates 48 bytes
 //!   per sample in iceoryx2 0.10: off the real-time thread).
 //! - **recorder**: writes flight records to the file.
+//! - **udp** (only with `[output] udp`): takes the newest car-command datagram fields
+//!   from a triple buffer the loop writes, encodes the datagram (`shm_types::car_wire`)
+//!   and sends it with a non-blocking `UdpSocket`; failures are counted, each kind of
+//!   error logged once (`docs/output.md`).
 //! - **watchdog**: `WATCHDOG=1` only while the loop's heartbeat counter advances.
 
 use super::notify::{Notifier, watchdog_interval};
@@ -34,6 +38,7 @@ use crate::supervisor::{Controller, StepCounters};
 use hdrhistogram::Histogram;
 use heapless::spsc::{Consumer, Producer, Queue};
 use shm_types::alloc_count as alloc;
+use shm_types::car_wire::{self, Wire};
 use shm_types::ipc::IpcError;
 use shm_types::{
     ControlCommand, Health, LambdaAdvice, PROC_CONTROLLER, STATE_DEGRADED, STATE_RUNNING,
@@ -152,6 +157,15 @@ pub enum RunError {
         #[source]
         source: IpcError,
     },
+    #[error(
+        "config key `output.udp` = {target:?} (from `output.bind` = {bind:?}): cannot open the UDP output"
+    )]
+    UdpOutput {
+        target: String,
+        bind: String,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("a port thread did not start")]
     PortThread(#[source] std::sync::mpsc::RecvTimeoutError),
     #[error("the loop thread ended during set-up")]
@@ -220,6 +234,11 @@ pub struct RunSummary {
     pub health_published: u64,
     pub records_written: u64,
     pub records_dropped: u64,
+    /// Car-command datagrams sent, failed to send, and commands the UDP thread skipped
+    /// because it lagged (0 without `[output] udp`).
+    pub udp_sent: u64,
+    pub udp_failed: u64,
+    pub udp_skipped: u64,
     pub setup: RtSetup,
     pub counters: StepCounters,
     pub last_command: Option<ControlCommand>,
@@ -234,6 +253,9 @@ struct Shared {
     health_published: AtomicU64,
     records_written: AtomicU64,
     records_dropped: AtomicU64,
+    udp_sent: AtomicU64,
+    udp_failed: AtomicU64,
+    udp_skipped: AtomicU64,
 }
 
 const CMD_Q: usize = 16;
@@ -270,6 +292,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
     let setup = lock_memory(cfg)?;
     let mut ctl = Controller::from_config(cfg);
     let recorder = open_recording(cfg, opts, &ctl, period_ns)?;
+    let udp = open_udp(cfg)?;
 
     let mut queues = new_queues();
     let Queues { cmd, health, rec } = &mut *queues;
@@ -279,6 +302,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
     let (frame_w, frame_r) = triple(TrafficFrame::default());
     let (advice_w, advice_r) = triple(LambdaAdvice::default());
     let (fb_w, fb_r) = triple(ControlCommand::default());
+    let (car_w, car_r) = triple(Wire::default());
     let shared = Shared::default();
     let shared = &shared;
 
@@ -307,6 +331,11 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
             Some(w) => Some(spawn_recorder(s, w, rec_rx, shared)?),
             None => None,
         };
+        let udp_sender = match udp {
+            Some(u) => Some(spawn_udp(s, u, car_r, shared)?),
+            None => None,
+        };
+        let car_w = udp_sender.is_some().then_some(car_w);
         let notifier = opts.notifier.clone();
         let watchdog = spawn_watchdog(s, &notifier, shared)?;
         drop(ready_tx);
@@ -314,6 +343,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
             input,
             output,
             recorder,
+            udp: udp_sender,
             watchdog,
         };
         wait_for_ports(&ready_rx, shared)?;
@@ -326,6 +356,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
             &setup,
             (frame_r, advice_r),
             (cmd_tx, health_tx, recording.then_some(rec_tx)),
+            car_w,
             shared,
         )?;
         let result = await_loop_setup(&setup_rx, cfg, &notifier);
@@ -394,7 +425,121 @@ struct Workers<'scope> {
     input: ScopedJoinHandle<'scope, ()>,
     output: ScopedJoinHandle<'scope, ()>,
     recorder: Option<ScopedJoinHandle<'scope, ()>>,
+    udp: Option<ScopedJoinHandle<'scope, ()>>,
     watchdog: Option<ScopedJoinHandle<'scope, ()>>,
+}
+
+/// The UDP output's socket and target (`[output]`).
+struct UdpOut {
+    socket: std::net::UdpSocket,
+    target: std::net::SocketAddr,
+    /// `output.udp` as configured, for the log.
+    name: String,
+}
+
+/// Resolves `output.udp` and binds `output.bind` when the UDP output is on (None: off).
+/// At start-up, off the loop: name resolution may block.
+fn open_udp(cfg: &Config) -> Result<Option<UdpOut>, RunError> {
+    use std::net::ToSocketAddrs;
+    let o = &cfg.output;
+    if !o.udp_enabled() {
+        return Ok(None);
+    }
+    let err = |source| RunError::UdpOutput {
+        target: o.udp.clone(),
+        bind: o.bind.clone(),
+        source,
+    };
+    let bind: std::net::SocketAddr = o.bind.parse().map_err(|e| {
+        err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("output.bind: {e}"),
+        ))
+    })?;
+    // The first address of the target's family of the bind address.
+    let target = o
+        .udp
+        .to_socket_addrs()
+        .map_err(err)?
+        .find(|a| a.is_ipv4() == bind.is_ipv4())
+        .ok_or_else(|| {
+            err(std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!(
+                    "no {} address for it",
+                    if bind.is_ipv4() { "IPv4" } else { "IPv6" }
+                ),
+            ))
+        })?;
+    let socket = std::net::UdpSocket::bind(bind).map_err(err)?;
+    socket.set_nonblocking(true).map_err(err)?;
+    tracing::info!(
+        "output: car command datagrams to {} ({target}) from {}",
+        o.udp,
+        socket.local_addr().map_err(err)?
+    );
+    Ok(Some(UdpOut {
+        socket,
+        target,
+        name: o.udp.clone(),
+    }))
+}
+
+/// Starts the UDP thread, which sends each new car command to `[output] udp`.
+fn spawn_udp<'scope>(
+    s: &'scope Scope<'scope, '_>,
+    out: UdpOut,
+    car_r: Reader<Wire>,
+    shared: &'scope Shared,
+) -> Result<ScopedJoinHandle<'scope, ()>, RunError> {
+    std::thread::Builder::new()
+        .name("ctl-udp".into())
+        .spawn_scoped(s, move || udp_loop(&out, car_r, shared))
+        .map_err(spawn_err("udp"))
+}
+
+/// Polls the loop's newest car command every 250 us, encodes and sends it; ends after the
+/// last command once the loop is done.
+fn udp_loop(out: &UdpOut, mut car_r: Reader<Wire>, shared: &Shared) {
+    let mut buf = [0u8; car_wire::WIRE_LEN];
+    let mut last_seq: Option<u64> = None;
+    let mut logged: Vec<std::io::ErrorKind> = Vec::new();
+    loop {
+        let done = shared.done.load(Ordering::Acquire);
+        if let Some(w) = car_r.read() {
+            if let Some(prev) = last_seq {
+                let skipped = w.seq.saturating_sub(prev).saturating_sub(1);
+                shared.udp_skipped.fetch_add(skipped, Ordering::Relaxed);
+            }
+            last_seq = Some(w.seq);
+            car_wire::encode(&w, &mut buf);
+            match out.socket.send_to(&buf, out.target) {
+                Ok(n) if n == buf.len() => {
+                    shared.udp_sent.fetch_add(1, Ordering::Relaxed);
+                }
+                Ok(n) => {
+                    shared.udp_failed.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!("output.udp {}: sent {n} of {} bytes", out.name, buf.len());
+                }
+                Err(e) => {
+                    let n = shared.udp_failed.fetch_add(1, Ordering::Relaxed) + 1;
+                    // Each kind of error once: a car that is off would flood the log.
+                    if !logged.contains(&e.kind()) {
+                        logged.push(e.kind());
+                        tracing::warn!(
+                            "output.udp {} ({}): sending failed ({n} failures so far; this kind of error is not logged again): {e}",
+                            out.name,
+                            out.target
+                        );
+                    }
+                }
+            }
+        } else if done {
+            break;
+        } else {
+            std::thread::sleep(Duration::from_micros(250));
+        }
+    }
 }
 
 /// Starts the input thread (the iceoryx2 subscribers or the traffic generator); it
@@ -538,6 +683,7 @@ fn spawn_loop<'scope>(
         Producer<'scope, Health>,
         Option<Producer<'scope, Record>>,
     ),
+    car_w: Option<Writer<Wire>>,
     shared: &'scope Shared,
 ) -> Result<(ScopedJoinHandle<'scope, RunSummary>, Receiver<RtSetup>), RunError> {
     let (setup_tx, setup_rx) = std::sync::mpsc::channel::<RtSetup>();
@@ -550,7 +696,7 @@ fn spawn_loop<'scope>(
         .spawn_scoped(s, move || {
             rt_thread(
                 &cfg2, &opts2, ctl, setup_in, setup_tx, frame_r, advice_r, cmd_tx, health_tx,
-                rec_tx, shared,
+                rec_tx, car_w, shared,
             )
         })
         .map_err(spawn_err("loop"))?;
@@ -593,6 +739,9 @@ fn shut_down(workers: Workers<'_>, notifier: &Notifier, opts: &RunOptions, share
     if let Some(t) = workers.recorder {
         let _ = t.join();
     }
+    if let Some(t) = workers.udp {
+        let _ = t.join();
+    }
     if let Some(t) = workers.watchdog {
         let _ = t.join();
     }
@@ -604,6 +753,9 @@ fn complete_summary(mut summary: RunSummary, shared: &Shared) -> RunSummary {
     summary.health_published = shared.health_published.load(Ordering::Acquire);
     summary.records_written = shared.records_written.load(Ordering::Acquire);
     summary.records_dropped = shared.records_dropped.load(Ordering::Acquire);
+    summary.udp_sent = shared.udp_sent.load(Ordering::Acquire);
+    summary.udp_failed = shared.udp_failed.load(Ordering::Acquire);
+    summary.udp_skipped = shared.udp_skipped.load(Ordering::Acquire);
     summary
 }
 
@@ -632,6 +784,7 @@ fn rt_thread(
     mut cmd_tx: Producer<'_, ControlCommand>,
     mut health_tx: Producer<'_, Health>,
     mut rec_tx: Option<Producer<'_, Record>>,
+    mut car_w: Option<Writer<Wire>>,
     shared: &Shared,
 ) -> RunSummary {
     let cc = &cfg.controller;
@@ -710,6 +863,9 @@ fn rt_thread(
         if cmd_tx.enqueue(*cmd).is_err() {
             s.commands_dropped += 1;
         }
+        if let Some(w) = car_w.as_mut() {
+            w.write(&Wire::from_command(&cmd));
+        }
         if let Some(tx) = rec_tx.as_mut() {
             rec.cycle = cycle;
             rec.now_ns = wake;
@@ -755,6 +911,9 @@ fn rt_thread(
             s.wake = HistSummary::of(&wake_h);
             s.compute = HistSummary::of(&comp_h);
             s.counters = *ctl.counters();
+            s.udp_sent = shared.udp_sent.load(Ordering::Relaxed);
+            s.udp_failed = shared.udp_failed.load(Ordering::Relaxed);
+            s.udp_skipped = shared.udp_skipped.load(Ordering::Relaxed);
             let state = if stopping {
                 STATE_STOPPING
             } else if degraded.is_some() {
@@ -814,7 +973,7 @@ fn fill_health(
     h.uptime_ns = now.saturating_sub(start);
     let us = |ns: u64| ns as f64 / 1000.0;
     let c = &s.counters;
-    let figures: [(&str, f64); 37] = [
+    let figures: [(&str, f64); 40] = [
         ("cycles", s.cycles as f64),
         ("period_us", us(s.period_ns)),
         ("wake_p50_us", us(s.wake.p50)),
@@ -859,6 +1018,9 @@ fn fill_health(
         ("obstacles_dropped", c.obstacles_dropped as f64),
         ("cyc_lambda_held", c.lambda_held as f64),
         ("cmd_queue_drops", s.commands_dropped as f64),
+        ("udp_sent", s.udp_sent as f64),
+        ("udp_failed", s.udp_failed as f64),
+        ("udp_skipped", s.udp_skipped as f64),
     ];
     for (name, v) in figures {
         h.set(name, v);
