@@ -124,7 +124,10 @@ fn datagrams_follow_the_commands_and_the_receiver_stops_after_the_daemon() {
     assert_eq!(wd.counts().reordered, 0);
     let last_at = wires[wires.len() - 1].1;
     assert!(last_at <= stopped_ns, "a datagram after the daemon stopped");
-    assert_eq!(wd.command(last_at + t - 1), Decision::Stop(StopReason::NotValid));
+    assert_eq!(
+        wd.command(last_at + t - 1),
+        Decision::Stop(StopReason::NotValid)
+    );
     assert_eq!(wd.command(last_at + t), Decision::Stop(StopReason::Timeout));
     assert!(listened_until >= last_at + t);
     assert_eq!(

@@ -82,8 +82,10 @@ impl Wire {
     /// non-finite value) goes out as validity 0 with zeros: the car stops.
     pub fn from_command(c: &ControlCommand) -> Self {
         let car = &c.car;
-        let usable =
-            car.valid == 1 && car.accel.is_finite() && car.steer.is_finite() && car.speed.is_finite();
+        let usable = car.valid == 1
+            && car.accel.is_finite()
+            && car.steer.is_finite()
+            && car.speed.is_finite();
         let (accel, steer, speed, valid) = if usable {
             (car.accel, car.steer, car.speed, 1)
         } else {
@@ -414,10 +416,7 @@ mod tests {
     }
 
     fn valid_at(seq: u64) -> Wire {
-        Wire {
-            seq,
-            ..known()
-        }
+        Wire { seq, ..known() }
     }
 
     #[test]

@@ -4,8 +4,8 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 use shm_types::{
-    CarCommand, ControlCommand, Health, LambdaAdvice, LambdaEntry, LambdaUsed, Metric,
-    ObjectState, TrafficFrame,
+    CarCommand, ControlCommand, Health, LambdaAdvice, LambdaEntry, LambdaUsed, Metric, ObjectState,
+    TrafficFrame,
 };
 use std::collections::BTreeMap;
 use std::mem::{offset_of, size_of};

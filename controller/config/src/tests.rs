@@ -315,7 +315,12 @@ fn output_udp_is_off_by_default_and_checked_naming_the_key() {
     assert_eq!(c.output.bind, "0.0.0.0:0");
     let c = Config::from_toml_str("[output]\nudp = \"\"\n", "off").expect("empty is off");
     assert!(!c.output.udp_enabled());
-    for ok in ["127.0.0.1:5005", "car.local:5005", "[::1]:5005", "[fe80::1]:65535"] {
+    for ok in [
+        "127.0.0.1:5005",
+        "car.local:5005",
+        "[::1]:5005",
+        "[fe80::1]:65535",
+    ] {
         let c = Config::from_toml_str(&format!("[output]\nudp = \"{ok}\"\n"), "ok")
             .unwrap_or_else(|e| panic!("{ok}: {e}"));
         assert!(c.output.udp_enabled());
@@ -338,8 +343,9 @@ fn output_udp_is_off_by_default_and_checked_naming_the_key() {
     ] {
         let msg = err_of(&format!("[output]\nudp = \"{bad}\"\n")).to_string();
         assert!(
-            msg.starts_with(&format!("config key `output.udp` = {bad:?}: expected host:port"))
-                && msg.ends_with(&format!("({why})")),
+            msg.starts_with(&format!(
+                "config key `output.udp` = {bad:?}: expected host:port"
+            )) && msg.ends_with(&format!("({why})")),
             "{bad}: {msg}"
         );
     }
@@ -348,5 +354,9 @@ fn output_udp_is_off_by_default_and_checked_naming_the_key() {
         msg,
         "config key `output.bind` = \"any\": expected an IP socket address such as \"0.0.0.0:0\""
     );
-    assert!(err_of("[output]\nudpp = \"x:1\"\n").to_string().contains("udpp"));
+    assert!(
+        err_of("[output]\nudpp = \"x:1\"\n")
+            .to_string()
+            .contains("udpp")
+    );
 }
