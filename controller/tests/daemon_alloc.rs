@@ -1,7 +1,8 @@
 //! The real loop (all its threads, iceoryx2 input and output) makes zero heap allocations
 //! on its real-time thread after warm-up, over 10 000+ cycles of moving traffic published
 //! from this test, including traffic and advice publishers that restart mid-run (iceoryx2's
-//! new-publisher connection allocations must land on the input thread, not the loop).
+//! new-publisher connection allocations must land on the input thread, not the loop), with
+//! the UDP output of the car's command on (`[output] udp`).
 
 use controller::Params;
 use controller::config::Config;
@@ -33,8 +34,9 @@ fn the_counter_sees_allocations_on_a_marked_thread() {
     .unwrap();
 }
 
-/// The loop's config in a sandbox: a 1 ms period, a short horizon and solver budget.
-fn sandbox_config() -> (Config, Sandbox) {
+/// The loop's config in a sandbox: a 1 ms period, a short horizon and solver budget, the
+/// UDP output to `udp`.
+fn sandbox_config(udp: &str) -> (Config, Sandbox) {
     let sb = Sandbox::with_overrides("dalloc", "");
     let mut c = Config::default();
     c.ipc.prefix = sb.prefix.clone();
@@ -45,13 +47,17 @@ fn sandbox_config() -> (Config, Sandbox) {
     c.horizon.steps = 12;
     c.solver.max_iterations = 10;
     c.solver.time_budget_us = 600;
+    c.output.udp = udp.to_string();
     c.validate().unwrap();
     (c, sb)
 }
 
 #[test]
 fn real_loop_is_allocation_free_after_warm_up() {
-    let (cfg, _sb) = sandbox_config();
+    // The car's command datagrams go to a socket nobody reads (the kernel drops what
+    // overflows its buffer; the sends succeed).
+    let car_rx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let (cfg, _sb) = sandbox_config(&car_rx.local_addr().unwrap().to_string());
     let p = Params::from_config(&cfg);
     let done = Arc::new(AtomicBool::new(false));
     let normal_seen = Arc::new(AtomicU64::new(0));
@@ -126,7 +132,7 @@ fn real_loop_is_allocation_free_after_warm_up() {
     traffic.join().unwrap();
 
     eprintln!(
-        "cycles {} frames {} advices {} normal {} min-risk {} published {} normal seen by test {} publishers {} wake p99 {} us compute p99 {} us skipped {}",
+        "cycles {} frames {} advices {} normal {} min-risk {} published {} normal seen by test {} publishers {} wake p99 {} us compute p99 {} us skipped {} udp sent {} failed {} skipped {}",
         s.cycles,
         s.frames_received,
         s.advices_received,
@@ -137,7 +143,10 @@ fn real_loop_is_allocation_free_after_warm_up() {
         publishers_made.load(Ordering::Relaxed),
         s.wake.p99 / 1000,
         s.compute.p99 / 1000,
-        s.skipped_periods
+        s.skipped_periods,
+        s.udp_sent,
+        s.udp_failed,
+        s.udp_skipped
     );
     assert!(s.alloc_counting, "counting allocator must be active");
     assert_eq!(s.cycles, 10_500);
@@ -156,6 +165,12 @@ fn real_loop_is_allocation_free_after_warm_up() {
         s.commands_published
     );
     assert!(normal_seen.load(Ordering::Relaxed) > 1_000);
+    assert!(
+        s.udp_sent > 9_000,
+        "car command datagrams sent {}",
+        s.udp_sent
+    );
+    assert_eq!(s.udp_failed, 0);
     assert!(
         publishers_made.load(Ordering::Relaxed) >= 3,
         "publisher restarts happened"
