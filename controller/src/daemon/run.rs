@@ -290,9 +290,9 @@ fn new_queues() -> Box<Queues> {
 pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunSummary, RunError> {
     let period_ns = cfg.controller.period_us.saturating_mul(1000);
     let setup = lock_memory(cfg)?;
+    let udp = open_udp(cfg)?;
     let mut ctl = Controller::from_config(cfg);
     let recorder = open_recording(cfg, opts, &ctl, period_ns)?;
-    let udp = open_udp(cfg)?;
 
     let mut queues = new_queues();
     let Queues { cmd, health, rec } = &mut *queues;
