@@ -456,7 +456,7 @@ fn open_udp(cfg: &Config) -> Result<Option<UdpOut>, RunError> {
             format!("output.bind: {e}"),
         ))
     })?;
-    // The first address of the target's family of the bind address.
+    // The target's first address in the bind address's family.
     let target = o
         .udp
         .to_socket_addrs()
