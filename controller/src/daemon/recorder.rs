@@ -240,7 +240,8 @@ fn differing_fields(a: &ControlCommand, b: &ControlCommand) -> String {
         n_obstacles,
         lambda,
         plan_states,
-        plan_controls
+        plan_controls,
+        car
     );
     f.join(",")
 }
@@ -372,6 +373,17 @@ mod tests {
         let e = Header::from_bytes(&b[..10]).unwrap_err();
         assert_eq!(e, HeaderError::Short { len: 10 });
         assert!(e.to_string().contains("shorter"), "{e}");
+    }
+
+    #[test]
+    fn differing_fields_names_the_car_command() {
+        let a = ControlCommand::default();
+        let mut b = a;
+        b.car.valid = 1;
+        assert_eq!(differing_fields(&a, &b), "car");
+        b.ux = 1.0;
+        assert_eq!(differing_fields(&a, &b), "ux,car");
+        assert_eq!(differing_fields(&a, &a), "");
     }
 
     /// The error and its sources, as `{:#}` prints them through anyhow.
