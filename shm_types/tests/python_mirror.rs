@@ -16,8 +16,10 @@ use std::process::Command;
 fn version_of<T: ZeroCopySend>() -> usize {
     // SAFETY: type_name only returns the pinned static string.
     let name = unsafe { <T as ZeroCopySend>::type_name() };
-    let (_, v) = name.rsplit_once(".v").expect("a versioned type name");
-    v.parse().expect("a version number")
+    // A name without a version gives usize::MAX, which no mirror prints: the test fails.
+    name.rsplit_once(".v")
+        .and_then(|(_, v)| v.parse().ok())
+        .unwrap_or(usize::MAX)
 }
 
 /// `Type size N`, `Type version N` and `Type.field offset` of the Rust types, as the
