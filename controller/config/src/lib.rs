@@ -369,9 +369,6 @@ pub struct SolverConfig {
     /// A warm MPC step that ends with crossed bounds is solved again as a cold step
     /// (`Mpc::cold_retry`).
     pub cold_retry: bool,
-    /// A warm MPC step that ends with crossed bounds is solved again from
-    /// `mpc::corridor_start` when that start crosses no bound (`Mpc::corridor_rescue`).
-    pub corridor_rescue: bool,
     /// The interior-point polish's initial barrier parameter (`IpSettings::mu0`).
     pub interior_point_mu0: f64,
     /// Its KKT tolerance and final barrier parameter (`IpSettings::tol`).
@@ -411,7 +408,6 @@ impl Default for SolverConfig {
             interior_point_polish: true,
             phase1_warm: false,
             cold_retry: false,
-            corridor_rescue: false,
             interior_point_mu0: 0.1,
             interior_point_tolerance: 1e-8,
             interior_point_interior: 1e-3,

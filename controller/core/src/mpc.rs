@@ -261,9 +261,6 @@ pub struct Mpc {
     /// A warm step that ends crossed is solved again as a cold one (config
     /// `solver.cold_retry`).
     pub cold_retry: bool,
-    /// A warm step that ends crossed is solved again from [`corridor_start`] when that
-    /// start crosses no bound (config `solver.corridor_rescue`).
-    pub corridor_rescue: bool,
     ip: Ipddp,
     ip_plan: Box<Plan>,
 }
@@ -290,7 +287,6 @@ impl Mpc {
             phase1_warm: params.phase1_warm,
             polish: params.interior_point_polish,
             cold_retry: params.cold_retry,
-            corridor_rescue: params.corridor_rescue,
             ip,
             ip_plan: Box::default(),
         }
@@ -387,32 +383,6 @@ impl Mpc {
         // no way out: it stops within a few iterations) is not the problem's answer: decide
         // over every reachable speed profile, and solve again from the phase-1 trajectory
         // when one keeps the corridor open.
-        if matches!(info.status, SolveStatus::Infeasible { .. })
-            && warm
-            && self.corridor_rescue
-            && corridor_start(&p, &self.corridor, ego, &mut self.scratch.controls[..], n)
-        {
-            // The scene changed under the shifted plan: start again from the law that steers
-            // into the corridor it meets (a clamped rollout that crosses no bound), with the
-            // active set of that start, within what is left of the time budget.
-            self.init.copy_from_slice(&self.scratch.controls);
-            self.ddp.next_solve_cold();
-            let mut p2 = p;
-            p2.time_budget_ns = budget_left(&p, clock, t_step);
-            let again = self.ddp.solve(
-                &p2,
-                &self.corridor,
-                ego,
-                self.init.as_slice(),
-                &mut self.scratch,
-                clock,
-            );
-            info = SolveInfo {
-                iterations: info.iterations.saturating_add(again.iterations),
-                solve_ns: info.solve_ns.saturating_add(again.solve_ns),
-                ..again
-            };
-        }
         if matches!(info.status, SolveStatus::Infeasible { .. }) && warm && self.cold_retry {
             // The warm start crossed and the solve found no way out: solve this step cold
             // (zero controls, the phase-1 start when those cross, the polish), within what

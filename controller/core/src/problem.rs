@@ -67,8 +67,6 @@ pub struct Params {
     pub phase1_warm: bool,
     /// `solver.cold_retry`, applied by [`crate::mpc::Mpc::new`].
     pub cold_retry: bool,
-    /// `solver.corridor_rescue`, applied by [`crate::mpc::Mpc::new`].
-    pub corridor_rescue: bool,
     pub cold_start_from_corridor: bool,
     pub warm_start_from_policy: bool,
 }
@@ -140,7 +138,6 @@ impl Default for Params {
             interior_point_polish: true,
             phase1_warm: false,
             cold_retry: false,
-            corridor_rescue: false,
             cold_start_from_corridor: false,
             warm_start_from_policy: false,
         }
@@ -198,7 +195,6 @@ mod from_config {
                 interior_point_polish: c.solver.interior_point_polish,
                 phase1_warm: c.solver.phase1_warm,
                 cold_retry: c.solver.cold_retry,
-                corridor_rescue: c.solver.corridor_rescue,
                 cold_start_from_corridor: c.solver.cold_start_from_corridor,
                 warm_start_from_policy: c.solver.warm_start_from_policy,
             }
