@@ -130,6 +130,7 @@ pub struct Config {
     pub ipc: IpcConfig,
     pub vicon: ViconConfig,
     pub llm: LlmConfig,
+    pub vehicle: VehicleConfig,
 }
 
 /// The road: straight, `n_lanes` lanes of `lane_width`, y measured from the right edge.
@@ -401,6 +402,74 @@ impl Default for SolverConfig {
             cold_start_from_corridor: false,
             warm_start_from_policy: false,
         }
+    }
+}
+
+/// What the simulator drives as the ego and what the plan must suit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum VehicleModel {
+    /// The planner's double integrator itself (the paper's setting).
+    #[default]
+    PointMass,
+    /// A kinematic bicycle following the plan through the tracking law
+    /// (`corra_core::vehicle`); the plan's `uy` box defaults to `+-lat_accel_max`.
+    Bicycle,
+}
+
+/// The car's preset limits (`corra_core::vehicle::CarParams`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum VehiclePreset {
+    /// A passenger car (wheelbase 2.7 m).
+    #[default]
+    FullScale,
+    /// The 1:25 robotic cars of the scaled city.
+    #[serde(rename = "scale_1_25")]
+    Scale1_25,
+}
+
+/// The ego vehicle's model (`[vehicle]`): the preset's values, each optionally overridden.
+#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct VehicleConfig {
+    pub model: VehicleModel,
+    pub preset: VehiclePreset,
+    /// m
+    pub wheelbase: Option<f64>,
+    /// rad
+    pub steer_max: Option<f64>,
+    /// rad/s
+    pub steer_rate_max: Option<f64>,
+    /// m/s^2 (negative)
+    pub accel_min: Option<f64>,
+    /// m/s^2
+    pub accel_max: Option<f64>,
+    /// m/s^2
+    pub lat_accel_max: Option<f64>,
+}
+
+impl VehicleConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if let Some(v) = self.wheelbase {
+            positive("vehicle.wheelbase", v, 20.0)?;
+        }
+        if let Some(v) = self.steer_max {
+            in_range("vehicle.steer_max", v, 1e-3, 1.5)?;
+        }
+        if let Some(v) = self.steer_rate_max {
+            positive("vehicle.steer_rate_max", v, 100.0)?;
+        }
+        if let Some(v) = self.accel_min {
+            in_range("vehicle.accel_min", v, -20.0, -1e-3)?;
+        }
+        if let Some(v) = self.accel_max {
+            in_range("vehicle.accel_max", v, 1e-3, 20.0)?;
+        }
+        if let Some(v) = self.lat_accel_max {
+            positive("vehicle.lat_accel_max", v, 50.0)?;
+        }
+        Ok(())
     }
 }
 
@@ -699,6 +768,7 @@ impl Config {
 
         self.vicon.validate()?;
         self.llm.validate()?;
+        self.vehicle.validate()?;
         Ok(())
     }
 

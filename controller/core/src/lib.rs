@@ -17,6 +17,7 @@ pub mod problem;
 pub mod solution;
 pub mod solver;
 pub mod supervisor;
+pub mod vehicle;
 
 pub use problem::{Control, Obstacle, Params, State};
 /// The solvers keep their paths `corra_core::ddp` and `corra_core::ipddp`.
