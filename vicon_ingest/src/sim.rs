@@ -4,13 +4,22 @@
 //!
 //! One [`Simulator::step`] advances one Vicon period (`1 / vicon.rate_hz`). After
 //! construction nothing allocates; nothing panics.
+//!
+//! The ego is the point mass (`[vehicle] model = "point_mass"`, the default) or a kinematic
+//! bicycle (`"bicycle"`, `corra_core::vehicle`): the bicycle takes a car command
+//! ([`Simulator::step_car`]), or, through [`Simulator::step`], the controller's command
+//! whose plan the simulator's own tracking law turns into a car command (the car's
+//! on-board controller).
 
 use crate::datagram::{Encoder, Name, RawObject, name_from_str};
 use crate::estimate::{Transform, wrap};
 use crate::scenario::{Behaviour, Scenario, ScenarioError};
-use corra_config::Config;
+use corra_config::{Config, VehicleModel};
+use corra_core::vehicle::{Bicycle, CarParams, CarState, Tracker};
 use shm_types::rng::Rng;
-use shm_types::{ControlCommand, MAX_OBSTACLES, OBJ_VALID, ObjectState, SOURCE_SIM, TrafficFrame};
+use shm_types::{
+    CarCommand, ControlCommand, MAX_OBSTACLES, OBJ_VALID, ObjectState, SOURCE_SIM, TrafficFrame,
+};
 
 /// Most bytes of one emitted datagram.
 pub const MAX_DATAGRAM_BYTES: usize = 65_507;
@@ -61,6 +70,17 @@ struct Obstacle {
     lc_from: f64,
 }
 
+/// The bicycle ego with its tracking law and its last car command.
+#[derive(Debug, Clone, Copy)]
+struct Car {
+    bicycle: Bicycle,
+    tracker: Tracker,
+    /// The last car command and when it came.
+    cmd: Option<CarCommand>,
+    cmd_t: f64,
+    steer_rate_steps: u64,
+}
+
 /// The traffic simulator.
 pub struct Simulator {
     scenario: Scenario,
@@ -83,6 +103,8 @@ pub struct Simulator {
     half_wid: f64,
     collision_steps: u64,
     min_gap: f64,
+    /// The bicycle ego (`[vehicle] model = "bicycle"`); `None`: the point mass.
+    car: Option<Car>,
 }
 
 const EGO_ID: u32 = 0;
@@ -148,6 +170,25 @@ impl Simulator {
             half_wid: (cfg.ego.width + cfg.obstacles.width) / 2.0,
             collision_steps: 0,
             min_gap: f64::INFINITY,
+            car: (cfg.vehicle.model == VehicleModel::Bicycle).then(|| {
+                let params = CarParams::from_config(cfg);
+                Car {
+                    bicycle: Bicycle::new(
+                        params,
+                        CarState {
+                            x: ego.x,
+                            y: ego.y,
+                            yaw: 0.0,
+                            v: ego.vx,
+                            steer: 0.0,
+                        },
+                    ),
+                    tracker: Tracker::new(params),
+                    cmd: None,
+                    cmd_t: 0.0,
+                    steer_rate_steps: 0,
+                }
+            }),
         };
         sim.fill_truth();
         Ok(sim)
@@ -213,15 +254,62 @@ impl Simulator {
         self.applied
     }
 
+    /// Whether the ego is the bicycle.
+    pub fn is_car(&self) -> bool {
+        self.car.is_some()
+    }
+
+    /// The bicycle's state (`None` for the point mass).
+    pub fn car_state(&self) -> Option<CarState> {
+        self.car.map(|c| c.bicycle.state)
+    }
+
+    /// The bicycle's parameters (`None` for the point mass).
+    pub fn car_params(&self) -> Option<CarParams> {
+        self.car.map(|c| c.bicycle.params)
+    }
+
+    /// Steps in which the bicycle's steering rate limit held the steering back (0 for the
+    /// point mass).
+    pub fn steer_rate_limited_steps(&self) -> u64 {
+        self.car.map_or(0, |c| c.steer_rate_steps)
+    }
+
+    /// Steps simulated so far.
+    pub fn steps(&self) -> u64 {
+        self.step_count
+    }
+
     /// Advances one Vicon period. `command` is the controller's newest command, if any (the
     /// same command may be passed again: a new one is recognised by its `seq`).
     ///
-    /// Ego: zero acceleration before the first command; afterwards the last command is
-    /// held; when no new command came for `command.timeout_s`, it brakes at
+    /// Point mass: zero acceleration before the first command; afterwards the last command
+    /// is held; when no new command came for `command.timeout_s`, it brakes at
     /// `command.timeout_decel` to a stop and damps its lateral speed. The speed never goes
     /// below zero (no reversing).
+    ///
+    /// Bicycle: a new command's plan (`plan_states` / `plan_controls`, `horizon` steps of
+    /// `dt`) goes through the tracking law at the car's state, and the car command is
+    /// applied as by [`Simulator::step_car`].
     pub fn step(&mut self, command: Option<&ControlCommand>) -> &TrafficFrame {
         let t = self.time_s();
+        if let Some(car) = self.car.as_ref() {
+            let mut new = None;
+            if let Some(c) = command
+                && self.cmd_seq != Some(c.seq)
+            {
+                self.cmd_seq = Some(c.seq);
+                let n = (c.horizon as usize).min(shm_types::MAX_HORIZON);
+                let states = c.plan_states.get(..=n).unwrap_or(&[]);
+                let controls = c.plan_controls.get(..n).unwrap_or(&[]);
+                new = Some(
+                    car.tracker
+                        .track(states, controls, c.dt, &car.bicycle.state)
+                        .command,
+                );
+            }
+            return self.step_car(new.as_ref());
+        }
         let dt = self.dt;
         if let Some(c) = command
             && self.cmd_seq != Some(c.seq)
@@ -258,6 +346,134 @@ impl Simulator {
             uy += sigma * self.rng.normal();
         }
 
+        self.step_obstacles(t);
+
+        // Ego: the contract's double integrator, no reversing.
+        let e = &mut self.ego;
+        if e.vx + ux * dt < 0.0 {
+            ux = -e.vx / dt;
+        }
+        e.x += e.vx * dt + ux * dt * dt / 2.0;
+        e.y += e.vy * dt + uy * dt * dt / 2.0;
+        e.vx += ux * dt;
+        e.vy += uy * dt;
+        e.ax = ux;
+        e.ay = uy;
+        if e.vx.hypot(e.vy) > 1e-6 {
+            e.yaw = e.vy.atan2(e.vx);
+        }
+        self.finish_step()
+    }
+
+    /// Advances one Vicon period with the bicycle ego. `command` is a car command received
+    /// in this period (`None`: nothing new). The command is held; before the first one the
+    /// car keeps its speed and steering; when the command is invalid (`valid = 0`) or no
+    /// new one came for `command.timeout_s`, it brakes at `command.timeout_decel` to a stop
+    /// with the steering held. The acceleration goes through the scenario's actuation lag
+    /// and noise (as the point mass's `ux`); the steering through the car's rate and angle
+    /// limits (its actuator, no added noise).
+    ///
+    /// With the point mass a car command is applied as the acceleration along the heading
+    /// plus the lateral acceleration `v^2 tan(steer) / L` of the full-scale wheelbase (a
+    /// point mass has no wheelbase) through [`Simulator::step`]'s model.
+    pub fn step_car(&mut self, command: Option<&CarCommand>) -> &TrafficFrame {
+        let t = self.time_s();
+        let dt = self.dt;
+        let Some(mut car) = self.car else {
+            return self.step_point_mass_with_car(command);
+        };
+        if let Some(c) = command {
+            car.cmd = Some(*c);
+            car.cmd_t = t;
+        }
+        let s = car.bicycle.state;
+        let usable = |c: &CarCommand| c.valid == 1 && c.accel.is_finite() && c.steer.is_finite();
+        let (accel, steer) = match car.cmd {
+            None => (0.0, s.steer),
+            Some(c) if usable(&c) && t - car.cmd_t <= self.scenario.command.timeout_s => {
+                (c.accel, c.steer)
+            }
+            Some(_) => {
+                let b = self.scenario.command.timeout_decel;
+                (-(s.v / dt).min(b).max(0.0), s.steer)
+            }
+        };
+        let lag = self.scenario.noise.actuation_lag_s;
+        if lag > 0.0 {
+            let k = 1.0 - (-dt / lag).exp();
+            self.applied.0 += (accel - self.applied.0) * k;
+        } else {
+            self.applied.0 = accel;
+        }
+        self.applied.1 = 0.0;
+        let sigma = self.scenario.noise.actuation_noise;
+        let mut a = self.applied.0;
+        if sigma > 0.0 {
+            a += sigma * self.rng.normal();
+        }
+
+        self.step_obstacles(t);
+
+        let a = car.bicycle.step(dt, a, steer);
+        car.steer_rate_steps += u64::from(car.bicycle.last_limits().steer_rate);
+        let s = car.bicycle.state;
+        let p = car.bicycle.params;
+        let (vx, vy) = s.velocity();
+        let lat = s.v * s.v * s.steer.tan() / p.wheelbase;
+        let (c, sn) = (s.yaw.cos(), s.yaw.sin());
+        let e = &mut self.ego;
+        e.x = s.x;
+        e.y = s.y;
+        e.vx = vx;
+        e.vy = vy;
+        e.ax = a * c - lat * sn;
+        e.ay = a * sn + lat * c;
+        e.yaw = s.yaw;
+        self.car = Some(car);
+        self.finish_step()
+    }
+
+    fn step_point_mass_with_car(&mut self, command: Option<&CarCommand>) -> &TrafficFrame {
+        let Some(c) = command else {
+            return self.step(None);
+        };
+        let e = &self.ego;
+        let v2 = e.vx * e.vx + e.vy * e.vy;
+        let lat = v2 * c.steer.tan() / CarParams::full_scale().wheelbase;
+        let (cy, sy) = (e.yaw.cos(), e.yaw.sin());
+        let cmd = ControlCommand {
+            seq: self.cmd_seq.map_or(1, |s| s.wrapping_add(1)),
+            ux: if c.valid == 1 {
+                c.accel * cy - lat * sy
+            } else {
+                f64::NAN
+            },
+            uy: if c.valid == 1 {
+                c.accel * sy + lat * cy
+            } else {
+                f64::NAN
+            },
+            ..ControlCommand::default()
+        };
+        self.step(Some(&cmd))
+    }
+
+    /// The step's end: counters, collision check, the truth frame.
+    fn finish_step(&mut self) -> &TrafficFrame {
+        self.step_count += 1;
+        self.frame += 1;
+        let gap = self.gap();
+        self.min_gap = self.min_gap.min(gap);
+        if gap < 0.0 {
+            self.collision_steps += 1;
+        }
+        self.fill_truth();
+        &self.truth
+    }
+
+    /// The obstacles' step from time `t`.
+    fn step_obstacles(&mut self, t: f64) {
+        let dt = self.dt;
         // Obstacles: accelerations from the state at the start of the step.
         let mut snapshot = [(0.0f64, 0.0f64, 0.0f64, 0.0f64); MAX_OBSTACLES + 1];
         let n = self.obstacles.len().min(MAX_OBSTACLES);
@@ -341,30 +557,6 @@ impl Simulator {
                 v.yaw = v.vy.atan2(v.vx);
             }
         }
-
-        // Ego: the contract's double integrator, no reversing.
-        let e = &mut self.ego;
-        if e.vx + ux * dt < 0.0 {
-            ux = -e.vx / dt;
-        }
-        e.x += e.vx * dt + ux * dt * dt / 2.0;
-        e.y += e.vy * dt + uy * dt * dt / 2.0;
-        e.vx += ux * dt;
-        e.vy += uy * dt;
-        e.ax = ux;
-        e.ay = uy;
-        if e.vx.hypot(e.vy) > 1e-6 {
-            e.yaw = e.vy.atan2(e.vx);
-        }
-        self.step_count += 1;
-        self.frame += 1;
-        let gap = self.gap();
-        self.min_gap = self.min_gap.min(gap);
-        if gap < 0.0 {
-            self.collision_steps += 1;
-        }
-        self.fill_truth();
-        &self.truth
     }
 
     fn fill_truth(&mut self) {

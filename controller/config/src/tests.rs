@@ -307,3 +307,38 @@ fn an_unusable_root_path_is_refused_naming_the_key() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn vehicle_section_is_parsed_and_checked() {
+    let c = Config::from_toml_str("", "empty").expect("defaults");
+    assert_eq!(c.vehicle.model, VehicleModel::PointMass);
+    assert_eq!(c.vehicle.preset, VehiclePreset::FullScale);
+    let c = Config::from_toml_str(
+        "[vehicle]\nmodel = \"bicycle\"\npreset = \"scale_1_25\"\nwheelbase = 0.1\nlat_accel_max = 0.2\n",
+        "t",
+    )
+    .expect("valid");
+    assert_eq!(c.vehicle.model, VehicleModel::Bicycle);
+    assert_eq!(c.vehicle.preset, VehiclePreset::Scale1_25);
+    assert_eq!(c.vehicle.wheelbase, Some(0.1));
+    assert_eq!(c.vehicle.lat_accel_max, Some(0.2));
+    assert_eq!(c.vehicle.steer_max, None);
+    assert_eq!(
+        err_of("[vehicle]\nwheelbase = -1\n").to_string(),
+        "config key `vehicle.wheelbase` = -1: expected a finite number in (0, 20]"
+    );
+    for (key, bad) in [
+        ("steer_max", "2.0"),
+        ("steer_rate_max", "0"),
+        ("accel_min", "1.0"),
+        ("accel_max", "-1.0"),
+        ("lat_accel_max", "nan"),
+    ] {
+        let msg = err_of(&format!("[vehicle]\n{key} = {bad}\n")).to_string();
+        assert!(msg.contains(&format!("vehicle.{key}")), "{msg}");
+    }
+    let msg = err_of("[vehicle]\nmodel = \"tricycle\"\n").to_string();
+    assert!(msg.contains("tricycle") && msg.contains("bicycle"), "{msg}");
+    let msg = err_of("[vehicle]\nwheel_base = 2.0\n").to_string();
+    assert!(msg.contains("wheel_base"), "{msg}");
+}

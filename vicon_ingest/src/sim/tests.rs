@@ -411,3 +411,157 @@ fn collisions_with_the_ground_truth_are_counted() {
     assert_eq!(sim.collision_steps(), 0);
     assert!((sim.min_gap() - (4.0 - 1.8)).abs() < 1e-9);
 }
+
+fn bicycle_cfg() -> Config {
+    let mut c = base_cfg();
+    c.vehicle.model = corra_config::VehicleModel::Bicycle;
+    c
+}
+
+#[test]
+fn the_bicycle_ego_drives_the_commanded_arc_and_emits_its_state() {
+    let s = scenario("[command]\ntimeout_s = 60.0", "");
+    let mut sim = Simulator::new(&s, &bicycle_cfg()).unwrap();
+    assert!(sim.is_car());
+    let p = sim.car_params().unwrap();
+    let dt = sim.dt();
+    let delta = 0.05;
+    let cmd = CarCommand {
+        accel: 0.0,
+        steer: delta,
+        speed: 20.0,
+        valid: 1,
+        _pad: 0,
+    };
+    sim.step_car(Some(&cmd));
+    // The steering reaches 0.05 rad at 0.7 rad/s after 8 steps of 10 ms.
+    for _ in 0..9 {
+        sim.step_car(None);
+    }
+    assert_eq!(sim.steer_rate_limited_steps(), 7);
+    let c0 = sim.car_state().unwrap();
+    assert_eq!(c0.steer, delta);
+    for _ in 0..200 {
+        sim.step_car(None);
+    }
+    let c1 = sim.car_state().unwrap();
+    // Heading change over 2 s: v t tan(delta) / L.
+    let turn = 20.0 * 200.0 * dt * delta.tan() / p.wheelbase;
+    assert!((c1.yaw - (c0.yaw + turn)).abs() < 1e-9, "{c1:?}");
+    let e = sim.truth().ego;
+    assert_eq!((e.x, e.y, e.yaw), (c1.x, c1.y, c1.yaw));
+    assert!((e.vx - 20.0 * c1.yaw.cos()).abs() < 1e-12);
+    assert!((e.vy - 20.0 * c1.yaw.sin()).abs() < 1e-12);
+    // Centripetal acceleration v^2 tan(delta) / L, normal to the heading.
+    let lat = 400.0 * delta.tan() / p.wheelbase;
+    assert!((e.ax + lat * c1.yaw.sin()).abs() < 1e-9);
+    assert!((e.ay - lat * c1.yaw.cos()).abs() < 1e-9);
+}
+
+#[test]
+fn the_bicycle_brakes_on_an_invalid_or_missing_command() {
+    let s = scenario("[command]\ntimeout_s = 0.2\ntimeout_decel = 2.0", "");
+    let mut sim = Simulator::new(&s, &bicycle_cfg()).unwrap();
+    let go = CarCommand {
+        accel: 1.0,
+        steer: 0.0,
+        speed: 21.0,
+        valid: 1,
+        _pad: 0,
+    };
+    for _ in 0..10 {
+        sim.step_car(Some(&go));
+    }
+    assert!((sim.car_state().unwrap().v - 20.1).abs() < 1e-9);
+    // Silence: the command is held for 0.2 s, then braking at 2 m/s^2.
+    for _ in 0..20 {
+        sim.step_car(None);
+    }
+    assert!((sim.car_state().unwrap().v - 20.3).abs() < 1e-9);
+    for _ in 0..100 {
+        sim.step_car(None);
+    }
+    let v = sim.car_state().unwrap().v;
+    assert!(v < 20.3 - 1.7 && v > 20.3 - 2.1, "{v}");
+    // An invalid command brakes at once; the car stops, never reverses.
+    let stop = CarCommand {
+        valid: 0,
+        accel: 3.0,
+        ..go
+    };
+    sim.step_car(Some(&stop));
+    assert!(sim.car_state().unwrap().v < v);
+    for _ in 0..2000 {
+        sim.step_car(None);
+    }
+    assert_eq!(sim.car_state().unwrap().v, 0.0);
+    assert_eq!(sim.truth().ego.vx, 0.0);
+}
+
+#[test]
+fn the_bicycle_follows_the_controllers_plan_through_step() {
+    // A plan of a 4 m lane change over 4 s at 20 m/s, sent every 10 ms as the controller
+    // would (re-planned from the car's position along the same path).
+    let s = scenario("[command]\ntimeout_s = 60.0", "");
+    let mut sim = Simulator::new(&s, &bicycle_cfg()).unwrap();
+    let y0 = sim.truth().ego.y;
+    let path = |t: f64| {
+        let u = (t / 4.0).clamp(0.0, 1.0);
+        let pi = std::f64::consts::PI;
+        let inside = t > 0.0 && t < 4.0;
+        (
+            y0 + 4.0 * (1.0 - (pi * u).cos()) / 2.0,
+            if inside {
+                4.0 * pi * (pi * u).sin() / 8.0
+            } else {
+                0.0
+            },
+        )
+    };
+    let mut cmd = ControlCommand::default();
+    cmd.horizon = 48;
+    cmd.dt = 0.25;
+    let mut worst = 0.0f64;
+    for k in 0..600u64 {
+        let t = k as f64 * sim.dt();
+        cmd.seq = k + 1;
+        for i in 0..=48 {
+            let ti = t + i as f64 * 0.25;
+            let (y, vy) = path(ti);
+            cmd.plan_states[i] = [20.0 * ti, y, 20.0, vy];
+        }
+        for i in 0..48 {
+            cmd.plan_controls[i] = [
+                0.0,
+                (cmd.plan_states[i + 1][3] - cmd.plan_states[i][3]) / 0.25,
+            ];
+        }
+        let e = sim.step(Some(&cmd)).ego;
+        let (y, _) = path((k + 1) as f64 * sim.dt());
+        worst = worst.max((e.y - y).abs());
+    }
+    let e = sim.truth().ego;
+    assert!(
+        (e.y - (y0 + 4.0)).abs() < 0.02,
+        "ends in the next lane: {e:?}"
+    );
+    assert!(worst < 0.05, "lateral error {worst}");
+    assert!(e.yaw.abs() < 0.005);
+}
+
+#[test]
+fn a_car_command_moves_the_point_mass_along_its_heading() {
+    let s = scenario("", "");
+    let mut sim = Simulator::new(&s, &base_cfg()).unwrap();
+    assert!(!sim.is_car() && sim.car_state().is_none());
+    let c = CarCommand {
+        accel: 1.0,
+        steer: 0.0,
+        speed: 20.0,
+        valid: 1,
+        _pad: 0,
+    };
+    sim.step_car(Some(&c));
+    let e = sim.truth().ego;
+    assert!((e.vx - (20.0 + sim.dt())).abs() < 1e-12 && e.vy == 0.0);
+}
