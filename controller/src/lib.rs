@@ -10,5 +10,5 @@ pub mod daemon;
 pub use corra_config as config;
 pub use corra_core::{
     Control, Obstacle, Params, State, baseline, corridor, ddp, feasibility, ipddp, lambda, mpc,
-    problem, solution, solver, supervisor,
+    problem, solution, solver, supervisor, vehicle,
 };

@@ -24,15 +24,17 @@ mod shard;
 
 use anyhow::{Context, Result, anyhow, bail};
 use controller::baseline::Baseline;
-use controller::config::Config;
+use controller::config::{Config, VehicleModel};
 use controller::lambda::{check_lambda, rules_lambda, static_rule};
 use controller::mpc::{Mpc, NoClock, SolveInfo};
 use controller::supervisor::Controller as StepController;
+use controller::vehicle::{CarState, Tracker};
 use controller::{Control, Obstacle, Params, State};
 use serde_json::{Value, json};
 use shm_types::rng::Rng;
 use shm_types::{
-    ControlCommand, MODE_MINIMUM_RISK, SOLVE_INFEASIBLE, SOLVE_ITERATION_CAP, TrafficFrame,
+    CarCommand, ControlCommand, MAX_HORIZON, MODE_MINIMUM_RISK, SOLVE_INFEASIBLE,
+    SOLVE_ITERATION_CAP, TrafficFrame,
 };
 use std::fmt::Write as _;
 use std::io::{IsTerminal, Write};
@@ -90,8 +92,21 @@ pub struct ExperimentArgs {
     /// `corra experiment merge` combines the N shards' folders into the unsharded outputs.
     #[arg(long, value_name = "I/N")]
     pub shard: Option<String>,
+    /// The ego the simulator drives: `bicycle` (a kinematic bicycle following each plan
+    /// through the tracking law, docs/vehicle.md) or `point_mass` (the planner's double
+    /// integrator). Default: the config's `[vehicle] model`; without --config, bicycle.
+    #[arg(long, value_enum, value_name = "MODEL")]
+    pub ego: Option<EgoArg>,
     #[command(subcommand)]
     pub command: Option<ExperimentCommand>,
+}
+
+/// `--ego`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EgoArg {
+    #[value(name = "point_mass")]
+    PointMass,
+    Bicycle,
 }
 
 #[derive(Debug, Clone, clap::Subcommand)]
@@ -490,6 +505,53 @@ pub struct RunResult {
     pub time_to_pass: Option<f64>,
     pub mean_speed_deficit: f64,
     pub mean_speed: f64,
+    /// The bicycle's tracking (`None` with the point mass).
+    pub tracking: Option<TrackingStats>,
+}
+
+/// How the bicycle followed the plans of one closed loop.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TrackingStats {
+    /// 99th percentile of |lateral error|, m, and of |heading error|, rad: the car against
+    /// the plan it followed, measured at each controller step before the new plan replaces
+    /// it.
+    pub lateral_p99: f64,
+    pub heading_p99: f64,
+    /// Largest |lateral error|, m.
+    pub lateral_max: f64,
+    /// Share of simulator steps in which the steering rate limit was active.
+    pub steer_rate_share: f64,
+    /// Controller steps with no plan to track (an invalid car command: the car brakes).
+    pub invalid_commands: u64,
+}
+
+/// The plan a bicycle follows: a copy of the last planner's plan.
+struct HeldPlan {
+    n: usize,
+    dt: f64,
+    states: [[f64; 4]; MAX_HORIZON + 1],
+    controls: [[f64; 2]; MAX_HORIZON],
+}
+
+impl HeldPlan {
+    fn set(&mut self, n: usize, dt: f64, states: &[[f64; 4]], controls: &[[f64; 2]]) {
+        self.n = n.min(MAX_HORIZON);
+        self.dt = dt;
+        for (d, s) in self.states.iter_mut().zip(states.iter().take(self.n + 1)) {
+            *d = *s;
+        }
+        for (d, s) in self.controls.iter_mut().zip(controls.iter().take(self.n)) {
+            *d = *s;
+        }
+    }
+
+    fn states(&self) -> &[[f64; 4]] {
+        &self.states[..=self.n]
+    }
+
+    fn controls(&self) -> &[[f64; 2]] {
+        &self.controls[..self.n]
+    }
 }
 
 /// Drives the simulator of `scene` for `duration` s with the planner's command every
@@ -524,6 +586,17 @@ fn closed_loop(
     let mut lam = Vec::new();
     let mut frame = 0u64;
     let mut n_cmd = 0usize;
+    // The bicycle: the tracking law, the plan it follows, its errors.
+    let tracker = sim.car_params().map(Tracker::new);
+    let mut held = Box::new(HeldPlan {
+        n: 0,
+        dt: p.dt,
+        states: [[0.0; 4]; MAX_HORIZON + 1],
+        controls: [[0.0; 2]; MAX_HORIZON],
+    });
+    let (mut lat_err, mut head_err) = (Vec::new(), Vec::new());
+    let mut invalid_commands = 0u64;
+    let mut car_cmd: Option<CarCommand> = None;
     while !sim.done() {
         if frame.is_multiple_of(per_cmd) {
             let truth = *sim.truth();
@@ -593,8 +666,38 @@ fn closed_loop(
             cmd.seq += 1;
             cmd.ux = u[0];
             cmd.uy = u[1];
+            if let (Some(tr), Some(car)) = (tracker.as_ref(), sim.car_state()) {
+                // The errors against the plan followed so far, then the new plan.
+                if n_cmd > 1 {
+                    let (e, h) = tr.errors(held.states(), held.controls(), held.dt, &car);
+                    lat_err.push(e.abs());
+                    head_err.push(h.abs());
+                }
+                if daemon.is_some() {
+                    let n = (out.horizon as usize).min(MAX_HORIZON);
+                    held.set(n, out.dt, &out.plan_states, &out.plan_controls);
+                } else {
+                    let plan = match &planner {
+                        Planner::Corra(m) => m.plan(),
+                        Planner::Baseline(b) => b.plan(),
+                    };
+                    held.set(plan.n, p.dt, &plan.states, &plan.controls);
+                }
+                let mut c = track(tr, &held, &car);
+                if c.valid == 0 {
+                    // No plan (e.g. the minimum-risk manoeuvre's braking): the control
+                    // itself, along and across the heading.
+                    invalid_commands += 1;
+                    c = control_as_car_command(tr, u, &car);
+                }
+                car_cmd = Some(c);
+            }
         }
-        sim.step(Some(&cmd));
+        if tracker.is_some() {
+            sim.step_car(car_cmd.take().as_ref());
+        } else {
+            sim.step(Some(&cmd));
+        }
         frame += 1;
         if r.first_collision.is_none() {
             let f = sim.truth();
@@ -614,7 +717,47 @@ fn closed_loop(
     let n = r.vx.len().max(1) as f64;
     r.mean_speed = r.vx.iter().sum::<f64>() / n;
     r.mean_speed_deficit = r.vx.iter().map(|v| (p.vdx - v).max(0.0)).sum::<f64>() / n;
+    if tracker.is_some() {
+        r.tracking = Some(TrackingStats {
+            lateral_p99: quantile(&lat_err, 0.99),
+            heading_p99: quantile(&head_err, 0.99),
+            lateral_max: lat_err.iter().copied().fold(0.0, f64::max),
+            steer_rate_share: sim.steer_rate_limited_steps() as f64 / sim.steps().max(1) as f64,
+            invalid_commands,
+        });
+    }
     Ok(r)
+}
+
+/// The point-mass control `u` as a car command: its component along the heading as the
+/// acceleration, the one across as the lateral acceleration `v^2 tan(steer) / L`.
+fn control_as_car_command(tr: &Tracker, u: Control, car: &CarState) -> CarCommand {
+    let p = &tr.params;
+    let (c, s) = (car.yaw.cos(), car.yaw.sin());
+    let along = u[0] * c + u[1] * s;
+    let across = -u[0] * s + u[1] * c;
+    let v2 = car.v * car.v;
+    let lim = p.steer_limit(car.v);
+    let steer = if v2 > 1e-6 {
+        (p.wheelbase * across / v2).atan().clamp(-lim, lim)
+    } else {
+        0.0
+    };
+    let accel = along.clamp(p.accel_min, p.accel_max);
+    let ok = accel.is_finite() && steer.is_finite();
+    CarCommand {
+        accel: if ok { accel } else { 0.0 },
+        steer: if ok { steer } else { 0.0 },
+        speed: car.v,
+        valid: u32::from(ok),
+        _pad: 0,
+    }
+}
+
+/// The car command for `car` following `plan`.
+fn track(tr: &Tracker, plan: &HeldPlan, car: &CarState) -> CarCommand {
+    tr.track(plan.states(), plan.controls(), plan.dt, car)
+        .command
 }
 
 // ---------------------------------------------------------------------------------------
@@ -705,10 +848,20 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
         eprintln!("corra experiment merge: results in {}", m.out.display());
         return Ok(());
     }
-    let base = match &a.config {
+    let mut base = match &a.config {
         Some(path) => Config::load(path)?,
-        None => Config::default(),
+        None => {
+            // The experiment's own default ego: the car (docs/experiment.md).
+            let mut c = Config::default();
+            c.vehicle.model = VehicleModel::Bicycle;
+            c
+        }
     };
+    match a.ego {
+        Some(EgoArg::PointMass) => base.vehicle.model = VehicleModel::PointMass,
+        Some(EgoArg::Bicycle) => base.vehicle.model = VehicleModel::Bicycle,
+        None => {}
+    }
     let st = settings(a, &base)?;
     let summary = run_experiment(&base, &st)?;
     print!("{}", summary.text);
@@ -1334,8 +1487,76 @@ fn fig4_table(
             "collided_runs": collided, "collision_steps": steps, "min_gap": finite(min_gap),
             "solve_p50_ms": finite(quantile(&all_solves, 0.5)),
         }));
+        let tracked: Vec<&TrackingStats> =
+            rs.iter().filter_map(|r| r.2.tracking.as_ref()).collect();
+        if !tracked.is_empty()
+            && let Some(j) = json_fig4.last_mut()
+        {
+            j["tracking"] = tracking_json(&tracking_aggregate(&tracked));
+        }
     }
+    tracking_table(runs, text);
     json_fig4
+}
+
+/// The aggregate of runs' tracking: the worst p99 and maximum, the mean share.
+fn tracking_aggregate(t: &[&TrackingStats]) -> TrackingStats {
+    TrackingStats {
+        lateral_p99: t.iter().map(|s| s.lateral_p99).fold(0.0, f64::max),
+        heading_p99: t.iter().map(|s| s.heading_p99).fold(0.0, f64::max),
+        lateral_max: t.iter().map(|s| s.lateral_max).fold(0.0, f64::max),
+        steer_rate_share: mean(t.iter().map(|s| s.steer_rate_share)),
+        invalid_commands: t.iter().map(|s| s.invalid_commands).sum(),
+    }
+}
+
+fn tracking_json(t: &TrackingStats) -> Value {
+    json!({
+        "lateral_p99_m": finite(t.lateral_p99), "heading_p99_rad": finite(t.heading_p99),
+        "lateral_max_m": finite(t.lateral_max), "steer_rate_share": finite(t.steer_rate_share),
+        "invalid_commands": t.invalid_commands,
+    })
+}
+
+/// The bicycle's tracking per run and per planner (nothing with the point mass).
+fn tracking_table(runs: &[(usize, bool, RunResult)], text: &mut String) {
+    if runs.iter().all(|r| r.2.tracking.is_none()) {
+        return;
+    }
+    let _ = writeln!(
+        text,
+        "\nTracking (bicycle ego): |lateral| and |heading| error to the plan followed, steering-rate-limited share of simulator steps"
+    );
+    let _ = writeln!(
+        text,
+        "{:<9} {:>6} {:>13} {:>13} {:>13} {:>11} {:>9}",
+        "planner", "scene", "lateral p99", "lateral max", "heading p99", "steer rate", "no plan"
+    );
+    let row = |text: &mut String, name: &str, scene: &str, t: &TrackingStats| {
+        let _ = writeln!(
+            text,
+            "{:<9} {:>6} {:>11.4} m {:>11.4} m {:>9.5} rad {:>10.2} % {:>9}",
+            name,
+            scene,
+            t.lateral_p99,
+            t.lateral_max,
+            t.heading_p99,
+            100.0 * t.steer_rate_share,
+            t.invalid_commands
+        );
+    };
+    for corra in [true, false] {
+        let mut all = Vec::new();
+        for (idx, c, r) in runs.iter().filter(|r| r.1 == corra) {
+            if let Some(t) = r.tracking.as_ref() {
+                row(text, planner_name(*c), &idx.to_string(), t);
+                all.push(t);
+            }
+        }
+        if !all.is_empty() {
+            row(text, planner_name(corra), "all", &tracking_aggregate(&all));
+        }
+    }
 }
 
 /// runs.csv and the JSON `runs`: one row per closed loop, with its scene's description.
@@ -1343,7 +1564,7 @@ fn run_rows(records: &[SceneRecord], runs: &[(usize, bool, RunResult)]) -> (Stri
     let by_index: std::collections::BTreeMap<usize, &SceneRecord> =
         records.iter().map(|s| (s.index, s)).collect();
     let mut runs_csv = String::from(
-        "scene,lanes,obstacles,density,planner,mean_speed_deficit,mean_speed,time_to_pass,collision_steps,collided,min_gap,solve_p50_ms,solve_p99_ms,infeasible_steps,cap_steps,mrm_steps,first_collision_t,first_collision_id,hit_from_behind\n",
+        "scene,lanes,obstacles,density,planner,mean_speed_deficit,mean_speed,time_to_pass,collision_steps,collided,min_gap,solve_p50_ms,solve_p99_ms,infeasible_steps,cap_steps,mrm_steps,first_collision_t,first_collision_id,hit_from_behind,lateral_p99_m,heading_p99_rad,steer_rate_share\n",
     );
     let mut json_runs = Vec::new();
     for (idx, corra, r) in runs {
@@ -1352,7 +1573,7 @@ fn run_rows(records: &[SceneRecord], runs: &[(usize, bool, RunResult)]) -> (Stri
         let (p50, p99) = (quantile(&sol, 0.5), quantile(&sol, 0.99));
         let _ = writeln!(
             runs_csv,
-            "{idx},{},{},{},{},{},{},{},{},{},{},{p50},{p99},{},{},{},{},{},{}",
+            "{idx},{},{},{},{},{},{},{},{},{},{},{p50},{p99},{},{},{},{},{},{},{}",
             s.lanes,
             s.obstacles,
             s.density,
@@ -1374,7 +1595,10 @@ fn run_rows(records: &[SceneRecord], runs: &[(usize, bool, RunResult)]) -> (Stri
                 .unwrap_or_default(),
             r.first_collision
                 .map(|c| c.2.to_string())
-                .unwrap_or_default()
+                .unwrap_or_default(),
+            r.tracking
+                .map(|t| format!("{},{},{}", t.lateral_p99, t.heading_p99, t.steer_rate_share))
+                .unwrap_or_else(|| ",,".to_string())
         );
         json_runs.push(json!({
             "scene": idx, "lanes": s.lanes, "obstacles": s.obstacles,
@@ -1386,6 +1610,10 @@ fn run_rows(records: &[SceneRecord], runs: &[(usize, bool, RunResult)]) -> (Stri
             "infeasible_steps": r.infeasible_steps, "cap_steps": r.cap_steps, "mrm_steps": r.mrm_steps,
             "first_collision": r.first_collision.map(|c| json!({"t": c.0, "obstacle": c.1, "from_behind": c.2})),
         }));
+        // Only with the bicycle: the point mass's results (and fingerprint) stay as they were.
+        if let (Some(t), Some(j)) = (r.tracking.as_ref(), json_runs.last_mut()) {
+            j["tracking"] = tracking_json(t);
+        }
     }
     (runs_csv, json_runs)
 }

@@ -11,7 +11,7 @@
 
 use super::{
     LambdaOutcome, MergeArgs, ProviderOutcomes, RunResult, SceneRecord, Shard, StepCounts, Sweep,
-    fnv1a, report, write_outputs,
+    TrackingStats, fnv1a, report, write_outputs,
 };
 use anyhow::{Context, Result, anyhow, bail};
 use serde_json::{Map, Value, json};
@@ -130,6 +130,11 @@ fn run_to_json(r: &RunResult) -> Value {
         "collision_steps": r.collision_steps, "min_gap": f(r.min_gap),
         "time_to_pass": r.time_to_pass.map(f),
         "mean_speed_deficit": f(r.mean_speed_deficit), "mean_speed": f(r.mean_speed),
+        "tracking": r.tracking.map(|t| json!({
+            "lateral_p99": f(t.lateral_p99), "heading_p99": f(t.heading_p99),
+            "lateral_max": f(t.lateral_max), "steer_rate_share": f(t.steer_rate_share),
+            "invalid_commands": t.invalid_commands,
+        })),
     })
 }
 
@@ -168,6 +173,16 @@ fn run_from_json(v: &Value) -> Result<RunResult> {
         time_to_pass,
         mean_speed_deficit: get_f(v, "mean_speed_deficit")?,
         mean_speed: get_f(v, "mean_speed")?,
+        tracking: match v.get("tracking") {
+            None | Some(Value::Null) => None,
+            Some(t) => Some(TrackingStats {
+                lateral_p99: get_f(t, "lateral_p99")?,
+                heading_p99: get_f(t, "heading_p99")?,
+                lateral_max: get_f(t, "lateral_max")?,
+                steer_rate_share: get_f(t, "steer_rate_share")?,
+                invalid_commands: get_u(t, "invalid_commands")?,
+            }),
+        },
     })
 }
 

@@ -518,9 +518,11 @@ fn the_bicycle_follows_the_controllers_plan_through_step() {
             },
         )
     };
-    let mut cmd = ControlCommand::default();
-    cmd.horizon = 48;
-    cmd.dt = 0.25;
+    let mut cmd = ControlCommand {
+        horizon: 48,
+        dt: 0.25,
+        ..ControlCommand::default()
+    };
     let mut worst = 0.0f64;
     for k in 0..600u64 {
         let t = k as f64 * sim.dt();
