@@ -927,3 +927,67 @@ fn minimum_risk_in_a_squeeze_holds_the_lane_line_and_touches_nothing() {
         "the lane line should touch neither car: {evade}"
     );
 }
+
+/// With `[vehicle] model = "bicycle"` every cycle's plan becomes a valid car command within
+/// the car's limits, turning the way the plan turns; the point mass leaves it invalid; a
+/// cycle without a frame (no plan) leaves it invalid too.
+#[test]
+fn a_configured_car_gets_its_command_from_each_plan_and_the_point_mass_none() {
+    use controller::vehicle::CarParams;
+    let mut c = cfg(3);
+    c.vehicle.model = controller::config::VehicleModel::Bicycle;
+    c.validate().unwrap();
+    let car = CarParams::from_config(&c);
+    let mut ctl = Controller::from_config(&c);
+    // The ego in the right lane at 20 m/s behind a slow car in its lane: the plan moves
+    // left (towards +y), so the car steers left.
+    let mut cmd = ControlCommand::default();
+    let mut turned_left = false;
+    for k in 0..40u64 {
+        let t = NOW + k * 10 * MS;
+        let x = 20.0 * (k as f64) * 0.01;
+        let f = frame(
+            t,
+            obj(0, x, 2.0, 20.0),
+            &[obj(1, 40.0 + 8.0 * k as f64 * 0.01, 2.0, 8.0)],
+        );
+        cmd = step(&mut ctl, Some(&f), None, t);
+        assert_eq!(cmd.mode, MODE_NORMAL, "cycle {k}");
+        let cc = cmd.car;
+        assert_eq!(cc.valid, 1, "cycle {k}: {cc:?}");
+        assert!(
+            cc.steer.abs() <= car.steer_limit(20.0) + 1e-12,
+            "cycle {k}: {cc:?}"
+        );
+        assert!(
+            cc.accel >= car.accel_min - 1e-12 && cc.accel <= car.accel_max + 1e-12,
+            "cycle {k}: {cc:?}"
+        );
+        assert!(cc.speed.is_finite() && cc.speed >= 0.0, "cycle {k}: {cc:?}");
+        if cmd.plan_states[8][1] > 2.5 {
+            turned_left |= cc.steer > 1e-3;
+            assert!(
+                cc.steer > -1e-9,
+                "cycle {k}: the plan goes left, steer {}",
+                cc.steer
+            );
+        }
+    }
+    assert!(
+        turned_left,
+        "the plan never moved left: {:?}",
+        cmd.plan_states[8]
+    );
+    // No frame: waiting, no plan, no valid car command.
+    let w = step(&mut ctl, None, None, NOW);
+    assert_eq!((w.mode, w.car.valid), (MODE_WAITING, 0));
+
+    let mut pm = Controller::from_config(&cfg(3));
+    let f = frame(NOW, obj(0, 0.0, 2.0, 20.0), &[obj(1, 40.0, 2.0, 8.0)]);
+    let cmd = step(&mut pm, Some(&f), None, NOW);
+    assert_eq!(
+        (cmd.mode, cmd.car.valid),
+        (MODE_NORMAL, 0),
+        "point mass: no car command"
+    );
+}

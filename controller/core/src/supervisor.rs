@@ -18,6 +18,7 @@
 use crate::lambda::{LambdaIssue, check_lambda, free_space, rules_lambda};
 use crate::mpc::{Clock, Mpc, SolveInfo, SolveStatus};
 use crate::problem::{Control, Obstacle, Params, State};
+use crate::vehicle::{CarParams, CarState, Tracker};
 #[cfg(feature = "config")]
 use corra_config::Config;
 use shm_types::OBJ_WARMING_UP;
@@ -64,6 +65,10 @@ pub struct Limits {
     /// Positive, m/s^2.
     pub mrm_decel: f64,
     pub mrm_wn: f64,
+    /// The car the command is for (`[vehicle] model = "bicycle"`): the tracking law turns
+    /// every plan into its [`CarCommand`]. None (the point mass): the car command stays
+    /// invalid.
+    pub car: Option<CarParams>,
 }
 
 #[cfg(feature = "config")]
@@ -77,6 +82,10 @@ impl Limits {
             occluded_keep_ns: frame_stale_ns.saturating_mul(OCCLUDED_KEEP_FACTOR),
             mrm_decel: c.controller.minimum_risk_decel,
             mrm_wn: MRM_LATERAL_WN,
+            car: match c.vehicle.model {
+                corra_config::VehicleModel::Bicycle => Some(CarParams::from_config(c)),
+                corra_config::VehicleModel::PointMass => None,
+            },
         }
     }
 }
@@ -113,6 +122,10 @@ pub struct Controller {
     params: Params,
     limits: Limits,
     mpc: Mpc,
+    /// The tracking law of `limits.car`.
+    tracker: Option<Tracker>,
+    /// The steering angle last commanded (the car's steering is not measured).
+    last_steer: f64,
     seq: u64,
     /// `now_ns` of the previous MPC solve (None: next solve is cold).
     prev_solve_ns: Option<u64>,
@@ -197,6 +210,8 @@ impl Controller {
             params: *params,
             limits: *limits,
             mpc: Mpc::new(params),
+            tracker: limits.car.map(Tracker::new),
+            last_steer: 0.0,
             seq: 0,
             prev_solve_ns: None,
             mrm_aim: None,
@@ -238,10 +253,8 @@ impl Controller {
         &mut self.mpc
     }
 
-    /// One control cycle. `frame` / `advice` are the newest ones received so far (None:
-    /// never received), `now_ns` the cycle's start on CLOCK_MONOTONIC. Writes every field
-    /// of `out`.
-    pub fn step(
+    /// The cycle's plan and point-mass command (every field of `out` but the car's).
+    fn plan_step(
         &mut self,
         frame: Option<&TrafficFrame>,
         advice: Option<&LambdaAdvice>,
@@ -260,6 +273,58 @@ impl Controller {
             return;
         }
         self.write_plan(&ego, &solved, now_ns, out);
+    }
+
+    /// One control cycle. `frame` / `advice` are the newest ones received so far (None:
+    /// never received), `now_ns` the cycle's start on CLOCK_MONOTONIC. Writes every field
+    /// of `out`: the plan and its point-mass command, then, with a car configured
+    /// (`Limits::car`), the car's command from the plan written (normal or minimum-risk) by
+    /// the tracking law.
+    pub fn step(
+        &mut self,
+        frame: Option<&TrafficFrame>,
+        advice: Option<&LambdaAdvice>,
+        now_ns: u64,
+        clock: &dyn Clock,
+        out: &mut ControlCommand,
+    ) {
+        self.plan_step(frame, advice, now_ns, clock, out);
+        self.track_plan(frame, out);
+    }
+
+    /// The car's command from `out`'s plan: the car is where the plan starts (the ego
+    /// estimate predicted to the cycle's start), with the heading the frame measured
+    /// (the plan's heading when it has none) and the steering angle last commanded.
+    /// No plan (waiting) leaves the command invalid.
+    fn track_plan(&mut self, frame: Option<&TrafficFrame>, out: &mut ControlCommand) {
+        let Some(tracker) = self.tracker.as_ref() else {
+            return;
+        };
+        let n = (out.horizon as usize).min(MAX_HORIZON);
+        let (Some(states), Some(controls)) =
+            (out.plan_states.get(..=n), out.plan_controls.get(..n))
+        else {
+            return;
+        };
+        let Some(s0) = states.first().filter(|_| n > 0) else {
+            return;
+        };
+        let yaw = frame
+            .map(|f| f.ego.yaw)
+            .filter(|y| y.is_finite())
+            .unwrap_or_else(|| s0[3].atan2(s0[2]));
+        let car = CarState {
+            x: s0[0],
+            y: s0[1],
+            yaw,
+            v: s0[2].hypot(s0[3]),
+            steer: self.last_steer,
+        };
+        let t = tracker.track(states, controls, out.dt, &car);
+        out.car = t.command;
+        if t.command.valid == 1 {
+            self.last_steer = t.command.steer;
+        }
     }
 
     /// Resets `out` and stamps it with the cycle's sequence number, time, step and advice age.
@@ -998,6 +1063,7 @@ mod tests {
             occluded_keep_ns: 2_000_000_000,
             mrm_decel: 3.0,
             mrm_wn: MRM_LATERAL_WN,
+            car: None,
         };
         let mut ctl = Controller::new(&p, &limits);
         // Every held entry is occluded for too long, so each is dropped too.
