@@ -155,14 +155,18 @@ fn free_udp_port() -> Result<u16> {
 
 /// The demo's config text: the user's config (or the defaults) with private IPC names, the
 /// simulator as source on a free loopback port, the scenario (path and text; its `[road]`
-/// `n_lanes` and `lane_width` fill in what the config leaves unset), and no hard real-time
-/// requirement (a workstation may lack the privileges). Validated like any config.
+/// `n_lanes` and `lane_width` fill in what the config leaves unset), no hard real-time
+/// requirement (a workstation may lack the privileges), and the car: a bicycle ego unless
+/// the config sets `vehicle.model`, whose commands go to `output.udp` (loopback
+/// `car_port` unless set) where the simulator receives them as a car would. Validated
+/// like any config.
 pub fn demo_config_text(
     base: &str,
     origin: &str,
     prefix: &str,
     root_path: &str,
     port: u16,
+    car_port: u16,
     scenario: Option<(&Path, &str)>,
 ) -> Result<(String, Config)> {
     let mut table: toml::Table = base.parse().map_err(|e| anyhow!("config {origin}: {e}"))?;
@@ -200,6 +204,18 @@ pub fn demo_config_text(
     }
     let ctl = section(&mut table, "controller")?;
     ctl.insert("require_realtime".into(), false.into());
+    let vehicle = section(&mut table, "vehicle")?;
+    let bicycle = match vehicle.get("model") {
+        None => {
+            vehicle.insert("model".into(), "bicycle".into());
+            true
+        }
+        Some(m) => m.as_str() == Some("bicycle"),
+    };
+    let output = section(&mut table, "output")?;
+    if bicycle && !output.contains_key("udp") {
+        output.insert("udp".into(), format!("127.0.0.1:{car_port}").into());
+    }
     let text = toml::to_string(&table).context("writing the demo config")?;
     let cfg = Config::from_toml_str(&text, origin)?;
     Ok((text, cfg))
@@ -281,6 +297,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         &origin,
         &prefix,
         &root_path,
+        free_udp_port()?,
         free_udp_port()?,
         scenario.as_ref().map(|(p, t)| (p.as_path(), t.as_str())),
     )?;
@@ -721,6 +738,7 @@ mod tests {
             "corra_demo_x_",
             "/tmp/corra-demo-x/iceoryx2/",
             40001,
+            40002,
             Some((
                 Path::new("/abs/scn.toml"),
                 "[road]\nn_lanes = 3\nlane_width = 3.5\n",
@@ -736,19 +754,38 @@ mod tests {
         assert_eq!(cfg.vicon.scenario, "/abs/scn.toml");
         assert!(!cfg.controller.require_realtime);
         assert_eq!(cfg.vicon.source, controller::config::SourceKind::Sim);
+        // The car by default, its commands over loopback UDP.
+        assert_eq!(cfg.vehicle.model, controller::config::VehicleModel::Bicycle);
+        assert_eq!(cfg.output.udp, "127.0.0.1:40002");
         // The written text is itself a valid config.
         assert_eq!(Config::from_toml_str(&text, "again").expect("valid"), cfg);
+        // A config that names the point mass keeps it, and no car output is added.
+        let (_, pm) = demo_config_text(
+            "[vehicle]\nmodel = \"point_mass\"\n",
+            "test",
+            "corra_demo_x_",
+            "/tmp/corra-demo-x/iceoryx2/",
+            40001,
+            40002,
+            None,
+        )
+        .expect("valid");
+        assert_eq!(
+            pm.vehicle.model,
+            controller::config::VehicleModel::PointMass
+        );
+        assert!(!pm.output.udp_enabled());
     }
 
     #[test]
     fn demo_config_errors_name_the_problem() {
-        let e =
-            demo_config_text("[road\n", "bad.toml", "p_", "/tmp/x/", 1, None).expect_err("refused");
+        let e = demo_config_text("[road\n", "bad.toml", "p_", "/tmp/x/", 1, 2, None)
+            .expect_err("refused");
         assert!(e.to_string().contains("bad.toml"), "{e}");
-        let e = demo_config_text("road = 3\n", "bad.toml", "p_", "/tmp/x/", 1, None)
+        let e = demo_config_text("road = 3\n", "bad.toml", "p_", "/tmp/x/", 1, 2, None)
             .expect_err("refused");
         assert!(e.to_string().contains("road"), "{e}");
-        let e = demo_config_text("ipc = 1\n", "bad.toml", "p_", "/tmp/x/", 1, None)
+        let e = demo_config_text("ipc = 1\n", "bad.toml", "p_", "/tmp/x/", 1, 2, None)
             .expect_err("refused");
         assert!(e.to_string().contains("[ipc] must be a table"), "{e}");
         let e = demo_config_text(
@@ -757,6 +794,7 @@ mod tests {
             "p_",
             "/tmp/x/",
             1,
+            2,
             Some((Path::new("/s.toml"), "[road")),
         )
         .expect_err("refused");

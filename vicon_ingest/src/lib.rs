@@ -7,6 +7,7 @@
 //! User documentation: `docs/ingest.md`.
 
 pub mod assemble;
+pub mod car_link;
 pub mod datagram;
 pub mod estimate;
 pub mod health;

@@ -17,6 +17,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 use vicon_ingest::assemble::{Assembler, Stats};
+use vicon_ingest::car_link::CarLink;
 use vicon_ingest::datagram::Reject;
 use vicon_ingest::health::{HealthReporter, Latency};
 use vicon_ingest::replay::Recorder;
@@ -169,7 +170,9 @@ struct SimThread {
 }
 
 /// Runs the simulator at the Vicon rate, sending its datagrams to `target` and publishing
-/// ground truth on `corra/sim_truth`; the ego follows the newest `ControlCommand`.
+/// ground truth on `corra/sim_truth`. The ego follows the newest `ControlCommand`; a
+/// bicycle ego with `[output] udp` set takes the car command datagrams sent there instead,
+/// as a car would ([`CarLink`]).
 fn spawn_sim(
     mut sim: Simulator,
     cfg: &Config,
@@ -184,6 +187,15 @@ fn spawn_sim(
     let ipc_cfg = ipc::config(&cfg.ipc.prefix, &cfg.ipc.root_path)?;
     let period_ns = (1e9 / cfg.vicon.rate_hz) as u64;
     let (d2, c2) = (done.clone(), commands.clone());
+    let mut link = match (sim.car_params(), cfg.output.udp_enabled()) {
+        (Some(_), true) => Some(CarLink::bind(&cfg.output.udp).with_context(|| {
+            format!(
+                "simulator: binding output.udp = {} to receive the car's commands",
+                cfg.output.udp
+            )
+        })?),
+        _ => None,
+    };
     let handle = std::thread::Builder::new()
         .name("sim".into())
         .spawn(move || -> Result<()> {
@@ -198,7 +210,7 @@ fn spawn_sim(
                 let mut next = monotonic_ns();
                 while !stop.load(Ordering::Relaxed) && !sim.done() {
                     if let Some(c) = ipc::take_latest(&cmd_sub) {
-                        if last_seq != Some(c.seq) {
+                        if last_seq != Some(c.seq) && link.is_none() {
                             c2.fetch_add(1, Ordering::Relaxed);
                             last_seq = Some(c.seq);
                         }
@@ -210,7 +222,14 @@ fn spawn_sim(
                     sim.emit(&mut |d| {
                         let _ = socket.send_to(d, target);
                     });
-                    sim.step(last_cmd.as_ref());
+                    if let Some(l) = link.as_mut() {
+                        let before = l.counts().accepted;
+                        let car = l.poll(monotonic_ns());
+                        c2.fetch_add(l.counts().accepted - before, Ordering::Relaxed);
+                        sim.step_car(Some(&car));
+                    } else {
+                        sim.step(last_cmd.as_ref());
+                    }
                     col2.store(sim.collision_steps(), Ordering::Relaxed);
                     gap2.store(sim.min_gap().to_bits(), Ordering::Relaxed);
                     next += period_ns;
