@@ -80,6 +80,11 @@ pub struct CommandRec {
     pub lambdas: Vec<LambdaRec>,
     /// Planned states [x, y, vx, vy].
     pub plan: Vec<[f64; 4]>,
+    /// Planned controls [ux, uy] and the plan's step, s.
+    pub controls: Vec<[f64; 2]>,
+    pub dt: f64,
+    /// The car's command (acceleration, steering angle, speed set-point) when it is valid.
+    pub car: Option<[f64; 3]>,
 }
 
 /// One recorded advice sample (decisions and heartbeats).
@@ -151,6 +156,14 @@ impl Recording {
                 })
                 .collect(),
             plan: c.plan_states.iter().take(rows).copied().collect(),
+            controls: c
+                .plan_controls
+                .iter()
+                .take(rows.saturating_sub(1))
+                .copied()
+                .collect(),
+            dt: c.dt,
+            car: (c.car.valid == 1).then_some([c.car.accel, c.car.steer, c.car.speed]),
         });
     }
 
@@ -169,6 +182,28 @@ impl Recording {
     }
 
     /// The last command at or before time `t`.
+    /// The car's lateral tracking error per frame, (t, m): the signed distance of the ego
+    /// from the plan of the newest command before the frame whose car command is valid
+    /// (frames before the first such command have none).
+    pub fn tracking_errors(&self) -> Vec<(f64, f64)> {
+        let mut out = Vec::new();
+        let mut j = 0;
+        let mut following: Option<&CommandRec> = None;
+        for f in self.frames.iter().filter(|f| f.ego.finite()) {
+            while let Some(c) = self.commands.get(j).filter(|c| c.t <= f.t) {
+                if c.car.is_some() && c.plan.len() >= 2 {
+                    following = Some(c);
+                }
+                j += 1;
+            }
+            if let Some(c) = following {
+                let r = controller::vehicle::nearest(&c.plan, &c.controls, c.dt, f.ego.x, f.ego.y);
+                out.push((f.t, r.lateral));
+            }
+        }
+        out
+    }
+
     pub fn command_at(&self, t: f64) -> Option<&CommandRec> {
         let i = self.commands.partition_point(|c| c.t <= t);
         self.commands.get(i.checked_sub(1)?)
@@ -270,6 +305,11 @@ pub struct Metrics {
     pub solve_us_mean: Option<f64>,
     pub solve_us_max: Option<f64>,
     pub bridge_restarts: u32,
+    /// The car (a bicycle ego): the largest |steering angle| commanded, rad, and the 99th
+    /// percentile of |lateral tracking error| ([`Recording::tracking_errors`]), m. None
+    /// without valid car commands.
+    pub car_steer_abs_max: Option<f64>,
+    pub tracking_lateral_p99_m: Option<f64>,
     /// The last health metrics of each process (controller loop figures etc.).
     pub health: BTreeMap<String, BTreeMap<String, f64>>,
 }
@@ -470,8 +510,25 @@ pub fn compute(rec: &Recording, g: &Geometry) -> Metrics {
         solve_us_mean: (!solve.is_empty()).then(|| solve.iter().sum::<f64>() / solve.len() as f64),
         solve_us_max: solve.iter().copied().reduce(f64::max),
         bridge_restarts: rec.bridge_restarts,
+        car_steer_abs_max: rec
+            .commands
+            .iter()
+            .filter_map(|c| c.car.map(|k| k[1].abs()))
+            .reduce(f64::max),
+        tracking_lateral_p99_m: p99_abs(rec.tracking_errors().iter().map(|e| e.1)),
         health: rec.health.clone(),
     }
+}
+
+/// The 99th percentile (nearest rank) of |v|; None when empty.
+fn p99_abs(v: impl Iterator<Item = f64>) -> Option<f64> {
+    let mut a: Vec<f64> = v.map(f64::abs).filter(|x| x.is_finite()).collect();
+    if a.is_empty() {
+        return None;
+    }
+    a.sort_by(f64::total_cmp);
+    let k = ((a.len() as f64 * 0.99).ceil() as usize).clamp(1, a.len()) - 1;
+    a.get(k).copied()
 }
 
 fn opt(v: Option<f64>, unit: &str, digits: usize) -> String {
@@ -563,6 +620,14 @@ pub fn summary_text(m: &Metrics) -> String {
         opt(m.solve_us_mean, " us", 0),
         opt(m.solve_us_max, " us", 0)
     );
+    if m.car_steer_abs_max.is_some() {
+        let _ = writeln!(
+            s,
+            "car:          steering |max| {}, lateral tracking error p99 {}",
+            opt(m.car_steer_abs_max, " rad", 3),
+            opt(m.tracking_lateral_p99_m, " m", 3)
+        );
+    }
     if let Some(h) = m.health.get("corra-controller") {
         let _ = writeln!(s, "controller loop (last health record):");
         let known = controller_loop_lines(h);

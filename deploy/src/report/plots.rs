@@ -468,8 +468,10 @@ impl Figure for Fig4<'_> {
                 })
                 .collect()
         };
-        let panels = root.split_evenly((4, 1));
-        let [a, b, c, d] = panels.as_slice() else {
+        // A car (valid car commands) adds its steering angle and its tracking error.
+        let car = rec.commands.iter().any(|c| c.car.is_some());
+        let panels = root.split_evenly((if car { 6 } else { 4 }, 1));
+        let [a, b, c, d, rest @ ..] = panels.as_slice() else {
             return Err("expected four panels".to_string());
         };
 
@@ -548,7 +550,28 @@ impl Figure for Fig4<'_> {
             "u (m/s^2)",
             t_end,
             &controls,
-        )
+        )?;
+        if let [e, f] = rest {
+            let steering = vec![Series {
+                name: "steering angle".into(),
+                color: EGO,
+                points: rec
+                    .commands
+                    .iter()
+                    .filter_map(|c| c.car.map(|k| (c.t, k[1])))
+                    .collect(),
+                width: 2,
+            }];
+            draw_panel(e, self.text, "car: steering angle", "rad", t_end, &steering)?;
+            let tracking = vec![Series {
+                name: "lateral error to the plan".into(),
+                color: LOWER,
+                points: rec.tracking_errors(),
+                width: 2,
+            }];
+            draw_panel(f, self.text, "car: tracking error", "m", t_end, &tracking)?;
+        }
+        Ok(())
     }
 }
 
@@ -601,6 +624,9 @@ mod tests {
                 plan: (0..10)
                     .map(|i| [20.0 * t + i as f64, ego_y, 20.0, 0.0])
                     .collect(),
+                controls: Vec::new(),
+                dt: 0.25,
+                car: None,
             });
         }
         let dir = std::env::temp_dir().join(format!("corra-plots-test-{}", std::process::id()));
@@ -662,6 +688,9 @@ mod tests {
                 reason: 6,
             }],
             plan: vec![],
+            controls: Vec::new(),
+            dt: 0.25,
+            car: None,
         });
         let frame = FrameRec {
             t: 0.0,

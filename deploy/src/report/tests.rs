@@ -104,6 +104,9 @@ fn cmd(t: f64, seq: u64, lambdas: &[(u32, i32, u32, u32)]) -> CommandRec {
             })
             .collect(),
         plan: vec![],
+        controls: Vec::new(),
+        dt: 0.25,
+        car: None,
     }
 }
 
@@ -231,4 +234,63 @@ fn controller_loop_figures_are_grouped_in_the_summary() {
         text.contains("SCHED_FIFO not requested, mlockall FAILED"),
         "{text}"
     );
+}
+
+/// The car's figures: the tracking error is the ego's signed distance from the plan of the
+/// newest command with a valid car command (before it: none), and the summary names the
+/// largest steering angle and the error's p99; without car commands there are none.
+#[test]
+fn car_figures_follow_the_plan_of_the_newest_valid_car_command() {
+    let mut rec = Recording::default();
+    // The plan runs along y = 2 at 20 m/s; the ego drives 0.3 m to its left, then 0.1 m to
+    // its right once the second command is in force.
+    let plan = |y: f64| -> (Vec<[f64; 4]>, Vec<[f64; 2]>) {
+        (
+            (0..=8).map(|k| [5.0 * k as f64, y, 20.0, 0.0]).collect(),
+            vec![[0.0, 0.0]; 8],
+        )
+    };
+    for k in 0..100u64 {
+        let t = k as f64 * 0.01;
+        let y = if t < 0.5 { 2.3 } else { 1.9 };
+        rec.frames.push(FrameRec {
+            t,
+            seq: k + 1,
+            ego: obj(0, 20.0 * t, y, 20.0),
+            obstacles: vec![],
+        });
+    }
+    let mut c0 = cmd(0.05, 1, &[]);
+    (c0.plan, c0.controls) = plan(2.0);
+    c0.car = Some([0.0, -0.02, 20.0]);
+    let mut c1 = cmd(0.5, 2, &[]);
+    (c1.plan, c1.controls) = plan(2.0);
+    c1.car = Some([0.0, 0.01, 20.0]);
+    rec.commands = vec![c0, c1];
+    let e = rec.tracking_errors();
+    assert_eq!(
+        e.len(),
+        95,
+        "no error before the first car command (t = 0.05)"
+    );
+    for &(t, lat) in &e {
+        let want = if t < 0.5 { 0.3 } else { -0.1 };
+        assert!((lat - want).abs() < 1e-9, "t = {t}: {lat} against {want}");
+    }
+    let m = compute(&rec, &geometry());
+    assert_eq!(m.car_steer_abs_max, Some(0.02));
+    assert!((m.tracking_lateral_p99_m.expect("car") - 0.3).abs() < 1e-9);
+    assert!(
+        summary_text(&m).contains("steering |max| 0.020 rad"),
+        "{}",
+        summary_text(&m)
+    );
+
+    rec.commands.iter_mut().for_each(|c| c.car = None);
+    let m = compute(&rec, &geometry());
+    assert_eq!(
+        (m.car_steer_abs_max, m.tracking_lateral_p99_m),
+        (None, None)
+    );
+    assert!(!summary_text(&m).contains("car:"));
 }
