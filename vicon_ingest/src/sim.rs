@@ -15,7 +15,7 @@ use crate::datagram::{Encoder, Name, RawObject, name_from_str};
 use crate::estimate::{Transform, wrap};
 use crate::scenario::{Behaviour, Scenario, ScenarioError};
 use corra_config::{Config, VehicleModel};
-use corra_core::vehicle::{Bicycle, CarParams, CarState, Tracker};
+use corra_core::vehicle::{Bicycle, CarParams, CarState};
 use shm_types::rng::Rng;
 use shm_types::{
     CarCommand, ControlCommand, MAX_OBSTACLES, OBJ_VALID, ObjectState, SOURCE_SIM, TrafficFrame,
@@ -70,11 +70,10 @@ struct Obstacle {
     lc_from: f64,
 }
 
-/// The bicycle ego with its tracking law and its last car command.
+/// The bicycle ego and its last car command.
 #[derive(Debug, Clone, Copy)]
 struct Car {
     bicycle: Bicycle,
-    tracker: Tracker,
     /// The last car command and when it came.
     cmd: Option<CarCommand>,
     cmd_t: f64,
@@ -183,7 +182,6 @@ impl Simulator {
                             steer: 0.0,
                         },
                     ),
-                    tracker: Tracker::new(params),
                     cmd: None,
                     cmd_t: 0.0,
                     steer_rate_steps: 0,
@@ -288,25 +286,18 @@ impl Simulator {
     /// `command.timeout_decel` to a stop and damps its lateral speed. The speed never goes
     /// below zero (no reversing).
     ///
-    /// Bicycle: a new command's plan (`plan_states` / `plan_controls`, `horizon` steps of
-    /// `dt`) goes through the tracking law at the car's state, and the car command is
-    /// applied as by [`Simulator::step_car`].
+    /// Bicycle: a new command's car command (`ControlCommand::car`, which the controller's
+    /// tracking law computed from its plan) is applied as by [`Simulator::step_car`]; one
+    /// with validity 0 makes the car brake.
     pub fn step(&mut self, command: Option<&ControlCommand>) -> &TrafficFrame {
         let t = self.time_s();
-        if let Some(car) = self.car.as_ref() {
+        if self.car.is_some() {
             let mut new = None;
             if let Some(c) = command
                 && self.cmd_seq != Some(c.seq)
             {
                 self.cmd_seq = Some(c.seq);
-                let n = (c.horizon as usize).min(shm_types::MAX_HORIZON);
-                let states = c.plan_states.get(..=n).unwrap_or(&[]);
-                let controls = c.plan_controls.get(..n).unwrap_or(&[]);
-                new = Some(
-                    car.tracker
-                        .track(states, controls, c.dt, &car.bicycle.state)
-                        .command,
-                );
+                new = Some(c.car);
             }
             return self.step_car(new.as_ref());
         }

@@ -501,7 +501,9 @@ fn the_bicycle_brakes_on_an_invalid_or_missing_command() {
 #[test]
 fn the_bicycle_follows_the_controllers_plan_through_step() {
     // A plan of a 4 m lane change over 4 s at 20 m/s, sent every 10 ms as the controller
-    // would (re-planned from the car's position along the same path).
+    // would (re-planned from the car's position along the same path), with the car command
+    // its tracking law computes from it at the car's state.
+    let tracker = corra_core::vehicle::Tracker::new(corra_core::vehicle::CarParams::full_scale());
     let s = scenario("[command]\ntimeout_s = 60.0", "");
     let mut sim = Simulator::new(&s, &bicycle_cfg()).unwrap();
     let y0 = sim.truth().ego.y;
@@ -538,6 +540,15 @@ fn the_bicycle_follows_the_controllers_plan_through_step() {
                 (cmd.plan_states[i + 1][3] - cmd.plan_states[i][3]) / 0.25,
             ];
         }
+        let car = sim.car_state().expect("a bicycle");
+        cmd.car = tracker
+            .track(
+                &cmd.plan_states[..=48],
+                &cmd.plan_controls[..48],
+                0.25,
+                &car,
+            )
+            .command;
         let e = sim.step(Some(&cmd)).ego;
         let (y, _) = path((k + 1) as f64 * sim.dt());
         worst = worst.max((e.y - y).abs());
