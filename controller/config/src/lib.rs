@@ -460,6 +460,10 @@ pub struct VehicleConfig {
     pub accel_max: Option<f64>,
     /// m/s^2
     pub lat_accel_max: Option<f64>,
+    /// With the bicycle, bound the plan's lateral acceleration by `+-lat_accel_max` where
+    /// `[ego] uy_min / uy_max` are not set (default false: the tracking law's steering limit
+    /// applies either way; measured in `docs/vehicle.md`).
+    pub bound_lateral_acceleration: bool,
 }
 
 impl VehicleConfig {

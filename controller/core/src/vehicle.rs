@@ -111,12 +111,14 @@ impl CarParams {
     }
 
     /// The plan's lateral acceleration box of `c`: `[ego] uy_min / uy_max` where set; with
-    /// `vehicle.model = "bicycle"` the unset ones are `-+lat_accel_max` (a plan the car can
-    /// follow); otherwise unbounded.
+    /// `vehicle.model = "bicycle"` and `vehicle.bound_lateral_acceleration` the unset ones
+    /// are `-+lat_accel_max`; otherwise unbounded.
     pub fn uy_box(c: &corra_config::Config) -> (f64, f64) {
         let lat = match c.vehicle.model {
-            corra_config::VehicleModel::Bicycle => Self::from_config(c).lat_accel_max,
-            corra_config::VehicleModel::PointMass => f64::INFINITY,
+            corra_config::VehicleModel::Bicycle if c.vehicle.bound_lateral_acceleration => {
+                Self::from_config(c).lat_accel_max
+            }
+            _ => f64::INFINITY,
         };
         (c.ego.uy_min.unwrap_or(-lat), c.ego.uy_max.unwrap_or(lat))
     }
