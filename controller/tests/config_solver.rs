@@ -62,13 +62,15 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
         "defaults: polish on, phase-1 warm off"
     );
     let swapped = Config::from_toml_str(
-        "[solver]\ninterior_point_polish = false\nphase1_warm = true\ncold_retry = true\n",
+        "[solver]\ninterior_point_polish = false\nphase1_warm = true\ncold_retry = true\n\
+         lateral_phase1 = true\n",
         "swapped.toml",
     )
     .expect("valid");
     let m2 = controller::mpc::Mpc::new(&controller::Params::from_config(&swapped));
-    assert!(!m2.polish && m2.phase1_warm && m2.cold_retry);
+    assert!(!m2.polish && m2.phase1_warm && m2.cold_retry && m2.lateral_phase1);
     assert!(!mpc.cold_retry, "default: no cold retry");
+    assert!(!mpc.lateral_phase1, "default: no exact lateral phase 1");
     let msg = err_of("[solver]\ninterior_point_polish = \"yes\"\n").to_string();
     assert!(msg.contains("interior_point_polish"), "{msg}");
 }

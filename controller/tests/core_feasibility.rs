@@ -8,7 +8,7 @@ mod core_common;
 use controller::corridor::Corridor;
 use controller::feasibility::{Feasibility, Verdict};
 use controller::lambda::{LambdaIssue, check_lambda};
-use controller::mpc::phase1_start;
+use controller::mpc::{phase1_start, phase1_start_with};
 use controller::{Obstacle, Params, State};
 use core_common::{check_independent, direct_boundaries, params};
 use proptest::prelude::*;
@@ -172,7 +172,7 @@ fn check_interior_point(sc: &Scene, f: &Feasibility, corr: &Corridor) -> Result<
     let n = p.n;
     let us = phase1_controls(sc, f, corr)?;
     let mut ip = controller::ipddp::Ipddp::new();
-    let mut plan = controller::mpc::Plan::default();
+    let mut plan = controller::solution::Plan::default();
     let r = ip.solve(
         p,
         corr,
@@ -379,4 +379,206 @@ fn a_segment_piece_cut_by_a_strip_keeps_its_inside_end() {
     let mut f = Feasibility::new();
     assert_eq!(f.decide(&p, &corr, &ego), Verdict::Feasible);
     assert_eq!(check_phase1(&sc, &f, &corr), Ok(()));
+}
+
+/// Whether the lateral controls `uy(k)` (clamped into the box) keep `y_{k+1}` within the
+/// directly computed corridor (to 1e-9 m) at the profile's `x_k`, stages `0..=last`.
+fn lateral_keeps_inside(
+    sc: &Scene,
+    xs: &[[f64; 2]],
+    uy: impl Fn(usize) -> f64,
+    last: usize,
+) -> bool {
+    let p = &sc.p;
+    let (mut y, mut v) = (sc.ego[1], sc.ego[3]);
+    for k in 0..=last {
+        let (lo, hi) = direct_boundaries(p, &sc.obs, &sc.lam, k, xs[k][0]);
+        let u = uy(k).clamp(p.uy_min, p.uy_max);
+        y += v * p.dt + 0.5 * u * p.dt * p.dt;
+        v += u * p.dt;
+        if y < lo - 1e-9 || y > hi + 1e-9 {
+            return false;
+        }
+    }
+    true
+}
+
+/// With a `uy` box, along a feasible verdict's profile: `Feasibility::lateral`'s controls
+/// pass the independent check and the box, and `phase1_start_with` starts from them; when
+/// it finds no lateral path for the profile, no sampled lateral control sequence in the
+/// box (constant, bang-bang with one or two switches at any stages) keeps the corridor
+/// through the stage it names. Prints the counts; fails unless the box made the lateral
+/// law's phase 1 fail somewhere and the exact sets rescued it.
+#[test]
+fn a_uy_box_gets_exact_lateral_paths_along_the_profile() {
+    let mut rng = Rng::xorshift64(0x5851_f42d_4c95_7f2d);
+    let mut rnd = move || rng.uniform();
+    let mut f = Feasibility::new();
+    let (mut lat_ok, mut rescued, mut lat_err, mut feasible) = (0, 0, 0, 0);
+    for _ in 0..400 {
+        let lanes = 2 + (rnd() * 2.0) as u32;
+        let n = 8 + (rnd() * 41.0) as usize;
+        let m = 1 + (rnd() * 6.0) as usize;
+        let raw: Vec<_> = (0..m)
+            .map(|_| {
+                (
+                    8.0 + 132.0 * rnd(),
+                    (rnd() * 3.0) as u32,
+                    -0.6 + 1.2 * rnd(),
+                    25.0 * rnd(),
+                    rnd() < 0.5,
+                )
+            })
+            .collect();
+        let mut sc = scene(lanes, n, 2.0 + 28.0 * rnd(), (rnd() * 3.0) as u32, &raw);
+        let b = 0.5 + 5.5 * rnd();
+        sc.p.uy_min = -b;
+        sc.p.uy_max = b;
+        sc.ego[3] = (rnd() - 0.5) * 2.0;
+        let mut corr = Corridor::new(&sc.p);
+        if decide(&sc, &mut f, &mut corr) != Verdict::Feasible {
+            continue;
+        }
+        feasible += 1;
+        let (p, e) = (&sc.p, &sc.ego);
+        let xs = f.profile_states().to_vec();
+        let mut us = vec![[0.0; 2]; shm_types::MAX_HORIZON];
+        let law = phase1_start(p, &corr, e, f.profile(), &xs, &mut us, n);
+        match f.lateral(p, &corr, e) {
+            Ok(()) => {
+                lat_ok += 1;
+                let lc = f.lateral_controls().to_vec();
+                assert_eq!(lc.len(), n);
+                for (k, u) in lc.iter().enumerate() {
+                    assert!(
+                        u[1].abs() <= b + 1e-12,
+                        "stage {k}: uy {} outside +-{b}",
+                        u[1]
+                    );
+                }
+                let mut st = vec![sc.ego];
+                for k in 0..n {
+                    st.push(controller::ddp::dynamics(p.dt, &st[k], &lc[k]));
+                }
+                check_independent(p, &sc.obs, &sc.lam, e, &st, &lc, 1e-9)
+                    .unwrap_or_else(|m| panic!("{m}: {sc:?}"));
+                assert!(phase1_start_with(
+                    p,
+                    &corr,
+                    e,
+                    f.profile(),
+                    &xs,
+                    &lc,
+                    &mut us,
+                    n
+                ));
+                if !law {
+                    rescued += 1;
+                }
+            }
+            Err(stage) => {
+                lat_err += 1;
+                assert!(stage < n);
+                let grid = |i: usize| -b + 2.0 * b * i as f64 / 8.0;
+                for i in 0..9 {
+                    let u = grid(i);
+                    assert!(
+                        !lateral_keeps_inside(&sc, &xs, |_| u, stage),
+                        "constant uy {u} keeps the corridor through stage {stage}: {sc:?}"
+                    );
+                }
+                for s1 in 0..=stage {
+                    for s2 in s1..=stage {
+                        for (a, c) in [(b, -b), (-b, b)] {
+                            let seq = |k: usize| {
+                                if k < s1 {
+                                    a
+                                } else if k < s2 {
+                                    c
+                                } else {
+                                    0.0
+                                }
+                            };
+                            assert!(
+                                !lateral_keeps_inside(&sc, &xs, seq, stage),
+                                "uy {a} to {s1}, {c} to {s2}, 0 after keeps stage {stage}: {sc:?}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+    println!(
+        "400 scenes with a uy box: {feasible} feasible profiles, lateral path {lat_ok} \
+         ({rescued} where the lateral law's phase 1 crossed), none {lat_err}"
+    );
+    assert!(
+        rescued > 0 && lat_ok > 0,
+        "{feasible} {lat_ok} {rescued} {lat_err}"
+    );
+}
+
+/// `Mpc` with a uy box: a cold step that the lateral law's phase 1 leaves infeasible is
+/// solved with `lateral_phase1` from the exact lateral path, and every plan it reports
+/// feasible passes the independent check and the box. Fails unless some scene is
+/// rescued that way.
+#[test]
+fn lateral_phase1_rescues_boxed_cold_steps() {
+    let mut rng = Rng::xorshift64(0x2545_f491_4f6c_dd1d);
+    let mut rnd = move || rng.uniform();
+    let (mut rescued, mut checked) = (0, 0);
+    for _ in 0..100 {
+        let lanes = 2 + (rnd() * 2.0) as u32;
+        let n = 16 + (rnd() * 33.0) as usize;
+        let m = 1 + (rnd() * 6.0) as usize;
+        let raw: Vec<_> = (0..m)
+            .map(|_| {
+                (
+                    8.0 + 132.0 * rnd(),
+                    (rnd() * 3.0) as u32,
+                    -0.6 + 1.2 * rnd(),
+                    25.0 * rnd(),
+                    rnd() < 0.5,
+                )
+            })
+            .collect();
+        let mut sc = scene(lanes, n, 2.0 + 28.0 * rnd(), (rnd() * 3.0) as u32, &raw);
+        let b = 1.0 + 4.0 * rnd();
+        sc.p.uy_min = -b;
+        sc.p.uy_max = b;
+        let step = |lateral: bool| {
+            let mut mpc = controller::mpc::Mpc::new(&sc.p);
+            mpc.lateral_phase1 = lateral;
+            let (_, info) = mpc.step(&sc.ego, &sc.obs, &sc.lam, 0.0, &controller::mpc::NoClock);
+            (info.status, Box::new(*mpc.plan()))
+        };
+        let (off, _) = step(false);
+        let (on, plan) = step(true);
+        if matches!(on, controller::solution::SolveStatus::Infeasible { .. }) {
+            continue;
+        }
+        checked += 1;
+        let k = plan.n;
+        check_independent(
+            &sc.p,
+            &sc.obs,
+            &sc.lam,
+            &sc.ego,
+            &plan.states[..=k],
+            &plan.controls[..k],
+            1e-6,
+        )
+        .unwrap_or_else(|e| panic!("{on:?}: {e}: {sc:?}"));
+        for u in &plan.controls[..k] {
+            assert!(u[1].abs() <= b + 1e-9, "uy {} outside +-{b}", u[1]);
+        }
+        if matches!(off, controller::solution::SolveStatus::Infeasible { .. }) {
+            rescued += 1;
+        }
+    }
+    println!(
+        "100 boxed cold steps: {checked} with a plan, {rescued} of them infeasible without lateral_phase1"
+    );
+    assert!(rescued > 0 && checked > 0, "{checked} {rescued}");
 }

@@ -370,6 +370,9 @@ pub struct SolverConfig {
     /// A warm MPC step that ends with crossed bounds is solved again as a cold step
     /// (`Mpc::cold_retry`).
     pub cold_retry: bool,
+    /// With a `uy` box, a phase-1 start whose lateral law crosses the corridor takes the
+    /// exact lateral path along the profile instead (`Mpc::lateral_phase1`).
+    pub lateral_phase1: bool,
     /// The interior-point polish's initial barrier parameter (`IpSettings::mu0`).
     pub interior_point_mu0: f64,
     /// Its KKT tolerance and final barrier parameter (`IpSettings::tol`).
@@ -409,6 +412,7 @@ impl Default for SolverConfig {
             interior_point_polish: true,
             phase1_warm: false,
             cold_retry: false,
+            lateral_phase1: false,
             interior_point_mu0: 0.1,
             interior_point_tolerance: 1e-8,
             interior_point_interior: 1e-3,

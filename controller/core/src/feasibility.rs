@@ -59,6 +59,8 @@ const MAX_REGIONS: usize = 24;
 /// slope 1 /m): a cell of this size whose sign the Lipschitz bound cannot decide is taken
 /// as open.
 pub const RESOLUTION: f64 = 1.0 / 64.0;
+/// What [`Feasibility::lateral`] takes for an infinite side of the `uy` box, m/s^2.
+const LATERAL_BIG: f64 = 1e4;
 /// Parent index of a piece merged from several.
 const MERGED: u8 = u8::MAX;
 
@@ -492,6 +494,11 @@ pub struct Feasibility {
     ux: [f64; MAX_HORIZON],
     xv: [[f64; 2]; MAX_HORIZON + 1],
     n: usize,
+    /// The `(y, vy)` reachable at each stage along the verified profile under a `uy` box
+    /// ([`Feasibility::lateral`]), and the controls it extracted from them.
+    lat: Box<[Poly; MAX_HORIZON + 1]>,
+    lat_u: [[f64; 2]; MAX_HORIZON],
+    lat_n: usize,
     /// Counters of the last call: strips evaluated (width evaluations) and whether any
     /// outward approximation (vertex reduction, hull merge, strip join) acted.
     pub evaluations: u32,
@@ -822,6 +829,12 @@ fn centroid(pc: &Poly) -> [f64; 2] {
         .fold([0.0, 0.0], |a, q| [a[0] + q[0] / m, a[1] + q[1] / m])
 }
 
+/// `a <= b`, false when either is NaN.
+#[inline]
+fn ordered(a: f64, b: f64) -> bool {
+    a <= b
+}
+
 /// The ux bounds at speed v, clamped as the solver clamps.
 #[inline]
 fn ux_clamp(p: &Params, v: f64, u: f64) -> f64 {
@@ -900,6 +913,9 @@ impl Feasibility {
             ux: [0.0; MAX_HORIZON],
             xv: [[0.0; 2]; MAX_HORIZON + 1],
             n: 0,
+            lat: Box::new([Poly::EMPTY; MAX_HORIZON + 1]),
+            lat_u: [[0.0; 2]; MAX_HORIZON],
+            lat_n: 0,
             evaluations: 0,
             approximated: false,
         }
@@ -939,6 +955,7 @@ impl Feasibility {
         reference: &[[f64; 2]],
     ) -> Verdict {
         self.n = 0;
+        self.lat_n = 0;
         self.evaluations = 0;
         self.approximated = false;
         let n = p.n.min(MAX_HORIZON).min(corr.stages());
@@ -1158,6 +1175,113 @@ impl Feasibility {
         }
         self.n = n;
         true
+    }
+
+    /// With a `uy` box: lateral controls along the last verified profile
+    /// ([`Feasibility::profile_states`]) that keep `y_{k+1}` within the corridor of stage `k`
+    /// at the profile's `x_k` and `uy_k` within `[uy_min, uy_max]`, at every stage. For a
+    /// fixed profile this is exact: the `(y, vy)` reachable at stage `k + 1` is the image of
+    /// stage `k`'s set under `uy in [uy_min, uy_max]` (a shear and a Minkowski sum with a
+    /// segment, as for `(x, vx)`) cut by `y~r_k(x_k) <= y <= y~l_k(x_k)`. Returns the first
+    /// stage whose set is empty as `Err(stage)` (no lateral path for *this* profile: not a
+    /// certificate, another profile may have one), or `Ok(())` with the controls in
+    /// [`Feasibility::lateral_controls`] (the profile's `ux`, the extracted `uy`), checked
+    /// by a forward rollout against the corridor and the box. An infinite side of the box
+    /// is taken as `+-1e4 m/s^2`. Allocation-free.
+    pub fn lateral(&mut self, p: &Params, corr: &Corridor, ego: &State) -> Result<(), usize> {
+        self.lat_n = 0;
+        let n = self.n;
+        let t = p.dt;
+        if n == 0 || !(ego[1].is_finite() && ego[3].is_finite()) {
+            return Err(0);
+        }
+        let (ulo, uhi) = (p.uy_min.max(-LATERAL_BIG), p.uy_max.min(LATERAL_BIG));
+        if !ordered(ulo, uhi) {
+            return Err(0);
+        }
+        let mut p0 = Poly::EMPTY;
+        p0.push([ego[1], ego[3]]);
+        if let Some(s) = self.lat.first_mut() {
+            *s = p0;
+        }
+        for k in 0..n {
+            let x = self.xv.get(k).map_or(ego[0], |q| q[0]);
+            let (lo, hi) = corr.boundaries(k, x);
+            let (done, rest) = self.lat.split_at_mut(k + 1);
+            let (Some(prev), Some(next)) = (done.last(), rest.first_mut()) else {
+                return Err(k);
+            };
+            step_image(prev, t, ulo, uhi, next);
+            clip(next, [1.0, 0.0], hi);
+            clip(next, [-1.0, 0.0], -lo);
+            if next.n == 0 || !ordered(lo, hi) {
+                return Err(k);
+            }
+            reduce(next);
+        }
+        // Backwards: the last stage's target halfway between the point nearest the start's
+        // lateral position at rest and the set's centroid; each predecessor on the segment
+        // of states that reach the target, with uy nearest 0 within its middle half.
+        let Some(last) = self.lat.get(n) else {
+            return Err(n);
+        };
+        let q = nearest_point(last, [ego[1], 0.0]);
+        let c = centroid(last);
+        let mut target = [0.5 * (q[0] + c[0]), 0.5 * (q[1] + c[1])];
+        let mut yv = [[0.0f64; 2]; MAX_HORIZON + 1];
+        if let Some(s) = yv.get_mut(n) {
+            *s = target;
+        }
+        for k in (1..n).rev() {
+            let Some(pc) = self.lat.get(k) else {
+                return Err(k);
+            };
+            let cc = target[0] - 0.5 * t * target[1];
+            let (va, vb) = (target[1] - uhi * t, target[1] - ulo * t);
+            let v = match preimage(pc, cc, t, va, vb, 0.0) {
+                Some((lo, hi)) => {
+                    let w = hi - lo;
+                    target[1].clamp(lo + 0.25 * w, hi - 0.25 * w)
+                }
+                None => {
+                    let (v, viol) = nearest_preimage(pc, cc, t, va, vb);
+                    if viol > 1e-6 * (1.0 + target[0].abs() + target[1].abs()) {
+                        return Err(k);
+                    }
+                    v
+                }
+            };
+            target = [cc - 0.5 * t * v, v];
+            if let Some(s) = yv.get_mut(k) {
+                *s = target;
+            }
+        }
+        // Forward: uy from the speeds (clamped into the box and the corridor's bounds at
+        // the state reached), checked stage by stage.
+        let (mut y, mut v) = (ego[1], ego[3]);
+        for k in 0..n {
+            let x = self.xv.get(k).map_or(ego[0], |q| q[0]);
+            let (lo, hi) = corr.boundaries(k, x);
+            let want = (yv.get(k + 1).map_or(v, |s| s[1]) - v) / t;
+            let u_hi = (2.0 * ((hi - y) - v * t) / (t * t)).min(uhi);
+            let u_lo = (2.0 * ((lo - y) - v * t) / (t * t)).max(ulo);
+            if !ordered(u_lo, u_hi) {
+                return Err(k);
+            }
+            let u = want.clamp(u_lo, u_hi);
+            if let Some(s) = self.lat_u.get_mut(k) {
+                *s = [self.ux.get(k).copied().unwrap_or(0.0), u];
+            }
+            y += v * t + 0.5 * u * t * t;
+            v += u * t;
+        }
+        self.lat_n = n;
+        Ok(())
+    }
+
+    /// The controls of the last successful [`Feasibility::lateral`] (empty otherwise).
+    pub fn lateral_controls(&self) -> &[[f64; 2]] {
+        self.lat_u.get(..self.lat_n).unwrap_or(&[])
     }
 
     /// The certificate alone (no extraction, no history): `Some((stage, axis))` when no

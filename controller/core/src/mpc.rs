@@ -261,6 +261,11 @@ pub struct Mpc {
     /// A warm step that ends crossed is solved again as a cold one (config
     /// `solver.cold_retry`).
     pub cold_retry: bool,
+    /// With a uy box, a phase-1 start whose lateral law (or a warm step's shifted lateral
+    /// controls) crosses the corridor takes the exact lateral path along the profile
+    /// ([`Feasibility::lateral`]) instead (config `solver.lateral_phase1`). Off by
+    /// default; measured in `docs/feasibility.md`.
+    pub lateral_phase1: bool,
     ip: Ipddp,
     ip_plan: Box<Plan>,
 }
@@ -287,6 +292,7 @@ impl Mpc {
             phase1_warm: params.phase1_warm,
             polish: params.interior_point_polish,
             cold_retry: params.cold_retry,
+            lateral_phase1: params.lateral_phase1,
             ip,
             ip_plan: Box::default(),
         }
@@ -528,7 +534,7 @@ impl Mpc {
         } else {
             &[]
         };
-        if v == Verdict::Feasible
+        let mut started = v == Verdict::Feasible
             && phase1_start_with(
                 p,
                 &self.corridor,
@@ -538,8 +544,29 @@ impl Mpc {
                 lateral,
                 &mut self.scratch.controls[..],
                 n,
-            )
+            );
+        // With a uy box the lateral law (or the shifted plan's lateral controls) may not
+        // reach the corridor in time along the profile: the exact lateral reachable sets
+        // along it give controls that do whenever any does.
+        let boxed = p.uy_min > f64::NEG_INFINITY || p.uy_max < f64::INFINITY;
+        if self.lateral_phase1
+            && v == Verdict::Feasible
+            && !started
+            && boxed
+            && self.feas.lateral(p, &self.corridor, ego).is_ok()
         {
+            started = phase1_start_with(
+                p,
+                &self.corridor,
+                ego,
+                self.feas.profile(),
+                self.feas.profile_states(),
+                self.feas.lateral_controls(),
+                &mut self.scratch.controls[..],
+                n,
+            );
+        }
+        if started {
             self.init.copy_from_slice(&self.scratch.controls);
             self.phase1 = true;
             self.ddp.next_solve_cold();

@@ -67,6 +67,8 @@ pub struct Params {
     pub phase1_warm: bool,
     /// `solver.cold_retry`, applied by [`crate::mpc::Mpc::new`].
     pub cold_retry: bool,
+    /// `solver.lateral_phase1`, applied by [`crate::mpc::Mpc::new`].
+    pub lateral_phase1: bool,
     pub cold_start_from_corridor: bool,
     pub warm_start_from_policy: bool,
 }
@@ -138,6 +140,7 @@ impl Default for Params {
             interior_point_polish: true,
             phase1_warm: false,
             cold_retry: false,
+            lateral_phase1: false,
             cold_start_from_corridor: false,
             warm_start_from_policy: false,
         }
@@ -195,6 +198,7 @@ mod from_config {
                 interior_point_polish: c.solver.interior_point_polish,
                 phase1_warm: c.solver.phase1_warm,
                 cold_retry: c.solver.cold_retry,
+                lateral_phase1: c.solver.lateral_phase1,
                 cold_start_from_corridor: c.solver.cold_start_from_corridor,
                 warm_start_from_policy: c.solver.warm_start_from_policy,
             }
