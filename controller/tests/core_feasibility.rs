@@ -49,6 +49,26 @@ fn scene(
     Scene { p, ego, obs, lam }
 }
 
+/// A scene of [`scene`] drawn from `rnd`: 2-3 lanes, `N = n_lo + floor(rnd * n_span)`, 1-6
+/// cars at 8-140 m ahead at 0-25 m/s, ego at 2-30 m/s.
+fn random_scene(rnd: &mut impl FnMut() -> f64, n_lo: usize, n_span: usize) -> Scene {
+    let lanes = 2 + (rnd() * 2.0) as u32;
+    let n = n_lo + (rnd() * n_span as f64) as usize;
+    let m = 1 + (rnd() * 6.0) as usize;
+    let raw: Vec<_> = (0..m)
+        .map(|_| {
+            (
+                8.0 + 132.0 * rnd(),
+                (rnd() * 3.0) as u32,
+                -0.6 + 1.2 * rnd(),
+                25.0 * rnd(),
+                rnd() < 0.5,
+            )
+        })
+        .collect();
+    scene(lanes, n, 2.0 + 28.0 * rnd(), (rnd() * 3.0) as u32, &raw)
+}
+
 fn scene_strategy() -> impl Strategy<Value = Scene> {
     (
         2u32..=3,
@@ -251,21 +271,8 @@ fn random_scenes_give_both_verdicts() {
     let mut f = Feasibility::new();
     let (mut inf, mut feas, mut feas_crossing, mut und) = (0, 0, 0, 0);
     for _ in 0..300 {
-        let lanes = 2 + (rnd() * 2.0) as u32;
-        let n = 8 + (rnd() * 41.0) as usize;
-        let m = 1 + (rnd() * 6.0) as usize;
-        let raw: Vec<_> = (0..m)
-            .map(|_| {
-                (
-                    8.0 + 132.0 * rnd(),
-                    (rnd() * 3.0) as u32,
-                    -0.6 + 1.2 * rnd(),
-                    25.0 * rnd(),
-                    rnd() < 0.5,
-                )
-            })
-            .collect();
-        let sc = scene(lanes, n, 2.0 + 28.0 * rnd(), (rnd() * 3.0) as u32, &raw);
+        let sc = random_scene(&mut rnd, 8, 41);
+        let n = sc.p.n;
         let mut corr = Corridor::new(&sc.p);
         match decide(&sc, &mut f, &mut corr) {
             Verdict::Infeasible { .. } => inf += 1,
@@ -416,21 +423,8 @@ fn a_uy_box_gets_exact_lateral_paths_along_the_profile() {
     let mut f = Feasibility::new();
     let (mut lat_ok, mut rescued, mut lat_err, mut feasible) = (0, 0, 0, 0);
     for _ in 0..400 {
-        let lanes = 2 + (rnd() * 2.0) as u32;
-        let n = 8 + (rnd() * 41.0) as usize;
-        let m = 1 + (rnd() * 6.0) as usize;
-        let raw: Vec<_> = (0..m)
-            .map(|_| {
-                (
-                    8.0 + 132.0 * rnd(),
-                    (rnd() * 3.0) as u32,
-                    -0.6 + 1.2 * rnd(),
-                    25.0 * rnd(),
-                    rnd() < 0.5,
-                )
-            })
-            .collect();
-        let mut sc = scene(lanes, n, 2.0 + 28.0 * rnd(), (rnd() * 3.0) as u32, &raw);
+        let mut sc = random_scene(&mut rnd, 8, 41);
+        let n = sc.p.n;
         let b = 0.5 + 5.5 * rnd();
         sc.p.uy_min = -b;
         sc.p.uy_max = b;
@@ -529,21 +523,7 @@ fn lateral_phase1_rescues_boxed_cold_steps() {
     let mut rnd = move || rng.uniform();
     let (mut rescued, mut checked) = (0, 0);
     for _ in 0..100 {
-        let lanes = 2 + (rnd() * 2.0) as u32;
-        let n = 16 + (rnd() * 33.0) as usize;
-        let m = 1 + (rnd() * 6.0) as usize;
-        let raw: Vec<_> = (0..m)
-            .map(|_| {
-                (
-                    8.0 + 132.0 * rnd(),
-                    (rnd() * 3.0) as u32,
-                    -0.6 + 1.2 * rnd(),
-                    25.0 * rnd(),
-                    rnd() < 0.5,
-                )
-            })
-            .collect();
-        let mut sc = scene(lanes, n, 2.0 + 28.0 * rnd(), (rnd() * 3.0) as u32, &raw);
+        let mut sc = random_scene(&mut rnd, 16, 33);
         let b = 1.0 + 4.0 * rnd();
         sc.p.uy_min = -b;
         sc.p.uy_max = b;
