@@ -1256,18 +1256,18 @@ impl Feasibility {
                 *s = target;
             }
         }
-        // Forward: uy from the speeds (clamped into the box and the corridor's bounds at
-        // the state reached), checked stage by stage.
+        // Forward: uy from the speeds, clamped into the stage's own uy bounds (the
+        // corridor's, clipped to the box) at the state reached, checked stage by stage.
         let (mut y, mut v) = (ego[1], ego[3]);
+        let mut b = crate::corridor::StageBounds::default();
         for k in 0..n {
-            let x = self.xv.get(k).map_or(ego[0], |q| q[0]);
-            let (lo, hi) = corr.boundaries(k, x);
-            let want = (yv.get(k + 1).map_or(v, |s| s[1]) - v) / t;
-            let u_hi = (2.0 * ((hi - y) - v * t) / (t * t)).min(uhi);
-            let u_lo = (2.0 * ((lo - y) - v * t) / (t * t)).max(ulo);
+            let [x, vx] = self.xv.get(k).copied().unwrap_or([ego[0], ego[2]]);
+            corr.values_into(k, &[x, y, vx, v], &mut b);
+            let (u_lo, u_hi) = (b.lo[1], b.hi[1]);
             if !ordered(u_lo, u_hi) {
                 return Err(k);
             }
+            let want = (yv.get(k + 1).map_or(v, |s| s[1]) - v) / t;
             let u = want.clamp(u_lo, u_hi);
             if let Some(s) = self.lat_u.get_mut(k) {
                 *s = [self.ux.get(k).copied().unwrap_or(0.0), u];
