@@ -33,8 +33,10 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
         controller::ddp::INFEASIBLE_PATIENCE
     );
     assert!(ddp.settings.infeasible_on_fail);
+    assert!(ddp.settings.corridor_edges);
     let off = Config::from_toml_str(
-        "[solver]\nactive_set_sweeps = 0\ninfeasible_patience = 8\nstop_crossed_on_failed_search = false\n",
+        "[solver]\nactive_set_sweeps = 0\ninfeasible_patience = 8\nstop_crossed_on_failed_search = false\n\
+         corridor_edges = false\n",
         "off.toml",
     )
     .expect("the solver settings of that config are valid");
@@ -44,10 +46,13 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
         (
             ddp.settings.pin_sweeps,
             ddp.settings.infeasible_patience,
-            ddp.settings.infeasible_on_fail
+            ddp.settings.infeasible_on_fail,
+            ddp.settings.corridor_edges
         ),
-        (0, 8, false)
+        (0, 8, false, false)
     );
+    let msg = err_of("[solver]\ncorridor_edges = \"on\"\n").to_string();
+    assert!(msg.contains("corridor_edges"), "{msg}");
     let msg = err_of("[solver]\ninfeasible_patience = 0\n").to_string();
     assert!(
         msg.contains("solver.infeasible_patience") && msg.contains("[1, 1000]"),

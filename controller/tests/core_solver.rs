@@ -1174,3 +1174,46 @@ fn trials_accounted(d: &Ddp, iterations: u32) -> (u64, u32, u32) {
     }
     (bound, retries, resumed)
 }
+
+/// Warm MPC steps on bench-like scenes whose shifted start runs into a closed stretch of
+/// the corridor (`SolverSettings::corridor_edges`): with the edges, a warm solve that ends
+/// crossed is solved again from a start whose rollout moves the previous stage's `ux` to
+/// the nearest open `x`. On the same states (the MPC without edges is a shadow fed the
+/// states the one with them drives) fewer warm steps end infeasible, in fewer scenes, and
+/// every plan of both is a consistent clamped rollout with an honest status (`drive_two`).
+#[test]
+fn corridor_edges_keep_crossing_warm_starts_feasible() {
+    let p = shipped_params();
+    let (mut inf_on, mut inf_off, mut scenes_on, mut scenes_off) = (0u32, 0u32, 0u32, 0u32);
+    let mut retried = 0u32;
+    for seed in 0..24u64 {
+        let mut on = Mpc::new(&p);
+        let mut off = Mpc::new(&p);
+        off.solver_mut().0.settings.corridor_edges = false;
+        let (mut n_on, mut n_off) = (0u32, 0u32);
+        drive_two(&p, seed, 50, &mut on, &mut off, |step, m_on, ia, _, ib| {
+            if step > 0 {
+                n_on += u32::from(matches!(ia.status, SolveStatus::Infeasible { .. }));
+                n_off += u32::from(matches!(ib.status, SolveStatus::Infeasible { .. }));
+                retried += u32::from(m_on.solver().stats().edge_retry);
+            }
+        });
+        inf_on += n_on;
+        inf_off += n_off;
+        scenes_on += u32::from(n_on > 0);
+        scenes_off += u32::from(n_off > 0);
+    }
+    eprintln!(
+        "warm steps reported infeasible: with corridor edges {inf_on} in {scenes_on} scenes \
+         ({retried} solved again with them), without {inf_off} in {scenes_off}"
+    );
+    assert!(retried > 0);
+    assert!(
+        inf_on < inf_off,
+        "infeasible with edges {inf_on}, without {inf_off}"
+    );
+    assert!(
+        scenes_on < scenes_off,
+        "scenes with edges {scenes_on}, without {scenes_off}"
+    );
+}

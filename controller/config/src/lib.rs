@@ -332,6 +332,9 @@ pub struct SolverConfig {
     /// A failed line search of an iterate with crossed bounds stops the solve as
     /// infeasible at once (`SolverSettings::infeasible_on_fail`).
     pub stop_crossed_on_failed_search: bool,
+    /// A solve that ends crossed is solved again with a first rollout that keeps the
+    /// corridor open by the longitudinal control (`SolverSettings::corridor_edges`).
+    pub corridor_edges: bool,
     /// Regularisation after the first failed line search (`SolverSettings::mu_start`).
     pub mu_start: f64,
     /// Regularisation growth factor after a failed line search
@@ -398,6 +401,7 @@ impl Default for SolverConfig {
             carry_active_set: true,
             infeasible_patience: 4,
             stop_crossed_on_failed_search: true,
+            corridor_edges: true,
             mu_start: 1e-6,
             mu_grow: 10.0,
             mu_shrink: 0.25,

@@ -66,6 +66,10 @@ pub struct StageBounds {
     /// only, else unused), kept from [`Corridor::bounds_value`] so that
     /// [`Corridor::bounds_slope`] needs no second `exp`.
     pub(crate) t1: [f64; 2],
+    /// What defines the ux bounds: 0 the contract's own (`max(-vx/T, ux_min)`, `ux_max`),
+    /// +1 the upper bound is a corridor edge of the next stage, -1 the lower bound is (see
+    /// [`StageBounds::edge_ux`]).
+    pub(crate) ux_edge: i8,
 }
 
 /// [`StageBounds`]' `by`: the road-edge margin defines the bound.
@@ -88,6 +92,27 @@ impl StageBounds {
     /// `max(0, lo - hi)` summed over both axes (0 when feasible).
     pub fn crossing(&self) -> f64 {
         (self.lo[0] - self.hi[0]).max(0.0) + (self.lo[1] - self.hi[1]).max(0.0)
+    }
+
+    /// Adds the implied bound `x_{k+1} <= edge` (`side` +1) or `x_{k+1} >= edge` (`side`
+    /// -1) on the next state's `x` to the ux bounds of a stage at state `s`:
+    /// `x_{k+1} = x + vx T + ux T^2/2`, so `ux <= 2 (edge - x - vx T) / T^2` (or `>=`).
+    /// It is added only where it tightens the bound and keeps it uncrossed. Returns whether
+    /// it was added.
+    #[inline]
+    pub fn edge_ux(&mut self, dt: f64, s: &State, edge: f64, side: i8) -> bool {
+        let e = 2.0 * ((edge - s[0]) - s[2] * dt) / (dt * dt);
+        if side > 0 && e < self.hi[0] && e >= self.lo[0] {
+            self.hi[0] = e;
+            self.ux_edge = 1;
+            true
+        } else if side < 0 && e > self.lo[0] && e <= self.hi[0] {
+            self.lo[0] = e;
+            self.ux_edge = -1;
+            true
+        } else {
+            false
+        }
     }
 
     /// Clamps `u` into the bounds. Where the bounds cross, `ux` takes the upper bound
@@ -901,6 +926,7 @@ impl Corridor {
         b.hi = [self.ux_max, uy_hi];
         b.by = [by_hi, by_lo];
         b.t1 = [tu, tl];
+        b.ux_edge = 0;
     }
 
     /// The bounds' derivatives in y, vx, vy (constants: the bounds are affine in them)
@@ -910,12 +936,16 @@ impl Corridor {
     fn affine_slopes(&self, b: &mut StageBounds) {
         // `values_into` took `-vx / T` for the ux lower bound exactly when it is above
         // `ux_min` (else `ux_min` itself).
-        b.d_lo[0] = if b.lo[0] > self.ux_min {
+        // An edge bound `2 (edge - x - vx T) / T^2` has the slopes -2/T^2 in x, -2/T in vx.
+        let edge = [-self.g, 0.0, self.neg_2_dt, 0.0];
+        b.d_lo[0] = if b.ux_edge < 0 {
+            edge
+        } else if b.lo[0] > self.ux_min {
             [0.0, 0.0, self.neg_1_dt, 0.0]
         } else {
             [0.0; 4]
         };
-        b.d_hi[0] = [0.0; 4];
+        b.d_hi[0] = if b.ux_edge > 0 { edge } else { [0.0; 4] };
         let d_uy = [0.0, -self.g, 0.0, self.neg_2_dt];
         b.d_hi[1] = if b.by[0] == BY_CLIP { [0.0; 4] } else { d_uy };
         b.d_lo[1] = if b.by[1] == BY_CLIP { [0.0; 4] } else { d_uy };
@@ -993,6 +1023,7 @@ mod tests {
             dd_hi_x: [-7.0; 2],
             by: [9; 2],
             t1: [f64::NAN; 2],
+            ux_edge: 1,
         };
         // Cases seen: uy upper / lower bound clipped, defined by the road edge, by an
         // obstacle; ux lower bound at ux_min; evaluations.

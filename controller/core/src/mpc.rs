@@ -580,6 +580,12 @@ impl Mpc {
         &self.plan
     }
 
+    /// Makes `plan` the last step's plan again (the next warm step starts from it), after
+    /// a step on another vector that is not used.
+    pub fn restore(&mut self, plan: &Plan) {
+        self.plan = *plan;
+    }
+
     /// Forget the previous plan (next step is a cold solve).
     pub fn reset(&mut self) {
         self.plan.n = 0;

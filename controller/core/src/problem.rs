@@ -213,6 +213,7 @@ mod from_config {
                 pin_carry: c.carry_active_set,
                 infeasible_patience: c.infeasible_patience,
                 infeasible_on_fail: c.stop_crossed_on_failed_search,
+                corridor_edges: c.corridor_edges,
                 mu_start: c.mu_start,
                 mu_grow: c.mu_grow,
                 mu_shrink: c.mu_shrink,

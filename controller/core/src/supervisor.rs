@@ -16,7 +16,7 @@
 //! inputs in the same order give the same command, byte for byte.
 
 use crate::lambda::{LambdaIssue, check_lambda, free_space, rules_lambda};
-use crate::mpc::{Clock, Mpc, SolveInfo, SolveStatus};
+use crate::mpc::{Clock, Mpc, Plan, SolveInfo, SolveStatus};
 use crate::problem::{Control, Obstacle, Params, State};
 use crate::vehicle::{CarParams, CarState, Tracker};
 #[cfg(feature = "config")]
@@ -148,6 +148,8 @@ pub struct Controller {
     held: [(u32, i8); MAX_OBSTACLES],
     n_held: usize,
     held_rules: [i8; MAX_OBSTACLES],
+    /// The plan of the chosen vector while the rules' own is solved (see `solve`).
+    kept: Box<Plan>,
     counters: StepCounters,
 }
 
@@ -226,6 +228,7 @@ impl Controller {
             held: [(0, 0); MAX_OBSTACLES],
             n_held: 0,
             held_rules: [0; MAX_OBSTACLES],
+            kept: Box::default(),
             counters: StepCounters::default(),
         }
     }
@@ -497,18 +500,35 @@ impl Controller {
         let mut solve_ns = info.solve_ns;
         let mut iterations = info.iterations;
         let mut final_lambda: &[i8] = chosen;
-        if matches!(info.status, SolveStatus::Infeasible { .. }) && chosen != rules {
+        let infeasible = matches!(info.status, SolveStatus::Infeasible { .. });
+        // A plan whose start ran into a closed stretch of the corridor and was kept open
+        // only by the corridor edges (`SolverSettings::corridor_edges`) waits behind (or
+        // keeps ahead of) that stretch: the vector that closed it is no longer the road's
+        // best, so the rules' own vector is solved as well, and its plan is used when it has
+        // one (as for an infeasible one); otherwise the kept plan is.
+        let edged = !infeasible && self.mpc.solver().stats().edge_retry;
+        if (infeasible || edged) && chosen != rules {
             // The LLM's (or the held) vector passed the check but the solver still found
-            // no corridor: the rules' own vector gets its own (cold) solve.
-            if matches!(choice, Choice::Llm) {
-                self.counters.llm_resolved_by_rules += 1;
+            // no corridor (or only the edges kept it open): the rules' own vector gets its
+            // own (cold) solve.
+            let kept = (u, info);
+            if edged {
+                *self.kept = *self.mpc.plan();
             }
-            write_lambda(out, obs, rules, LAMBDA_SRC_RULES, LREASON_INFEASIBLE);
             self.mpc.reset();
             (u, info) = self.mpc.step(ego, sobs, rules, 0.0, clock);
             solve_ns = solve_ns.saturating_add(info.solve_ns);
             iterations = iterations.saturating_add(info.iterations);
-            final_lambda = rules;
+            if edged && matches!(info.status, SolveStatus::Infeasible { .. }) {
+                self.mpc.restore(&self.kept);
+                (u, info) = kept;
+            } else {
+                if matches!(choice, Choice::Llm) {
+                    self.counters.llm_resolved_by_rules += 1;
+                }
+                write_lambda(out, obs, rules, LAMBDA_SRC_RULES, LREASON_INFEASIBLE);
+                final_lambda = rules;
+            }
         }
         // Remember this cycle's choice per obstacle id for the hysteresis.
         let mut k = 0;

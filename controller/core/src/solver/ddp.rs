@@ -112,6 +112,9 @@ pub struct SolveStats {
     /// Cost of the solve's first rollout (the start: zero or given controls, or the
     /// shifted policy of [`Ddp::solve_shifted`]).
     pub start_cost: f64,
+    /// Whether the solve was run again from its start with the corridor edges
+    /// ([`SolverSettings::corridor_edges`]) after it ended crossed.
+    pub edge_retry: bool,
 }
 
 /// [`Ddp::diag_stage`]: (nominal tie, trial tie, nominal control, nominal bounds
@@ -147,6 +150,12 @@ pub struct Ddp {
     /// pass (for passes that redo only the stages before the last changed pin; written
     /// like `qstore`).
     vstore: Box<[(Vector4<f64>, Matrix4<f64>); MAX_HORIZON]>,
+    /// Per stage `k`, the corridor edge `(x, side)` that `x_{k+1}` keeps to
+    /// ([`SolverSettings::corridor_edges`]; side 0: none), found by the rollouts of the
+    /// current solve.
+    edges: Box<[(f64, i8); MAX_HORIZON]>,
+    /// Whether the rollout being run looks for new edges (the start's only).
+    projecting: bool,
     /// Horizon of the last solve (0 before the first): what [`Ddp::solve_shifted`] shifts.
     last_n: usize,
     /// Whether the nominal's bounds carry their derivatives (rollouts write only the
@@ -169,6 +178,56 @@ impl Default for Ddp {
     fn default() -> Self {
         Self::new()
     }
+}
+
+/// Bisection steps of [`open_edge`] (the `ux` range halves each: 8 m/s^2 / 2^24, 3e-8 m
+/// in `x` with T = 0.25 s).
+const EDGE_BISECTIONS: u32 = 24;
+
+/// For a rollout whose stage `k` has crossed `uy` bounds at `s` (the corridor is closed
+/// at `s[0]`, or the uy box cannot reach it), reached from `sp` by the control `up` of
+/// stage `k - 1` within the bounds `bp`: the `x` at stage `k` nearest the rolled-out one
+/// that some `ux` within `bp` reaches with stage `k`'s uy bounds uncrossed (same `y`, `vy`:
+/// they do not depend on `ux`), and on which side of it the open part lies (+1: below, so
+/// `x_k <= edge`; -1: above). None when neither end of `bp`'s ux range opens it. The edge
+/// is found by bisection on `ux` between the open end and `up[0]` and is itself open.
+fn open_edge(
+    corr: &Corridor,
+    k: usize,
+    sp: &State,
+    up: &Control,
+    bp: &StageBounds,
+    s: &State,
+    dt: f64,
+) -> Option<(f64, i8)> {
+    if bp.lo[0] > bp.hi[0] || !(up[0].is_finite()) {
+        return None;
+    }
+    let mut b = StageBounds::default();
+    let mut open = |ux: f64| {
+        let x = sp[0] + sp[2] * dt + 0.5 * ux * dt * dt;
+        corr.values_into(k, &[x, s[1], sp[2] + ux * dt, s[3]], &mut b);
+        (b.lo[1] <= b.hi[1]).then_some(x)
+    };
+    let mut best: Option<(f64, f64, i8)> = None;
+    for (end, side) in [(bp.lo[0], 1i8), (bp.hi[0], -1i8)] {
+        if !end.is_finite() || end == up[0] || open(end).is_none() {
+            continue;
+        }
+        // `a` is open, `c` closed.
+        let (mut a, mut c) = (end, up[0]);
+        for _ in 0..EDGE_BISECTIONS {
+            let m = 0.5 * (a + c);
+            if open(m).is_some() { a = m } else { c = m }
+        }
+        let d = (a - up[0]).abs();
+        if best.is_none_or(|(bd, _, _)| d < bd)
+            && let Some(x) = open(a)
+        {
+            best = Some((d, x, side));
+        }
+    }
+    best.map(|(_, x, side)| (x, side))
 }
 
 /// Stage cost l(s, u).
@@ -298,6 +357,8 @@ impl Ddp {
                 ); MAX_HORIZON],
             ),
             vstore: Box::new([(Vector4::zeros(), Matrix4::zeros()); MAX_HORIZON]),
+            edges: Box::new([(0.0, 0); MAX_HORIZON]),
+            projecting: false,
             last_n: 0,
             nom_complete: false,
             stats: SolveStats::default(),
@@ -339,19 +400,59 @@ impl Ddp {
         let mut moved = 0.0;
         // One index for the eight per-stage arrays (a zip of eight iterators kept eight
         // pointers live, more than the registers hold).
+        let edges = &mut *self.edges;
+        let edges_on = self.settings.corridor_edges;
+        let project = edges_on && self.projecting;
         for k in 0..n.min(MAX_HORIZON) {
+            let Some((bnd_before, bnd_rest)) = tr.bnd.split_at_mut_checked(k) else {
+                break;
+            };
             let (Some(xb), Some(ub), Some(kf), Some(kb), Some(bo)) = (
                 nom.xs.get(k),
                 nom.us.get(k),
                 self.kff.get(k),
                 self.kfb.get(k),
-                tr.bnd.get_mut(k),
+                bnd_rest.first_mut(),
             ) else {
                 break;
             };
+            corr.values_into(k, &s, bo);
+            if edges_on {
+                if let Some(&(e, side)) = edges.get(k).filter(|e| e.1 != 0) {
+                    bo.edge_ux(p.dt, &s, e, side);
+                }
+                // The corridor is closed at this x: move the last control's ux to the
+                // nearest x where it is open, if its bounds reach one.
+                if project
+                    && k > 0
+                    && bo.lo[1] > bo.hi[1]
+                    && let (Some(sp), Some(up), Some(bp), Some(tp), Some(ep), Some(ubp)) = (
+                        tr.xs.get(k - 1),
+                        tr.us.get_mut(k - 1),
+                        bnd_before.last_mut(),
+                        tr.tie.get_mut(k - 1),
+                        edges.get_mut(k - 1),
+                        nom.us.get(k - 1),
+                    )
+                    && let Some((x_edge, side)) = open_edge(corr, k, sp, up, bp, &s, p.dt)
+                    && bp.edge_ux(p.dt, sp, x_edge, side)
+                {
+                    let old = *up;
+                    *up = [if side > 0 { bp.hi[0] } else { bp.lo[0] }, old[1]];
+                    tp[0] = side;
+                    *ep = (x_edge, side);
+                    cost += stage_cost(p, sp, up) - stage_cost(p, sp, &old);
+                    let (a, b) = (old[0] - ubp[0], up[0] - ubp[0]);
+                    moved += b * b - a * a;
+                    s = dynamics(p.dt, sp, up);
+                    corr.values_into(k, &s, bo);
+                    if let Some(&(e, side)) = edges.get(k).filter(|e| e.1 != 0) {
+                        bo.edge_ux(p.dt, &s, e, side);
+                    }
+                }
+            }
             let ds = Vector4::new(s[0] - xb[0], s[1] - xb[1], s[2] - xb[2], s[3] - xb[3]);
             let du = kf * alpha + kb * ds;
-            corr.values_into(k, &s, bo);
             let b = &*bo;
             let (u, tie) = b.clamp([ub[0] + du.x, ub[1] + du.y]);
             if let Some(axis) = b.crossed_axis() {
@@ -817,6 +918,11 @@ impl Ddp {
         true
     }
 
+    /// One solve and, with [`SolverSettings::corridor_edges`], when it ends with crossed
+    /// bounds from given controls, a second one from the same controls whose first rollout
+    /// keeps the corridor open by the longitudinal control (as a cold solve: no sweeps, no
+    /// carried pins), within what is left of the time budget. A start from the shifted
+    /// policy (which the first solve overwrites) is projected from the first solve on.
     fn solve_from(
         &mut self,
         p: &Params,
@@ -826,6 +932,47 @@ impl Ddp {
         out: &mut Plan,
         clock: &dyn Clock,
     ) -> SolveInfo {
+        let edges = self.settings.corridor_edges;
+        let shifted = matches!(start, Start::Shifted(_));
+        let t0 = clock.now_ns();
+        let first = self.solve_once(p, corr, x0, start, out, clock, edges && shifted);
+        let left = p.max_iterations.saturating_sub(first.iterations);
+        if !(edges
+            && !shifted
+            && left > 0
+            && matches!(first.status, SolveStatus::Infeasible { .. }))
+        {
+            return first;
+        }
+        let (rollouts, passes) = (self.stats.rollouts, self.stats.backward_passes);
+        self.next_solve_cold();
+        let mut p2 = *p;
+        p2.max_iterations = left;
+        p2.time_budget_ns = p
+            .time_budget_ns
+            .saturating_sub(clock.now_ns().saturating_sub(t0));
+        let again = self.solve_once(&p2, corr, x0, start, out, clock, true);
+        self.stats.rollouts = self.stats.rollouts.saturating_add(rollouts);
+        self.stats.backward_passes = self.stats.backward_passes.saturating_add(passes);
+        self.stats.edge_retry = true;
+        SolveInfo {
+            iterations: first.iterations.saturating_add(again.iterations),
+            solve_ns: clock.now_ns().saturating_sub(t0),
+            ..again
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn solve_once(
+        &mut self,
+        p: &Params,
+        corr: &Corridor,
+        x0: &State,
+        start: Start,
+        out: &mut Plan,
+        clock: &dyn Clock,
+        project: bool,
+    ) -> SolveInfo {
         let t0 = clock.now_ns();
         self.stats = SolveStats::default();
         // Outside `backward_pinned` the pins are non-zero only when kept.
@@ -833,6 +980,7 @@ impl Ddp {
             self.forget_pins();
         }
         let n = p.n.min(MAX_HORIZON).min(corr.stages());
+        self.edges.iter_mut().for_each(|e| *e = (0.0, 0));
         let shifted = match start {
             Start::Shifted(shift) => self.shift_policy(shift),
             Start::Controls(_) => false,
@@ -851,7 +999,9 @@ impl Ddp {
             self.kff.iter_mut().for_each(|v| *v = Vector2::zeros());
             self.kfb.iter_mut().for_each(|v| *v = Matrix2x4::zeros());
         }
+        self.projecting = project;
         self.forward(p, corr, x0, n, 1.0);
+        self.projecting = false;
         std::mem::swap(&mut self.nom, &mut self.trial);
         self.complete_nominal(corr, n);
         self.stats.start_cost = self.nom.cost;
@@ -1004,7 +1154,7 @@ impl Ddp {
         if let Some((stage, axis)) = self.nom.first_cross {
             status = SolveStatus::Infeasible { stage, axis };
         }
-        self.write_plan(n, out);
+        self.write_plan(p, n, out);
         SolveInfo {
             status,
             iterations,
@@ -1080,12 +1230,26 @@ impl Ddp {
         self.nom.cost
     }
 
-    fn write_plan(&self, n: usize, out: &mut Plan) {
+    /// Writes the nominal as the plan, with the contract's bounds at its states (an edge
+    /// bound of [`SolverSettings::corridor_edges`] is the solver's own, implied by the
+    /// corridor of the next stage, and is not reported as the stage's ux bound).
+    fn write_plan(&self, p: &Params, n: usize, out: &mut Plan) {
         out.n = n;
         out.states.copy_from_slice(&self.nom.xs);
         out.controls.copy_from_slice(&self.nom.us);
-        for (o, b) in out.bounds.iter_mut().zip(self.nom.bnd.iter()).take(n) {
+        for ((o, b), s) in out
+            .bounds
+            .iter_mut()
+            .zip(self.nom.bnd.iter())
+            .zip(self.nom.xs.iter())
+            .take(n)
+        {
             *o = [b.lo[0], b.hi[0], b.lo[1], b.hi[1]];
+            if b.ux_edge != 0 {
+                let lo_v = -s[2] / p.dt;
+                o[0] = if lo_v > p.ux_min { lo_v } else { p.ux_min };
+                o[1] = p.ux_max;
+            }
         }
     }
 }
