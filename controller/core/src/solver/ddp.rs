@@ -918,8 +918,8 @@ impl Ddp {
         true
     }
 
-    /// One solve and, with [`SolverSettings::corridor_edges`], when it ends with crossed
-    /// bounds from given controls, a second one from the same controls whose first rollout
+    /// One solve and, with [`SolverSettings::corridor_edges`] and no `uy` box, when it ends
+    /// with crossed bounds from given controls, a second one from the same controls whose first rollout
     /// keeps the corridor open by the longitudinal control (as a cold solve: no sweeps, no
     /// carried pins), within what is left of the time budget. A start from the shifted
     /// policy (which the first solve overwrites) is projected from the first solve on.
@@ -932,7 +932,10 @@ impl Ddp {
         out: &mut Plan,
         clock: &dyn Clock,
     ) -> SolveInfo {
-        let edges = self.settings.corridor_edges;
+        // Not with a uy box: there a crossing is also the box not reaching the corridor in
+        // time, and the closed loop measured worse with the edges (`docs/core.md`).
+        let boxed = p.uy_min > f64::NEG_INFINITY || p.uy_max < f64::INFINITY;
+        let edges = self.settings.corridor_edges && !boxed;
         let shifted = matches!(start, Start::Shifted(_));
         let t0 = clock.now_ns();
         let first = self.solve_once(p, corr, x0, start, out, clock, edges && shifted);

@@ -137,11 +137,12 @@ pub struct SolverSettings {
     /// infeasible at once (default [`INFEASIBLE_ON_FAIL`], on; with a patience of 4 instead
     /// of 8 it makes the bench's infeasible warm steps ~4x cheaper; `docs/core.md`).
     pub infeasible_on_fail: bool,
-    /// Rollouts keep the corridor open by the longitudinal control (default on): where a
-    /// stage's corridor is closed at the rolled-out `x`, the previous stage's `ux` is moved
-    /// (within its bounds, as little as it takes) to the nearest `x` where it is open, and
-    /// that edge stays a bound of that stage's `ux` for the rest of the solve
-    /// ([`crate::corridor::StageBounds::edge_ux`]; `docs/core.md`).
+    /// A solve from given controls that ends crossed is solved again from them with a first
+    /// rollout that keeps the corridor open by the longitudinal control (default on; not
+    /// used with a `uy` box): where a stage's corridor is closed at the rolled-out `x`, the
+    /// previous stage's `ux` is moved (within its bounds, as little as it takes) to the
+    /// nearest `x` where it is open, and that edge stays a bound of that stage's `ux` for
+    /// the rest of the solve ([`crate::corridor::StageBounds::edge_ux`]; `docs/core.md`).
     pub corridor_edges: bool,
     /// The interior-point solver's settings (its iteration cap is set per step by
     /// [`crate::mpc::Mpc::step`]).
