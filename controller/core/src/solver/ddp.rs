@@ -919,10 +919,11 @@ impl Ddp {
     }
 
     /// One solve and, with [`SolverSettings::corridor_edges`] and no `uy` box, when it ends
-    /// with crossed bounds from given controls, a second one from the same controls whose first rollout
-    /// keeps the corridor open by the longitudinal control (as a cold solve: no sweeps, no
-    /// carried pins), within what is left of the time budget. A start from the shifted
-    /// policy (which the first solve overwrites) is projected from the first solve on.
+    /// with crossed bounds from given controls, a second one from the same controls whose
+    /// first rollout keeps the corridor open by the longitudinal control (as a cold solve:
+    /// no sweeps, no carried pins), with the iterations and the time budget left. A start
+    /// from the shifted policy (which the first solve overwrites) is projected from the
+    /// first solve on.
     fn solve_from(
         &mut self,
         p: &Params,
@@ -965,6 +966,9 @@ impl Ddp {
         }
     }
 
+    /// One solve from `start`; with `project` its first rollout moves the control before
+    /// each stage whose corridor is closed at the rolled-out `x` to the nearest open edge
+    /// ([`open_edge`]), which stays a bound of that control for the rest of the solve.
     #[allow(clippy::too_many_arguments)]
     fn solve_once(
         &mut self,
