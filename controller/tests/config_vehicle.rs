@@ -1,6 +1,6 @@
 //! The `[vehicle]` table reaches the core: the preset and its overrides become the
-//! `CarParams`, and with the bicycle (unless `bound_lateral_acceleration = false`) the
-//! plan's `uy` box defaults to `+-lat_accel_max`.
+//! `CarParams`, and with the bicycle and `bound_lateral_acceleration = true` the plan's
+//! `uy` box defaults to `+-lat_accel_max`.
 
 use controller::Params;
 use controller::config::Config;
@@ -29,13 +29,13 @@ fn the_bicycle_bounds_the_plans_lateral_acceleration() {
     // The point mass (default): no uy box, the contract's defaults.
     let d = Params::from_config(&cfg(""));
     assert_eq!((d.uy_min, d.uy_max), (f64::NEG_INFINITY, f64::INFINITY));
-    // The bicycle: the box by default, none when turned off.
+    // The bicycle: no box by default, the car's lateral limit when turned on.
     let b = Params::from_config(&cfg("[vehicle]\nmodel = \"bicycle\"\n"));
-    assert_eq!((b.uy_min, b.uy_max), (-4.0, 4.0));
-    let b = Params::from_config(&cfg(
-        "[vehicle]\nmodel = \"bicycle\"\nbound_lateral_acceleration = false\n",
-    ));
     assert_eq!((b.uy_min, b.uy_max), (f64::NEG_INFINITY, f64::INFINITY));
+    let b = Params::from_config(&cfg(
+        "[vehicle]\nmodel = \"bicycle\"\nbound_lateral_acceleration = true\n",
+    ));
+    assert_eq!((b.uy_min, b.uy_max), (-4.0, 4.0));
     let s = Params::from_config(&cfg(
         "[vehicle]\nmodel = \"bicycle\"\npreset = \"scale_1_25\"\nlat_accel_max = 0.1\n\
          bound_lateral_acceleration = true\n",

@@ -451,7 +451,7 @@ pub enum VehiclePreset {
 }
 
 /// The ego vehicle's model (`[vehicle]`): the preset's values, each optionally overridden.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VehicleConfig {
     pub model: VehicleModel,
@@ -469,25 +469,10 @@ pub struct VehicleConfig {
     /// m/s^2
     pub lat_accel_max: Option<f64>,
     /// With the bicycle, bound the plan's lateral acceleration by `+-lat_accel_max` where
-    /// `[ego] uy_min / uy_max` are not set (default true: without the box the plan may ask
-    /// for lateral steps no car makes; measured in `docs/vehicle.md`).
+    /// `[ego] uy_min / uy_max` are not set (default false: with the corridor edges the car
+    /// follows the unbounded plans with 0 collided runs at a speed deficit within 5 % of
+    /// the point mass's, and the box costs 68-86 %; measured in `docs/vehicle.md`).
     pub bound_lateral_acceleration: bool,
-}
-
-impl Default for VehicleConfig {
-    fn default() -> Self {
-        Self {
-            model: VehicleModel::default(),
-            preset: VehiclePreset::default(),
-            wheelbase: None,
-            steer_max: None,
-            steer_rate_max: None,
-            accel_min: None,
-            accel_max: None,
-            lat_accel_max: None,
-            bound_lateral_acceleration: true,
-        }
-    }
 }
 
 impl VehicleConfig {

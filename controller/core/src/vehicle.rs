@@ -111,7 +111,7 @@ impl CarParams {
     }
 
     /// The plan's lateral acceleration box of `c`: `[ego] uy_min / uy_max` where set; with
-    /// `vehicle.model = "bicycle"` and `vehicle.bound_lateral_acceleration` (the default)
+    /// `vehicle.model = "bicycle"` and `vehicle.bound_lateral_acceleration` (off by default)
     /// the unset ones are `-+lat_accel_max`; otherwise unbounded.
     pub fn uy_box(c: &corra_config::Config) -> (f64, f64) {
         let lat = match c.vehicle.model {
