@@ -900,12 +900,7 @@ impl Corridor {
     pub(crate) fn values_into(&self, k: usize, s: &State, b: &mut StageBounds) {
         let [x, y, vx, vy] = *s;
         let t = self.dt;
-        let lo_v = -vx / t;
-        let ux_lo = if lo_v > self.ux_min {
-            lo_v
-        } else {
-            self.ux_min
-        };
+        let (ux_lo, ux_hi) = self.ux_bounds(vx);
         let (up, dn) = self.lists(k);
         let (du, bu, tu) = self.deepest(up, x);
         let (dl, bl, tl) = self.deepest(dn, x);
@@ -923,10 +918,22 @@ impl Corridor {
             (lo, bl)
         };
         b.lo = [ux_lo, uy_lo];
-        b.hi = [self.ux_max, uy_hi];
+        b.hi = [ux_hi, uy_hi];
         b.by = [by_hi, by_lo];
         b.t1 = [tu, tl];
         b.ux_edge = 0;
+    }
+
+    /// The contract's ux bounds at speed `vx`: `max(-vx/T, ux_min) <= ux <= ux_max`.
+    #[inline(always)]
+    pub(crate) fn ux_bounds(&self, vx: f64) -> (f64, f64) {
+        let lo_v = -vx / self.dt;
+        let lo = if lo_v > self.ux_min {
+            lo_v
+        } else {
+            self.ux_min
+        };
+        (lo, self.ux_max)
     }
 
     /// The bounds' derivatives in y, vx, vy (constants: the bounds are affine in them)

@@ -230,6 +230,14 @@ fn open_edge(
     best.map(|(_, x, side)| (x, side))
 }
 
+/// Adds stage `k`'s edge, if it has one, to its bounds `b` at state `s`.
+#[inline]
+fn apply_edge(edges: &[(f64, i8)], k: usize, dt: f64, s: &State, b: &mut StageBounds) {
+    if let Some(&(e, side)) = edges.get(k).filter(|e| e.1 != 0) {
+        b.edge_ux(dt, s, e, side);
+    }
+}
+
 /// Stage cost l(s, u).
 #[inline]
 pub(crate) fn stage_cost(p: &Params, s: &State, u: &Control) -> f64 {
@@ -418,9 +426,7 @@ impl Ddp {
             };
             corr.values_into(k, &s, bo);
             if edges_on {
-                if let Some(&(e, side)) = edges.get(k).filter(|e| e.1 != 0) {
-                    bo.edge_ux(p.dt, &s, e, side);
-                }
+                apply_edge(edges, k, p.dt, &s, bo);
                 // The corridor is closed at this x: move the last control's ux to the
                 // nearest x where it is open, if its bounds reach one.
                 if project
@@ -446,9 +452,7 @@ impl Ddp {
                     moved += b * b - a * a;
                     s = dynamics(p.dt, sp, up);
                     corr.values_into(k, &s, bo);
-                    if let Some(&(e, side)) = edges.get(k).filter(|e| e.1 != 0) {
-                        bo.edge_ux(p.dt, &s, e, side);
-                    }
+                    apply_edge(edges, k, p.dt, &s, bo);
                 }
             }
             let ds = Vector4::new(s[0] - xb[0], s[1] - xb[1], s[2] - xb[2], s[3] - xb[3]);
@@ -1161,7 +1165,7 @@ impl Ddp {
         if let Some((stage, axis)) = self.nom.first_cross {
             status = SolveStatus::Infeasible { stage, axis };
         }
-        self.write_plan(p, n, out);
+        self.write_plan(corr, n, out);
         SolveInfo {
             status,
             iterations,
@@ -1240,7 +1244,7 @@ impl Ddp {
     /// Writes the nominal as the plan, with the contract's bounds at its states (an edge
     /// bound of [`SolverSettings::corridor_edges`] is the solver's own, implied by the
     /// corridor of the next stage, and is not reported as the stage's ux bound).
-    fn write_plan(&self, p: &Params, n: usize, out: &mut Plan) {
+    fn write_plan(&self, corr: &Corridor, n: usize, out: &mut Plan) {
         out.n = n;
         out.states.copy_from_slice(&self.nom.xs);
         out.controls.copy_from_slice(&self.nom.us);
@@ -1253,9 +1257,7 @@ impl Ddp {
         {
             *o = [b.lo[0], b.hi[0], b.lo[1], b.hi[1]];
             if b.ux_edge != 0 {
-                let lo_v = -s[2] / p.dt;
-                o[0] = if lo_v > p.ux_min { lo_v } else { p.ux_min };
-                o[1] = p.ux_max;
+                (o[0], o[1]) = corr.ux_bounds(s[2]);
             }
         }
     }
