@@ -63,19 +63,21 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
     let msg = err_of("[solver]\nstop_crossed_on_failed_search = 1\n").to_string();
     assert!(msg.contains("stop_crossed_on_failed_search"), "{msg}");
     assert!(
-        mpc.polish && !mpc.phase1_warm,
-        "defaults: polish on, phase-1 warm off"
+        mpc.polish && !mpc.phase1_warm && mpc.certify_warm,
+        "defaults: polish on, phase-1 warm off, warm certificates on"
     );
     let swapped = Config::from_toml_str(
         "[solver]\ninterior_point_polish = false\nphase1_warm = true\ncold_retry = true\n\
-         lateral_phase1 = true\n",
+         lateral_phase1 = true\ncertify_warm = false\n",
         "swapped.toml",
     )
     .expect("valid");
     let m2 = controller::mpc::Mpc::new(&controller::Params::from_config(&swapped));
-    assert!(!m2.polish && m2.phase1_warm && m2.cold_retry && m2.lateral_phase1);
+    assert!(!m2.polish && m2.phase1_warm && m2.cold_retry && m2.lateral_phase1 && !m2.certify_warm);
     assert!(!mpc.cold_retry, "default: no cold retry");
     assert!(!mpc.lateral_phase1, "default: no exact lateral phase 1");
+    let msg = err_of("[solver]\ncertify_warm = 2\n").to_string();
+    assert!(msg.contains("certify_warm"), "{msg}");
     let msg = err_of("[solver]\ninterior_point_polish = \"yes\"\n").to_string();
     assert!(msg.contains("interior_point_polish"), "{msg}");
 }

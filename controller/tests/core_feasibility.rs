@@ -562,3 +562,100 @@ fn lateral_phase1_rescues_boxed_cold_steps() {
     );
     assert!(rescued > 0 && checked > 0, "{checked} {rescued}");
 }
+
+/// Warm MPC steps (`Mpc::certify_warm`, the default): over closed-loop drives in random
+/// scenes (random lambdas, so that corridors close ahead of the plan), every warm step
+/// reported infeasible carries a certificate that dense sampling of the reachable profiles
+/// confirms (none keeps the corridor open up to its stage), and every warm step solved
+/// again from the phase-1 start (its crossed solve had no certificate) returns a plan
+/// that the independent check finds feasible. The drives exercise both paths; prints the
+/// counts.
+#[test]
+fn warm_steps_report_infeasible_only_with_a_certificate() {
+    let mut rng = Rng::xorshift64(0x5eed_cafe_f00d_0001);
+    let mut rnd = move || rng.uniform();
+    let (mut warm, mut certified, mut rescued) = (0u32, 0u32, 0u32);
+    let dt_cmd = 0.05;
+    for scene_i in 0..48 {
+        let mut sc = random_scene(&mut rnd, 16, 17);
+        sc.p.max_iterations = 50;
+        let mut mpc = controller::mpc::Mpc::new(&sc.p);
+        // At this step every car changes speed (half of them stop dead, the others take
+        // x0.2 to x1.6): what the constant-velocity prediction did not see can close the
+        // corridor for every reachable profile.
+        let change = 2 + (rnd() * 10.0) as usize;
+        let factors: Vec<f64> = sc
+            .obs
+            .iter()
+            .map(|_| if rnd() < 0.5 { 0.0 } else { 0.2 + 1.4 * rnd() })
+            .collect();
+        assert!(mpc.certify_warm);
+        for step_i in 0..20 {
+            if step_i == change {
+                for (o, f) in sc.obs.iter_mut().zip(&factors) {
+                    o.vx *= f;
+                }
+            }
+            let elapsed = if step_i == 0 { 0.0 } else { dt_cmd };
+            let (u, info) = mpc.step(
+                &sc.ego,
+                &sc.obs,
+                &sc.lam,
+                elapsed,
+                &controller::mpc::NoClock,
+            );
+            if step_i > 0 {
+                warm += 1;
+                if let controller::solution::SolveStatus::Infeasible { stage, .. } = info.status {
+                    assert!(
+                        matches!(mpc.verdict(), Some(Verdict::Infeasible { .. })),
+                        "warm step {step_i} of scene {scene_i} reported infeasible without a \
+                         certificate: {:?}, {info:?}: {sc:?}",
+                        mpc.verdict()
+                    );
+                    certified += 1;
+                    let found = sampled_open_profile(&sc, stage, scene_i as u64 + 1);
+                    assert!(
+                        found.is_none(),
+                        "warm step {step_i} of scene {scene_i} reported infeasible at stage \
+                         {stage}, but {found:?} keeps the corridor open: {sc:?}"
+                    );
+                } else if mpc.used_phase1() {
+                    rescued += 1;
+                    let plan = mpc.plan();
+                    let n = plan.n;
+                    check_independent(
+                        &sc.p,
+                        &sc.obs,
+                        &sc.lam,
+                        &sc.ego,
+                        &plan.states[..=n],
+                        &plan.controls[..n],
+                        1e-9,
+                    )
+                    .unwrap_or_else(|e| {
+                        panic!("phase-1 warm step {step_i} of scene {scene_i}: {e}: {sc:?}")
+                    });
+                }
+            }
+            if matches!(
+                info.status,
+                controller::solution::SolveStatus::Infeasible { .. }
+            ) {
+                // What the daemon's minimum-risk manoeuvre would leave: start over.
+                break;
+            }
+            sc.ego = controller::ddp::dynamics(dt_cmd, &sc.ego, &u);
+            for o in sc.obs.iter_mut() {
+                o.x += o.vx * dt_cmd;
+            }
+        }
+    }
+    println!(
+        "{warm} warm steps: {certified} infeasible with a certificate, {rescued} solved again from the phase-1 start"
+    );
+    assert!(
+        certified > 0 && rescued > 0,
+        "the drives must reach both paths: {certified} certified, {rescued} rescued"
+    );
+}

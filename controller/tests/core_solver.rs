@@ -1181,6 +1181,8 @@ fn trials_accounted(d: &Ddp, iterations: u32) -> (u64, u32, u32) {
 /// the nearest open `x`. On the same states (the MPC without edges is a shadow fed the
 /// states the one with them drives) fewer warm steps end infeasible, in fewer scenes, and
 /// every plan of both is a consistent clamped rollout with an honest status (`drive_two`).
+/// Both without the certificate test of crossed warm steps (`Mpc::certify_warm`), whose
+/// phase-1 re-solve would rescue the steps of both.
 #[test]
 fn corridor_edges_keep_crossing_warm_starts_feasible() {
     let p = shipped_params();
@@ -1189,6 +1191,8 @@ fn corridor_edges_keep_crossing_warm_starts_feasible() {
     for seed in 0..24u64 {
         let mut on = Mpc::new(&p);
         let mut off = Mpc::new(&p);
+        on.certify_warm = false;
+        off.certify_warm = false;
         off.solver_mut().0.settings.corridor_edges = false;
         let (mut n_on, mut n_off) = (0u32, 0u32);
         drive_two(&p, seed, 50, &mut on, &mut off, |step, m_on, ia, _, ib| {

@@ -370,9 +370,11 @@ fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_not_called_infea
 /// y_hi`). At the ego's current speed the car stays ahead, so the check passes; warm
 /// started from the accelerating plan the solver ends `Infeasible`, though a cold solve of
 /// the same vector from the same state is not (it stays behind the car). By default
-/// (`Mpc::phase1_warm` off) the warm step's crossed solve is reported infeasible and the
-/// rules' vector gets its cold solve; with it on, the feasibility test gives the phase-1
-/// start that stays behind, and the LLM's vector is kept.
+/// (`Mpc::certify_warm`) the warm step's crossed solve has no certificate (a profile stays
+/// behind the car), so it is solved again from the phase-1 start and the LLM's vector is
+/// kept, as with `Mpc::phase1_warm` (the full test) and `Mpc::cold_retry`; without the
+/// certificate test the crossed solve is reported infeasible and the rules' vector gets
+/// its cold solve.
 #[test]
 fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_kept_with_warm_phase1() {
     let mut c = Config::default();
@@ -385,13 +387,21 @@ fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_kept_
     let mut ctl = Controller::from_config(&c);
     let mut ctl_off = Controller::from_config(&c);
     let mut ctl_retry = Controller::from_config(&c);
-    ctl.mpc_mut().phase1_warm = true;
+    let mut ctl_p1 = Controller::from_config(&c);
+    ctl_p1.mpc_mut().phase1_warm = true;
     ctl_retry.mpc_mut().cold_retry = true;
+    ctl_off.mpc_mut().certify_warm = false;
+    assert!(
+        ctl.mpc_mut().certify_warm,
+        "the default certifies warm steps"
+    );
     let mut now = NOW;
     for cycle in 0..20 {
         let cmd = step(&mut ctl, &frame(now, e, &[(1, car)]), None, now);
         let cmd_off = step(&mut ctl_off, &frame(now, e, &[(1, car)]), None, now);
         let cmd_retry = step(&mut ctl_retry, &frame(now, e, &[(1, car)]), None, now);
+        let cmd_p1 = step(&mut ctl_p1, &frame(now, e, &[(1, car)]), None, now);
+        assert_eq!((cmd_p1.ux, cmd_p1.uy), (cmd.ux, cmd.uy), "cycle {cycle}");
         assert_eq!(
             (cmd_retry.ux, cmd_retry.uy),
             (cmd.ux, cmd.uy),
@@ -438,13 +448,23 @@ fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_kept_
     let cmd = step(&mut ctl, &frame(now, e, &scene), Some(&a), now);
     let n = ctl.counters();
     // The warm start (the accelerating plan) crosses the LLM's corridor; the solve from it
-    // ends crossed, the feasibility test finds the profile that stays behind the car and
-    // the solve from that phase-1 start keeps the LLM's vector.
+    // ends crossed, no certificate exists (the profile that stays behind the car) and the
+    // solve from the phase-1 start keeps the LLM's vector.
     assert_eq!((n.lambda_llm, n.llm_resolved_by_rules), (1, 0));
     assert_eq!(used(&cmd), vec![(1, -1, LAMBDA_SRC_LLM, LREASON_USED)]);
     assert_eq!((cmd.mode, cmd.reason), (MODE_NORMAL, CMD_REASON_OK));
     assert!(cmd.solve_status != SOLVE_INFEASIBLE);
     assert_eq!((n.infeasible, n.minimum_risk), (0, 0));
+    assert!(
+        ctl.mpc_mut().used_phase1(),
+        "the plan comes from the phase-1 start"
+    );
+    // The full test on every crossed warm step (`phase1_warm`) does the same.
+    let cmd = step(&mut ctl_p1, &frame(now, e, &scene), Some(&a), now);
+    let n = ctl_p1.counters();
+    assert_eq!((n.lambda_llm, n.llm_resolved_by_rules), (1, 0));
+    assert_eq!(used(&cmd), vec![(1, -1, LAMBDA_SRC_LLM, LREASON_USED)]);
+    assert!(cmd.solve_status != SOLVE_INFEASIBLE);
     // With `cold_retry` the crossed warm step is solved again cold (it stays behind the
     // car): the LLM's vector is kept too.
     let cmd = step(&mut ctl_retry, &frame(now, e, &scene), Some(&a), now);
@@ -453,8 +473,8 @@ fn shipped_config_a_warm_start_that_reaches_a_car_the_check_never_meets_is_kept_
     assert_eq!(used(&cmd), vec![(1, -1, LAMBDA_SRC_LLM, LREASON_USED)]);
     assert!(cmd.solve_status != SOLVE_INFEASIBLE);
     assert_eq!((n.infeasible, n.minimum_risk), (0, 0));
-    // The default: the warm step's crossed solve counts as infeasible and the rules'
-    // vector is solved cold instead.
+    // Without the certificate test: the warm step's crossed solve counts as infeasible and
+    // the rules' vector is solved cold instead.
     let cmd = step(&mut ctl_off, &frame(now, e, &scene), Some(&a), now);
     let n = ctl_off.counters();
     assert_eq!((n.lambda_llm, n.llm_resolved_by_rules), (1, 1));

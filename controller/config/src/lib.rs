@@ -370,6 +370,10 @@ pub struct SolverConfig {
     /// A warm MPC step that ends with crossed bounds is solved again from the phase-1
     /// trajectory when the feasibility test finds a profile (`Mpc::phase1_warm`).
     pub phase1_warm: bool,
+    /// A warm MPC step that ends with crossed bounds is reported infeasible only with the
+    /// feasibility test's certificate; without one it is solved again from the phase-1
+    /// trajectory (`Mpc::certify_warm`, default true).
+    pub certify_warm: bool,
     /// A warm MPC step that ends with crossed bounds is solved again as a cold step
     /// (`Mpc::cold_retry`).
     pub cold_retry: bool,
@@ -415,6 +419,7 @@ impl Default for SolverConfig {
             follow_bounds: false,
             interior_point_polish: true,
             phase1_warm: false,
+            certify_warm: true,
             cold_retry: false,
             lateral_phase1: false,
             interior_point_mu0: 0.1,

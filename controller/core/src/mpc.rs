@@ -11,9 +11,11 @@
 //! every reachable speed profile ([`crate::feasibility`]): with a profile, the step solves
 //! once more from the phase-1 trajectory ([`phase1_start`], with what is left of the time
 //! budget); an infeasible status then carries the test's certificate (its stage and axis)
-//! when it gave one. Warm steps do so only with [`Mpc::phase1_warm`] (off by default, for
-//! the measured reason given there); a warm step that ends crossed is reported infeasible
-//! with the solver's own stage.
+//! when it gave one. A warm step that ends crossed (after the solver's corridor edges) runs
+//! the certificate alone ([`Feasibility::certify`]): with one it is reported infeasible at
+//! the certificate's stage, without one it is solved again from the phase-1 trajectory
+//! ([`Mpc::certify_warm`], default on; [`Mpc::phase1_warm`] runs the full test on every
+//! such step).
 
 #![deny(
     clippy::unwrap_used,
@@ -254,6 +256,13 @@ pub struct Mpc {
     /// region the solver creeps to the cap. Off, the same run gives 2.65 % minimum-risk
     /// steps, 4.2 % at the cap, 0.81 m/s and 0.64 ms.
     pub phase1_warm: bool,
+    /// Whether a warm step that still ends crossed (after the corridor edges) is reported
+    /// infeasible only with the certificate of [`Feasibility::certify`]: without one it
+    /// is solved again from the phase-1 trajectory, as a cold step would be (default true;
+    /// config `solver.certify_warm`). Measured in `docs/feasibility.md`: the re-solves are
+    /// rare (0.02 % of the closed loop's steps), unlike with [`Mpc::phase1_warm`] before
+    /// the edges.
+    pub certify_warm: bool,
     /// Whether a solve that stops at the iteration cap is continued by the interior-point
     /// solver ([`crate::ipddp`]) from its plan, within what is left of the time budget;
     /// its plan replaces the capped one when it is cheaper (default true).
@@ -290,6 +299,7 @@ impl Mpc {
             verdict: None,
             phase1: false,
             phase1_warm: params.phase1_warm,
+            certify_warm: params.certify_warm,
             polish: params.interior_point_polish,
             cold_retry: params.cold_retry,
             lateral_phase1: params.lateral_phase1,
@@ -404,7 +414,25 @@ impl Mpc {
             };
             return (u, info);
         }
-        if matches!(info.status, SolveStatus::Infeasible { .. }) && (!warm || self.phase1_warm) {
+        // A warm step that still ends crossed (after the corridor edges): the certificate
+        // alone first (`Feasibility::certify`, a few us); only a step without one is
+        // solved again from the phase-1 trajectory.
+        let mut uncertified = false;
+        if matches!(info.status, SolveStatus::Infeasible { .. })
+            && warm
+            && self.certify_warm
+            && !self.phase1_warm
+        {
+            if let Some((stage, axis)) = Feasibility::certify(&p, &self.corridor, ego) {
+                self.verdict = Some(Verdict::Infeasible { stage, axis });
+                info.status = SolveStatus::Infeasible { stage, axis };
+            } else {
+                uncertified = true;
+            }
+        }
+        if matches!(info.status, SolveStatus::Infeasible { .. })
+            && (!warm || self.phase1_warm || uncertified)
+        {
             let shift = warm_shift(self.plan.n, elapsed_s, p.dt).filter(|_| warm);
             if self.try_phase1(&p, ego, n, shift) {
                 // The second solve gets what is left of the time budget.

@@ -65,6 +65,8 @@ pub struct Params {
     /// [`crate::mpc::Mpc::new`].
     pub interior_point_polish: bool,
     pub phase1_warm: bool,
+    /// `solver.certify_warm`, applied by [`crate::mpc::Mpc::new`].
+    pub certify_warm: bool,
     /// `solver.cold_retry`, applied by [`crate::mpc::Mpc::new`].
     pub cold_retry: bool,
     /// `solver.lateral_phase1`, applied by [`crate::mpc::Mpc::new`].
@@ -139,6 +141,7 @@ impl Default for Params {
             solver: SolverSettings::default(),
             interior_point_polish: true,
             phase1_warm: false,
+            certify_warm: true,
             cold_retry: false,
             lateral_phase1: false,
             cold_start_from_corridor: false,
@@ -197,6 +200,7 @@ mod from_config {
                 solver: SolverSettings::from_config(&c.solver),
                 interior_point_polish: c.solver.interior_point_polish,
                 phase1_warm: c.solver.phase1_warm,
+                certify_warm: c.solver.certify_warm,
                 cold_retry: c.solver.cold_retry,
                 lateral_phase1: c.solver.lateral_phase1,
                 cold_start_from_corridor: c.solver.cold_start_from_corridor,

@@ -1475,6 +1475,11 @@ fn step_norm(a: &[Control], b: &[Control], n: usize) -> f64 {
 
 /// (crossing, cost) lexicographic decrease.
 fn is_better(t: &Traj, n: &Traj) -> bool {
+    if n.viol == 0.0 {
+        // From a feasible nominal only a feasible trial: a crossing within the rounding
+        // tolerance below would make the plan's status `Infeasible` at that stage.
+        return t.viol == 0.0 && t.cost < n.cost;
+    }
     let scale = 1e-12 * (1.0 + n.viol);
     if t.viol < n.viol - scale {
         return true;
