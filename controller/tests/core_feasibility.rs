@@ -162,6 +162,20 @@ fn decide(sc: &Scene, f: &mut Feasibility, corr: &mut Corridor) -> Verdict {
     f.decide(&sc.p, corr, &sc.ego)
 }
 
+/// A plan of the scene, checked independently (dynamics, ux bounds, corridor).
+fn check_plan(sc: &Scene, plan: &controller::solution::Plan, tol: f64) -> Result<(), String> {
+    let n = plan.n;
+    check_independent(
+        &sc.p,
+        &sc.obs,
+        &sc.lam,
+        &sc.ego,
+        &plan.states[..=n],
+        &plan.controls[..n],
+        tol,
+    )
+}
+
 /// The phase-1 controls of a feasible verdict.
 fn phase1_controls(sc: &Scene, f: &Feasibility, corr: &Corridor) -> Result<Vec<[f64; 2]>, String> {
     let mut us = vec![[0.0; 2]; shm_types::MAX_HORIZON];
@@ -540,16 +554,7 @@ fn lateral_phase1_rescues_boxed_cold_steps() {
         }
         checked += 1;
         let k = plan.n;
-        check_independent(
-            &sc.p,
-            &sc.obs,
-            &sc.lam,
-            &sc.ego,
-            &plan.states[..=k],
-            &plan.controls[..k],
-            1e-6,
-        )
-        .unwrap_or_else(|e| panic!("{on:?}: {e}: {sc:?}"));
+        check_plan(&sc, &plan, 1e-6).unwrap_or_else(|e| panic!("{on:?}: {e}: {sc:?}"));
         for u in &plan.controls[..k] {
             assert!(u[1].abs() <= b + 1e-9, "uy {} outside +-{b}", u[1]);
         }
@@ -622,18 +627,7 @@ fn warm_steps_report_infeasible_only_with_a_certificate() {
                     );
                 } else if mpc.used_phase1() {
                     rescued += 1;
-                    let plan = mpc.plan();
-                    let n = plan.n;
-                    check_independent(
-                        &sc.p,
-                        &sc.obs,
-                        &sc.lam,
-                        &sc.ego,
-                        &plan.states[..=n],
-                        &plan.controls[..n],
-                        1e-9,
-                    )
-                    .unwrap_or_else(|e| {
+                    check_plan(&sc, mpc.plan(), 1e-9).unwrap_or_else(|e| {
                         panic!("phase-1 warm step {step_i} of scene {scene_i}: {e}: {sc:?}")
                     });
                 }
