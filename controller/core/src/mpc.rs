@@ -259,9 +259,9 @@ pub struct Mpc {
     /// Whether a warm step that still ends crossed (after the corridor edges) is reported
     /// infeasible only with the certificate of [`Feasibility::certify`]: without one it
     /// is solved again from the phase-1 trajectory, as a cold step would be (default true;
-    /// config `solver.certify_warm`). Measured in `docs/feasibility.md`: the re-solves are
-    /// rare (0.02 % of the closed loop's steps), unlike with [`Mpc::phase1_warm`] before
-    /// the edges.
+    /// config `solver.certify_warm`). Measured in `docs/feasibility.md` (`corra experiment
+    /// --runs 40 --seed 7`): re-solves in 0.06-0.25 % of the closed loop's steps (N = 24
+    /// to 48), ~2 ms each at N = 48 without a budget.
     pub certify_warm: bool,
     /// Whether a solve that stops at the iteration cap is continued by the interior-point
     /// solver ([`crate::ipddp`]) from its plan, within what is left of the time budget;
