@@ -434,7 +434,10 @@ fn merge_refuses_incomplete_or_mixed_shards() {
 #[test]
 fn closed_loop_status_counts_match_the_per_command_records() {
     let out = tmp("status");
-    let (json, stdout) = small_sweep(&out, &[]);
+    // Seed 20: its scenes reach the iteration cap (33 capped commands over the four
+    // horizons); with the certificate test of crossed warm steps none of the small sweeps
+    // at seeds 1-45 reaches the manoeuvre any more.
+    let (json, stdout) = small_sweep(&out, &["--seed", "20"]);
     let rows = json["closed_loop_status"].as_array().unwrap();
     let ns: Vec<u64> = rows.iter().map(|r| r["n"].as_u64().unwrap()).collect();
     assert_eq!(ns, [24, 32, 40, 48]);
@@ -487,7 +490,7 @@ fn closed_loop_status_counts_match_the_per_command_records() {
             assert_eq!(run_sum("mrm_steps"), mrm);
         }
     }
-    // These scenes do reach the cap and the manoeuvre, so zero counts would be caught.
+    // These scenes do reach the cap, so zero counts would be caught.
     assert!(any > 0, "{rows:?}");
     assert!(stdout.contains("minimum risk"), "{stdout}");
     let _ = std::fs::remove_dir_all(&out);
