@@ -585,6 +585,7 @@ fn warm_steps_report_infeasible_only_with_a_certificate() {
         let mut sc = random_scene(&mut rnd, 16, 17);
         sc.p.max_iterations = 50;
         let mut mpc = controller::mpc::Mpc::new(&sc.p);
+        assert!(mpc.certify_warm, "the default certifies warm steps");
         // At this step every car changes speed (half of them stop dead, the others take
         // x0.2 to x1.6): what the constant-velocity prediction did not see can close the
         // corridor for every reachable profile.
@@ -594,7 +595,6 @@ fn warm_steps_report_infeasible_only_with_a_certificate() {
             .iter()
             .map(|_| if rnd() < 0.5 { 0.0 } else { 0.2 + 1.4 * rnd() })
             .collect();
-        assert!(mpc.certify_warm);
         for step_i in 0..20 {
             if step_i == change {
                 for (o, f) in sc.obs.iter_mut().zip(&factors) {
@@ -608,6 +608,10 @@ fn warm_steps_report_infeasible_only_with_a_certificate() {
                 &sc.lam,
                 elapsed,
                 &controller::mpc::NoClock,
+            );
+            let infeasible = matches!(
+                info.status,
+                controller::solution::SolveStatus::Infeasible { .. }
             );
             if step_i > 0 {
                 warm += 1;
@@ -632,10 +636,7 @@ fn warm_steps_report_infeasible_only_with_a_certificate() {
                     });
                 }
             }
-            if matches!(
-                info.status,
-                controller::solution::SolveStatus::Infeasible { .. }
-            ) {
+            if infeasible {
                 // What the daemon's minimum-risk manoeuvre would leave: start over.
                 break;
             }
