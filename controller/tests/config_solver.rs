@@ -34,9 +34,10 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
     );
     assert!(ddp.settings.infeasible_on_fail);
     assert!(ddp.settings.corridor_edges);
+    assert_eq!(ddp.settings.stall_patience, controller::ddp::STALL_PATIENCE);
     let off = Config::from_toml_str(
         "[solver]\nactive_set_sweeps = 0\ninfeasible_patience = 8\nstop_crossed_on_failed_search = false\n\
-         corridor_edges = false\n",
+         corridor_edges = false\nstall_patience = 11\n",
         "off.toml",
     )
     .expect("the solver settings of that config are valid");
@@ -47,9 +48,15 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
             ddp.settings.pin_sweeps,
             ddp.settings.infeasible_patience,
             ddp.settings.infeasible_on_fail,
-            ddp.settings.corridor_edges
+            ddp.settings.corridor_edges,
+            ddp.settings.stall_patience
         ),
-        (0, 8, false, false)
+        (0, 8, false, false, 11)
+    );
+    let msg = err_of("[solver]\nstall_patience = 1001\n").to_string();
+    assert!(
+        msg.contains("solver.stall_patience") && msg.contains("[0, 1000]"),
+        "{msg}"
     );
     let msg = err_of("[solver]\ncorridor_edges = \"on\"\n").to_string();
     assert!(msg.contains("corridor_edges"), "{msg}");

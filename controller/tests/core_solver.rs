@@ -1187,7 +1187,7 @@ fn trials_accounted(d: &Ddp, iterations: u32) -> (u64, u32, u32) {
 fn corridor_edges_keep_crossing_warm_starts_feasible() {
     let p = shipped_params();
     let (mut inf_on, mut inf_off, mut scenes_on, mut scenes_off) = (0u32, 0u32, 0u32, 0u32);
-    let mut retried = 0u32;
+    let (mut retried, mut restarts) = (0u32, 0u32);
     for seed in 0..24u64 {
         let mut on = Mpc::new(&p);
         let mut off = Mpc::new(&p);
@@ -1200,6 +1200,7 @@ fn corridor_edges_keep_crossing_warm_starts_feasible() {
                 n_on += u32::from(matches!(ia.status, SolveStatus::Infeasible { .. }));
                 n_off += u32::from(matches!(ib.status, SolveStatus::Infeasible { .. }));
                 retried += u32::from(m_on.solver().stats().edge_retry);
+                restarts += m_on.solver().stats().edge_restarts;
             }
         });
         inf_on += n_on;
@@ -1209,9 +1210,13 @@ fn corridor_edges_keep_crossing_warm_starts_feasible() {
     }
     eprintln!(
         "warm steps reported infeasible: with corridor edges {inf_on} in {scenes_on} scenes \
-         ({retried} solved again with them), without {inf_off} in {scenes_off}"
+         ({retried} solved again with them, {restarts} restarts at an earlier stage), \
+         without {inf_off} in {scenes_off}"
     );
-    assert!(retried > 0);
+    assert!(
+        retried > 0 && restarts > 0,
+        "retried {retried}, restarts {restarts}"
+    );
     assert!(
         inf_on < inf_off,
         "infeasible with edges {inf_on}, without {inf_off}"

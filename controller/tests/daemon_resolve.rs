@@ -276,9 +276,13 @@ fn llm_vector_that_passes_the_check_but_is_infeasible_is_resolved_with_the_rules
 /// and the solver, which sees the obstacles one stage further on (`lag_compensate`),
 /// meets it at stage N-1 along its zero-control start. A feasible plan exists (gentle
 /// braking keeps the ego out of the window, shown below), and the feasibility test over
-/// every speed profile finds it: the solve ends on a plan within every bound, and the
-/// daemon uses the LLM's vector. (Replaces the test that asserted the resolve by the
-/// rules after that false `infeasible`; the uy-limited tests above still reach the path.)
+/// every speed profile finds it: the solve ends on a plan within every bound. The solve
+/// again with the corridor edges finds it too (the braking needed is spread over the
+/// stages before the closed one: `docs/core.md`, step 5), so the plan is one kept open
+/// only by the edges, and the daemon solves the rules' vector as well and uses its plan
+/// (as for every vector whose plan waits behind a closed stretch: `Controller::solve`),
+/// in normal mode. (Replaces the test that asserted the resolve by the rules after that
+/// false `infeasible`; the uy-limited tests above still reach the path.)
 #[test]
 fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_not_called_infeasible() {
     let c = Config::default();
@@ -334,6 +338,7 @@ fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_not_called_infea
         !matches!(llm_info.status, SolveStatus::Infeasible { .. }),
         "{llm_info:?}"
     );
+    assert!(mpc.solver().stats().edge_retry && !mpc.used_phase1());
     let plan = mpc.plan();
     for k in 0..plan.n {
         let b = shifted.bounds(k, &plan.states[k]);
@@ -356,8 +361,11 @@ fn shipped_config_a_side_without_room_met_at_the_horizon_end_is_not_called_infea
     let a = llm_advice(NOW - 20 * MS, &[(1, -1)]);
     let cmd = step(&mut ctl, &frame(NOW, ego, &scene), Some(&a), NOW);
     let cn = ctl.counters();
-    assert_eq!((cn.lambda_llm, cn.llm_resolved_by_rules), (1, 0));
-    assert_eq!(used(&cmd), vec![(1, -1, LAMBDA_SRC_LLM, LREASON_USED)]);
+    assert_eq!((cn.lambda_llm, cn.llm_resolved_by_rules), (1, 1));
+    assert_eq!(
+        used(&cmd),
+        vec![(1, 1, LAMBDA_SRC_RULES, LREASON_INFEASIBLE)]
+    );
     assert_eq!((cmd.mode, cmd.reason), (MODE_NORMAL, CMD_REASON_OK));
 }
 

@@ -329,6 +329,9 @@ pub struct SolverConfig {
     /// Consecutive iterations with crossed bounds after which a solve stops as
     /// infeasible (`SolverSettings::infeasible_patience`).
     pub infeasible_patience: u32,
+    /// Consecutive failed line searches from a nominal that crosses no bound after which
+    /// a solve stops, stalled (`SolverSettings::stall_patience`; 0 = off).
+    pub stall_patience: u32,
     /// A failed line search of an iterate with crossed bounds stops the solve as
     /// infeasible at once (`SolverSettings::infeasible_on_fail`).
     pub stop_crossed_on_failed_search: bool,
@@ -404,6 +407,7 @@ impl Default for SolverConfig {
             active_set_sweeps: 48,
             carry_active_set: true,
             infeasible_patience: 4,
+            stall_patience: 0,
             stop_crossed_on_failed_search: true,
             corridor_edges: true,
             mu_start: 1e-6,
@@ -711,6 +715,7 @@ impl Config {
             1,
             1000,
         )?;
+        int_range("solver.stall_patience", s.stall_patience as u64, 0, 1000)?;
         // The regularisation must grow after a failure and shrink after a success; the
         // line-search floors are steps in (0, 1]; the factors on the last accepted step
         // are 0 (off) or positive.

@@ -67,8 +67,8 @@ pub struct StageBounds {
     /// [`Corridor::bounds_slope`] needs no second `exp`.
     pub(crate) t1: [f64; 2],
     /// What defines the ux bounds: 0 the contract's own (`max(-vx/T, ux_min)`, `ux_max`),
-    /// +1 the upper bound is a corridor edge of the next stage, -1 the lower bound is (see
-    /// [`StageBounds::edge_ux`]).
+    /// +m the upper bound is a corridor edge of the stage `m` ahead, -m the lower bound is
+    /// (see [`StageBounds::edge_ux`]).
     pub(crate) ux_edge: i8,
 }
 
@@ -99,16 +99,30 @@ impl StageBounds {
     /// `x_{k+1} = x + vx T + ux T^2/2`, so `ux <= 2 (edge - x - vx T) / T^2` (or `>=`).
     /// It is added only where it tightens the bound and keeps it uncrossed. Returns whether
     /// it was added.
+    ///
+    /// With `|side| = m > 1` the bound is on the state `m` stages ahead, reached with the
+    /// `m - 1` controls in between at their extreme (`ux_min` for `side > 0`, `ux_max` for
+    /// `side < 0`), folded into `edge` by the solver: `x_{k+m} = x + m vx T +
+    /// ux T^2 (m - 1/2) + u_ext T^2 (m - 1)^2 / 2`, so `ux <= (edge - x - m vx T) /
+    /// (T^2 (m - 1/2))` (or `>=`): a bound implied by the contract whenever the corridor
+    /// must be open at that later `x` (the controls between cannot brake or accelerate
+    /// harder than their extreme).
     #[inline]
     pub fn edge_ux(&mut self, dt: f64, s: &State, edge: f64, side: i8) -> bool {
-        let e = 2.0 * ((edge - s[0]) - s[2] * dt) / (dt * dt);
+        let m = side.unsigned_abs();
+        let e = if m <= 1 {
+            2.0 * ((edge - s[0]) - s[2] * dt) / (dt * dt)
+        } else {
+            let m = f64::from(m);
+            ((edge - s[0]) - m * s[2] * dt) / (dt * dt * (m - 0.5))
+        };
         if side > 0 && e < self.hi[0] && e >= self.lo[0] {
             self.hi[0] = e;
-            self.ux_edge = 1;
+            self.ux_edge = side;
             true
         } else if side < 0 && e > self.lo[0] && e <= self.hi[0] {
             self.lo[0] = e;
-            self.ux_edge = -1;
+            self.ux_edge = side;
             true
         } else {
             false
@@ -943,8 +957,16 @@ impl Corridor {
     fn affine_slopes(&self, b: &mut StageBounds) {
         // `values_into` took `-vx / T` for the ux lower bound exactly when it is above
         // `ux_min` (else `ux_min` itself).
-        // An edge bound `2 (edge - x - vx T) / T^2` has the slopes -2/T^2 in x, -2/T in vx.
-        let edge = [-self.g, 0.0, self.neg_2_dt, 0.0];
+        // An edge bound `2 (edge - x - vx T) / T^2` has the slopes -2/T^2 in x, -2/T in vx;
+        // one `m` stages ahead `(edge - x - m vx T) / (T^2 (m - 1/2))`.
+        let m = b.ux_edge.unsigned_abs();
+        let edge = if m <= 1 {
+            [-self.g, 0.0, self.neg_2_dt, 0.0]
+        } else {
+            let m = f64::from(m);
+            let c = 1.0 / (self.dt * self.dt * (m - 0.5));
+            [-c, 0.0, -m * self.dt * c, 0.0]
+        };
         b.d_lo[0] = if b.ux_edge < 0 {
             edge
         } else if b.lo[0] > self.ux_min {

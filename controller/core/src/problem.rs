@@ -216,6 +216,7 @@ mod from_config {
                 pin_sweeps: c.active_set_sweeps,
                 pin_carry: c.carry_active_set,
                 infeasible_patience: c.infeasible_patience,
+                stall_patience: c.stall_patience,
                 infeasible_on_fail: c.stop_crossed_on_failed_search,
                 corridor_edges: c.corridor_edges,
                 mu_start: c.mu_start,

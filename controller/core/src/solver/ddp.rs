@@ -61,7 +61,8 @@ use nalgebra::{Matrix2, Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
 use shm_types::MAX_HORIZON;
 
 pub use super::settings::{
-    INFEASIBLE_ON_FAIL, INFEASIBLE_PATIENCE, LS_RESUME, PIN_SWEEPS, RETRY_MIN_STEP, SolverSettings,
+    INFEASIBLE_ON_FAIL, INFEASIBLE_PATIENCE, LS_RESUME, PIN_SWEEPS, RETRY_MIN_STEP, STALL_PATIENCE,
+    SolverSettings,
 };
 
 /// [`SolverSettings::pin_sweeps`]: a component released from its bounds by an active-set
@@ -115,6 +116,9 @@ pub struct SolveStats {
     /// Whether the solve was run again from its start with the corridor edges
     /// ([`SolverSettings::corridor_edges`]) after it ended crossed.
     pub edge_retry: bool,
+    /// Restarts of the projecting rollouts at an earlier stage, for closed stages out of
+    /// the reach of the control before them ([`SolverSettings::corridor_edges`]).
+    pub edge_restarts: u32,
 }
 
 /// [`Ddp::diag_stage`]: (nominal tie, trial tie, nominal control, nominal bounds
@@ -154,6 +158,9 @@ pub struct Ddp {
     /// ([`SolverSettings::corridor_edges`]; side 0: none), found by the rollouts of the
     /// current solve.
     edges: Box<[(f64, i8); MAX_HORIZON]>,
+    /// The projecting rollout's (cost, crossing, squared control change) before each
+    /// stage, for a restart at an earlier stage ([`edge_further_back`]).
+    roll_acc: Box<[(f64, f64, f64); MAX_HORIZON]>,
     /// Whether the rollout being run looks for new edges (the start's only).
     projecting: bool,
     /// Horizon of the last solve (0 before the first): what [`Ddp::solve_shifted`] shifts.
@@ -228,6 +235,84 @@ fn open_edge(
         }
     }
     best.map(|(_, x, side)| (x, side))
+}
+
+/// Spacing (m) and count of the probes of [`edge_further_back`] for the open `x` nearest
+/// a closed stage's, on either side (50 m each way at full scale).
+const EDGE_PROBE_STEP: f64 = 0.25;
+const EDGE_PROBES: u32 = 200;
+/// Margin (m) that the bounds of [`edge_further_back`] before the stage just ahead of the
+/// closed one keep from their edge, so that rounding leaves the controls between them a
+/// reachable bound.
+const EDGE_CASCADE_MARGIN: f64 = 1e-6;
+/// Restarts of one projecting rollout at an earlier stage ([`edge_further_back`]).
+const EDGE_RESTARTS: u32 = 4;
+
+/// For a projecting rollout whose stage `k` has its corridor closed at `s` (no uy box:
+/// closed does not depend on `y`, `vy`) and whose control `k - 1` cannot reach an open
+/// `x` ([`open_edge`] found none): the nearest open `x` on either side of `s[0]`, found
+/// by probes [`EDGE_PROBE_STEP`] apart and bisection, and the latest stage `j < k - 1`
+/// whose control can still keep `x_k` on the open side of that edge with the controls
+/// `j + 1 .. k - 1` at their extreme (`ux_min` for an edge behind, `ux_max` ahead), at
+/// the rolled-out states `xs` and within the bounds `bnd` there. The side needing the
+/// fewer stages wins, then the nearer edge. Returns `(j, edge, side)`.
+fn edge_further_back(
+    p: &Params,
+    corr: &Corridor,
+    k: usize,
+    xs: &[State],
+    bnd: &[StageBounds],
+    s: &State,
+) -> Option<(usize, f64, i8)> {
+    let dt = p.dt;
+    let mut b = StageBounds::default();
+    let mut open = |x: f64| {
+        corr.values_into(k, &[x, s[1], s[2], s[3]], &mut b);
+        b.lo[1] <= b.hi[1]
+    };
+    let mut best: Option<(usize, f64, i8, f64)> = None;
+    for side in [1i8, -1i8] {
+        let dir = -f64::from(side);
+        let Some(i) =
+            (1..=EDGE_PROBES).find(|&i| open(s[0] + dir * EDGE_PROBE_STEP * f64::from(i)))
+        else {
+            continue;
+        };
+        // `a` open, `c` closed.
+        let mut a = s[0] + dir * EDGE_PROBE_STEP * f64::from(i);
+        let mut c = a - dir * EDGE_PROBE_STEP;
+        for _ in 0..EDGE_BISECTIONS {
+            let m = 0.5 * (a + c);
+            if open(m) { a = m } else { c = m }
+        }
+        let u_ext = if side > 0 { p.ux_min } else { p.ux_max };
+        for m in 2..=k {
+            let j = k - m;
+            let (Some(sj), Some(bj)) = (xs.get(j), bnd.get(j)) else {
+                break;
+            };
+            let e = edge_ahead(a, m, u_ext, side, dt);
+            let mf = m as f64;
+            let u = ((e - sj[0]) - mf * sj[2] * dt) / (dt * dt * (mf - 0.5));
+            if (side > 0 && u >= bj.lo[0]) || (side < 0 && u <= bj.hi[0]) {
+                let d = (a - s[0]).abs();
+                if best.is_none_or(|(bj, _, _, bd)| j > bj || (j == bj && d < bd)) {
+                    best = Some((j, a, side, d));
+                }
+                break;
+            }
+        }
+    }
+    best.map(|(j, a, side, _)| (j, a, side))
+}
+
+/// The edge of a bound `m` stages ahead of the state it constrains
+/// ([`StageBounds::edge_ux`] with `|side| = m`): `edge` less the way the `m - 1` controls
+/// between go at `u_ext`, `u_ext T^2 (m - 1)^2 / 2`, less [`EDGE_CASCADE_MARGIN`] towards
+/// the open side.
+fn edge_ahead(edge: f64, m: usize, u_ext: f64, side: i8, dt: f64) -> f64 {
+    let r = (m - 1) as f64;
+    edge - 0.5 * u_ext * dt * dt * r * r - f64::from(side) * EDGE_CASCADE_MARGIN
 }
 
 /// Adds stage `k`'s edge, if it has one, to its bounds `b` at state `s`.
@@ -366,6 +451,7 @@ impl Ddp {
             ),
             vstore: Box::new([(Vector4::zeros(), Matrix4::zeros()); MAX_HORIZON]),
             edges: Box::new([(0.0, 0); MAX_HORIZON]),
+            roll_acc: Box::new([(0.0, 0.0, 0.0); MAX_HORIZON]),
             projecting: false,
             last_n: 0,
             nom_complete: false,
@@ -411,7 +497,14 @@ impl Ddp {
         let edges = &mut *self.edges;
         let edges_on = self.settings.corridor_edges;
         let project = edges_on && self.projecting;
-        for k in 0..n.min(MAX_HORIZON) {
+        let acc = &mut *self.roll_acc;
+        let mut restarts = 0u32;
+        let nn = n.min(MAX_HORIZON);
+        let mut k = 0usize;
+        while k < nn {
+            if project && let Some(a) = acc.get_mut(k) {
+                *a = (cost, viol, moved);
+            }
             let Some((bnd_before, bnd_rest)) = tr.bnd.split_at_mut_checked(k) else {
                 break;
             };
@@ -429,9 +522,9 @@ impl Ddp {
                 apply_edge(edges, k, p.dt, &s, bo);
                 // The corridor is closed at this x: move the last control's ux to the
                 // nearest x where it is open, if its bounds reach one.
-                if project
-                    && k > 0
-                    && bo.lo[1] > bo.hi[1]
+                let closed = project && k > 0 && bo.lo[1] > bo.hi[1];
+                let mut moved_last = false;
+                if closed
                     && let (Some(sp), Some(up), Some(bp), Some(tp), Some(ep), Some(ubp)) = (
                         tr.xs.get(k - 1),
                         tr.us.get_mut(k - 1),
@@ -453,6 +546,39 @@ impl Ddp {
                     s = dynamics(p.dt, sp, up);
                     corr.values_into(k, &s, bo);
                     apply_edge(edges, k, p.dt, &s, bo);
+                    moved_last = true;
+                }
+                // Out of the last control's reach: bound the controls from the latest stage
+                // that can still keep this one open (the controls between at their
+                // extreme), and roll out again from there.
+                if closed
+                    && !moved_last
+                    && k > 1
+                    && restarts < EDGE_RESTARTS
+                    && let Some((j, edge, side)) =
+                        edge_further_back(p, corr, k, tr.xs.get(..k).unwrap_or(&[]), bnd_before, &s)
+                    && let Some(&(c0, v0, m0)) = acc.get(j)
+                    && let Some(sj) = tr.xs.get(j).copied()
+                {
+                    restarts += 1;
+                    self.stats.edge_restarts += 1;
+                    let u_ext = if side > 0 { p.ux_min } else { p.ux_max };
+                    for (i, e) in edges.iter_mut().enumerate().take(k).skip(j) {
+                        if e.1 == 0 {
+                            let m = k - i;
+                            *e = (edge_ahead(edge, m, u_ext, side, p.dt), side * m as i8);
+                        }
+                    }
+                    if let Some(e) = edges.get_mut(k - 1) {
+                        *e = (edge, side);
+                    }
+                    (cost, viol, moved) = (c0, v0, m0);
+                    if first.is_some_and(|(f, _)| f >= j) {
+                        first = None;
+                    }
+                    s = sj;
+                    k = j;
+                    continue;
                 }
             }
             let ds = Vector4::new(s[0] - xb[0], s[1] - xb[1], s[2] - xb[2], s[3] - xb[3]);
@@ -487,6 +613,7 @@ impl Ddp {
                 *to = tie;
             }
             s = dynamics(p.dt, &s, &u);
+            k += 1;
         }
         if let Some(xn) = tr.xs.get_mut(n) {
             *xn = s;
@@ -1027,6 +1154,7 @@ impl Ddp {
         let max_it = p.max_iterations.max(1);
         let mut use_curv = false;
         let mut crossed_for = 0u32;
+        let mut failed_for = 0u32;
         let mut last_alpha = 1.0f64;
         let mut last_failed = false;
         while iterations < max_it {
@@ -1130,6 +1258,14 @@ impl Ddp {
             } else {
                 0
             };
+            failed_for = if accepted || self.nom.viol > 0.0 {
+                0
+            } else {
+                failed_for + 1
+            };
+            if self.settings.stall_patience > 0 && failed_for >= self.settings.stall_patience {
+                break;
+            }
             if crossed_for >= self.settings.infeasible_patience
                 || (self.settings.infeasible_on_fail && crossed_for > 0 && !accepted)
             {
@@ -1493,6 +1629,17 @@ fn is_better(t: &Traj, n: &Traj) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::problem::Obstacle;
+
+    /// Uniform numbers in [0, 1) from a 64-bit linear congruential generator.
+    fn uniform(mut seed: u64) -> impl FnMut() -> f64 {
+        move || {
+            seed = seed
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((seed >> 11) as f64) / ((1u64 << 53) as f64)
+        }
+    }
 
     /// The value update that takes the minimised rows of `g` and `M` as `-mu k_j`,
     /// `-mu K_j` agrees with the one that computes every row as `Q_uu k + Q_u`,
@@ -1502,13 +1649,8 @@ mod tests {
     #[test]
     #[allow(clippy::indexing_slicing)]
     fn value_update_with_minimised_rows_equals_the_explicit_formula() {
-        let mut seed = 0x2545_f491_4f6c_dd1du64;
-        let mut rnd = move || {
-            seed = seed
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1_442_695_040_888_963_407);
-            ((seed >> 11) as f64) / ((1u64 << 53) as f64) * 2.0 - 1.0
-        };
+        let mut unit = uniform(0x2545_f491_4f6c_dd1d);
+        let mut rnd = move || unit() * 2.0 - 1.0;
         let mut cases = 0;
         for _ in 0..200 {
             // A symmetric positive semi-definite V_xx = L L' and a gradient.
@@ -1552,5 +1694,109 @@ mod tests {
             }
         }
         assert_eq!(cases, 1600);
+    }
+
+    /// [`edge_further_back`] on random scenes, at the first stage `k` of a constant-speed
+    /// rollout whose corridor is closed beyond the reach of the control before it: the
+    /// edge it returns is open at stage `k` and on the side it names; the control of
+    /// stage `j` at the bound it implies, with the controls between at their extreme,
+    /// keeps `x_k` on the open side of the edge; from stage `j + 1` even the extreme
+    /// control does not (it is the latest such stage). Fails if the bound's coefficients,
+    /// the fold of the controls between into the edge, or the stage search is wrong.
+    #[test]
+    #[allow(clippy::indexing_slicing)]
+    fn edge_further_back_bounds_the_latest_control_that_keeps_a_closed_stage_open() {
+        let mut rnd = uniform(0x9e37_79b9_7f4a_7c15);
+        let (mut found, mut cascaded) = (0u32, 0u32);
+        for _ in 0..600 {
+            let p = Params {
+                n_lanes: 2 + (rnd() * 2.0) as u32,
+                n: 24 + (rnd() * 25.0) as usize,
+                ..Params::default()
+            };
+            let obs: Vec<Obstacle> = (0..1 + (rnd() * 6.0) as usize)
+                .map(|i| Obstacle {
+                    id: i as u32,
+                    x: 15.0 + 150.0 * rnd(),
+                    y: p.lane_centre((rnd() * p.n_lanes as f64) as u32) + 0.6 * (rnd() - 0.5),
+                    vx: 25.0 * rnd(),
+                    vy: 0.0,
+                    ax: 0.0,
+                })
+                .collect();
+            let lam: Vec<i8> = obs
+                .iter()
+                .map(|_| if rnd() < 0.5 { 1 } else { -1 })
+                .collect();
+            let mut corr = Corridor::new(&p);
+            corr.build(&p, &obs, &lam);
+            let ego = [0.0, p.lane_centre(0), 10.0 + 20.0 * rnd(), 0.0];
+            let n = p.n.min(corr.stages());
+            let mut xs = vec![ego; n + 1];
+            let mut bnd = vec![StageBounds::default(); n];
+            for k in 0..n {
+                corr.values_into(k, &xs[k], &mut bnd[k]);
+                xs[k + 1] = dynamics(p.dt, &xs[k], &[0.0, 0.0]);
+            }
+            let Some(k) = (2..n).find(|&k| {
+                bnd[k].lo[1] > bnd[k].hi[1]
+                    && open_edge(&corr, k, &xs[k - 1], &[0.0, 0.0], &bnd[k - 1], &xs[k], p.dt)
+                        .is_none()
+            }) else {
+                continue;
+            };
+            let Some((j, edge, side)) =
+                edge_further_back(&p, &corr, k, &xs[..k], &bnd[..k], &xs[k])
+            else {
+                continue;
+            };
+            found += 1;
+            assert!(j + 2 <= k, "stage {j} for closed stage {k}");
+            let mut b = StageBounds::default();
+            corr.values_into(k, &[edge, xs[k][1], xs[k][2], xs[k][3]], &mut b);
+            assert!(b.lo[1] <= b.hi[1], "edge {edge} closed at stage {k}");
+            assert!(
+                f64::from(side) * (xs[k][0] - edge) > 0.0,
+                "edge on the wrong side"
+            );
+            let u_ext = if side > 0 { p.ux_min } else { p.ux_max };
+            // x_k from stage `i` with control `u` there and `u_ext` after.
+            let reach = |i: usize, u: f64| {
+                let mut s = dynamics(p.dt, &xs[i], &[u, 0.0]);
+                for _ in i + 1..k {
+                    s = dynamics(p.dt, &s, &[u_ext, 0.0]);
+                }
+                s[0]
+            };
+            let mut bj = bnd[j];
+            // Where the bound does not tighten the stage's own, its own end reaches.
+            let e = edge_ahead(edge, k - j, u_ext, side, p.dt);
+            bj.edge_ux(p.dt, &xs[j], e, side * (k - j) as i8);
+            let u = if side > 0 { bj.hi[0] } else { bj.lo[0] };
+            let xk = reach(j, u);
+            assert!(
+                f64::from(side) * (xk - edge) <= 1e-9,
+                "stage {j}'s bound {u} reaches x_{k} = {xk}, edge {edge} side {side}"
+            );
+            if j + 2 < k {
+                let ext = if side > 0 {
+                    bnd[j + 1].lo[0]
+                } else {
+                    bnd[j + 1].hi[0]
+                };
+                let xk = reach(j + 1, ext);
+                assert!(
+                    f64::from(side) * (xk - edge) > 0.0,
+                    "stage {} reaches the edge too: x_{k} = {xk}, edge {edge}",
+                    j + 1
+                );
+            }
+            cascaded += u32::from(j + 2 < k);
+        }
+        eprintln!("closed stages bounded further back: {found} ({cascaded} more than 2 back)");
+        assert!(
+            found >= 30 && cascaded >= 10,
+            "found {found}, cascaded {cascaded}"
+        );
     }
 }

@@ -28,6 +28,8 @@ pub const MU_MAX: f64 = 1e16;
 pub const MU_CONVERGED: f64 = 1e-3;
 /// Default of [`SolverSettings::infeasible_patience`].
 pub const INFEASIBLE_PATIENCE: u32 = 4;
+/// Default of [`SolverSettings::stall_patience`] (0 = off).
+pub const STALL_PATIENCE: u32 = 0;
 /// Default of [`SolverSettings::infeasible_on_fail`] (and of
 /// `solver.stop_crossed_on_failed_search`).
 pub const INFEASIBLE_ON_FAIL: bool = true;
@@ -133,6 +135,10 @@ pub struct SolverSettings {
     /// is a property of the corridor, not of the iterate, and creeping on it would only
     /// spend the cycle's time.
     pub infeasible_patience: u32,
+    /// A solve whose line search fails this many iterations in a row from a nominal
+    /// that crosses no bound stops, stalled (status `IterationCap`, never `Converged`;
+    /// 0 = off, default [`STALL_PATIENCE`]).
+    pub stall_patience: u32,
     /// A line search that fails while the nominal has crossed bounds ends the solve as
     /// infeasible at once (default [`INFEASIBLE_ON_FAIL`], on; with a patience of 4 instead
     /// of 8 it makes the bench's infeasible warm steps ~4x cheaper; `docs/core.md`).
@@ -168,6 +174,7 @@ impl Default for SolverSettings {
             pin_sweeps: PIN_SWEEPS,
             pin_carry: true,
             infeasible_patience: INFEASIBLE_PATIENCE,
+            stall_patience: STALL_PATIENCE,
             infeasible_on_fail: INFEASIBLE_ON_FAIL,
             corridor_edges: true,
             ip: IpSettings::default(),
