@@ -1226,3 +1226,62 @@ fn corridor_edges_keep_crossing_warm_starts_feasible() {
         "scenes with edges {scenes_on}, without {scenes_off}"
     );
 }
+
+/// The stop of stalled warm solves (`SolverSettings::stall_patience`, default 6): on the
+/// same states (the MPC without it is a shadow fed the states the one with it drives),
+/// some warm solves stop stalled, the MPC with the stop spends fewer iterations in all,
+/// every plan of both is a consistent clamped rollout with an honest status
+/// (`drive_two`), and a stalled solve is never reported converged by the solver itself
+/// (only the polish may converge it). Cold steps keep the whole cap: the setting is 0
+/// during them.
+#[test]
+fn warm_solves_stop_when_stalled_and_cold_ones_do_not() {
+    let p = shipped_params();
+    assert_eq!(p.solver.stall_patience, controller::ddp::STALL_PATIENCE);
+    let mut q = p;
+    q.solver.stall_patience = 0;
+    let (mut stalled, mut it_on, mut it_off) = (0u32, 0u64, 0u64);
+    for seed in 0..24u64 {
+        let mut on = Mpc::new(&p);
+        let mut off = Mpc::new(&q);
+        on.polish = false;
+        off.polish = false;
+        drive_two(
+            &p,
+            seed,
+            60,
+            &mut on,
+            &mut off,
+            |step, m_on, ia, m_off, ib| {
+                let want = if step == 0 {
+                    0
+                } else {
+                    p.solver.stall_patience
+                };
+                assert_eq!(m_on.solver().settings.stall_patience, want, "step {step}");
+                assert_eq!(m_off.solver().settings.stall_patience, 0);
+                if m_on.solver().stats().stalled {
+                    stalled += 1;
+                    assert_eq!(
+                        ia.status,
+                        SolveStatus::IterationCap,
+                        "seed {seed} step {step}"
+                    );
+                }
+                assert!(!m_off.solver().stats().stalled);
+                if step > 0 {
+                    it_on += u64::from(ia.iterations);
+                    it_off += u64::from(ib.iterations);
+                }
+            },
+        );
+    }
+    eprintln!(
+        "warm solves stopped stalled: {stalled}; iterations with the stop {it_on}, without {it_off}"
+    );
+    assert!(stalled > 0, "no warm solve stalled");
+    assert!(
+        it_on < it_off,
+        "iterations with the stop {it_on}, without {it_off}"
+    );
+}

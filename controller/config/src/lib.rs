@@ -407,7 +407,7 @@ impl Default for SolverConfig {
             active_set_sweeps: 48,
             carry_active_set: true,
             infeasible_patience: 4,
-            stall_patience: 0,
+            stall_patience: 6,
             stop_crossed_on_failed_search: true,
             corridor_edges: true,
             mu_start: 1e-6,

@@ -119,6 +119,9 @@ pub struct SolveStats {
     /// Restarts of the projecting rollouts at an earlier stage, for closed stages out of
     /// the reach of the control before them ([`SolverSettings::corridor_edges`]).
     pub edge_restarts: u32,
+    /// Whether the solve stopped after [`SolverSettings::stall_patience`] failed line
+    /// searches in a row.
+    pub stalled: bool,
 }
 
 /// [`Ddp::diag_stage`]: (nominal tie, trial tie, nominal control, nominal bounds
@@ -1264,6 +1267,7 @@ impl Ddp {
                 failed_for + 1
             };
             if self.settings.stall_patience > 0 && failed_for >= self.settings.stall_patience {
+                self.stats.stalled = true;
                 break;
             }
             if crossed_for >= self.settings.infeasible_patience

@@ -28,8 +28,8 @@ pub const MU_MAX: f64 = 1e16;
 pub const MU_CONVERGED: f64 = 1e-3;
 /// Default of [`SolverSettings::infeasible_patience`].
 pub const INFEASIBLE_PATIENCE: u32 = 4;
-/// Default of [`SolverSettings::stall_patience`] (0 = off).
-pub const STALL_PATIENCE: u32 = 0;
+/// Default of [`SolverSettings::stall_patience`].
+pub const STALL_PATIENCE: u32 = 6;
 /// Default of [`SolverSettings::infeasible_on_fail`] (and of
 /// `solver.stop_crossed_on_failed_search`).
 pub const INFEASIBLE_ON_FAIL: bool = true;
