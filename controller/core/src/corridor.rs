@@ -72,6 +72,18 @@ pub struct StageBounds {
     pub(crate) ux_edge: i8,
 }
 
+/// The value at state `s` of the bound [`StageBounds::edge_ux`] adds for an edge `m`
+/// stages ahead (`m <= 1`: the next stage's).
+#[inline]
+pub(crate) fn edge_bound(dt: f64, s: &State, edge: f64, m: u8) -> f64 {
+    if m <= 1 {
+        2.0 * ((edge - s[0]) - s[2] * dt) / (dt * dt)
+    } else {
+        let m = f64::from(m);
+        ((edge - s[0]) - m * s[2] * dt) / (dt * dt * (m - 0.5))
+    }
+}
+
 /// [`StageBounds`]' `by`: the road-edge margin defines the bound.
 pub(crate) const BY_EDGE: u8 = 254;
 /// [`StageBounds`]' `by`: the physical limit `uy_max` / `uy_min` defines the bound.
@@ -109,13 +121,7 @@ impl StageBounds {
     /// harder than their extreme).
     #[inline]
     pub fn edge_ux(&mut self, dt: f64, s: &State, edge: f64, side: i8) -> bool {
-        let m = side.unsigned_abs();
-        let e = if m <= 1 {
-            2.0 * ((edge - s[0]) - s[2] * dt) / (dt * dt)
-        } else {
-            let m = f64::from(m);
-            ((edge - s[0]) - m * s[2] * dt) / (dt * dt * (m - 0.5))
-        };
+        let e = edge_bound(dt, s, edge, side.unsigned_abs());
         if side > 0 && e < self.hi[0] && e >= self.lo[0] {
             self.hi[0] = e;
             self.ux_edge = side;

@@ -54,7 +54,7 @@
     clippy::indexing_slicing
 )]
 
-use crate::corridor::{Corridor, StageBounds};
+use crate::corridor::{Corridor, StageBounds, edge_bound};
 use crate::problem::{Control, Params, State};
 use crate::solution::{Clock, Plan, SolveInfo, SolveStatus};
 use nalgebra::{Matrix2, Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
@@ -288,15 +288,12 @@ fn edge_further_back(
             let m = 0.5 * (a + c);
             if open(m) { a = m } else { c = m }
         }
-        let u_ext = if side > 0 { p.ux_min } else { p.ux_max };
         for m in 2..=k {
             let j = k - m;
             let (Some(sj), Some(bj)) = (xs.get(j), bnd.get(j)) else {
                 break;
             };
-            let e = edge_ahead(a, m, u_ext, side, dt);
-            let mf = m as f64;
-            let u = ((e - sj[0]) - mf * sj[2] * dt) / (dt * dt * (mf - 0.5));
+            let u = edge_bound(dt, sj, edge_ahead(p, a, m, side), m as u8);
             if (side > 0 && u >= bj.lo[0]) || (side < 0 && u <= bj.hi[0]) {
                 let d = (a - s[0]).abs();
                 if best.is_none_or(|(bj, _, _, bd)| j > bj || (j == bj && d < bd)) {
@@ -311,11 +308,12 @@ fn edge_further_back(
 
 /// The edge of a bound `m` stages ahead of the state it constrains
 /// ([`StageBounds::edge_ux`] with `|side| = m`): `edge` less the way the `m - 1` controls
-/// between go at `u_ext`, `u_ext T^2 (m - 1)^2 / 2`, less [`EDGE_CASCADE_MARGIN`] towards
-/// the open side.
-fn edge_ahead(edge: f64, m: usize, u_ext: f64, side: i8, dt: f64) -> f64 {
+/// between go at their extreme `u_ext` (`ux_min` for `side > 0`, `ux_max` else),
+/// `u_ext T^2 (m - 1)^2 / 2`, less [`EDGE_CASCADE_MARGIN`] towards the open side.
+fn edge_ahead(p: &Params, edge: f64, m: usize, side: i8) -> f64 {
+    let u_ext = if side > 0 { p.ux_min } else { p.ux_max };
     let r = (m - 1) as f64;
-    edge - 0.5 * u_ext * dt * dt * r * r - f64::from(side) * EDGE_CASCADE_MARGIN
+    edge - 0.5 * u_ext * p.dt * p.dt * r * r - f64::from(side) * EDGE_CASCADE_MARGIN
 }
 
 /// Adds stage `k`'s edge, if it has one, to its bounds `b` at state `s`.
@@ -565,11 +563,10 @@ impl Ddp {
                 {
                     restarts += 1;
                     self.stats.edge_restarts += 1;
-                    let u_ext = if side > 0 { p.ux_min } else { p.ux_max };
-                    for (i, e) in edges.iter_mut().enumerate().take(k).skip(j) {
+                    for (i, e) in edges.iter_mut().enumerate().take(k - 1).skip(j) {
                         if e.1 == 0 {
                             let m = k - i;
-                            *e = (edge_ahead(edge, m, u_ext, side, p.dt), side * m as i8);
+                            *e = (edge_ahead(p, edge, m, side), side * m as i8);
                         }
                     }
                     if let Some(e) = edges.get_mut(k - 1) {
@@ -1774,7 +1771,7 @@ mod tests {
             };
             let mut bj = bnd[j];
             // Where the bound does not tighten the stage's own, its own end reaches.
-            let e = edge_ahead(edge, k - j, u_ext, side, p.dt);
+            let e = edge_ahead(&p, edge, k - j, side);
             bj.edge_ux(p.dt, &xs[j], e, side * (k - j) as i8);
             let u = if side > 0 { bj.hi[0] } else { bj.lo[0] };
             let xk = reach(j, u);
