@@ -35,9 +35,11 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
     assert!(ddp.settings.infeasible_on_fail);
     assert!(ddp.settings.corridor_edges);
     assert_eq!(ddp.settings.stall_patience, controller::ddp::STALL_PATIENCE);
+    assert!(ddp.settings.edge_ties);
+    assert_eq!(ddp.settings.stop_decrease, controller::ddp::STOP_DECREASE);
     let off = Config::from_toml_str(
         "[solver]\nactive_set_sweeps = 0\ninfeasible_patience = 8\nstop_crossed_on_failed_search = false\n\
-         corridor_edges = false\nstall_patience = 11\n",
+         corridor_edges = false\nstall_patience = 11\nedge_ties = false\nstop_decrease = 0.25\n",
         "off.toml",
     )
     .expect("the solver settings of that config are valid");
@@ -49,9 +51,16 @@ fn solver_settings_reach_the_mpc_and_bad_ones_are_refused_naming_the_key() {
             ddp.settings.infeasible_patience,
             ddp.settings.infeasible_on_fail,
             ddp.settings.corridor_edges,
-            ddp.settings.stall_patience
+            ddp.settings.stall_patience,
+            ddp.settings.edge_ties,
+            ddp.settings.stop_decrease
         ),
-        (0, 8, false, false, 11)
+        (0, 8, false, false, 11, false, 0.25)
+    );
+    let msg = err_of("[solver]\nstop_decrease = 2.0\n").to_string();
+    assert!(
+        msg.contains("solver.stop_decrease") && msg.contains("[0, 1]"),
+        "{msg}"
     );
     let msg = err_of("[solver]\nstall_patience = 1001\n").to_string();
     assert!(

@@ -1285,3 +1285,111 @@ fn warm_solves_stop_when_stalled_and_cold_ones_do_not() {
         "iterations with the stop {it_on}, without {it_off}"
     );
 }
+
+/// The warm MPC inputs of `tests/data/closed_stretch_drive.txt`: `(elapsed, ego, obstacles,
+/// lambdas)` per step.
+fn closed_stretch_drive() -> Vec<(f64, State, Vec<Obstacle>, Vec<i8>)> {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/closed_stretch_drive.txt"
+    );
+    let text = std::fs::read_to_string(path).expect("the drive's data");
+    text.lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+        .map(|l| {
+            let f: Vec<f64> = l
+                .split_whitespace()
+                .map(|v| v.parse().expect("a number"))
+                .collect();
+            let n = f[6] as usize;
+            let o = (0..n)
+                .map(|i| {
+                    let r = &f[7 + 6 * i..13 + 6 * i];
+                    Obstacle {
+                        id: r[0] as u32,
+                        x: r[1],
+                        y: r[2],
+                        vx: r[3],
+                        vy: r[4],
+                        ax: r[5],
+                    }
+                })
+                .collect();
+            let l = f[7 + 6 * n..7 + 7 * n].iter().map(|&v| v as i8).collect();
+            (f[1], [f[2], f[3], f[4], f[5]], o, l)
+        })
+        .collect()
+}
+
+/// The stop at a first-order stationary plan (`SolverSettings::stop_decrease`, warm steps
+/// only) and the corridor edges tied with `ux_max` (`SolverSettings::edge_ties`), on a
+/// drive of the experiment whose plans ride a closed stretch of the corridor at full
+/// acceleration (`closed_stretch_drive`, every 50 ms). Three MPCs get the same inputs:
+/// the defaults without the polish, the same with neither setting, and the latter with the
+/// polish (the reference: the interior-point solve continues its capped solves to a KKT
+/// point). With the defaults some warm solves stop stationary, each reported converged
+/// from a plan within its bounds (checked), within 2 % of the reference's cost and within
+/// 1e-3 in the geometric mean; fewer of its steps end at the iteration cap, and it spends
+/// fewer iterations in all. The first (cold) step keeps the whole cap: the setting is 0
+/// there.
+#[test]
+fn warm_solves_stop_at_a_stationary_plan_and_cold_ones_do_not() {
+    let p = shipped_params();
+    assert_eq!(p.solver.stop_decrease, controller::ddp::STOP_DECREASE);
+    assert!(p.solver.stop_decrease > 0.0 && p.solver.edge_ties);
+    let mut q = p;
+    q.solver.stop_decrease = 0.0;
+    q.solver.edge_ties = false;
+    let mut on = Mpc::new(&p);
+    let mut off = Mpc::new(&q);
+    let mut reference = Mpc::new(&q);
+    on.polish = false;
+    off.polish = false;
+    let (mut stops, mut capped_on, mut capped_off, mut it_on, mut it_off) =
+        (0u32, 0, 0, 0u64, 0u64);
+    let (mut log_ratio, mut worst) = (0.0f64, 0.0f64);
+    for (step, (el, ego, o, l)) in closed_stretch_drive().into_iter().enumerate() {
+        let el = if step == 0 { 0.0 } else { el };
+        let (_, ia) = on.step(&ego, &o, &l, el, &NoClock);
+        let (_, ib) = off.step(&ego, &o, &l, el, &NoClock);
+        let (_, ir) = reference.step(&ego, &o, &l, el, &NoClock);
+        assert_honest_plan(&p, &on, &ego, ia, &format!("step {step}"));
+        let want = if step == 0 {
+            0.0
+        } else {
+            p.solver.stop_decrease
+        };
+        assert_eq!(on.solver().settings.stop_decrease, want, "step {step}");
+        assert!(!off.solver().stats().stationary);
+        if on.solver().stats().stationary {
+            stops += 1;
+            assert_eq!(ia.status, SolveStatus::Converged, "step {step}");
+            assert!(!on.solver().stats().stalled);
+            if ir.status == SolveStatus::Converged {
+                let r = ia.cost / ir.cost;
+                log_ratio += r.ln();
+                worst = worst.max(r);
+            }
+        }
+        if step > 0 {
+            capped_on += u32::from(ia.status == SolveStatus::IterationCap);
+            capped_off += u32::from(ib.status == SolveStatus::IterationCap);
+            it_on += u64::from(ia.iterations);
+            it_off += u64::from(ib.iterations);
+        }
+    }
+    let gmean = (log_ratio / f64::from(stops.max(1))).exp();
+    eprintln!(
+        "warm solves stopped stationary: {stops}; cost ratio to the polished reference: \
+         geometric mean {gmean:.6}, worst {worst:.6}; at the cap {capped_on} against \
+         {capped_off}; iterations {it_on} against {it_off}"
+    );
+    assert!(stops > 0, "no warm solve stopped stationary");
+    assert!(gmean <= 1.0 + 1e-3, "geometric mean {gmean}");
+    assert!(worst <= 1.02, "worst ratio {worst}");
+    assert!(
+        capped_on < capped_off,
+        "at the cap {capped_on} against {capped_off}"
+    );
+    assert!(it_on < it_off, "iterations {it_on} against {it_off}");
+}

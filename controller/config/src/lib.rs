@@ -338,6 +338,13 @@ pub struct SolverConfig {
     /// A solve that ends crossed is solved again with a first rollout that keeps the
     /// corridor open by the longitudinal control (`SolverSettings::corridor_edges`).
     pub corridor_edges: bool,
+    /// Corridor edges tied with the contract's `ux` bound follow the edge in the backward
+    /// pass where the step would cross it (`SolverSettings::edge_ties`).
+    pub edge_ties: bool,
+    /// A warm step's failed line search whose model promises at most this share of the
+    /// cost ends the solve, converged to first order (`SolverSettings::stop_decrease`;
+    /// 0 = off).
+    pub stop_decrease: f64,
     /// Regularisation after the first failed line search (`SolverSettings::mu_start`).
     pub mu_start: f64,
     /// Regularisation growth factor after a failed line search
@@ -410,6 +417,8 @@ impl Default for SolverConfig {
             stall_patience: 6,
             stop_crossed_on_failed_search: true,
             corridor_edges: true,
+            edge_ties: true,
+            stop_decrease: 1e-3,
             mu_start: 1e-6,
             mu_grow: 10.0,
             mu_shrink: 0.25,
@@ -716,6 +725,7 @@ impl Config {
             1000,
         )?;
         int_range("solver.stall_patience", s.stall_patience as u64, 0, 1000)?;
+        in_range("solver.stop_decrease", s.stop_decrease, 0.0, 1.0)?;
         // The regularisation must grow after a failure and shrink after a success; the
         // line-search floors are steps in (0, 1]; the factors on the last accepted step
         // are 0 (off) or positive.

@@ -84,6 +84,19 @@ pub(crate) fn edge_bound(dt: f64, s: &State, edge: f64, m: u8) -> f64 {
     }
 }
 
+/// The gradient w.r.t. `[x, y, vx, vy]` of [`edge_bound`] (constant: the bound is affine
+/// in the state).
+#[inline]
+pub(crate) fn edge_slopes(dt: f64, m: u8) -> [f64; 4] {
+    if m <= 1 {
+        [-2.0 / (dt * dt), 0.0, -2.0 / dt, 0.0]
+    } else {
+        let m = f64::from(m);
+        let c = 1.0 / (dt * dt * (m - 0.5));
+        [-c, 0.0, -m * dt * c, 0.0]
+    }
+}
+
 /// [`StageBounds`]' `by`: the road-edge margin defines the bound.
 pub(crate) const BY_EDGE: u8 = 254;
 /// [`StageBounds`]' `by`: the physical limit `uy_max` / `uy_min` defines the bound.
@@ -965,14 +978,7 @@ impl Corridor {
         // `ux_min` (else `ux_min` itself).
         // An edge bound `2 (edge - x - vx T) / T^2` has the slopes -2/T^2 in x, -2/T in vx;
         // one `m` stages ahead `(edge - x - m vx T) / (T^2 (m - 1/2))`.
-        let m = b.ux_edge.unsigned_abs();
-        let edge = if m <= 1 {
-            [-self.g, 0.0, self.neg_2_dt, 0.0]
-        } else {
-            let m = f64::from(m);
-            let c = 1.0 / (self.dt * self.dt * (m - 0.5));
-            [-c, 0.0, -m * self.dt * c, 0.0]
-        };
+        let edge = edge_slopes(self.dt, b.ux_edge.unsigned_abs());
         b.d_lo[0] = if b.ux_edge < 0 {
             edge
         } else if b.lo[0] > self.ux_min {

@@ -377,6 +377,7 @@ impl Mpc {
         // The stop of stalled solves is for warm steps (their solves again included): a
         // cold step has no plan to fall back on and keeps the whole iteration cap.
         self.ddp.settings.stall_patience = if warm { p.solver.stall_patience } else { 0 };
+        self.ddp.settings.stop_decrease = if warm { p.solver.stop_decrease } else { 0.0 };
         if !warm {
             self.ddp.next_solve_cold();
             if self.cold_start && !corridor_start(&p, &self.corridor, ego, &mut self.init[..], n) {

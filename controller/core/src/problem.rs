@@ -219,6 +219,8 @@ mod from_config {
                 stall_patience: c.stall_patience,
                 infeasible_on_fail: c.stop_crossed_on_failed_search,
                 corridor_edges: c.corridor_edges,
+                edge_ties: c.edge_ties,
+                stop_decrease: c.stop_decrease,
                 mu_start: c.mu_start,
                 mu_grow: c.mu_grow,
                 mu_shrink: c.mu_shrink,

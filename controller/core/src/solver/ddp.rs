@@ -54,7 +54,7 @@
     clippy::indexing_slicing
 )]
 
-use crate::corridor::{Corridor, StageBounds, edge_bound};
+use crate::corridor::{Corridor, StageBounds, edge_bound, edge_slopes};
 use crate::problem::{Control, Params, State};
 use crate::solution::{Clock, Plan, SolveInfo, SolveStatus};
 use nalgebra::{Matrix2, Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
@@ -62,7 +62,7 @@ use shm_types::MAX_HORIZON;
 
 pub use super::settings::{
     INFEASIBLE_ON_FAIL, INFEASIBLE_PATIENCE, LS_RESUME, PIN_SWEEPS, RETRY_MIN_STEP, STALL_PATIENCE,
-    SolverSettings,
+    STOP_DECREASE, SolverSettings,
 };
 
 /// [`SolverSettings::pin_sweeps`]: a component released from its bounds by an active-set
@@ -122,6 +122,8 @@ pub struct SolveStats {
     /// Whether the solve stopped after [`SolverSettings::stall_patience`] failed line
     /// searches in a row.
     pub stalled: bool,
+    /// Whether the solve ended converged by [`SolverSettings::stop_decrease`].
+    pub stationary: bool,
 }
 
 /// [`Ddp::diag_stage`]: (nominal tie, trial tie, nominal control, nominal bounds
@@ -138,6 +140,11 @@ pub struct Ddp {
     /// Set by [`Ddp::next_solve_cold`] until the end of the next solve, and for the rest
     /// of a solve once its sweeps did not settle (the cap reached, or a failed pass).
     sweeps_off: bool,
+    /// Per stage, the last backward pass's expected first-order change of the cost along
+    /// the full step, `k_k' Q_u,k` (a partial pass of the sweeps rewrites its stages only),
+    /// and their sum over the horizon ([`SolverSettings::stop_decrease`]).
+    expected_k: Box<[f64; MAX_HORIZON]>,
+    expected: f64,
     /// Per-iteration trace of the last solve: (cost, step norm, alpha, crossing); alpha = 0
     /// when no step was accepted.
     pub trace: [(f64, f64, f64, f64); 64],
@@ -248,6 +255,25 @@ const EDGE_PROBES: u32 = 200;
 /// closed one keep from their edge, so that rounding leaves the controls between them a
 /// reachable bound.
 const EDGE_CASCADE_MARGIN: f64 = 1e-6;
+/// How far (m/s^2) an edge's bound may lie beyond the contract's `ux` bound at the
+/// nominal for [`Ddp::edge_ties`] to count it as tied.
+const EDGE_TIE_WINDOW: f64 = 0.5;
+/// Rounds of [`Ddp::edge_ties`] per iteration.
+const EDGE_TIE_ROUNDS: u32 = 4;
+
+/// The double integrator's state change `A ds + B du` over one step `t` (the linear
+/// model the active-set sweeps and [`Ddp::edge_ties`] run).
+#[inline]
+fn linear_step(t: f64, ds: &Vector4<f64>, du: &Vector2<f64>) -> Vector4<f64> {
+    let h = 0.5 * t * t;
+    Vector4::new(
+        ds.x + t * ds.z + h * du.x,
+        ds.y + t * ds.w + h * du.y,
+        ds.z + t * du.x,
+        ds.w + t * du.y,
+    )
+}
+
 /// Restarts of one projecting rollout at an earlier stage ([`edge_further_back`]).
 const EDGE_RESTARTS: u32 = 4;
 
@@ -435,6 +461,8 @@ impl Ddp {
             settings: *settings,
             pins_kept: false,
             sweeps_off: false,
+            expected_k: Box::new([0.0; MAX_HORIZON]),
+            expected: 0.0,
             trace: [(0.0, 0.0, 0.0, 0.0); 64],
             trace_ties: [0; 64],
             nom: Box::default(),
@@ -814,6 +842,9 @@ impl Ddp {
             if store && let Some(qs) = self.qstore.get_mut(st) {
                 *qs = (qu, hreg, qux, active);
             }
+            if let Some(e) = self.expected_k.get_mut(st) {
+                *e = k.dot(&qu);
+            }
             if want_slope {
                 // Exact directional derivative of the cost along eps (eps -> 0): the adjoint
                 // of the closed loop, V0_x = Q0_x + K' Q0_u (no eps-dependent terms).
@@ -829,6 +860,7 @@ impl Ddp {
         }
         self.stats.backward_passes += 1;
         self.stats.predicted_slope = slope;
+        self.expected = self.expected_k.iter().take(n).sum();
         true
     }
 
@@ -841,7 +873,6 @@ impl Ddp {
     /// changed.
     fn pin_sweep(&mut self, p: &Params, n: usize) -> Option<usize> {
         let t = p.dt;
-        let h = 0.5 * t * t;
         let mut ds = Vector4::zeros();
         let mut changed = None;
         let nom = &*self.nom;
@@ -903,12 +934,7 @@ impl Ddp {
                     _ => {}
                 }
             }
-            ds = Vector4::new(
-                ds.x + t * ds.z + h * du.x,
-                ds.y + t * ds.w + h * du.y,
-                ds.z + t * du.x,
-                ds.w + t * du.y,
-            );
+            ds = linear_step(t, &ds, &du);
         }
         changed
     }
@@ -916,6 +942,24 @@ impl Ddp {
     /// Backward pass with up to [`SolverSettings::pin_sweeps`] active-set sweeps. Falls back to the
     /// pass without pins when a pinned one fails or the pins do not settle.
     fn backward_pinned(&mut self, p: &Params, n: usize, mu: f64, curvature: bool) -> bool {
+        let ok = self.backward_pinned_once(p, n, mu, curvature);
+        if !ok || !self.settings.edge_ties || !self.edges.iter().take(n).any(|e| e.1 != 0) {
+            return ok;
+        }
+        let mut ok = ok;
+        for _ in 0..EDGE_TIE_ROUNDS {
+            if !self.edge_ties(p, n) {
+                break;
+            }
+            ok = self.backward_pinned_once(p, n, mu, curvature);
+            if !ok {
+                break;
+            }
+        }
+        ok
+    }
+
+    fn backward_pinned_once(&mut self, p: &Params, n: usize, mu: f64, curvature: bool) -> bool {
         let sweeps = self.sweeps_can_run();
         if !sweeps && self.pins_kept {
             // No sweeps: the law decided stage by stage (pins carried in are dropped).
@@ -953,6 +997,59 @@ impl Ddp {
         }
         self.forget_pins();
         self.backward(p, n, mu, curvature)
+    }
+
+    /// Corridor edges that tie with the contract's `ux` bound at the nominal
+    /// ([`SolverSettings::corridor_edges`]): where stage `k`'s control sits on `ux_max`
+    /// (or the lower bound) and the edge's bound on it equals that value, the stage-wise law
+    /// follows the contract's bound (no state dependence), while the rollout clamps to the
+    /// smaller of the two. Runs the linear model of the last backward pass from `ds = 0`
+    /// and, at every such stage where the edge's linearised bound cuts the model's control,
+    /// gives the nominal's bound the edge's gradient (the value of the two is the same
+    /// there). Returns whether any changed (then the pass is to be redone).
+    fn edge_ties(&mut self, p: &Params, n: usize) -> bool {
+        let t = p.dt;
+        let mut ds = Vector4::zeros();
+        let mut changed = false;
+        let nom = &mut *self.nom;
+        for k in 0..n.min(MAX_HORIZON) {
+            let (Some(u), Some(bd), Some(kf), Some(kb), Some(&(edge, side))) = (
+                nom.us.get(k),
+                nom.bnd.get_mut(k),
+                self.kff.get(k),
+                self.kfb.get(k),
+                self.edges.get(k),
+            ) else {
+                break;
+            };
+            let du = kf + kb * ds;
+            if side != 0 && bd.ux_edge == 0 && bd.lo[0] <= bd.hi[0] {
+                let s = nom.xs.get(k).copied().unwrap_or([0.0; 4]);
+                let m = side.unsigned_abs();
+                let e = edge_bound(t, &s, edge, m);
+                let g = edge_slopes(t, m);
+                let b = if side > 0 { bd.hi[0] } else { bd.lo[0] };
+                let tol = 1e-9 * (1.0 + b.abs());
+                let lin = e + g[0] * ds.x + g[2] * ds.z;
+                let v = u[0] + du.x;
+                let slack = f64::from(side.signum()) * (e - b);
+                if slack >= -tol
+                    && slack <= EDGE_TIE_WINDOW
+                    && (u[0] - b).abs() <= tol
+                    && ((side > 0 && lin < v - tol) || (side < 0 && lin > v + tol))
+                {
+                    if side > 0 {
+                        bd.d_hi[0] = g;
+                    } else {
+                        bd.d_lo[0] = g;
+                    }
+                    bd.ux_edge = side;
+                    changed = true;
+                }
+            }
+            ds = linear_step(t, &ds, &du);
+        }
+        changed
     }
 
     /// Whether a backward pass about the current nominal is followed by active-set sweeps
@@ -1209,6 +1306,20 @@ impl Ddp {
                 if alpha < floor {
                     break;
                 }
+            }
+            // A failed search from a plan within its bounds whose model promises no more
+            // than `stop_decrease` of the cost: a first-order stationary point (the model's
+            // step is one it cannot take: two bounds of one control tie there).
+            if !accepted
+                && !converged
+                && ok
+                && self.settings.stop_decrease > 0.0
+                && self.nom.viol == 0.0
+                && mu <= self.settings.mu_converged
+                && -self.expected <= self.settings.stop_decrease * (1.0 + self.nom.cost.abs())
+            {
+                converged = true;
+                self.stats.stationary = true;
             }
             last_failed = !accepted;
             let mut tie_changes = 0u32;

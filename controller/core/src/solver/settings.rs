@@ -30,6 +30,8 @@ pub const MU_CONVERGED: f64 = 1e-3;
 pub const INFEASIBLE_PATIENCE: u32 = 4;
 /// Default of [`SolverSettings::stall_patience`].
 pub const STALL_PATIENCE: u32 = 6;
+/// Default of [`SolverSettings::stop_decrease`].
+pub const STOP_DECREASE: f64 = 1e-3;
 /// Default of [`SolverSettings::infeasible_on_fail`] (and of
 /// `solver.stop_crossed_on_failed_search`).
 pub const INFEASIBLE_ON_FAIL: bool = true;
@@ -150,6 +152,18 @@ pub struct SolverSettings {
     /// nearest `x` where it is open, and that edge stays a bound of that stage's `ux` for
     /// the rest of the solve ([`crate::corridor::StageBounds::edge_ux`]; `docs/core.md`).
     pub corridor_edges: bool,
+    /// A corridor edge ([`SolverSettings::corridor_edges`]) whose bound on a control ties
+    /// with the contract's `ux` bound at the nominal (the plan accelerates or brakes at the
+    /// limit right up to the edge) gives the backward pass its gradient wherever the linear
+    /// model's step would cross it; the stage-wise law otherwise follows the contract's
+    /// constant bound while the rollout clamps to the edge (default on; `docs/core.md`,
+    /// step 5).
+    pub edge_ties: bool,
+    /// A failed line search from a plan within its bounds ends the solve, converged to
+    /// first order, when the model's expected decrease along the full step
+    /// (`-sum_k k_k' Q_u,k`) is at most this share of `1 + |cost|` (0 = off; default
+    /// [`STOP_DECREASE`]; `Mpc::step` sets 0 for cold steps).
+    pub stop_decrease: f64,
     /// The interior-point solver's settings (its iteration cap is set per step by
     /// [`crate::mpc::Mpc::step`]).
     pub ip: IpSettings,
@@ -177,6 +191,8 @@ impl Default for SolverSettings {
             stall_patience: STALL_PATIENCE,
             infeasible_on_fail: INFEASIBLE_ON_FAIL,
             corridor_edges: true,
+            edge_ties: true,
+            stop_decrease: STOP_DECREASE,
             ip: IpSettings::default(),
         }
     }
