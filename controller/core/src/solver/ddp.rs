@@ -141,10 +141,9 @@ pub struct Ddp {
     /// of a solve once its sweeps did not settle (the cap reached, or a failed pass).
     sweeps_off: bool,
     /// Per stage, the last backward pass's expected first-order change of the cost along
-    /// the full step, `k_k' Q_u,k` (a partial pass of the sweeps rewrites its stages only),
-    /// and their sum over the horizon ([`SolverSettings::stop_decrease`]).
+    /// the full step, `k_k' Q_u,k` (a partial pass of the sweeps rewrites its stages only;
+    /// [`SolverSettings::stop_decrease`] reads their sum).
     expected_k: Box<[f64; MAX_HORIZON]>,
-    expected: f64,
     /// Per-iteration trace of the last solve: (cost, step norm, alpha, crossing); alpha = 0
     /// when no step was accepted.
     pub trace: [(f64, f64, f64, f64); 64],
@@ -462,7 +461,6 @@ impl Ddp {
             pins_kept: false,
             sweeps_off: false,
             expected_k: Box::new([0.0; MAX_HORIZON]),
-            expected: 0.0,
             trace: [(0.0, 0.0, 0.0, 0.0); 64],
             trace_ties: [0; 64],
             nom: Box::default(),
@@ -860,7 +858,6 @@ impl Ddp {
         }
         self.stats.backward_passes += 1;
         self.stats.predicted_slope = slope;
-        self.expected = self.expected_k.iter().take(n).sum();
         true
     }
 
@@ -942,11 +939,10 @@ impl Ddp {
     /// Backward pass with up to [`SolverSettings::pin_sweeps`] active-set sweeps. Falls back to the
     /// pass without pins when a pinned one fails or the pins do not settle.
     fn backward_pinned(&mut self, p: &Params, n: usize, mu: f64, curvature: bool) -> bool {
-        let ok = self.backward_pinned_once(p, n, mu, curvature);
+        let mut ok = self.backward_pinned_once(p, n, mu, curvature);
         if !ok || !self.settings.edge_ties || !self.edges.iter().take(n).any(|e| e.1 != 0) {
             return ok;
         }
-        let mut ok = ok;
         for _ in 0..EDGE_TIE_ROUNDS {
             if !self.edge_ties(p, n) {
                 break;
@@ -1013,7 +1009,8 @@ impl Ddp {
         let mut changed = false;
         let nom = &mut *self.nom;
         for k in 0..n.min(MAX_HORIZON) {
-            let (Some(u), Some(bd), Some(kf), Some(kb), Some(&(edge, side))) = (
+            let (Some(s), Some(u), Some(bd), Some(kf), Some(kb), Some(&(edge, side))) = (
+                nom.xs.get(k),
                 nom.us.get(k),
                 nom.bnd.get_mut(k),
                 self.kff.get(k),
@@ -1024,9 +1021,8 @@ impl Ddp {
             };
             let du = kf + kb * ds;
             if side != 0 && bd.ux_edge == 0 && bd.lo[0] <= bd.hi[0] {
-                let s = nom.xs.get(k).copied().unwrap_or([0.0; 4]);
                 let m = side.unsigned_abs();
-                let e = edge_bound(t, &s, edge, m);
+                let e = edge_bound(t, s, edge, m);
                 let g = edge_slopes(t, m);
                 let b = if side > 0 { bd.hi[0] } else { bd.lo[0] };
                 let tol = 1e-9 * (1.0 + b.abs());
@@ -1316,7 +1312,8 @@ impl Ddp {
                 && self.settings.stop_decrease > 0.0
                 && self.nom.viol == 0.0
                 && mu <= self.settings.mu_converged
-                && -self.expected <= self.settings.stop_decrease * (1.0 + self.nom.cost.abs())
+                && -self.expected_k.iter().take(n).sum::<f64>()
+                    <= self.settings.stop_decrease * (1.0 + self.nom.cost.abs())
             {
                 converged = true;
                 self.stats.stationary = true;
