@@ -1371,11 +1371,12 @@ fn solve_time_table(
     );
     let _ = writeln!(
         text,
-        "{:<8} {:>4} {:>8} {:>11} {:>11} {:>11} {:>12} {:>10}",
-        "horizon", "N", "planner", "p50 ms", "p99 ms", "max ms", "iter p50", "samples"
+        "{:<8} {:>4} {:>8} {:>11} {:>11} {:>11} {:>12} {:>9} {:>10}",
+        "horizon", "N", "planner", "p50 ms", "p99 ms", "max ms", "iter p50", "iter p99", "samples"
     );
-    let mut solve_csv =
-        String::from("planner,horizon_s,n,samples,p50_ms,p99_ms,max_ms,mean_ms,iterations_p50\n");
+    let mut solve_csv = String::from(
+        "planner,horizon_s,n,samples,p50_ms,p99_ms,max_ms,mean_ms,iterations_p50,iterations_p99\n",
+    );
     let mut json_solve = Vec::new();
     for (hi, n) in HORIZONS.iter().enumerate() {
         for (ci, corra) in [true, false].iter().enumerate() {
@@ -1388,30 +1389,33 @@ fn solve_time_table(
                 quantile(&t, 1.0),
                 mean(t.iter().copied()),
             );
+            // Iterations (the polish's included) are the tail's figure that does not
+            // depend on the machine's load.
+            let (it50, it99) = (quantile(&it, 0.5), quantile(&it, 0.99));
             let hs = *n as f64 * sw.dt;
             let _ = writeln!(
                 text,
-                "{:<8} {:>4} {:>8} {:>11.4} {:>11.4} {:>11.4} {:>12} {:>10}",
+                "{:<8} {:>4} {:>8} {:>11.4} {:>11.4} {:>11.4} {:>12} {:>9} {:>10}",
                 format!("{hs} s"),
                 n,
                 planner_name(*corra),
                 p50,
                 p99,
                 mx,
-                quantile(&it, 0.5),
+                it50,
+                it99,
                 t.len()
             );
             let _ = writeln!(
                 solve_csv,
-                "{},{hs},{n},{},{p50},{p99},{mx},{mn},{}",
+                "{},{hs},{n},{},{p50},{p99},{mx},{mn},{it50},{it99}",
                 planner_name(*corra),
                 t.len(),
-                quantile(&it, 0.5)
             );
             json_solve.push(json!({
                 "planner": planner_name(*corra), "horizon_s": hs, "n": n, "samples": t.len(),
                 "p50_ms": finite(p50), "p99_ms": finite(p99), "max_ms": finite(mx), "mean_ms": finite(mn),
-                "iterations_p50": finite(quantile(&it, 0.5)),
+                "iterations_p50": finite(it50), "iterations_p99": finite(it99),
             }));
         }
     }

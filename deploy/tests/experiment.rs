@@ -182,6 +182,16 @@ fn quick_experiment_outputs_are_consistent() {
         );
         assert!(same(p50, num(&j["p50_ms"])), "{p50} vs {}", j["p50_ms"]);
         assert!(0.0 < p50 && p50 <= p99 && p99 <= mx, "{r:?}");
+        let (i50, i99): (f64, f64) = (
+            r["iterations_p50"].parse().unwrap(),
+            r["iterations_p99"].parse().unwrap(),
+        );
+        assert!(1.0 <= i50 && i50 <= i99, "{r:?}");
+        assert!(
+            same(i99, num(&j["iterations_p99"])),
+            "{i99} vs {}",
+            j["iterations_p99"]
+        );
         assert!(r["samples"].parse::<u64>().unwrap() > 0);
     }
     let _ = std::fs::remove_dir_all(&out);
