@@ -235,7 +235,7 @@ fn interior_point_from_phase1_matches_ipopt() {
     let mut plan = Plan::default();
     let mut failures = Vec::new();
     let mut above_names = Vec::new();
-    let (mut iters, mut solved) = (Vec::new(), 0);
+    let (mut iters, mut solved, mut rollouts) = (Vec::new(), 0, 0u64);
     for name in &names {
         let read = |dir: &str| -> Value {
             serde_json::from_str(&std::fs::read_to_string(data().join(dir).join(name)).unwrap())
@@ -294,6 +294,7 @@ fn interior_point_from_phase1_matches_ipopt() {
         if info.converged {
             solved += 1;
             iters.push(info.iterations);
+            rollouts += u64::from(info.rollouts);
         } else if !known {
             failures.push(format!("{stem}: not converged"));
         }
@@ -305,11 +306,21 @@ fn interior_point_from_phase1_matches_ipopt() {
         }
     }
     iters.sort_unstable();
+    let total: u64 = iters.iter().map(|&i| u64::from(i)).sum();
     println!(
-        "interior point from phase 1: {solved} of {} converged, iterations p50 {} max {}",
+        "interior point from phase 1: {solved} of {} converged, iterations p50 {} max {}, \
+         {rollouts} rollouts in {total} iterations",
         names.len(),
         iters.get(iters.len() / 2).copied().unwrap_or(0),
         iters.last().copied().unwrap_or(0)
+    );
+    // The line search starts at the fraction-to-boundary step of the linear model, so
+    // nearly every forward pass is one rollout (halving from 1, with the barrier falling at
+    // 0.2 mu, the converged solves took 2.8 rollouts per iteration); the barrier's updates
+    // are backward passes alone.
+    assert!(
+        rollouts <= total + total / 8,
+        "{rollouts} rollouts in {total} iterations"
     );
     for (n, _) in IP_KNOWN_ABOVE {
         if !above_names.iter().any(|c| c == n) {

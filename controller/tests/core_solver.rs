@@ -1399,11 +1399,65 @@ fn warm_solves_stop_at_a_stationary_plan_and_cold_ones_do_not() {
     assert!(it_on < it_off, "iterations {it_on} against {it_off}");
 }
 
+/// What [`replay_two`] counts.
+struct Replay {
+    /// Iterations and steps at the cap of each MPC over the counted steps.
+    iterations: [u64; 2],
+    capped: [u32; 2],
+    /// Over the counted steps where both ended converged (`both` of them): the geometric
+    /// mean and the worst of `|cost a / cost b - 1|`.
+    gmean: f64,
+    worst: f64,
+    both: u32,
+    /// The two MPCs' first (cold) step.
+    first: [SolveInfo; 2],
+}
+
+/// Replays `closed_stretch_drive` through an MPC with `a` and one with `b` (step 0 cold,
+/// the rest warm), checks every plan of the first honest, and counts the steps from
+/// `from` on.
+fn replay_two(a: &Params, b: &Params, from: usize) -> Replay {
+    let mut ma = Mpc::new(a);
+    let mut mb = Mpc::new(b);
+    let (mut it, mut capped, mut both) = ([0u64; 2], [0u32; 2], 0u32);
+    let (mut log_ratio, mut worst) = (0.0f64, 0.0f64);
+    let mut first = None;
+    for (step, (el, ego, o, l)) in closed_stretch_drive().into_iter().enumerate() {
+        let el = if step == 0 { 0.0 } else { el };
+        let (_, ia) = ma.step(&ego, &o, &l, el, &NoClock);
+        let (_, ib) = mb.step(&ego, &o, &l, el, &NoClock);
+        assert_honest_plan(a, &ma, &ego, ia, &format!("step {step}"));
+        first.get_or_insert([ia, ib]);
+        if step < from {
+            continue;
+        }
+        for (i, info) in [ia, ib].iter().enumerate() {
+            it[i] += u64::from(info.iterations);
+            capped[i] += u32::from(info.status == SolveStatus::IterationCap);
+        }
+        if ia.status == SolveStatus::Converged && ib.status == SolveStatus::Converged {
+            both += 1;
+            let r = ia.cost / ib.cost;
+            log_ratio += r.ln();
+            worst = worst.max((r - 1.0).abs());
+        }
+    }
+    Replay {
+        iterations: it,
+        capped,
+        gmean: (log_ratio / f64::from(both.max(1))).exp(),
+        worst,
+        both,
+        first: first.expect("the drive has steps"),
+    }
+}
+
 /// A warm step's polish stops at `polish_warm_tol` (1e-6), not at the cold steps' `ip.tol`
-/// (1e-8): on the replayed closed stretch (`closed_stretch_drive`) fewer warm steps end at
-/// the iteration cap than with 1e-8 and fewer iterations are spent, every step's plan is
+/// (1e-8): on the replayed closed stretch (`closed_stretch_drive`) no more warm steps end
+/// at the iteration cap than with 1e-8 (0 against 0 with the barrier falling at 10 `mu`;
+/// 0 against 1 at 0.2 `mu`) and fewer iterations are spent, every step's plan is
 /// honest, and where both end converged the costs agree to 1e-6 in the geometric mean and
-/// 1e-4 at worst.
+/// 1e-4 at worst. The cold step keeps `ip.tol`: both runs are the same there.
 #[test]
 fn warm_polish_stops_at_its_own_tolerance_with_fewer_capped_steps() {
     let p = shipped_params();
@@ -1411,41 +1465,45 @@ fn warm_polish_stops_at_its_own_tolerance_with_fewer_capped_steps() {
     assert!(p.solver.polish_warm_tol > p.solver.ip.tol);
     let mut q = p;
     q.solver.polish_warm_tol = p.solver.ip.tol;
-    let mut warm_tol = Mpc::new(&p);
-    let mut cold_tol = Mpc::new(&q);
-    let (mut capped_w, mut capped_c, mut both) = (0u32, 0u32, 0u32);
-    let (mut it_w, mut it_c) = (0u64, 0u64);
-    let (mut log_ratio, mut worst) = (0.0f64, 0.0f64);
-    for (step, (el, ego, o, l)) in closed_stretch_drive().into_iter().enumerate() {
-        let el = if step == 0 { 0.0 } else { el };
-        let (_, iw) = warm_tol.step(&ego, &o, &l, el, &NoClock);
-        let (_, ic) = cold_tol.step(&ego, &o, &l, el, &NoClock);
-        assert_honest_plan(&p, &warm_tol, &ego, iw, &format!("step {step}"));
-        if step == 0 {
-            // The cold step's polish keeps `ip.tol`: both runs are the same there.
-            assert_eq!(iw, ic, "the cold step");
-            continue;
-        }
-        it_w += u64::from(iw.iterations);
-        it_c += u64::from(ic.iterations);
-        capped_w += u32::from(iw.status == SolveStatus::IterationCap);
-        capped_c += u32::from(ic.status == SolveStatus::IterationCap);
-        if iw.status == SolveStatus::Converged && ic.status == SolveStatus::Converged {
-            both += 1;
-            let r = iw.cost / ic.cost;
-            log_ratio += r.ln();
-            worst = worst.max((r - 1.0).abs());
-        }
-    }
-    let gmean = (log_ratio / f64::from(both.max(1))).exp();
+    let r = replay_two(&p, &q, 1);
+    let ([it_w, it_c], [capped_w, capped_c]) = (r.iterations, r.capped);
+    let (gmean, worst, both) = (r.gmean, r.worst, r.both);
     eprintln!(
         "warm steps at the cap: {capped_w} (polish to 1e-6) against {capped_c} (1e-8), \
          iterations {it_w} against {it_c}; cost ratio where both converged ({both}): \
          geometric mean {gmean:.9}, worst {worst:.2e}"
     );
+    assert_eq!(r.first[0], r.first[1], "the cold step");
     assert!(both > 0);
-    assert!(capped_w < capped_c, "{capped_w} against {capped_c}");
+    assert!(capped_w <= capped_c, "{capped_w} against {capped_c}");
     assert!(it_w < it_c, "iterations {it_w} against {it_c}");
+    assert!((gmean - 1.0).abs() <= 1e-6, "geometric mean {gmean}");
+    assert!(worst <= 1e-4, "worst {worst}");
+}
+
+/// The polish's barrier falls once the KKT error is at most `barrier_drop` (10, IPOPT's
+/// `kappa_eps`) times `mu`, not 0.2 times it: on the replayed closed stretch
+/// (`closed_stretch_drive`) the steps spend fewer iterations and end at the cap no more
+/// often, every plan is honest, and where both end converged the costs agree to 1e-6 in
+/// the geometric mean and 1e-4 at worst (each barrier level is a step on the way; the
+/// final tolerance is the same).
+#[test]
+fn polish_barrier_falls_at_ipopts_kkt_multiple_in_fewer_iterations() {
+    let p = shipped_params();
+    assert_eq!(p.solver.ip.barrier_drop, 10.0);
+    let mut q = p;
+    q.solver.ip.barrier_drop = 0.2;
+    let r = replay_two(&p, &q, 0);
+    let ([it_l, it_s], [capped_l, capped_s]) = (r.iterations, r.capped);
+    let (gmean, worst, both) = (r.gmean, r.worst, r.both);
+    eprintln!(
+        "barrier drop 10 against 0.2: iterations {it_l} against {it_s}, at the cap \
+         {capped_l} against {capped_s}; cost ratio where both converged ({both}): \
+         geometric mean {gmean:.9}, worst {worst:.2e}"
+    );
+    assert!(both > 0);
+    assert!(it_l < it_s, "iterations {it_l} against {it_s}");
+    assert!(capped_l <= capped_s, "{capped_l} against {capped_s}");
     assert!((gmean - 1.0).abs() <= 1e-6, "geometric mean {gmean}");
     assert!(worst <= 1e-4, "worst {worst}");
 }

@@ -10,11 +10,13 @@
 //!   (`Q_uu + c_u' diag(z / y) c_u`), the affine laws of `u`, `y` and `z`, and the value
 //!   function propagated through them; `Q_uu` regularised by `reg I` when it is not
 //!   positive definite;
-//! - forward pass: the laws from `s_0` with step `alpha` (halving), a fraction-to-boundary
-//!   rule on `y` and `z`, and a filter on (primal infeasibility `sum |c + y|`, barrier
+//! - forward pass: the laws from `s_0` with step `alpha` (halving from the longest step
+//!   the fraction-to-boundary rule allows along the linear model), that rule on `y` and
+//!   `z`, and a filter on (primal infeasibility `sum |c + y|`, barrier
 //!   cost `J - mu sum ln y`);
 //! - barrier update: once the KKT error of the barrier problem is below
-//!   `BARRIER_DROP * mu`, `mu` falls to `max(tol / 10, min(0.2 mu, mu^1.5))`.
+//!   `IpSettings::barrier_drop` times `mu` (10, IPOPT's `kappa_eps`), `mu` falls to
+//!   `max(tol / 10, min(0.2 mu, mu^1.5))`.
 //!
 //! Converged: `mu` and the KKT error (stationarity in `u`, `|c + y|`, `|z y - mu|`, each
 //! the largest over the stages) at most the tolerance. The iterates are not feasible
@@ -44,13 +46,14 @@ pub use super::settings::IpSettings;
 
 /// Constraints per stage.
 const NC: usize = 4;
-/// The barrier falls once the KKT error is below this multiple of `mu`.
-const BARRIER_DROP: f64 = 0.2;
 /// Filter margins (IPOPT's gamma_theta, gamma_phi).
 const GAMMA_THETA: f64 = 1e-5;
 const GAMMA_PHI: f64 = 1e-5;
 /// Filter entries kept (the oldest is dropped when full).
 const FILTER_LEN: usize = 32;
+/// Fraction to the boundary: a step keeps every slack and dual above `1 - TAU` of its
+/// value.
+const TAU: f64 = 0.99;
 /// Smallest line-search step.
 const MIN_ALPHA: f64 = 1.0 / 1048576.0;
 
@@ -125,6 +128,64 @@ fn cons(b: &StageBounds, u: &Control) -> Cons {
         cx: [neg(b.d_hi[0]), b.d_lo[0], neg(b.d_hi[1]), b.d_lo[1]],
         cxx: [-b.dd_hi_x[0], b.dd_lo_x[0], -b.dd_hi_x[1], b.dd_lo_x[1]],
     }
+}
+
+/// One constraint's slack and dual after a step `alpha` whose state deviation at the
+/// stage is `dx` (the laws of the backward pass, linearised at the nominal): `y + dy`
+/// with `dy = alpha (-r_p - c_u k) - c_u K dx - c_x dx`, and `z + alpha kz + Kz dx` with
+/// `kz = -(r_d + z ky) / y`, `Kz = -z Ky / y`. `kf` and `kbdx` are the control axis's
+/// feedforward and `K dx`.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn slack_dual(
+    c: f64,
+    cx: &[f64; 4],
+    y: f64,
+    z: f64,
+    sg: f64,
+    kf: f64,
+    kbdx: f64,
+    dx: &Vector4<f64>,
+    alpha: f64,
+    mu: f64,
+) -> (f64, f64) {
+    let rp = c + y;
+    let cdx = cx[0] * dx[0] + cx[1] * dx[1] + cx[2] * dx[2] + cx[3] * dx[3];
+    let cuk = sg * kf;
+    let cukdx = sg * kbdx;
+    let yv = y + (alpha * (-rp - cuk) - cukdx - cdx);
+    let rd = z * y - mu;
+    let ky = -rp - cuk;
+    let zv = z + alpha * (-(rd + z * ky) / y) + z * (cukdx + cdx) / y;
+    (yv, zv)
+}
+
+/// What a forward pass reads of stage `k`: the nominal's control, slacks, duals and
+/// bounds, and the backward pass's gains.
+type StageLaw<'a> = (
+    &'a Control,
+    &'a [f64; NC],
+    &'a [f64; NC],
+    &'a StageBounds,
+    &'a Vector2<f64>,
+    &'a Matrix2x4<f64>,
+);
+
+#[inline]
+fn stage_law<'a>(
+    nom: &'a Traj,
+    kff: &'a [Vector2<f64>],
+    kfb: &'a [Matrix2x4<f64>],
+    k: usize,
+) -> Option<StageLaw<'a>> {
+    Some((
+        nom.us.get(k)?,
+        nom.ys.get(k)?,
+        nom.zs.get(k)?,
+        nom.bnd.get(k)?,
+        kff.get(k)?,
+        kfb.get(k)?,
+    ))
 }
 
 /// The interior-point solver and its workspace.
@@ -262,7 +323,7 @@ impl Ipddp {
                 converged = true;
                 break;
             }
-            if (err <= BARRIER_DROP * mu || stalled) && mu > st.tol / 10.0 {
+            if (err <= st.barrier_drop * mu || stalled) && mu > st.tol / 10.0 {
                 mu = (st.tol / 10.0).max((0.2 * mu).min(mu.powf(1.5)));
                 self.filter_reset();
                 continue;
@@ -270,7 +331,10 @@ impl Ipddp {
             // Forward pass.
             let phi0 = self.nom.cost - mu * self.nom.log_y;
             let theta0 = self.nom.theta;
-            let mut alpha = 1.0;
+            // The search starts at the longest step the fraction-to-boundary rule allows
+            // along the linear model (IPOPT's `alpha_max`): exact for the duals and the
+            // `ux` constraints, first order for the corridor's.
+            let mut alpha = self.max_step(p, n, mu);
             let mut accepted = false;
             while alpha >= MIN_ALPHA {
                 rollouts += 1;
@@ -584,6 +648,59 @@ impl Ipddp {
         (true, err, dv1, dv2)
     }
 
+    /// The longest step in `(0, 1]` that keeps every slack and dual above `1 - TAU` of its
+    /// nominal value along the linear model of the last backward pass: the dynamics are
+    /// linear and the laws affine, so a trial's state deviation is `alpha d_k` with
+    /// `d_{k+1} = A d_k + B (k_k + K_k d_k)`, and its slacks and duals move by `alpha`
+    /// times the rates below (the same laws as [`Ipddp::forward`]; exact for the duals
+    /// and the `ux` constraints, first order for the corridor's `uy` bounds, which the
+    /// trial itself still checks). Saves the trials at 1, 1/2, ... that the rule rejects.
+    fn max_step(&self, p: &Params, n: usize, mu: f64) -> f64 {
+        let dt = p.dt;
+        let h = 0.5 * dt * dt;
+        let nom = &*self.nom;
+        let mut d = Vector4::zeros();
+        let mut alpha = 1.0f64;
+        for k in 0..n {
+            let Some((ub, yb, zb, bb, kf, kb)) = stage_law(nom, &self.kff[..], &self.kfb[..], k)
+            else {
+                break;
+            };
+            let du = kf + kb * d;
+            let cs = cons(bb, ub);
+            for j in 0..NC {
+                let (Some(&cj), Some(cxj), Some(&yj), Some(&zj), Some(&(ax, sg))) =
+                    (cs.c.get(j), cs.cx.get(j), yb.get(j), zb.get(j), CU.get(j))
+                else {
+                    continue;
+                };
+                // The rates per unit step: the deviation is `alpha d`.
+                let kbd = (kb.row(ax) * d)[0];
+                let (yv, zv) = slack_dual(cj, cxj, yj, zj, sg, kf[ax], kbd, &d, 1.0, mu);
+                let (dy, dz) = (yv - yj, zv - zj);
+                if dy < 0.0 {
+                    alpha = alpha.min(TAU * yj / -dy);
+                }
+                if dz < 0.0 {
+                    alpha = alpha.min(TAU * zj / -dz);
+                }
+            }
+            d = Vector4::new(
+                d[0] + dt * d[2] + h * du[0],
+                d[1] + dt * d[3] + h * du[1],
+                d[2] + dt * du[0],
+                d[3] + dt * du[1],
+            );
+        }
+        // A hair short of the limit, so that the trial's own test does not fail on the
+        // rounding of a step that lands on it.
+        if alpha < 1.0 {
+            alpha * (1.0 - 1e-9)
+        } else {
+            alpha
+        }
+    }
+
     /// One trial with step `alpha` into `self.trial`; false when the fraction-to-boundary
     /// rule fails.
     fn forward(
@@ -595,7 +712,7 @@ impl Ipddp {
         alpha: f64,
         mu: f64,
     ) -> bool {
-        let tau = 0.99f64;
+        let tau = TAU;
         let feasible = self.settings.feasible;
         let nom = &*self.nom;
         let tr = &mut *self.trial;
@@ -603,14 +720,9 @@ impl Ipddp {
             *x = *x0;
         }
         for k in 0..n {
-            let (Some(sb), Some(ub), Some(yb), Some(zb), Some(bb), Some(kf), Some(kb)) = (
+            let (Some(sb), Some((ub, yb, zb, bb, kf, kb))) = (
                 nom.xs.get(k),
-                nom.us.get(k),
-                nom.ys.get(k),
-                nom.zs.get(k),
-                nom.bnd.get(k),
-                self.kff.get(k),
-                self.kfb.get(k),
+                stage_law(nom, &self.kff[..], &self.kfb[..], k),
             ) else {
                 return false;
             };
@@ -628,17 +740,8 @@ impl Ipddp {
                 else {
                     return false;
                 };
-                let rp = cj + yj;
-                let cdx = cxj[0] * dx[0] + cxj[1] * dx[1] + cxj[2] * dx[2] + cxj[3] * dx[3];
-                // dy = -r_p - c_u du - c_x dx (the feedforward part scaled by alpha).
-                let cuk = sg * kf[ax];
-                let cukdx = sg * (kb.row(ax) * dx)[0];
-                let dy = alpha * (-rp - cuk) - cukdx - cdx;
-                let yv = yj + dy;
-                // dz = alpha kz + Kz dx with kz = -(r_d + z ky) / y, Kz = -z Ky / y.
-                let rd = zj * yj - mu;
-                let ky = -rp - cuk;
-                let zv = zj + alpha * (-(rd + zj * ky) / yj) + zj * (cukdx + cdx) / yj;
+                let kbdx = (kb.row(ax) * dx)[0];
+                let (yv, zv) = slack_dual(cj, cxj, yj, zj, sg, kf[ax], kbdx, &dx, alpha, mu);
                 if (!feasible && yv < (1.0 - tau) * yj) || zv < (1.0 - tau) * zj {
                     return false;
                 }

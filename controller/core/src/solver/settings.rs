@@ -226,6 +226,15 @@ pub struct IpSettings {
     /// start is the given controls clamped at `interior` of each bound's width inside.
     pub feasible: bool,
     pub interior: f64,
+    /// The barrier falls once the barrier problem's KKT error is at most this multiple of
+    /// `mu` (IPOPT's `kappa_eps`, 10 there and here). Each barrier level is only a step on
+    /// the way to the final `tol`, which is still met at the last one. Measured with
+    /// `corra experiment --runs 40 --seed 7 --ego point_mass --threads 1`, 0.2 -> 10, two
+    /// runs side by side: Table II's iteration p99 at N = 24 / 32 / 40 / 48 38 / 41 / 45 /
+    /// 38 -> 32 / 36 / 39 / 35, its time p99 0.51 / 0.72 / 1.04 / 1.04 -> 0.43 / 0.57 /
+    /// 0.75 / 0.88 ms on a loaded host, the warm steps at the cap at N = 48 0.050 ->
+    /// 0.043 %, the Fig. 4 deficit unchanged (0.777 m/s).
+    pub barrier_drop: f64,
 }
 
 impl Default for IpSettings {
@@ -237,6 +246,7 @@ impl Default for IpSettings {
             y_min: 1e-2,
             feasible: true,
             interior: 1e-3,
+            barrier_drop: 10.0,
         }
     }
 }
