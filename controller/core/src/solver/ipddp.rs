@@ -656,8 +656,6 @@ impl Ipddp {
     /// and the `ux` constraints, first order for the corridor's `uy` bounds, which the
     /// trial itself still checks). Saves the trials at 1, 1/2, ... that the rule rejects.
     fn max_step(&self, p: &Params, n: usize, mu: f64) -> f64 {
-        let dt = p.dt;
-        let h = 0.5 * dt * dt;
         let nom = &*self.nom;
         let mut d = Vector4::zeros();
         let mut alpha = 1.0f64;
@@ -685,12 +683,7 @@ impl Ipddp {
                     alpha = alpha.min(TAU * zj / -dz);
                 }
             }
-            d = Vector4::new(
-                d[0] + dt * d[2] + h * du[0],
-                d[1] + dt * d[3] + h * du[1],
-                d[2] + dt * du[0],
-                d[3] + dt * du[1],
-            );
+            d = Vector4::from(dynamics(p.dt, &d.into(), &[du[0], du[1]]));
         }
         // A hair short of the limit, so that the trial's own test does not fail on the
         // rounding of a step that lands on it.
@@ -712,7 +705,6 @@ impl Ipddp {
         alpha: f64,
         mu: f64,
     ) -> bool {
-        let tau = TAU;
         let feasible = self.settings.feasible;
         let nom = &*self.nom;
         let tr = &mut *self.trial;
@@ -742,7 +734,7 @@ impl Ipddp {
                 };
                 let kbdx = (kb.row(ax) * dx)[0];
                 let (yv, zv) = slack_dual(cj, cxj, yj, zj, sg, kf[ax], kbdx, &dx, alpha, mu);
-                if (!feasible && yv < (1.0 - tau) * yj) || zv < (1.0 - tau) * zj {
+                if (!feasible && yv < (1.0 - TAU) * yj) || zv < (1.0 - TAU) * zj {
                     return false;
                 }
                 if let Some(o) = ynew.get_mut(j) {
@@ -779,7 +771,7 @@ impl Ipddp {
                 let (Some(yn), Some(yb)) = (tr.ys.get(k), nom.ys.get(k)) else {
                     continue;
                 };
-                if yn.iter().zip(yb.iter()).any(|(a, b)| *a < (1.0 - tau) * b) {
+                if yn.iter().zip(yb.iter()).any(|(a, b)| *a < (1.0 - TAU) * b) {
                     return false;
                 }
             }

@@ -228,12 +228,8 @@ pub struct IpSettings {
     pub interior: f64,
     /// The barrier falls once the barrier problem's KKT error is at most this multiple of
     /// `mu` (IPOPT's `kappa_eps`, 10 there and here). Each barrier level is only a step on
-    /// the way to the final `tol`, which is still met at the last one. Measured with
-    /// `corra experiment --runs 40 --seed 7 --ego point_mass --threads 1`, 0.2 -> 10, two
-    /// runs side by side: Table II's iteration p99 at N = 24 / 32 / 40 / 48 38 / 41 / 45 /
-    /// 38 -> 32 / 36 / 39 / 35, its time p99 0.51 / 0.72 / 1.04 / 1.04 -> 0.43 / 0.57 /
-    /// 0.75 / 0.88 ms on a loaded host, the warm steps at the cap at N = 48 0.050 ->
-    /// 0.043 %, the Fig. 4 deficit unchanged (0.777 m/s).
+    /// the way to the final `tol`, which is still met at the last one (measured against
+    /// 0.2 in `docs/core.md`, interior-point polish).
     pub barrier_drop: f64,
 }
 
