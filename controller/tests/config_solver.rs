@@ -192,3 +192,20 @@ fn the_warm_polish_tolerance_reaches_the_solver_and_bad_ones_are_refused_naming_
         .to_string();
     assert!(msg.contains("solver.interior_point_mu0"), "{msg}");
 }
+
+#[test]
+fn the_warm_polish_barrier_key_reaches_the_solver_and_a_bad_value_is_refused_naming_it() {
+    let d = controller::Params::from_config(&Config::default()).solver;
+    assert!(
+        d.polish_warm_probing,
+        "probing is the default in warm steps"
+    );
+    assert!(!d.ip.probing, "the cold polish keeps the levels");
+    let c = Config::from_toml_str("[solver]\ninterior_point_warm_probing = false\n", "p.toml")
+        .expect("a boolean is valid");
+    let s = controller::Params::from_config(&c).solver;
+    assert!(!s.polish_warm_probing);
+    assert_eq!(s.ip, d.ip, "the key sets only its own field");
+    let msg = err_of("[solver]\ninterior_point_warm_probing = 1\n").to_string();
+    assert!(msg.contains("interior_point_warm_probing"), "{msg}");
+}

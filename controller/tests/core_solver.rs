@@ -1454,8 +1454,8 @@ fn replay_two(a: &Params, b: &Params, from: usize) -> Replay {
 
 /// A warm step's polish stops at `polish_warm_tol` (1e-6), not at the cold steps' `ip.tol`
 /// (1e-8): on the replayed closed stretch (`closed_stretch_drive`) no more warm steps end
-/// at the iteration cap than with 1e-8 (0 against 0 with the barrier falling at 10 `mu`;
-/// 0 against 1 at 0.2 `mu`) and fewer iterations are spent, every step's plan is
+/// at the iteration cap than with 1e-8 (0 against 11 with the warm barrier by probing, 0
+/// against 0 by levels falling at 10 `mu`) and fewer iterations are spent, every step's plan is
 /// honest, and where both end converged the costs agree to 1e-6 in the geometric mean and
 /// 1e-4 at worst. The cold step keeps `ip.tol`: both runs are the same there.
 #[test]
@@ -1489,7 +1489,9 @@ fn warm_polish_stops_at_its_own_tolerance_with_fewer_capped_steps() {
 /// final tolerance is the same).
 #[test]
 fn polish_barrier_falls_at_ipopts_kkt_multiple_in_fewer_iterations() {
-    let p = shipped_params();
+    // The levels are the cold polish's barrier; the warm polish's probing is off here.
+    let mut p = shipped_params();
+    p.solver.polish_warm_probing = false;
     assert_eq!(p.solver.ip.barrier_drop, 10.0);
     let mut q = p;
     q.solver.ip.barrier_drop = 0.2;
@@ -1504,6 +1506,34 @@ fn polish_barrier_falls_at_ipopts_kkt_multiple_in_fewer_iterations() {
     assert!(both > 0);
     assert!(it_l < it_s, "iterations {it_l} against {it_s}");
     assert!(capped_l <= capped_s, "{capped_l} against {capped_s}");
+    assert!((gmean - 1.0).abs() <= 1e-6, "geometric mean {gmean}");
+    assert!(worst <= 1e-4, "worst {worst}");
+}
+
+/// A warm step's polish sets its barrier by probing (`polish_warm_probing`, the default):
+/// on the replayed closed stretch (`closed_stretch_drive`) the warm steps spend fewer
+/// iterations than with the barrier by levels, end at the cap no more often, every plan
+/// is honest, and where both end converged the costs agree to 1e-6 in the geometric mean
+/// and 1e-4 at worst. The cold step keeps the levels: both runs are the same there.
+#[test]
+fn warm_polish_barrier_by_probing_takes_fewer_iterations() {
+    let p = shipped_params();
+    assert!(p.solver.polish_warm_probing);
+    assert!(!p.solver.ip.probing);
+    let mut q = p;
+    q.solver.polish_warm_probing = false;
+    let r = replay_two(&p, &q, 1);
+    let ([it_p, it_l], [capped_p, capped_l]) = (r.iterations, r.capped);
+    let (gmean, worst, both) = (r.gmean, r.worst, r.both);
+    eprintln!(
+        "warm polish by probing against levels: iterations {it_p} against {it_l}, at the \
+         cap {capped_p} against {capped_l}; cost ratio where both converged ({both}): \
+         geometric mean {gmean:.9}, worst {worst:.2e}"
+    );
+    assert_eq!(r.first[0], r.first[1], "the cold step");
+    assert!(both > 0);
+    assert!(it_p < it_l, "iterations {it_p} against {it_l}");
+    assert!(capped_p <= capped_l, "{capped_p} against {capped_l}");
     assert!((gmean - 1.0).abs() <= 1e-6, "geometric mean {gmean}");
     assert!(worst <= 1e-4, "worst {worst}");
 }

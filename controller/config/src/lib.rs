@@ -399,6 +399,10 @@ pub struct SolverConfig {
     /// Where its start is clamped inside each bound, as a share of the bound's width
     /// (`IpSettings::interior`).
     pub interior_point_interior: f64,
+    /// Its barrier in warm MPC steps set at every iteration from the affine-scaling step
+    /// (`SolverSettings::polish_warm_probing`, default true); false: by levels, as in
+    /// cold steps.
+    pub interior_point_warm_probing: bool,
     /// Cold MPC steps start from `mpc::corridor_start` instead of zero controls
     /// (`Mpc::cold_start`, default false; the measured reason is given there).
     pub cold_start_from_corridor: bool,
@@ -441,6 +445,7 @@ impl Default for SolverConfig {
             interior_point_tolerance: 1e-8,
             interior_point_warm_tolerance: 1e-6,
             interior_point_interior: 1e-3,
+            interior_point_warm_probing: true,
             cold_start_from_corridor: false,
             warm_start_from_policy: false,
         }

@@ -31,6 +31,10 @@ use crate::ipddp::Ipddp;
 use crate::problem::{Control, Obstacle, Params, State};
 use shm_types::MAX_HORIZON;
 
+/// The share of the capped plan's cost by which a converged polish's plan may exceed it
+/// and still replace it ([`Mpc::step`]; the warm polish's own tolerance is 1e-6).
+const POLISH_COST_SLACK: f64 = 1e-6;
+
 pub use crate::solution::{Clock, NoClock, Plan, SolveInfo, SolveStatus};
 
 /// The shift, in stages, of a warm MPC step `elapsed_s` after a plan of `prev_n` stages:
@@ -483,6 +487,13 @@ impl Mpc {
             } else {
                 p.solver.ip.tol
             };
+            // A warm step's polish sets its barrier by probing (`polish_warm_probing`),
+            // a cold one by `ip.probing` (levels by default): `docs/core.md`.
+            self.ip.settings.probing = if warm {
+                p.solver.polish_warm_probing
+            } else {
+                p.solver.ip.probing
+            };
             self.polish_capped(&p, ego, n, clock, t_step, &mut info);
         }
         std::mem::swap(&mut self.plan, &mut *self.scratch);
@@ -516,7 +527,18 @@ impl Mpc {
         );
         info.iterations = info.iterations.saturating_add(r.iterations);
         info.solve_ns = clock.now_ns().saturating_sub(t_step);
-        if r.started && r.crossed.is_none() && r.cost.is_finite() && r.cost <= info.cost {
+        // A converged polish ends about `mu / z` inside its active bounds, so its cost may
+        // lie a hair above that of the capped plan, which rides them: with the DDP of warm
+        // steps stopped after 3 iterations (`corra experiment --runs 40 --seed 7`), 2105
+        // converged polishes were above the capped plan's cost, by 3.7e-9 of it at the
+        // median and 3.4e-8 at p90. Such a plan is the answer to the tolerance and
+        // replaces the capped one within `POLISH_COST_SLACK` of its cost.
+        let slack = if r.converged {
+            POLISH_COST_SLACK * info.cost.abs()
+        } else {
+            0.0
+        };
+        if r.started && r.crossed.is_none() && r.cost.is_finite() && r.cost <= info.cost + slack {
             std::mem::swap(&mut self.scratch, &mut self.ip_plan);
             info.cost = r.cost;
             if r.converged {

@@ -233,6 +233,7 @@ mod from_config {
                 curvature_any_alpha: c.curvature_after_any_step,
                 follow_bounds: c.follow_bounds,
                 polish_warm_tol: c.interior_point_warm_tolerance,
+                polish_warm_probing: c.interior_point_warm_probing,
                 ip: crate::solver::IpSettings {
                     mu0: c.interior_point_mu0,
                     tol: c.interior_point_tolerance,

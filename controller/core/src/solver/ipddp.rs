@@ -14,7 +14,13 @@
 //!   the fraction-to-boundary rule allows along the linear model), that rule on `y` and
 //!   `z`, and a filter on (primal infeasibility `sum |c + y|`, barrier
 //!   cost `J - mu sum ln y`);
-//! - barrier update: once the KKT error of the barrier problem is below
+//! - barrier update (`IpSettings::probing`, the default): at every iteration from the
+//!   affine-scaling step (Mehrotra's probing): `mu = sigma mu_c`, `mu_c` the mean
+//!   complementarity, `sigma = (mu_aff / mu_c)^3` with `mu_aff` the mean complementarity
+//!   after the longest step to the boundary along the `mu = 0` step, at most the last
+//!   `mu` and at least `tol / 10`. The backward pass is affine in `mu` (only the linear
+//!   terms of the perturbed complementarity hold it), so one pass gives the feedforward
+//!   for any `mu`. Without probing: once the KKT error of the barrier problem is below
 //!   `IpSettings::barrier_drop` times `mu` (10, IPOPT's `kappa_eps`), `mu` falls to
 //!   `max(tol / 10, min(0.2 mu, mu^1.5))`.
 //!
@@ -197,6 +203,11 @@ pub struct Ipddp {
     nom: Box<Traj>,
     trial: Box<Traj>,
     kff: Box<[Vector2<f64>; MAX_HORIZON]>,
+    /// The feedforward's parts: `k(mu) = k0 + mu k1` (the backward pass is affine in `mu`).
+    kff0: Box<[Vector2<f64>; MAX_HORIZON]>,
+    kff1: Box<[Vector2<f64>; MAX_HORIZON]>,
+    /// `dv1(mu) = dv[0] + mu dv[1] + mu^2 dv[2]`.
+    dv: [f64; 3],
     kfb: Box<[Matrix2x4<f64>; MAX_HORIZON]>,
     filter: [(f64, f64); FILTER_LEN],
     filter_n: usize,
@@ -219,6 +230,9 @@ impl Ipddp {
             nom: Box::default(),
             trial: Box::default(),
             kff: Box::new([Vector2::zeros(); MAX_HORIZON]),
+            kff0: Box::new([Vector2::zeros(); MAX_HORIZON]),
+            kff1: Box::new([Vector2::zeros(); MAX_HORIZON]),
+            dv: [0.0; 3],
             kfb: Box::new([Matrix2x4::zeros(); MAX_HORIZON]),
             filter: [(0.0, 0.0); FILTER_LEN],
             filter_n: 0,
@@ -298,7 +312,7 @@ impl Ipddp {
             }
             // Backward pass, raising the regularisation until every Q_uu is positive
             // definite.
-            let (ok, err, dv1, _dv2) = loop {
+            let (ok, err, mut dv1, _dv2) = loop {
                 let r = self.backward(p, n, mu, reg);
                 if r.0 {
                     break r;
@@ -323,7 +337,20 @@ impl Ipddp {
                 converged = true;
                 break;
             }
-            if (err <= st.barrier_drop * mu || stalled) && mu > st.tol / 10.0 {
+            if st.probing && st.feasible {
+                // The barrier from the affine-scaling step (Mehrotra's probing, as in
+                // IPOPT's adaptive `mu`): the step at `mu = 0` along the linear model, the
+                // mean complementarity `mu_aff` after the longest step to the boundary
+                // along it, and `mu = sigma mu_c` with `sigma = (mu_aff / mu_c)^3`, `mu_c`
+                // the mean complementarity now; never above the last `mu`, never below
+                // `tol / 10`. The backward pass is affine in `mu`, so both steps come from
+                // the one pass above (`Ipddp::set_mu`).
+                self.set_mu(n, 0.0);
+                let (mu_c, mu_aff) = self.affine_mu(p, n);
+                let sigma = (mu_aff / mu_c).clamp(0.0, 1.0).powi(3);
+                mu = (st.tol / 10.0).max(sigma * mu_c).min(mu);
+                dv1 = self.set_mu(n, mu);
+            } else if (err <= st.barrier_drop * mu || stalled) && mu > st.tol / 10.0 {
                 mu = (st.tol / 10.0).max((0.2 * mu).min(mu.powf(1.5)));
                 self.filter_reset();
                 continue;
@@ -558,17 +585,23 @@ impl Ipddp {
         let bm = Matrix4x2::new(h, 0.0, 0.0, h, dt, 0.0, 0.0, dt);
         let t = &*self.nom;
         let xn = t.xs.get(n).copied().unwrap_or([0.0; 4]);
-        let mut vx = Vector4::new(
+        // The value function's gradient in two parts, `V_x = V_x0 + mu V_x1`: `mu` enters
+        // the pass only through the perturbed complementarity's `mu / y` terms of the
+        // linear coefficients; the quadratic ones and so the feedback gains do not depend
+        // on it.
+        let mut vx0 = Vector4::new(
             0.0,
             0.0,
             p.w_terminal_vx * (xn[2] - p.vdx),
             p.w_terminal_vy * (xn[3] - p.vdy),
         );
+        let mut vx1 = Vector4::zeros();
         let mut vxx =
             Matrix4::from_diagonal(&Vector4::new(0.0, 0.0, p.w_terminal_vx, p.w_terminal_vy));
         let mut err = 0.0f64;
         self.err_comp = 0.0;
-        let (mut dv1, mut dv2) = (0.0, 0.0);
+        let mut dv = [0.0f64; 3];
+        let mut dv2 = 0.0;
         for k in (0..n).rev() {
             let (Some(s), Some(u), Some(b), Some(y), Some(z)) = (
                 t.xs.get(k),
@@ -577,14 +610,15 @@ impl Ipddp {
                 t.ys.get(k),
                 t.zs.get(k),
             ) else {
-                return (false, err, dv1, dv2);
+                return (false, err, 0.0, dv2);
             };
             let cs = cons(b, u);
             let lx = Vector4::new(0.0, 0.0, p.w_vx * (s[2] - p.vdx), p.w_vy * (s[3] - p.vdy));
             let lu = Vector2::new(p.w_ux * u[0], p.w_uy * u[1]);
-            let at_vx = a.transpose() * vx;
-            let mut qx = lx + at_vx;
-            let mut qu = lu + bm.transpose() * vx;
+            let mut qx0 = lx + a.transpose() * vx0;
+            let mut qu0 = lu + bm.transpose() * vx0;
+            let mut qx1 = a.transpose() * vx1;
+            let mut qu1 = bm.transpose() * vx1;
             let vxx_a = vxx * a;
             let mut qxx = a.transpose() * vxx_a;
             qxx[(2, 2)] += p.w_vx;
@@ -594,7 +628,7 @@ impl Ipddp {
             quu[(1, 1)] += p.w_uy;
             let mut qux = bm.transpose() * vxx_a;
             // The Lagrangian's gradient (for the KKT error) and the constraints' terms.
-            let mut lag_u = qu;
+            let mut lag_u = lu + bm.transpose() * (vx0 + vx1 * mu);
             for j in 0..NC {
                 let (Some(&cj), Some(cxj), Some(&cxxj), Some(&yj), Some(&zj), Some(&(ax, sg))) = (
                     cs.c.get(j),
@@ -608,19 +642,23 @@ impl Ipddp {
                 };
                 let cxv = Vector4::new(cxj[0], cxj[1], cxj[2], cxj[3]);
                 lag_u[ax] += sg * zj;
-                qx += cxv * zj;
-                qu[ax] += sg * zj;
+                qx0 += cxv * zj;
+                qu0[ax] += sg * zj;
                 qxx[(0, 0)] += zj * cxxj;
                 let rp = cj + yj;
                 let rd = zj * yj - mu;
                 err = err.max(rp.abs()).max(rd.abs());
                 self.err_comp = self.err_comp.max(rd.abs());
                 let sigma = zj / yj;
-                let rhat = (zj * rp - rd) / yj;
+                // rhat = (z rp - (z y - mu)) / y, in its parts.
+                let rhat0 = (zj * rp - zj * yj) / yj;
+                let rhat1 = 1.0 / yj;
                 // Q^_u += c_u' rhat, Q^_x += c_x' rhat, Q^_uu += sigma c_u c_u',
                 // Q^_ux += sigma c_u c_x', Q^_xx += sigma c_x c_x'.
-                qu[ax] += sg * rhat;
-                qx += cxv * rhat;
+                qu0[ax] += sg * rhat0;
+                qx0 += cxv * rhat0;
+                qu1[ax] += sg * rhat1;
+                qx1 += cxv * rhat1;
                 quu[(ax, ax)] += sigma;
                 for i in 0..4 {
                     qux[(ax, i)] += sigma * sg * cxv[i];
@@ -631,21 +669,49 @@ impl Ipddp {
             quu[(0, 0)] += reg;
             quu[(1, 1)] += reg;
             let Some(ch) = quu.cholesky() else {
-                return (false, err, dv1, dv2);
+                return (false, err, 0.0, dv2);
             };
-            let kf = -ch.solve(&qu);
+            let kf0 = -ch.solve(&qu0);
+            let kf1 = -ch.solve(&qu1);
             let kb = -ch.solve(&qux);
-            dv1 += kf.dot(&qu);
+            dv[0] += kf0.dot(&qu0);
+            dv[1] += kf0.dot(&qu1) + kf1.dot(&qu0);
+            dv[2] += kf1.dot(&qu1);
+            let kf = kf0 + kf1 * mu;
             dv2 += 0.5 * kf.dot(&(quu * kf));
-            vx = qx + kb.transpose() * (quu * kf) + kb.transpose() * qu + qux.transpose() * kf;
-            let m = qxx + kb.transpose() * quu * kb + kb.transpose() * qux + qux.transpose() * kb;
+            let kbt_quu = kb.transpose() * quu;
+            vx0 = qx0 + kbt_quu * kf0 + kb.transpose() * qu0 + qux.transpose() * kf0;
+            vx1 = qx1 + kbt_quu * kf1 + kb.transpose() * qu1 + qux.transpose() * kf1;
+            let m = qxx + kbt_quu * kb + kb.transpose() * qux + qux.transpose() * kb;
             vxx = 0.5 * (m + m.transpose());
-            if let (Some(kk), Some(kkb)) = (self.kff.get_mut(k), self.kfb.get_mut(k)) {
-                *kk = kf;
+            if let (Some(k0), Some(k1), Some(kkb)) = (
+                self.kff0.get_mut(k),
+                self.kff1.get_mut(k),
+                self.kfb.get_mut(k),
+            ) {
+                *k0 = kf0;
+                *k1 = kf1;
                 *kkb = kb;
             }
         }
+        self.dv = dv;
+        let dv1 = self.set_mu(n, mu);
         (true, err, dv1, dv2)
+    }
+
+    /// Writes the feedforward for barrier `mu` from its parts; returns the expected
+    /// first-order change of the barrier cost along that step.
+    fn set_mu(&mut self, n: usize, mu: f64) -> f64 {
+        for ((k, k0), k1) in self
+            .kff
+            .iter_mut()
+            .zip(self.kff0.iter())
+            .zip(self.kff1.iter())
+            .take(n)
+        {
+            *k = k0 + k1 * mu;
+        }
+        self.dv[0] + mu * (self.dv[1] + mu * self.dv[2])
     }
 
     /// The longest step in `(0, 1]` that keeps every slack and dual above `1 - TAU` of its
@@ -656,9 +722,31 @@ impl Ipddp {
     /// and the `ux` constraints, first order for the corridor's `uy` bounds, which the
     /// trial itself still checks). Saves the trials at 1, 1/2, ... that the rule rejects.
     fn max_step(&self, p: &Params, n: usize, mu: f64) -> f64 {
+        let mut alpha = 1.0f64;
+        self.model_rates(p, n, mu, |y, z, dy, dz| {
+            if dy < 0.0 {
+                alpha = alpha.min(TAU * y / -dy);
+            }
+            if dz < 0.0 {
+                alpha = alpha.min(TAU * z / -dz);
+            }
+        });
+        // A hair short of the limit, so that the trial's own test does not fail on the
+        // rounding of a step that lands on it.
+        if alpha < 1.0 {
+            alpha * (1.0 - 1e-9)
+        } else {
+            alpha
+        }
+    }
+
+    /// Runs the linear model of the last backward pass's laws (the feedforward in `kff`)
+    /// over the stages and calls `f(y, z, dy, dz)` for every constraint: its nominal
+    /// slack and dual and their rates per unit step (the state deviation is `alpha d_k`
+    /// with `d_{k+1} = A d_k + B (k_k + K_k d_k)`), `mu` the barrier of the dual law.
+    fn model_rates(&self, p: &Params, n: usize, mu: f64, mut f: impl FnMut(f64, f64, f64, f64)) {
         let nom = &*self.nom;
         let mut d = Vector4::zeros();
-        let mut alpha = 1.0f64;
         for k in 0..n {
             let Some((ub, yb, zb, bb, kf, kb)) = stage_law(nom, &self.kff[..], &self.kfb[..], k)
             else {
@@ -675,23 +763,35 @@ impl Ipddp {
                 // The rates per unit step: the deviation is `alpha d`.
                 let kbd = (kb.row(ax) * d)[0];
                 let (yv, zv) = slack_dual(cj, cxj, yj, zj, sg, kf[ax], kbd, &d, 1.0, mu);
-                let (dy, dz) = (yv - yj, zv - zj);
-                if dy < 0.0 {
-                    alpha = alpha.min(TAU * yj / -dy);
-                }
-                if dz < 0.0 {
-                    alpha = alpha.min(TAU * zj / -dz);
-                }
+                f(yj, zj, yv - yj, zv - zj);
             }
             d = Vector4::from(dynamics(p.dt, &d.into(), &[du[0], du[1]]));
         }
-        // A hair short of the limit, so that the trial's own test does not fail on the
-        // rounding of a step that lands on it.
-        if alpha < 1.0 {
-            alpha * (1.0 - 1e-9)
-        } else {
-            alpha
-        }
+    }
+
+    /// The mean complementarity `y z` over the stages' constraints now, and after the
+    /// longest step in `(0, 1]` to the boundary (no fraction kept) along the linear model
+    /// of the feedforward in `kff` (set for `mu = 0` by the caller: the affine-scaling
+    /// step). Two passes of [`Ipddp::model_rates`]: the step, then the complementarity
+    /// at it.
+    fn affine_mu(&self, p: &Params, n: usize) -> (f64, f64) {
+        let mut alpha = 1.0f64;
+        self.model_rates(p, n, 0.0, |y, z, dy, dz| {
+            if dy < 0.0 {
+                alpha = alpha.min(y / -dy);
+            }
+            if dz < 0.0 {
+                alpha = alpha.min(z / -dz);
+            }
+        });
+        let (mut now, mut after, mut count) = (0.0f64, 0.0f64, 0.0f64);
+        self.model_rates(p, n, 0.0, |y, z, dy, dz| {
+            now += y * z;
+            after += (y + alpha * dy) * (z + alpha * dz);
+            count += 1.0;
+        });
+        let count = count.max(1.0);
+        (now / count, after / count)
     }
 
     /// One trial with step `alpha` into `self.trial`; false when the fraction-to-boundary

@@ -173,6 +173,12 @@ pub struct SolverSettings {
     /// of the polishes (N = 24-48) did not reach 1e-8 within the warm cap (`docs/core.md`,
     /// interior-point polish).
     pub polish_warm_tol: f64,
+    /// The warm MPC steps' polish sets its barrier by probing (`IpSettings::probing`;
+    /// [`crate::mpc::Mpc::step`] sets it per step, cold steps keep `ip.probing`). From the
+    /// stalled DDP plan of a warm step it takes about half the iterations of the barrier
+    /// by levels; from the phase-1 starts of the reference set it left two problems
+    /// unconverged in 200 iterations (`docs/core.md`, interior-point polish).
+    pub polish_warm_probing: bool,
     /// The interior-point solver's settings (its iteration cap and, by
     /// [`SolverSettings::polish_warm_tol`], its tolerance are set per step by
     /// [`crate::mpc::Mpc::step`]).
@@ -204,6 +210,7 @@ impl Default for SolverSettings {
             edge_ties: true,
             stop_decrease: STOP_DECREASE,
             polish_warm_tol: POLISH_WARM_TOL,
+            polish_warm_probing: true,
             ip: IpSettings::default(),
         }
     }
@@ -231,6 +238,11 @@ pub struct IpSettings {
     /// the way to the final `tol`, which is still met at the last one (measured against
     /// 0.2 in `docs/core.md`, interior-point polish).
     pub barrier_drop: f64,
+    /// The barrier is set at every iteration from the affine-scaling step (Mehrotra's
+    /// probing, `docs/core.md`, interior-point polish) instead of falling by levels
+    /// (`barrier_drop`). Off by default (the cold polish and the solver on its own); the
+    /// warm polish's is `SolverSettings::polish_warm_probing`.
+    pub probing: bool,
 }
 
 impl Default for IpSettings {
@@ -243,6 +255,7 @@ impl Default for IpSettings {
             feasible: true,
             interior: 1e-3,
             barrier_drop: 10.0,
+            probing: false,
         }
     }
 }
