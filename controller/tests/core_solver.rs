@@ -1232,7 +1232,7 @@ fn corridor_edges_keep_crossing_warm_starts_feasible() {
     );
 }
 
-/// The stop of stalled warm solves (`SolverSettings::stall_patience`, default 3): on the
+/// The stop of stalled warm solves (`SolverSettings::stall_patience`, default 1): on the
 /// same states (the MPC without it is a shadow fed the states the one with it drives),
 /// some warm solves stop stalled, the MPC with the stop spends fewer iterations in all,
 /// every plan of both is a consistent clamped rollout with an honest status

@@ -420,7 +420,7 @@ impl Default for SolverConfig {
             active_set_sweeps: 48,
             carry_active_set: true,
             infeasible_patience: 4,
-            stall_patience: 3,
+            stall_patience: 1,
             stop_crossed_on_failed_search: true,
             corridor_edges: true,
             edge_ties: true,

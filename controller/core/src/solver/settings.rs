@@ -29,7 +29,7 @@ pub const MU_CONVERGED: f64 = 1e-3;
 /// Default of [`SolverSettings::infeasible_patience`].
 pub const INFEASIBLE_PATIENCE: u32 = 4;
 /// Default of [`SolverSettings::stall_patience`].
-pub const STALL_PATIENCE: u32 = 3;
+pub const STALL_PATIENCE: u32 = 1;
 /// Default of [`SolverSettings::stop_decrease`].
 pub const STOP_DECREASE: f64 = 1e-3;
 /// Default [`SolverSettings::polish_warm_tol`].
