@@ -14,7 +14,8 @@
 //!   the fraction-to-boundary rule allows along the linear model), that rule on `y` and
 //!   `z`, and a filter on (primal infeasibility `sum |c + y|`, barrier
 //!   cost `J - mu sum ln y`);
-//! - barrier update (`IpSettings::probing`, the default): at every iteration from the
+//! - barrier update with `IpSettings::probing` (set by the MPC for warm steps,
+//!   `SolverSettings::polish_warm_probing`; off by default here): at every iteration from the
 //!   affine-scaling step (Mehrotra's probing): `mu = sigma mu_c`, `mu_c` the mean
 //!   complementarity, `sigma = (mu_aff / mu_c)^3` with `mu_aff` the mean complementarity
 //!   after the longest step to the boundary along the `mu = 0` step, at most the last
