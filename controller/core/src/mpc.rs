@@ -31,8 +31,8 @@ use crate::ipddp::Ipddp;
 use crate::problem::{Control, Obstacle, Params, State};
 use shm_types::MAX_HORIZON;
 
-/// The share of the capped plan's cost by which a converged polish's plan may exceed it
-/// and still replace it ([`Mpc::step`]; the warm polish's own tolerance is 1e-6).
+/// The share of the capped plan's cost by which a converged polish's plan (warm or cold)
+/// may exceed it and still replace it (`Mpc::polish_capped`).
 const POLISH_COST_SLACK: f64 = 1e-6;
 
 pub use crate::solution::{Clock, NoClock, Plan, SolveInfo, SolveStatus};
@@ -269,7 +269,8 @@ pub struct Mpc {
     pub certify_warm: bool,
     /// Whether a solve that stops at the iteration cap is continued by the interior-point
     /// solver ([`crate::ipddp`]) from its plan, within what is left of the time budget;
-    /// its plan replaces the capped one when it is cheaper (default true).
+    /// its plan replaces the capped one when it is cheaper, or when it converged and costs
+    /// at most [`POLISH_COST_SLACK`] of the capped plan's cost more (default true).
     pub polish: bool,
     /// A warm step that ends crossed is solved again as a cold one (config
     /// `solver.cold_retry`).
@@ -502,9 +503,10 @@ impl Mpc {
     }
 
     /// Continues a capped solve (its plan in `scratch`) with the interior-point solver,
-    /// within what is left of the time budget since `t_step`; a cheaper plan that
-    /// crosses no bound replaces the capped one, and `Converged` is reported when the
-    /// interior-point solve converged.
+    /// within what is left of the time budget since `t_step`; a plan that crosses no bound
+    /// and is cheaper (or converged and within [`POLISH_COST_SLACK`] of the capped plan's
+    /// cost) replaces the capped one, and `Converged` is reported when the interior-point
+    /// solve converged.
     fn polish_capped(
         &mut self,
         p: &Params,
@@ -528,8 +530,9 @@ impl Mpc {
         info.iterations = info.iterations.saturating_add(r.iterations);
         info.solve_ns = clock.now_ns().saturating_sub(t_step);
         // A converged polish ends about `mu / z` inside its active bounds, so its cost may
-        // lie a hair above that of the capped plan, which rides them: with the DDP of warm
-        // steps stopped after 3 iterations (`corra experiment --runs 40 --seed 7`), 2105
+        // lie a hair above that of the capped plan, which rides them. Counted with a
+        // diagnostic print (not kept) in a variant whose warm DDP stopped after 3
+        // iterations (`corra experiment --runs 40 --seed 7 --ego point_mass`): 2105
         // converged polishes were above the capped plan's cost, by 3.7e-9 of it at the
         // median and 3.4e-8 at p90. Such a plan is the answer to the tolerance and
         // replaces the capped one within `POLISH_COST_SLACK` of its cost.

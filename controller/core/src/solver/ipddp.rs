@@ -348,7 +348,11 @@ impl Ipddp {
                 // the one pass above (`Ipddp::set_mu`).
                 self.set_mu(n, 0.0);
                 let (mu_c, mu_aff) = self.affine_mu(p, n);
-                let sigma = (mu_aff / mu_c).clamp(0.0, 1.0).powi(3);
+                let sigma = if mu_c > 0.0 {
+                    (mu_aff / mu_c).clamp(0.0, 1.0).powi(3)
+                } else {
+                    0.0
+                };
                 mu = (st.tol / 10.0).max(sigma * mu_c).min(mu);
                 dv1 = self.set_mu(n, mu);
             } else if (err <= st.barrier_drop * mu || stalled) && mu > st.tol / 10.0 {

@@ -240,8 +240,9 @@ pub struct IpSettings {
     pub barrier_drop: f64,
     /// The barrier is set at every iteration from the affine-scaling step (Mehrotra's
     /// probing, `docs/core.md`, interior-point polish) instead of falling by levels
-    /// (`barrier_drop`). Off by default (the cold polish and the solver on its own); the
-    /// warm polish's is `SolverSettings::polish_warm_probing`.
+    /// (`barrier_drop`). Only in the feasible variant (`feasible`; the other keeps the
+    /// levels). Off by default (the cold polish and the solver on its own); the warm
+    /// polish's is `SolverSettings::polish_warm_probing`.
     pub probing: bool,
 }
 
