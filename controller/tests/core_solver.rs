@@ -1413,6 +1413,26 @@ struct Replay {
     first: [SolveInfo; 2],
 }
 
+impl Replay {
+    /// Prints the comparison and asserts that the first MPC spent fewer iterations, ended
+    /// at the cap no more often, and where both converged agreed in cost to 1e-6 in the
+    /// geometric mean and 1e-4 at worst.
+    fn assert_fewer_iterations_same_costs(&self, what: &str) {
+        let ([it_a, it_b], [capped_a, capped_b]) = (self.iterations, self.capped);
+        let (gmean, worst, both) = (self.gmean, self.worst, self.both);
+        eprintln!(
+            "{what}: iterations {it_a} against {it_b}, at the cap {capped_a} against \
+             {capped_b}; cost ratio where both converged ({both}): geometric mean \
+             {gmean:.9}, worst {worst:.2e}"
+        );
+        assert!(both > 0);
+        assert!(it_a < it_b, "iterations {it_a} against {it_b}");
+        assert!(capped_a <= capped_b, "{capped_a} against {capped_b}");
+        assert!((gmean - 1.0).abs() <= 1e-6, "geometric mean {gmean}");
+        assert!(worst <= 1e-4, "worst {worst}");
+    }
+}
+
 /// Replays `closed_stretch_drive` through an MPC with `a` and one with `b` (step 0 cold,
 /// the rest warm), checks every plan of the first honest, and counts the steps from
 /// `from` on.
@@ -1466,19 +1486,8 @@ fn warm_polish_stops_at_its_own_tolerance_with_fewer_capped_steps() {
     let mut q = p;
     q.solver.polish_warm_tol = p.solver.ip.tol;
     let r = replay_two(&p, &q, 1);
-    let ([it_w, it_c], [capped_w, capped_c]) = (r.iterations, r.capped);
-    let (gmean, worst, both) = (r.gmean, r.worst, r.both);
-    eprintln!(
-        "warm steps at the cap: {capped_w} (polish to 1e-6) against {capped_c} (1e-8), \
-         iterations {it_w} against {it_c}; cost ratio where both converged ({both}): \
-         geometric mean {gmean:.9}, worst {worst:.2e}"
-    );
     assert_eq!(r.first[0], r.first[1], "the cold step");
-    assert!(both > 0);
-    assert!(capped_w <= capped_c, "{capped_w} against {capped_c}");
-    assert!(it_w < it_c, "iterations {it_w} against {it_c}");
-    assert!((gmean - 1.0).abs() <= 1e-6, "geometric mean {gmean}");
-    assert!(worst <= 1e-4, "worst {worst}");
+    r.assert_fewer_iterations_same_costs("warm polish to 1e-6 against 1e-8");
 }
 
 /// The polish's barrier falls once the KKT error is at most `barrier_drop` (10, IPOPT's
@@ -1496,18 +1505,7 @@ fn polish_barrier_falls_at_ipopts_kkt_multiple_in_fewer_iterations() {
     let mut q = p;
     q.solver.ip.barrier_drop = 0.2;
     let r = replay_two(&p, &q, 0);
-    let ([it_l, it_s], [capped_l, capped_s]) = (r.iterations, r.capped);
-    let (gmean, worst, both) = (r.gmean, r.worst, r.both);
-    eprintln!(
-        "barrier drop 10 against 0.2: iterations {it_l} against {it_s}, at the cap \
-         {capped_l} against {capped_s}; cost ratio where both converged ({both}): \
-         geometric mean {gmean:.9}, worst {worst:.2e}"
-    );
-    assert!(both > 0);
-    assert!(it_l < it_s, "iterations {it_l} against {it_s}");
-    assert!(capped_l <= capped_s, "{capped_l} against {capped_s}");
-    assert!((gmean - 1.0).abs() <= 1e-6, "geometric mean {gmean}");
-    assert!(worst <= 1e-4, "worst {worst}");
+    r.assert_fewer_iterations_same_costs("barrier drop 10 against 0.2");
 }
 
 /// A warm step's polish sets its barrier by probing (`polish_warm_probing`, the default):
@@ -1523,17 +1521,6 @@ fn warm_polish_barrier_by_probing_takes_fewer_iterations() {
     let mut q = p;
     q.solver.polish_warm_probing = false;
     let r = replay_two(&p, &q, 1);
-    let ([it_p, it_l], [capped_p, capped_l]) = (r.iterations, r.capped);
-    let (gmean, worst, both) = (r.gmean, r.worst, r.both);
-    eprintln!(
-        "warm polish by probing against levels: iterations {it_p} against {it_l}, at the \
-         cap {capped_p} against {capped_l}; cost ratio where both converged ({both}): \
-         geometric mean {gmean:.9}, worst {worst:.2e}"
-    );
     assert_eq!(r.first[0], r.first[1], "the cold step");
-    assert!(both > 0);
-    assert!(it_p < it_l, "iterations {it_p} against {it_l}");
-    assert!(capped_p <= capped_l, "{capped_p} against {capped_l}");
-    assert!((gmean - 1.0).abs() <= 1e-6, "geometric mean {gmean}");
-    assert!(worst <= 1e-4, "worst {worst}");
+    r.assert_fewer_iterations_same_costs("warm polish by probing against levels");
 }

@@ -469,31 +469,31 @@ impl Mpc {
             }
         }
         if self.polish && info.status == SolveStatus::IterationCap {
-            // A warm step's polish has the solve's iteration cap; a cold one (no plan to
-            // follow, and rare in the closed loop) four times that. Measured with `corra
-            // bench --horizons 48 --obstacles 9 --no-budget`: cold solves at the cap 4.0 %
-            // with the solve's cap, 1.0 % with four times it.
-            self.ip.settings.max_iterations = if warm {
-                p.max_iterations
+            // The polish's settings per step, warm or cold:
+            // - the iteration cap: the solve's in a warm step; four times it in a cold one
+            //   (no plan to follow, and rare in the closed loop). Measured with `corra
+            //   bench --horizons 48 --obstacles 9 --no-budget`: cold solves at the cap
+            //   4.0 % with the solve's cap, 1.0 % with four times it;
+            // - the KKT tolerance: `polish_warm_tol` (1e-6) in a warm step, `ip.tol` (1e-8)
+            //   in a cold one. Measured with `corra experiment --runs 40 --seed 7 --ego
+            //   point_mass --threads 1`: warm steps at the cap at N = 24 / 48 0.65 / 0.24 %
+            //   with 1e-8, 0.03 / 0.05 % with 1e-6;
+            // - the barrier: by probing in a warm step (`polish_warm_probing`), by
+            //   `ip.probing` (levels by default) in a cold one (`docs/core.md`,
+            //   interior-point polish).
+            let ip = &mut self.ip.settings;
+            (ip.max_iterations, ip.tol, ip.probing) = if warm {
+                (
+                    p.max_iterations,
+                    p.solver.polish_warm_tol,
+                    p.solver.polish_warm_probing,
+                )
             } else {
-                p.max_iterations.saturating_mul(4)
-            };
-            // A warm step's polish stops at a KKT error of `polish_warm_tol` (1e-6), a
-            // cold one at `ip.tol` (1e-8). Measured with `corra experiment --runs 40
-            // --seed 7 --ego point_mass --threads 1`: warm steps at the cap at N = 24 / 48
-            // 0.65 / 0.24 % with 1e-8, 0.03 / 0.05 % with 1e-6 (`docs/core.md`,
-            // interior-point polish).
-            self.ip.settings.tol = if warm {
-                p.solver.polish_warm_tol
-            } else {
-                p.solver.ip.tol
-            };
-            // A warm step's polish sets its barrier by probing (`polish_warm_probing`),
-            // a cold one by `ip.probing` (levels by default): `docs/core.md`.
-            self.ip.settings.probing = if warm {
-                p.solver.polish_warm_probing
-            } else {
-                p.solver.ip.probing
+                (
+                    p.max_iterations.saturating_mul(4),
+                    p.solver.ip.tol,
+                    p.solver.ip.probing,
+                )
             };
             self.polish_capped(&p, ego, n, clock, t_step, &mut info);
         }

@@ -168,30 +168,32 @@ fn slack_dual(
 }
 
 /// What a forward pass reads of stage `k`: the nominal's control, slacks, duals and
-/// bounds, and the backward pass's gains.
+/// bounds, and the backward pass's gains (the feedforward at barrier `mu`, `k0 + mu k1`).
 type StageLaw<'a> = (
     &'a Control,
     &'a [f64; NC],
     &'a [f64; NC],
     &'a StageBounds,
-    &'a Vector2<f64>,
+    Vector2<f64>,
     &'a Matrix2x4<f64>,
 );
 
-#[inline]
-fn stage_law<'a>(
-    nom: &'a Traj,
-    kff: &'a [Vector2<f64>],
+/// The feedforward's parts and the feedback gains of the last backward pass.
+struct Gains<'a> {
+    kff0: &'a [Vector2<f64>],
+    kff1: &'a [Vector2<f64>],
     kfb: &'a [Matrix2x4<f64>],
-    k: usize,
-) -> Option<StageLaw<'a>> {
+}
+
+#[inline]
+fn stage_law<'a>(nom: &'a Traj, g: &Gains<'a>, mu: f64, k: usize) -> Option<StageLaw<'a>> {
     Some((
         nom.us.get(k)?,
         nom.ys.get(k)?,
         nom.zs.get(k)?,
         nom.bnd.get(k)?,
-        kff.get(k)?,
-        kfb.get(k)?,
+        g.kff0.get(k)? + g.kff1.get(k)? * mu,
+        g.kfb.get(k)?,
     ))
 }
 
@@ -203,7 +205,6 @@ pub struct Ipddp {
     err_comp: f64,
     nom: Box<Traj>,
     trial: Box<Traj>,
-    kff: Box<[Vector2<f64>; MAX_HORIZON]>,
     /// The feedforward's parts: `k(mu) = k0 + mu k1` (the backward pass is affine in `mu`).
     kff0: Box<[Vector2<f64>; MAX_HORIZON]>,
     kff1: Box<[Vector2<f64>; MAX_HORIZON]>,
@@ -230,7 +231,6 @@ impl Ipddp {
             err_comp: 0.0,
             nom: Box::default(),
             trial: Box::default(),
-            kff: Box::new([Vector2::zeros(); MAX_HORIZON]),
             kff0: Box::new([Vector2::zeros(); MAX_HORIZON]),
             kff1: Box::new([Vector2::zeros(); MAX_HORIZON]),
             dv: [0.0; 3],
@@ -345,8 +345,7 @@ impl Ipddp {
                 // along it, and `mu = sigma mu_c` with `sigma = (mu_aff / mu_c)^3`, `mu_c`
                 // the mean complementarity now; never above the last `mu`, never below
                 // `tol / 10`. The backward pass is affine in `mu`, so both steps come from
-                // the one pass above (`Ipddp::set_mu`).
-                self.set_mu(n, 0.0);
+                // the one pass above (its feedforward `k0 + mu k1`, read at each `mu`).
                 let (mu_c, mu_aff) = self.affine_mu(p, n);
                 let sigma = if mu_c > 0.0 {
                     (mu_aff / mu_c).clamp(0.0, 1.0).powi(3)
@@ -354,7 +353,7 @@ impl Ipddp {
                     0.0
                 };
                 mu = (st.tol / 10.0).max(sigma * mu_c).min(mu);
-                dv1 = self.set_mu(n, mu);
+                dv1 = self.dv1(mu);
             } else if (err <= st.barrier_drop * mu || stalled) && mu > st.tol / 10.0 {
                 mu = (st.tol / 10.0).max((0.2 * mu).min(mu.powf(1.5)));
                 self.filter_reset();
@@ -700,22 +699,12 @@ impl Ipddp {
             }
         }
         self.dv = dv;
-        let dv1 = self.set_mu(n, mu);
-        (true, err, dv1, dv2)
+        (true, err, self.dv1(mu), dv2)
     }
 
-    /// Writes the feedforward for barrier `mu` from its parts; returns the expected
-    /// first-order change of the barrier cost along that step.
-    fn set_mu(&mut self, n: usize, mu: f64) -> f64 {
-        for ((k, k0), k1) in self
-            .kff
-            .iter_mut()
-            .zip(self.kff0.iter())
-            .zip(self.kff1.iter())
-            .take(n)
-        {
-            *k = k0 + k1 * mu;
-        }
+    /// The expected first-order change of the barrier cost along the last backward pass's
+    /// step at barrier `mu`.
+    fn dv1(&self, mu: f64) -> f64 {
         self.dv[0] + mu * (self.dv[1] + mu * self.dv[2])
     }
 
@@ -745,16 +734,20 @@ impl Ipddp {
         }
     }
 
-    /// Runs the linear model of the last backward pass's laws (the feedforward in `kff`)
+    /// Runs the linear model of the last backward pass's laws (the feedforward at `mu`)
     /// over the stages and calls `f(y, z, dy, dz)` for every constraint: its nominal
     /// slack and dual and their rates per unit step (the state deviation is `alpha d_k`
-    /// with `d_{k+1} = A d_k + B (k_k + K_k d_k)`), `mu` the barrier of the dual law.
+    /// with `d_{k+1} = A d_k + B (k_k + K_k d_k)`), `mu` the barrier of the laws.
     fn model_rates(&self, p: &Params, n: usize, mu: f64, mut f: impl FnMut(f64, f64, f64, f64)) {
         let nom = &*self.nom;
+        let g = Gains {
+            kff0: &self.kff0[..],
+            kff1: &self.kff1[..],
+            kfb: &self.kfb[..],
+        };
         let mut d = Vector4::zeros();
         for k in 0..n {
-            let Some((ub, yb, zb, bb, kf, kb)) = stage_law(nom, &self.kff[..], &self.kfb[..], k)
-            else {
+            let Some((ub, yb, zb, bb, kf, kb)) = stage_law(nom, &g, mu, k) else {
                 break;
             };
             let du = kf + kb * d;
@@ -776,9 +769,8 @@ impl Ipddp {
 
     /// The mean complementarity `y z` over the stages' constraints now, and after the
     /// longest step in `(0, 1]` to the boundary (no fraction kept) along the linear model
-    /// of the feedforward in `kff` (set for `mu = 0` by the caller: the affine-scaling
-    /// step). Two passes of [`Ipddp::model_rates`]: the step, then the complementarity
-    /// at it.
+    /// of the laws at `mu = 0` (the affine-scaling step). Two passes of
+    /// [`Ipddp::model_rates`]: the step, then the complementarity at it.
     fn affine_mu(&self, p: &Params, n: usize) -> (f64, f64) {
         let mut alpha = 1.0f64;
         self.model_rates(p, n, 0.0, |y, z, dy, dz| {
@@ -812,15 +804,19 @@ impl Ipddp {
     ) -> bool {
         let feasible = self.settings.feasible;
         let nom = &*self.nom;
+        let g = Gains {
+            kff0: &self.kff0[..],
+            kff1: &self.kff1[..],
+            kfb: &self.kfb[..],
+        };
         let tr = &mut *self.trial;
         if let Some(x) = tr.xs.first_mut() {
             *x = *x0;
         }
         for k in 0..n {
-            let (Some(sb), Some((ub, yb, zb, bb, kf, kb))) = (
-                nom.xs.get(k),
-                stage_law(nom, &self.kff[..], &self.kfb[..], k),
-            ) else {
+            let (Some(sb), Some((ub, yb, zb, bb, kf, kb))) =
+                (nom.xs.get(k), stage_law(nom, &g, mu, k))
+            else {
                 return false;
             };
             let s = tr.xs.get(k).copied().unwrap_or(*x0);
